@@ -1,0 +1,115 @@
+"""The paper's three driving scenarios in SI units, for 2 to 4 players, sampled from a seed.
+
+Lanes are 3.6 m wide, cars are disks of radius 1.1 m, speeds are highway speeds. Player 0 is
+the robot. Each scenario gives a `GameSpec` and samples (x0 (M, 4), theta (M, 3)) from a seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from workers.game import GameSpec, Road, Step
+
+LANE = 3.6  # [m]
+RADIUS = 1.1  # [m]
+SCENARIOS = ("overtaking", "merging", "obstacle")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named scenario: spec, sampled initial state x0 (M, 4) and true parameters theta (M, 3)."""
+
+    name: str
+    spec: GameSpec
+    x0: np.ndarray
+    theta: np.ndarray
+
+    @property
+    def lane_centres(self) -> np.ndarray:
+        r = self.spec.road
+        n = int(round((r.y_max - max(r.y_base, 0.0)) / LANE))
+        return max(r.y_base, 0.0) + LANE * (np.arange(n) + 0.5)
+
+
+def _spec(road: Road, M: int) -> GameSpec:
+    return GameSpec(radii=(RADIUS,) * M, road=road)
+
+
+def _check_players(M: int):
+    if not 2 <= M <= 4:
+        raise ValueError(f"players: scenarios are defined for 2 to 4 players, got {M}")
+
+
+def overtaking(M: int, rng: np.random.Generator) -> Scenario:
+    """Three-lane straight highway. The robot starts behind slower traffic in the middle lane
+    and wants to go faster; the others cruise in their lanes, some changing lane."""
+    _check_players(M)
+    road = Road(y_base=0.0, y_max=3 * LANE, lane_width=LANE)
+    lanes = LANE * (np.arange(3) + 0.5)
+    x0 = np.zeros((M, 4))
+    theta = np.zeros((M, 3))
+    x0[0] = (0.0, lanes[1] + rng.uniform(-0.3, 0.3), 0.0, rng.uniform(24, 27))
+    theta[0] = (rng.uniform(29, 32), lanes[rng.choice([0, 2])], 1.0)
+    starts = [(14.0, 1), (6.0, 0), (8.0, 2)]
+    for i in range(1, M):
+        gx, ln = starts[i - 1]
+        x0[i] = (gx + rng.uniform(-2, 2), lanes[ln] + rng.uniform(-0.3, 0.3), 0.0, rng.uniform(21, 25))
+        theta[i] = (rng.uniform(20, 26), lanes[rng.choice([ln, 1])], rng.uniform(0.5, 3.0))
+    return Scenario("overtaking", _spec(road, M), x0, theta)
+
+
+def merging(M: int, rng: np.random.Generator) -> Scenario:
+    """Two-lane highway with an on-ramp: an acceleration lane below the right lane that ends
+    in a 60 m taper (lower edge rising from -3.6 m to 0 between x = 40 m and x = 100 m). The
+    robot drives in the right lane; player 1 starts on the ramp and must merge; others drive
+    on the highway around them."""
+    _check_players(M)
+    road = Road(y_base=-LANE, y_max=2 * LANE, steps=(Step(40.0, 100.0, LANE),), lane_width=LANE)
+    lanes = np.array([-0.5 * LANE, 0.5 * LANE, 1.5 * LANE])  # ramp, right, left
+    x0 = np.zeros((M, 4))
+    theta = np.zeros((M, 3))
+    x0[0] = (0.0, lanes[1] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(22, 25))
+    theta[0] = (rng.uniform(24, 27), lanes[1], 1.0)
+    x0[1] = (rng.uniform(2, 8), lanes[0] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 22))
+    theta[1] = (rng.uniform(22, 27), lanes[1], rng.uniform(0.5, 3.0))
+    others = [(-10.0, 2), (18.0, 1)]
+    for i in range(2, M):
+        gx, ln = others[i - 2]
+        x0[i] = (gx + rng.uniform(-2, 2), lanes[ln] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(22, 26))
+        theta[i] = (rng.uniform(22, 28), lanes[rng.choice([ln, 2])], rng.uniform(0.5, 3.0))
+    return Scenario("merging", _spec(road, M), x0, theta)
+
+
+def obstacle(M: int, rng: np.random.Generator) -> Scenario:
+    """Two-lane highway whose right lane is blocked by a static obstacle between x = 60 m and
+    x = 75 m: the road's lower edge rises by one lane over 15 m before it and falls back
+    after it, so the drivable road narrows to the left lane beside the obstacle. The robot
+    drives in the left lane; player 1 drives in the right lane and must move over."""
+    _check_players(M)
+    road = Road(y_base=0.0, y_max=2 * LANE,
+                steps=(Step(45.0, 60.0, LANE), Step(75.0, 90.0, -LANE)), lane_width=LANE)
+    lanes = LANE * (np.arange(2) + 0.5)
+    x0 = np.zeros((M, 4))
+    theta = np.zeros((M, 3))
+    x0[0] = (0.0, lanes[1] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(20, 23))
+    theta[0] = (rng.uniform(22, 25), lanes[1], 1.0)
+    x0[1] = (rng.uniform(2, 8), lanes[0] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 23))
+    theta[1] = (rng.uniform(20, 25), lanes[0], rng.uniform(0.5, 3.0))
+    others = [(-12.0, 1), (20.0, 1)]
+    for i in range(2, M):
+        gx, ln = others[i - 2]
+        x0[i] = (gx + rng.uniform(-2, 2), lanes[ln] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 23))
+        theta[i] = (rng.uniform(20, 25), lanes[ln], rng.uniform(0.5, 3.0))
+    return Scenario("obstacle", _spec(road, M), x0, theta)
+
+
+_BUILDERS = {"overtaking": overtaking, "merging": merging, "obstacle": obstacle}
+
+
+def make_scenario(name: str, players: int, seed: int) -> Scenario:
+    """Sample scenario `name` with `players` players from integer `seed`."""
+    if name not in _BUILDERS:
+        raise ValueError(f"scenario: unknown {name!r}; choose one of {list(SCENARIOS)}")
+    return _BUILDERS[name](players, np.random.default_rng(seed))

@@ -1,0 +1,189 @@
+"""The trajectory game: problem data as frozen types, validated on construction.
+
+Shapes (players axis first, then time): x0 (M, 4), theta (M, 3), X (M, N, 4), U (M, N-1, 2).
+State (px [m], py [m], heading [rad], speed [m/s]); control (yaw rate [rad/s], accel [m/s^2]).
+theta per player = (desired speed [m/s], desired lateral position [m], aggressiveness [-]).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+PARAM_NAMES = ("speed", "lane", "aggressiveness")
+
+
+class InvalidGame(ValueError):
+    """A caller mistake in the game data: the message names the offending field."""
+
+
+def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidGame(f"{name}: not a numeric array ({exc})") from None
+    if arr.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, arr.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise InvalidGame(f"{name}: shape {arr.shape}, expected {want}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidGame(f"{name}: contains NaN or infinite values")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class Step:
+    """A smooth (cubic smoothstep) rise of the road's lower edge by `height` [m] between
+    longitudinal positions `x_start` and `x_end` [m]; a negative height lowers it."""
+
+    x_start: float
+    x_end: float
+    height: float
+
+
+@dataclass(frozen=True)
+class Road:
+    """Straight road along +x. Upper edge y_max [m]; lower edge y_base [m] plus the steps,
+    which model an on-ramp's taper or an obstacle blocking a lane."""
+
+    y_base: float
+    y_max: float
+    steps: tuple[Step, ...] = ()
+    lane_width: float = 3.6  # [m]
+
+    def lower(self, px: np.ndarray):
+        """Lower edge [m] and its slope d(lower)/d(px) [-] at px [m]; any shape."""
+        y = np.full(np.shape(px), float(self.y_base))
+        dy = np.zeros(np.shape(px))
+        for s in self.steps:
+            L = s.x_end - s.x_start
+            t = np.clip((px - s.x_start) / L, 0.0, 1.0)
+            y = y + s.height * (3 * t**2 - 2 * t**3)
+            inside = (px > s.x_start) & (px < s.x_end)
+            dy = dy + np.where(inside, s.height * (6 * t - 6 * t**2) / L, 0.0)
+        return y, dy
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Quadratic tracking weights on (lateral position [1/m^2], heading [1/rad^2],
+    speed [s^2/m^2]) per knot and at the terminal knot, control weights on (yaw rate,
+    acceleration), and the proximity-penalty activation factor eta [-]."""
+
+    q: tuple[float, float, float] = (0.05, 1.0, 0.2)
+    q_terminal: tuple[float, float, float] = (0.5, 5.0, 1.0)
+    r: tuple[float, float] = (2.0, 0.2)
+    eta: float = 3.0
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Control and speed bounds: |yaw rate| <= yaw_rate_max [rad/s],
+    accel in [accel_min, accel_max] [m/s^2], speed in [0, speed_max] [m/s]."""
+
+    yaw_rate_max: float = 0.5
+    accel_min: float = -6.0
+    accel_max: float = 3.0
+    speed_max: float = 45.0
+
+
+@dataclass(frozen=True)
+class GameSpec:
+    """What is fixed for a family of games: horizon, time step, players' radii, road,
+    weights and bounds. M = len(radii) players; player 0 is the robot by convention."""
+
+    radii: tuple[float, ...]  # collision radius per player [m]
+    road: Road
+    n_knots: int = 21  # N knots including the initial state
+    dt: float = 0.15  # [s]
+    weights: CostWeights = field(default_factory=CostWeights)
+    bounds: Bounds = field(default_factory=Bounds)
+
+    def __post_init__(self):
+        if len(self.radii) < 1 or any(not np.isfinite(r) or r <= 0 for r in self.radii):
+            raise InvalidGame(f"radii: need positive finite radii, got {self.radii}")
+        if int(self.n_knots) != self.n_knots or self.n_knots < 2:
+            raise InvalidGame(f"n_knots: need an integer >= 2, got {self.n_knots}")
+        if not np.isfinite(self.dt) or self.dt <= 0:
+            raise InvalidGame(f"dt: need a positive time step [s], got {self.dt}")
+        if not self.road.y_max > self.road.y_base:
+            raise InvalidGame("road: y_max must exceed y_base")
+        w = self.weights
+        vals = (*w.q, *w.q_terminal, *w.r, w.eta)
+        if any(not np.isfinite(v) or v < 0 for v in vals) or min(w.r) <= 0:
+            raise InvalidGame("weights: need finite weights >= 0 and control weights > 0")
+
+    @property
+    def n_players(self) -> int:
+        return len(self.radii)
+
+
+@dataclass(frozen=True)
+class KeepOut:
+    """Extra constraints on one player's positions: at knot k (1..N-1) its position p must
+    satisfy (p - c)^T E (p - c) >= 1 for every region. centers (K, N-1, 2) [m],
+    shapes E (K, N-1, 2, 2) symmetric positive definite [1/m^2]. Used for the robust
+    planner's safety ellipses and for planning around fixed predictions."""
+
+    player: int
+    centers: np.ndarray
+    shapes: np.ndarray
+
+    def __post_init__(self):
+        c = _array("keep_out.centers", self.centers, (None, None, 2))
+        E = _array("keep_out.shapes", self.shapes, (c.shape[0], c.shape[1], 2, 2))
+        if np.any(np.linalg.eigvalsh(0.5 * (E + np.swapaxes(E, -1, -2))) <= 0):
+            raise InvalidGame("keep_out.shapes: matrices must be positive definite")
+        object.__setattr__(self, "centers", c)
+        object.__setattr__(self, "shapes", E)
+
+
+@dataclass(frozen=True)
+class GameProblem:
+    """One game to solve: spec, initial joint state x0 (M, 4) and parameters theta (M, 3)."""
+
+    spec: GameSpec
+    x0: np.ndarray
+    theta: np.ndarray
+    keep_out: KeepOut | None = None
+
+    def __post_init__(self):
+        M = self.spec.n_players
+        x0 = _array("x0", self.x0, (M, 4))
+        theta = _array("theta", self.theta, (M, 3))
+        bad = np.flatnonzero(theta[:, 2] <= 0)
+        if bad.size:
+            raise InvalidGame(
+                f"theta: aggressiveness must be > 0 (the potential reformulation needs it); "
+                f"player(s) {bad.tolist()} have {theta[bad, 2].tolist()}"
+            )
+        if np.any(theta[:, 0] < 0):
+            raise InvalidGame("theta: desired speed must be >= 0 [m/s]")
+        ko = self.keep_out
+        if ko is not None:
+            if not 0 <= ko.player < M:
+                raise InvalidGame(f"keep_out.player: {ko.player} is not a player index")
+            if ko.centers.shape[1] != self.spec.n_knots - 1:
+                raise InvalidGame(
+                    f"keep_out.centers: {ko.centers.shape[1]} knots, expected {self.spec.n_knots - 1}"
+                )
+        object.__setattr__(self, "x0", x0)
+        object.__setattr__(self, "theta", theta)
+
+
+def check_trajectories(spec: GameSpec, X, U) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a trajectory pair: X (M, N, 4), U (M, N-1, 2)."""
+    M, N = spec.n_players, spec.n_knots
+    return _array("X", X, (M, N, 4)), _array("U", U, (M, N - 1, 2))
+
+
+def replace_checked(obj, **changes):
+    """dataclasses.replace that refuses unknown field names, naming them."""
+    names = {f.name for f in fields(obj)}
+    unknown = sorted(set(changes) - names)
+    if unknown:
+        raise InvalidGame(f"unknown field(s) {unknown} for {type(obj).__name__}; known: {sorted(names)}")
+    from dataclasses import replace
+
+    return replace(obj, **changes)

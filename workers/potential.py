@@ -1,0 +1,308 @@
+"""The weighted-potential problem of the game, evaluated and linearised in vectorised form.
+
+P(z) = sum_v T^v / gamma^v + sum_{v<mu} sum_k max(0, eta (r^v + r^mu) - ||p^v_k - p^mu_k||)^2
+subject to the dynamics c(z) = 0 and the inequalities g(z) >= 0 (pairwise collision disks,
+road edges, keep-out regions, control and speed bounds). A local minimiser of P is a local
+generalized Nash equilibrium of the game (see the README's solver section).
+
+Decision vector z, knot-major: for k = 0..N-2 the block (u_k of every player, x_{k+1} of
+every player), 6M entries. `Layout` holds every index and sparsity pattern for one problem
+shape; it is built once per shape and cached.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy import sparse
+
+from . import dynamics
+from .game import GameProblem
+
+
+class _Pattern:
+    """COO entries mapped onto a CSC pattern, duplicates summed by bincount."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], upper: bool):
+        keep = rows <= cols if upper else np.ones(rows.shape, bool)
+        self.keep = np.flatnonzero(keep) if upper else None
+        rows, cols = rows[keep], cols[keep]
+        key = cols.astype(np.int64) * shape[0] + rows
+        uniq, self.slot = np.unique(key, return_inverse=True)
+        self.nnz = uniq.size
+        ucols, urows = np.divmod(uniq, shape[0])
+        self.indices = urows.astype(np.int64)
+        self.indptr = np.searchsorted(ucols, np.arange(shape[1] + 1)).astype(np.int64)
+        self.shape = shape
+
+    def data(self, vals: np.ndarray) -> np.ndarray:
+        if self.keep is not None:
+            vals = vals[self.keep]
+        return np.bincount(self.slot, weights=vals, minlength=self.nnz)
+
+    def matrix(self, vals: np.ndarray) -> sparse.csc_matrix:
+        return sparse.csc_matrix((self.data(vals), self.indices, self.indptr), shape=self.shape)
+
+
+@dataclass(frozen=True)
+class RowCounts:
+    """How the inequality rows are grouped, in order."""
+
+    collision: int
+    road_upper: int
+    road_lower: int
+    keep_out: int
+    bounds: int
+
+
+class Layout:
+    """Indices and sparsity for M players, N knots and K keep-out regions on one player."""
+
+    def __init__(self, M: int, N: int, K: int, ko_player: int):
+        self.M, self.N, self.K, self.ko_player = M, N, K, ko_player
+        T = N - 1
+        self.nz = T * 6 * M
+        k = np.arange(T)
+        p = np.arange(M)
+        base = (k * 6 * M)[None, :, None]
+        self.iu = base + 2 * p[:, None, None] + np.arange(2)[None, None, :]  # (M, T, 2)
+        self.ix = base + 2 * M + 4 * p[:, None, None] + np.arange(4)[None, None, :]  # (M, T, 4)
+        self.pi, self.pj = np.triu_indices(M, 1)
+        npair = self.pi.size
+        self.neq = T * 4 * M
+        self.rows = RowCounts(npair * T, M * T, M * T, K * T, 4 * M * T + 2 * M * T)
+        r = self.rows
+        self.nin = r.collision + r.road_upper + r.road_lower + r.keep_out + r.bounds
+        self._build_jacobian_patterns()
+        self._build_hessian_pattern()
+
+    # --- equality rows: c[p, k] = x_{k+1} - f(x_k, u_k), row index (k*M + p)*4 + i
+    def _build_jacobian_patterns(self):
+        M, T = self.M, self.N - 1
+        erow = ((np.arange(T)[None, :, None] * M + np.arange(M)[:, None, None]) * 4 + np.arange(4))
+        self.erow = erow  # (M, T, 4)
+        # x_{k+1}: +I
+        r_id, c_id = erow.ravel(), self.ix.ravel()
+        # x_k (k >= 1): -A, structural entries
+        self.a_ent = np.array([(0, 0), (1, 1), (2, 2), (3, 3), (0, 2), (1, 2), (0, 3), (1, 3)])
+        r_a = erow[:, 1:, self.a_ent[:, 0]]
+        c_a = self.ix[:, :-1, self.a_ent[:, 1]]
+        self.b_ent = np.array([(0, 0), (1, 0), (0, 1), (1, 1), (2, 0), (3, 1)])
+        r_b = erow[:, :, self.b_ent[:, 0]]
+        c_b = self.iu[:, :, self.b_ent[:, 1]]
+        er = np.concatenate([r_id, r_a.ravel(), r_b.ravel()])
+        ec = np.concatenate([c_id, c_a.ravel(), c_b.ravel()])
+        # inequality rows g(z) >= 0, in the order of RowCounts
+        ir, ic = [], []
+        row = 0
+        ixp = self.ix
+        npair = self.pi.size
+        rr = row + np.arange(npair * T).reshape(npair, T)
+        for cols in (ixp[self.pi, :, 0], ixp[self.pi, :, 1], ixp[self.pj, :, 0], ixp[self.pj, :, 1]):
+            ir.append(rr.ravel()); ic.append(cols.ravel())
+        row += npair * T
+        rr = row + np.arange(M * T).reshape(M, T)
+        ir.append(rr.ravel()); ic.append(ixp[:, :, 1].ravel())
+        row += M * T
+        rr = row + np.arange(M * T).reshape(M, T)
+        ir += [rr.ravel(), rr.ravel()]; ic += [ixp[:, :, 0].ravel(), ixp[:, :, 1].ravel()]
+        row += M * T
+        if self.K:
+            rr = row + np.arange(self.K * T).reshape(self.K, T)
+            q = self.ko_player
+            for j in range(2):
+                ir.append(rr.ravel()); ic.append(np.broadcast_to(ixp[q, :, j], (self.K, T)).ravel())
+            row += self.K * T
+        # bounds: yaw rate upper/lower, accel upper/lower, speed lower/upper
+        self.bound_cols = np.concatenate([
+            self.iu[:, :, 0].ravel(), self.iu[:, :, 0].ravel(),
+            self.iu[:, :, 1].ravel(), self.iu[:, :, 1].ravel(),
+            ixp[:, :, 3].ravel(), ixp[:, :, 3].ravel(),
+        ])
+        n = self.bound_cols.size
+        ir.append(row + np.arange(n)); ic.append(self.bound_cols)
+        m = M * T
+        self.bound_sign = np.concatenate([-np.ones(m), np.ones(m), -np.ones(m), np.ones(m), np.ones(m), -np.ones(m)])
+        # Clarabel rows: [c-rows ; g-rows], A = [Jc ; -G], b = [-c ; g]
+        rows = np.concatenate([er, self.neq + np.concatenate(ir)])
+        cols = np.concatenate([ec, np.concatenate(ic)])
+        self.A = _Pattern(rows, cols, (self.neq + self.nin, self.nz), upper=False)
+        self.n_eq_entries = er.size
+
+    def _build_hessian_pattern(self):
+        M, T = self.M, self.N - 1
+        rows, cols = [np.arange(self.nz)], [np.arange(self.nz)]
+        # dynamics/tracking blocks over (psi_k, v_k, omega_k, a_k), k = 1..T-1
+        bc = np.concatenate([self.ix[:, :-1, 2:4], self.iu[:, 1:, :]], axis=-1)  # (M, T-1, 4)
+        rows.append(np.repeat(bc[..., :, None], 4, -1).ravel()); cols.append(np.repeat(bc[..., None, :], 4, -2).ravel())
+        b0 = self.iu[:, 0, :]  # (M, 2)
+        rows.append(np.repeat(b0[..., :, None], 2, -1).ravel()); cols.append(np.repeat(b0[..., None, :], 2, -2).ravel())
+        pc = np.stack([self.ix[self.pi, :, 0], self.ix[self.pi, :, 1], self.ix[self.pj, :, 0], self.ix[self.pj, :, 1]], -1)
+        rows.append(np.repeat(pc[..., :, None], 4, -1).ravel()); cols.append(np.repeat(pc[..., None, :], 4, -2).ravel())
+        self.H = _Pattern(np.concatenate(rows), np.concatenate(cols), (self.nz, self.nz), upper=True)
+
+    # --- packing
+    def unpack(self, z: np.ndarray, x0: np.ndarray):
+        X = np.empty((self.M, self.N, 4))
+        X[:, 0] = x0
+        X[:, 1:] = z[self.ix]
+        return X, z[self.iu]
+
+    def pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        z = np.empty(self.nz)
+        z[self.ix] = X[:, 1:]
+        z[self.iu] = U
+        return z
+
+
+@lru_cache(maxsize=64)
+def layout_for(M: int, N: int, K: int = 0, ko_player: int = 0) -> Layout:
+    return Layout(M, N, K, ko_player)
+
+
+def layout_of(problem: GameProblem) -> Layout:
+    ko = problem.keep_out
+    K = 0 if ko is None else ko.centers.shape[0]
+    return layout_for(problem.spec.n_players, problem.spec.n_knots, K, 0 if ko is None else ko.player)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Potential value, equality residuals c (neq,) and inequality values g (nin,)."""
+
+    value: float
+    c: np.ndarray
+    g: np.ndarray
+
+
+@dataclass(frozen=True)
+class Linearisation:
+    value: float
+    grad: np.ndarray
+    c: np.ndarray
+    g: np.ndarray
+    A_vals: np.ndarray  # entries of [Jc ; -G] in Layout.A order
+    H_data: np.ndarray  # CSC data of the convexified Lagrangian Hessian (upper triangle)
+
+
+def _weights(problem: GameProblem, L: Layout):
+    w = problem.spec.weights
+    inv_g = 1.0 / problem.theta[:, 2]
+    Q = np.zeros((L.M, L.N - 1, 4))
+    Q[:, :, 1:] = np.array(w.q)
+    Q[:, -1, 1:] = np.array(w.q_terminal)
+    Q *= inv_g[:, None, None]
+    R = np.array(w.r)[None, None, :] * inv_g[:, None, None]
+    ref = np.zeros((L.M, 4))
+    ref[:, 1] = problem.theta[:, 1]
+    ref[:, 3] = problem.theta[:, 0]
+    return Q, R, ref
+
+
+def _pair_geometry(X: np.ndarray, L: Layout, problem: GameProblem):
+    p = X[:, 1:, :2]
+    delta = p[L.pi] - p[L.pj]  # (P, T, 2)
+    d = np.sqrt(np.sum(delta**2, -1))
+    n = delta / np.maximum(d, 1e-9)[..., None]
+    r = np.asarray(problem.spec.radii)
+    rsum = (r[L.pi] + r[L.pj])[:, None]
+    return d, n, rsum
+
+
+def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem, d, rsum):
+    spec = problem.spec
+    r = np.asarray(spec.radii)[:, None]
+    px, py, v = X[:, 1:, 0], X[:, 1:, 1], X[:, 1:, 3]
+    low, dlow = spec.road.lower(px)
+    parts = [(d - rsum).ravel(), (spec.road.y_max - r - py).ravel(), (py - r - low).ravel()]
+    ko_geom = None
+    ko = problem.keep_out
+    if ko is not None:
+        delta = X[ko.player, 1:, :2][None] - ko.centers  # (K, T, 2)
+        Ed = np.einsum("ktij,ktj->kti", ko.shapes, delta)
+        sq = np.sqrt(np.maximum(np.sum(delta * Ed, -1), 1e-12))
+        parts.append((sq - 1.0).ravel())
+        ko_geom = (Ed, sq)
+    b = spec.bounds
+    om, a = U[:, :, 0].ravel(), U[:, :, 1].ravel()
+    vv = v.ravel()
+    parts += [b.yaw_rate_max - om, om + b.yaw_rate_max, b.accel_max - a, a - b.accel_min, vv, b.speed_max - vv]
+    return np.concatenate(parts), dlow, ko_geom
+
+
+def evaluate(problem: GameProblem, z: np.ndarray) -> Evaluation:
+    L = layout_of(problem)
+    X, U = L.unpack(z, problem.x0)
+    Q, R, ref = _weights(problem, L)
+    e = X[:, 1:] - ref[:, None, :]
+    val = 0.5 * np.sum(Q * e * e) + 0.5 * np.sum(R * U * U)
+    d, _, rsum = _pair_geometry(X, L, problem)
+    eta = problem.spec.weights.eta
+    val += np.sum(np.maximum(0.0, eta * rsum - d) ** 2)
+    c = (X[:, 1:] - dynamics.step(X[:, :-1], U, problem.spec.dt)).transpose(1, 0, 2).ravel()
+    g, _, _ = _inequalities(X, U, L, problem, d, rsum)
+    return Evaluation(float(val), c, g)
+
+
+def _psd_clip(B: np.ndarray, floor: float) -> np.ndarray:
+    w, V = np.linalg.eigh(B)
+    return np.einsum("...ij,...j,...kj->...ik", V, np.maximum(w, floor), V)
+
+
+def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, hessian_floor: float) -> Linearisation:
+    """Everything one SQP iteration needs at z, with equality multipliers y (neq,)."""
+    L = layout_of(problem)
+    spec = problem.spec
+    M, T, dt = L.M, L.N - 1, spec.dt
+    X, U = L.unpack(z, problem.x0)
+    Q, R, ref = _weights(problem, L)
+    e = X[:, 1:] - ref[:, None, :]
+    val = 0.5 * np.sum(Q * e * e) + 0.5 * np.sum(R * U * U)
+    grad = np.zeros(L.nz)
+    grad[L.ix] = Q * e
+    grad[L.iu] = R * U
+    d, n, rsum = _pair_geometry(X, L, problem)
+    eta = spec.weights.eta
+    gap = np.maximum(0.0, eta * rsum - d)  # (P, T)
+    val += np.sum(gap**2)
+    gp = -2.0 * gap[..., None] * n  # d pen / d p_i
+    np.add.at(grad, L.ix[L.pi, :, 0:2], gp)
+    np.add.at(grad, L.ix[L.pj, :, 0:2], -gp)
+    # dynamics
+    xk, uk = X[:, :-1], U
+    c = (X[:, 1:] - dynamics.step(xk, uk, dt)).transpose(1, 0, 2).ravel()
+    Ad, Bd = dynamics.step_jacobians(xk, uk, dt)
+    eq_vals = np.concatenate([
+        np.ones(L.neq),
+        -Ad[:, 1:, L.a_ent[:, 0], L.a_ent[:, 1]].ravel(),
+        -Bd[:, :, L.b_ent[:, 0], L.b_ent[:, 1]].ravel(),
+    ])
+    g, dlow, ko_geom = _inequalities(X, U, L, problem, d, rsum)
+    G_parts = [n[..., 0].ravel(), n[..., 1].ravel(), -n[..., 0].ravel(), -n[..., 1].ravel(),
+               -np.ones(M * T), -dlow.ravel(), np.ones(M * T)]
+    if ko_geom is not None:
+        Ed, sq = ko_geom
+        G_parts += [(Ed[..., 0] / sq).ravel(), (Ed[..., 1] / sq).ravel()]
+    G_parts.append(L.bound_sign)
+    A_vals = np.concatenate([eq_vals, -np.concatenate(G_parts)])
+    # Hessian of the Lagrangian P + y.c - mu.g: tracking, dynamics curvature (-y . d2f), and
+    # Gauss-Newton penalty curvature; the constraints' own curvature is left out.
+    diag = np.zeros(L.nz)
+    diag[L.ix[:, :, 1]] = Q[:, :, 1]
+    diag[L.ix[:, -1, 2:4]] = Q[:, -1, 2:4]
+    ym = y.reshape(T, M, 4).transpose(1, 0, 2)
+    curv = -dynamics.step_hessian_weighted(xk, uk, ym, dt)  # (M, T, 4, 4) over (psi, v, om, a)
+    blk = curv[:, 1:].copy()
+    idx = np.arange(4)
+    blk[..., idx, idx] += np.concatenate([Q[:, :-1, 2:4], R[:, :, :].repeat(T - 1, 1)], -1)
+    blk = _psd_clip(blk, hessian_floor)
+    b0 = curv[:, 0, 2:, 2:].copy()
+    b0[..., [0, 1], [0, 1]] += R[:, 0, :]
+    b0 = _psd_clip(b0, hessian_floor)
+    act = (gap > 0)[..., None]
+    vvec = np.concatenate([n, -n], -1) * act  # (P, T, 4)
+    pen = 2.0 * vvec[..., :, None] * vvec[..., None, :]
+    H_vals = np.concatenate([diag, blk.ravel(), b0.ravel(), pen.ravel()])
+    return Linearisation(float(val), grad, c, g, A_vals, L.H.data(H_vals))

@@ -1,0 +1,96 @@
+"""Solver options, status and the named result of a game solve."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+
+class SolveStatus(str, enum.Enum):
+    SOLVED = "solved"
+    MAX_ITERATIONS = "max_iterations"
+    LINE_SEARCH_FAILED = "line_search_failed"
+    QP_FAILED = "qp_failed"
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Every tolerance and limit of the SQP, with its default."""
+
+    max_iterations: int = 60
+    tol_stationarity: float = 1e-6  # inf-norm of the potential's Lagrangian gradient
+    tol_feasibility: float = 1e-6  # [m] or [rad], [m/s]: largest constraint violation
+    tol_complementarity: float = 1e-6
+    hessian_floor: float = 1e-4  # smallest eigenvalue kept in each convexified block
+    merit_penalty_init: float = 10.0
+    armijo: float = 1e-4
+    backtrack: float = 0.5
+    min_step: float = 1e-6
+    qp_tolerance: float = 1e-9
+    qp_max_iterations: int = 100
+    certify: bool = False  # compute per-player KKT residuals and best-response gaps
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("int", "float") and (not np.isfinite(v) or v <= 0):
+                raise ValueError(f"SolverOptions.{f.name}: must be positive and finite, got {v}")
+
+    @classmethod
+    def from_mapping(cls, values: dict) -> "SolverOptions":
+        """Build from a plain mapping; unknown names are an error that names them."""
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ValueError(f"unknown solver option(s) {unknown}; known: {sorted(known)}")
+        out = {}
+        for k, v in values.items():
+            typ = known[k].type
+            if typ == "bool":
+                if not isinstance(v, bool):
+                    raise ValueError(f"solver option {k}: expected a boolean, got {v!r}")
+            elif typ == "int":
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)) :
+                    raise ValueError(f"solver option {k}: expected an integer, got {v!r}")
+                v = int(v)
+            else:
+                if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                    raise ValueError(f"solver option {k}: expected a number, got {v!r}")
+                v = float(v)
+            out[k] = v
+        return cls(**out)
+
+    def to_mapping(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class GameSolution:
+    """Result of `solve_game`.
+
+    X (M, N, 4), U (M, N-1, 2); dual_dynamics (M, N-1, 4) multipliers of the potential
+    problem's dynamics; dual_inequality (n_in,) >= 0. Certificates (None unless requested):
+    kkt_residual (M,) each player's own stationarity residual, relative; best_response_gap
+    (M,) relative cost decrease when that player re-optimises alone.
+    """
+
+    status: SolveStatus
+    X: np.ndarray
+    U: np.ndarray
+    dual_dynamics: np.ndarray
+    dual_inequality: np.ndarray
+    iterations: int
+    qp_iterations: int
+    solve_time_s: float
+    stationarity: float
+    max_violation: float
+    min_clearance_m: float
+    potential: float
+    kkt_residual: np.ndarray | None = None
+    best_response_gap: np.ndarray | None = None
+
+    @property
+    def solved(self) -> bool:
+        return self.status is SolveStatus.SOLVED

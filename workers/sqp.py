@@ -1,0 +1,168 @@
+"""Sequential quadratic programming on the weighted-potential problem.
+
+Each iteration linearises dynamics and constraints, convexifies the Lagrangian Hessian per
+(player, knot) block, solves the QP with Clarabel's interior-point method (direct sparse
+API, one persistent solver per problem shape whose data are updated in place), and globalises
+with a backtracking line search on the l1 exact-penalty merit function.
+"""
+
+from __future__ import annotations
+
+import time
+
+import clarabel
+import numpy as np
+from scipy import sparse
+
+from . import dynamics, potential
+from .game import GameProblem, check_trajectories
+from .solution import GameSolution, SolverOptions, SolveStatus
+
+_QP_OK = {"Solved", "AlmostSolved"}
+
+
+class _QP:
+    """A Clarabel solver whose sparsity pattern is fixed; data are overwritten per solve."""
+
+    def __init__(self, L: potential.Layout, options: SolverOptions):
+        self.L = L
+        self.cones = [clarabel.ZeroConeT(L.neq), clarabel.NonnegativeConeT(L.nin)]
+        s = clarabel.DefaultSettings()
+        s.verbose = False
+        s.presolve_enable = False
+        s.input_sparse_dropzeros = False
+        s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = options.qp_tolerance
+        s.max_iter = options.qp_max_iterations
+        self.settings = s
+        self.solver = None
+
+    def solve(self, H_data, q, A_vals, b):
+        L = self.L
+        A_data = L.A.data(A_vals)
+        if self.solver is None:
+            P = sparse.csc_matrix((H_data, L.H.indices, L.H.indptr), shape=L.H.shape)
+            A = sparse.csc_matrix((A_data, L.A.indices, L.A.indptr), shape=L.A.shape)
+            self.solver = clarabel.DefaultSolver(P, q, A, b, self.cones, self.settings)
+        else:
+            self.solver.update(P=H_data, q=q, A=A_data, b=b)
+        return self.solver.solve()
+
+
+def _violation(ev_c: np.ndarray, ev_g: np.ndarray) -> tuple[float, float]:
+    """(l1 norm, inf norm) of the constraint violation."""
+    neg = np.maximum(0.0, -ev_g)
+    l1 = float(np.sum(np.abs(ev_c)) + np.sum(neg))
+    linf = float(max(np.max(np.abs(ev_c), initial=0.0), np.max(neg, initial=0.0)))
+    return l1, linf
+
+
+def initial_guess(problem: GameProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Cold start: zero controls rolled out from x0 (constant speed, straight)."""
+    M, N = problem.spec.n_players, problem.spec.n_knots
+    U = np.zeros((M, N - 1, 2))
+    return dynamics.rollout(problem.x0, U, problem.spec.dt), U
+
+
+def solve_game(
+    problem: GameProblem,
+    warm_start: tuple[np.ndarray, np.ndarray] | None = None,
+    options: SolverOptions = SolverOptions(),
+    warm_duals: tuple[np.ndarray, np.ndarray] | None = None,
+    _qp_cache: dict | None = None,
+) -> GameSolution:
+    """Solve the game from a cold start or from a warm start (X (M, N, 4), U (M, N-1, 2)).
+
+    The initial state of the warm start is replaced by problem.x0. Non-convergence is
+    reported in the status, never raised.
+    """
+    t0 = time.perf_counter()
+    L = potential.layout_of(problem)
+    if warm_start is None:
+        X, U = initial_guess(problem)
+    else:
+        X, U = check_trajectories(problem.spec, *warm_start)
+        X = X.copy()
+        X[:, 0] = problem.x0
+    b = problem.spec.bounds
+    U = np.stack([np.clip(U[..., 0], -b.yaw_rate_max, b.yaw_rate_max),
+                  np.clip(U[..., 1], b.accel_min, b.accel_max)], -1)
+    z = L.pack(X, U)
+    y = np.zeros(L.neq)
+    mu = np.zeros(L.nin)
+    if warm_duals is not None:
+        y = np.asarray(warm_duals[0], float).transpose(1, 0, 2).ravel().copy()
+        mu = np.asarray(warm_duals[1], float).copy()
+        if y.size != L.neq or mu.size != L.nin:
+            y, mu = np.zeros(L.neq), np.zeros(L.nin)
+    cache = _qp_cache if _qp_cache is not None else _DEFAULT_CACHE
+    key = (L.M, L.N, L.K, L.ko_player, options.qp_tolerance, options.qp_max_iterations)
+    qp = cache.get(key)
+    if qp is None:
+        qp = cache[key] = _QP(L, options)
+    nu = options.merit_penalty_init
+    status = SolveStatus.MAX_ITERATIONS
+    qp_iters = 0
+    it = 0
+    stat = np.inf
+    lin = potential.linearise(problem, z, y, options.hessian_floor)
+    while True:
+        # KKT of the potential problem with the current multipliers
+        Jc = L.A.matrix(lin.A_vals)
+        r = lin.grad + Jc.T @ np.concatenate([y, mu])  # A = [Jc; -G] so A^T [y; mu] = Jc^T y - G^T mu
+        stat = float(np.max(np.abs(r)))
+        _, linf = _violation(lin.c, lin.g)
+        comp = float(np.max(np.abs(mu * np.maximum(lin.g, 0.0)), initial=0.0))
+        if stat <= options.tol_stationarity and linf <= options.tol_feasibility and comp <= options.tol_complementarity:
+            status = SolveStatus.SOLVED
+            break
+        if it >= options.max_iterations:
+            break
+        it += 1
+        bvec = np.concatenate([-lin.c, lin.g])
+        sol = qp.solve(lin.H_data, lin.grad, lin.A_vals, bvec)
+        qp_iters += sol.iterations
+        if str(sol.status) not in _QP_OK:
+            status = SolveStatus.QP_FAILED
+            break
+        d = np.asarray(sol.x)
+        duals = np.asarray(sol.z)
+        y_qp, mu_qp = duals[: L.neq], np.maximum(duals[L.neq :], 0.0)
+        nu = max(nu, 1.1 * float(np.max(np.abs(duals), initial=0.0)))
+        l1, _ = _violation(lin.c, lin.g)
+        merit0 = lin.value + nu * l1
+        slope = float(lin.grad @ d) - nu * l1
+        alpha = 1.0
+        accepted = False
+        while alpha >= options.min_step:
+            ev = potential.evaluate(problem, z + alpha * d)
+            l1a, _ = _violation(ev.c, ev.g)
+            if ev.value + nu * l1a <= merit0 + options.armijo * alpha * min(slope, 0.0):
+                accepted = True
+                break
+            alpha *= options.backtrack
+        if not accepted:
+            status = SolveStatus.LINE_SEARCH_FAILED
+            break
+        z = z + alpha * d
+        y = y + alpha * (y_qp - y)
+        mu = mu + alpha * (mu_qp - mu)
+        lin = potential.linearise(problem, z, y, options.hessian_floor)
+    X, U = L.unpack(z, problem.x0)
+    ev = potential.evaluate(problem, z)
+    _, linf = _violation(ev.c, ev.g)
+    clearance = float(np.min(ev.g[: L.rows.collision], initial=np.inf))
+    solution = GameSolution(
+        status=status, X=X, U=U,
+        dual_dynamics=y.reshape(L.N - 1, L.M, 4).transpose(1, 0, 2).copy(),
+        dual_inequality=mu.copy(), iterations=it, qp_iterations=qp_iters,
+        solve_time_s=time.perf_counter() - t0, stationarity=stat, max_violation=linf,
+        min_clearance_m=clearance, potential=ev.value,
+    )
+    if options.certify:
+        from .certificates import certify
+
+        solution = certify(problem, solution)
+    return solution
+
+
+_DEFAULT_CACHE: dict = {}

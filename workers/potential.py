@@ -130,6 +130,7 @@ class Layout:
         cols = np.concatenate([ec, np.concatenate(ic)])
         self.A = _Pattern(rows, cols, (self.neq + self.nin, self.nz), upper=False)
         self.n_eq_entries = er.size
+        self._eq_rows, self._eq_cols = er, ec
 
     def _build_hessian_pattern(self):
         M, T = self.M, self.N - 1
@@ -141,7 +142,20 @@ class Layout:
         rows.append(np.repeat(b0[..., :, None], 2, -1).ravel()); cols.append(np.repeat(b0[..., None, :], 2, -2).ravel())
         pc = np.stack([self.ix[self.pi, :, 0], self.ix[self.pi, :, 1], self.ix[self.pj, :, 0], self.ix[self.pj, :, 1]], -1)
         rows.append(np.repeat(pc[..., :, None], 4, -1).ravel()); cols.append(np.repeat(pc[..., None, :], 4, -2).ravel())
-        self.H = _Pattern(np.concatenate(rows), np.concatenate(cols), (self.nz, self.nz), upper=True)
+        # rho * Jc^T Jc: every equality row has at most 6 entries; pad rows to 6
+        er, ec = self._eq_rows, self._eq_cols
+        order = np.argsort(er, kind="stable")
+        counts = np.bincount(er, minlength=self.neq)
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pos = np.arange(er.size) - np.repeat(start, counts)
+        self.jtj_src = np.full((self.neq, 6), er.size, dtype=np.int64)  # er.size -> padded zero
+        self.jtj_src[er[order], pos] = order
+        pc_ = np.zeros((self.neq, 6), dtype=np.int64)
+        pc_[er[order], pos] = ec[order]
+        rows.append(np.repeat(pc_[:, :, None], 6, -1).ravel()); cols.append(np.repeat(pc_[:, None, :], 6, -2).ravel())
+        self.n_h_plain = sum(r.size for r in rows[:-1])
+        r_all, c_all = np.concatenate(rows), np.concatenate(cols)
+        self.H = _Pattern(r_all, c_all, (self.nz, self.nz), upper=True)
 
     # --- packing
     def unpack(self, z: np.ndarray, x0: np.ndarray):
@@ -184,7 +198,8 @@ class Linearisation:
     c: np.ndarray
     g: np.ndarray
     A_vals: np.ndarray  # entries of [Jc ; -G] in Layout.A order
-    H_data: np.ndarray  # CSC data of the convexified Lagrangian Hessian (upper triangle)
+    H_exact: np.ndarray  # CSC data (upper triangle) of the augmented exact Lagrangian Hessian
+    H_convex: np.ndarray  # CSC data of the blockwise convexified Hessian
 
 
 def _weights(problem: GameProblem, L: Layout):
@@ -251,8 +266,9 @@ def _psd_clip(B: np.ndarray, floor: float) -> np.ndarray:
     return np.einsum("...ij,...j,...kj->...ik", V, np.maximum(w, floor), V)
 
 
-def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, hessian_floor: float) -> Linearisation:
-    """Everything one SQP iteration needs at z, with equality multipliers y (neq,)."""
+def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray,
+              hessian_floor: float, rho: float) -> Linearisation:
+    """Everything one SQP iteration needs at z, with multipliers y (neq,) and mu (nin,)."""
     L = layout_of(problem)
     spec = problem.spec
     M, T, dt = L.M, L.N - 1, spec.dt
@@ -287,8 +303,10 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, hessian_floor:
         G_parts += [(Ed[..., 0] / sq).ravel(), (Ed[..., 1] / sq).ravel()]
     G_parts.append(L.bound_sign)
     A_vals = np.concatenate([eq_vals, -np.concatenate(G_parts)])
-    # Hessian of the Lagrangian P + y.c - mu.g: tracking, dynamics curvature (-y . d2f), and
-    # Gauss-Newton penalty curvature; the constraints' own curvature is left out.
+    # Hessian of the Lagrangian P + y.c - mu.g. "exact": tracking, dynamics curvature
+    # (-y . d2f), exact penalty and collision-constraint curvature, plus rho * Jc^T Jc, which
+    # leaves the QP's solution unchanged (Jc d = -c is fixed) but convexifies the reduced
+    # problem. "convex": every block made positive semidefinite on its own (fallback).
     diag = np.zeros(L.nz)
     diag[L.ix[:, :, 1]] = Q[:, :, 1]
     diag[L.ix[:, -1, 2:4]] = Q[:, -1, 2:4]
@@ -297,12 +315,20 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, hessian_floor:
     blk = curv[:, 1:].copy()
     idx = np.arange(4)
     blk[..., idx, idx] += np.concatenate([Q[:, :-1, 2:4], R[:, :, :].repeat(T - 1, 1)], -1)
-    blk = _psd_clip(blk, hessian_floor)
     b0 = curv[:, 0, 2:, 2:].copy()
     b0[..., [0, 1], [0, 1]] += R[:, 0, :]
-    b0 = _psd_clip(b0, hessian_floor)
     act = (gap > 0)[..., None]
     vvec = np.concatenate([n, -n], -1) * act  # (P, T, 4)
-    pen = 2.0 * vvec[..., :, None] * vvec[..., None, :]
-    H_vals = np.concatenate([diag, blk.ravel(), b0.ravel(), pen.ravel()])
-    return Linearisation(float(val), grad, c, g, A_vals, L.H.data(H_vals))
+    pen_gn = 2.0 * vvec[..., :, None] * vvec[..., None, :]
+    mu_col = mu[: L.rows.collision].reshape(gap.shape)
+    # d2 ||dp|| = (I - n n^T) / d on dp = p_i - p_j; penalty weight -2 gap, constraint -mu
+    Kt = (np.eye(2) - n[..., :, None] * n[..., None, :]) / np.maximum(d, 1e-9)[..., None, None]
+    Kt = Kt * (-2.0 * gap - mu_col)[..., None, None]
+    pen_exact = pen_gn + np.block([[Kt, -Kt], [-Kt, Kt]])
+    jtj_v = np.concatenate([eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
+    jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
+    H_exact = L.H.data(np.concatenate([diag, blk.ravel(), b0.ravel(), pen_exact.ravel(), jtj.ravel()]))
+    zeros = np.zeros(jtj.size)
+    H_convex = L.H.data(np.concatenate([diag, _psd_clip(blk, hessian_floor).ravel(),
+                                        _psd_clip(b0, hessian_floor).ravel(), pen_gn.ravel(), zeros]))
+    return Linearisation(float(val), grad, c, g, A_vals, H_exact, H_convex)

@@ -24,6 +24,8 @@ class SolverOptions:
     tol_feasibility: float = 1e-6  # [m] or [rad], [m/s]: largest constraint violation
     tol_complementarity: float = 1e-6
     hessian_floor: float = 1e-4  # smallest eigenvalue kept in each convexified block
+    exact_switch: float = 1e-1  # use the exact Hessian after a full step with l1 violation below this (relative)
+    augmentation: float = 1e3  # rho of the rho * Jc^T Jc term added to the exact Hessian
     merit_penalty_init: float = 10.0
     armijo: float = 1e-4
     backtrack: float = 0.5

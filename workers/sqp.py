@@ -104,7 +104,8 @@ def solve_game(
     qp_iters = 0
     it = 0
     stat = np.inf
-    lin = potential.linearise(problem, z, y, options.hessian_floor)
+    use_exact = warm_start is not None
+    lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
     while True:
         # KKT of the potential problem with the current multipliers
         Jc = L.A.matrix(lin.A_vals)
@@ -119,16 +120,25 @@ def solve_game(
             break
         it += 1
         bvec = np.concatenate([-lin.c, lin.g])
-        sol = qp.solve(lin.H_data, lin.grad, lin.A_vals, bvec)
-        qp_iters += sol.iterations
-        if str(sol.status) not in _QP_OK:
-            status = SolveStatus.QP_FAILED
-            break
-        d = np.asarray(sol.x)
+        l1, _ = _violation(lin.c, lin.g)
+        ok = False
+        if use_exact:
+            sol = qp.solve(lin.H_exact, lin.grad, lin.A_vals, bvec)
+            qp_iters += sol.iterations
+            ok = str(sol.status) in _QP_OK
+            d = np.asarray(sol.x)
+            ok = ok and float(lin.grad @ d) - nu * l1 < 0.0
+        if not ok:
+            # the augmented exact Hessian was not convex enough here: blockwise convexified
+            sol = qp.solve(lin.H_convex, lin.grad, lin.A_vals, bvec)
+            qp_iters += sol.iterations
+            if str(sol.status) not in _QP_OK:
+                status = SolveStatus.QP_FAILED
+                break
+            d = np.asarray(sol.x)
         duals = np.asarray(sol.z)
         y_qp, mu_qp = duals[: L.neq], np.maximum(duals[L.neq :], 0.0)
         nu = max(nu, 1.1 * float(np.max(np.abs(duals), initial=0.0)))
-        l1, _ = _violation(lin.c, lin.g)
         merit0 = lin.value + nu * l1
         slope = float(lin.grad @ d) - nu * l1
         alpha = 1.0
@@ -144,9 +154,11 @@ def solve_game(
             status = SolveStatus.LINE_SEARCH_FAILED
             break
         z = z + alpha * d
+        # Newton-like phase once the convexified model takes full steps near feasibility
+        use_exact = alpha == 1.0 and l1 <= options.exact_switch * max(1.0, abs(lin.value))
         y = y + alpha * (y_qp - y)
         mu = mu + alpha * (mu_qp - mu)
-        lin = potential.linearise(problem, z, y, options.hessian_floor)
+        lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
     X, U = L.unpack(z, problem.x0)
     ev = potential.evaluate(problem, z)
     _, linf = _violation(ev.c, ev.g)

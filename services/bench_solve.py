@@ -1,0 +1,46 @@
+"""`lucidgames bench solve`: cold and warm solve times over sampled games."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from workers import dynamics
+from workers.game import GameProblem
+from workers.solution import GameSolution, SolverOptions
+from workers.sqp import solve_game
+
+from .scenarios import make_scenario
+
+
+def shifted(sol: GameSolution, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The solution shifted one knot forward: the last control repeated, the last state
+    propagated with it. X (M, N, 4), U (M, N-1, 2)."""
+    X = np.concatenate([sol.X[:, 1:], dynamics.step(sol.X[:, -1], sol.U[:, -1], dt)[:, None]], 1)
+    U = np.concatenate([sol.U[:, 1:], sol.U[:, -1:]], 1)
+    return X, U
+
+
+def bench_solve(players: list[int], games: int, scenario: str = "merging", progress=None) -> dict:
+    results = []
+    opts = SolverOptions()
+    for M in players:
+        cold_t, warm_t, cold_i, warm_i, failed = [], [], [], [], 0
+        for seed in range(games):
+            sc = make_scenario(scenario, M, seed)
+            pb = GameProblem(sc.spec, sc.x0, sc.theta)
+            cold = solve_game(pb, options=opts)
+            # the system moves one step along the plan, then the shifted plan warm-starts
+            X, U = shifted(cold, sc.spec.dt)
+            warm = solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U), opts)
+            failed += (not cold.solved) + (not warm.solved)
+            cold_t.append(cold.solve_time_s); warm_t.append(warm.solve_time_s)
+            cold_i.append(cold.iterations); warm_i.append(warm.iterations)
+            if progress:
+                progress()
+        results.append({
+            "players": M, "games": games, "scenario": scenario,
+            "cold_median_ms": 1e3 * float(np.median(cold_t)), "warm_median_ms": 1e3 * float(np.median(warm_t)),
+            "cold_median_iterations": float(np.median(cold_i)), "warm_median_iterations": float(np.median(warm_i)),
+            "not_solved": failed,
+        })
+    return {"benchmark": "solve", "results": results}

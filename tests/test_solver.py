@@ -1,0 +1,164 @@
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy import optimize
+
+from services.bench_solve import shifted
+from services.scenarios import SCENARIOS, make_scenario
+from tests import tolerances as tol
+from workers import dynamics, potential
+from workers.certificates import best_response_gap, kkt_residual, player_cost
+from workers.game import Bounds, GameProblem, GameSpec, InvalidGame, Road
+from workers.solution import SolverOptions
+from workers.sqp import initial_guess, solve_game
+
+
+def small_interacting_game() -> GameProblem:
+    """Two cars 4 m apart laterally, inside the proximity zone, on a road too wide for its
+    edges to matter: no hard constraint is active at the equilibrium."""
+    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-50.0, y_max=50.0), n_knots=8,
+                    bounds=Bounds(yaw_rate_max=5.0))
+    x0 = np.array([[0.0, 0.0, 0.0, 20.0], [1.0, 4.0, 0.0, 21.0]])
+    theta = np.array([[22.0, 1.0, 1.5], [20.0, 3.0, 0.8]])
+    return GameProblem(spec, x0, theta)
+
+
+def test_potential_derivatives_match_finite_differences():
+    sc = make_scenario("merging", 3, 3)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    L = potential.layout_of(pb)
+    z = L.pack(*initial_guess(pb))
+    rng = np.random.default_rng(0)
+    z = z + 0.1 * rng.normal(size=z.size)
+    lin = potential.linearise(pb, z, np.zeros(L.neq), np.zeros(L.nin), 1e-4, 0.0)
+    A = L.A.matrix(lin.A_vals)
+    e = 1e-6
+    for _ in range(5):
+        dz = rng.normal(size=z.size)
+        p, m = potential.evaluate(pb, z + e * dz), potential.evaluate(pb, z - e * dz)
+        assert abs((p.value - m.value) / (2 * e) - lin.grad @ dz) < 1e-5 * max(1, abs(lin.grad @ dz))
+        np.testing.assert_allclose((p.c - m.c) / (2 * e), A[: L.neq] @ dz, atol=1e-6)
+        np.testing.assert_allclose((p.g - m.g) / (2 * e), -(A[L.neq :] @ dz), atol=1e-6)
+
+
+def test_unconstrained_equilibrium_equals_stacked_stationarity_root():
+    pb = small_interacting_game()
+    sol = solve_game(pb, options=SolverOptions(tol_stationarity=1e-9))
+    assert sol.solved
+    L = potential.layout_of(pb)
+    ev = potential.evaluate(pb, L.pack(sol.X, sol.U))
+    assert np.min(ev.g) > 1e-3, "the test game must have no active inequality"
+    gaps = np.linalg.norm(sol.X[0, 1:, :2] - sol.X[1, 1:, :2], axis=-1)
+    assert np.any(gaps < pb.spec.weights.eta * 2.2), "the proximity penalty must be active"
+
+    M, K, dt = 2, pb.spec.n_knots - 1, pb.spec.dt
+
+    def costs(Uflat):
+        U = Uflat.reshape(M, K, 2)
+        return dynamics.rollout(pb.x0, U, dt), U
+
+    def stacked(Uflat):  # every player's gradient of its own cost w.r.t. its own controls
+        out = np.empty_like(Uflat)
+        e = 1e-6
+        for i in range(Uflat.size):
+            v = i // (2 * K)
+            p, m = Uflat.copy(), Uflat.copy()
+            p[i] += e; m[i] -= e
+            out[i] = (player_cost(pb, *costs(p), v) - player_cost(pb, *costs(m), v)) / (2 * e)
+        return out
+
+    root = optimize.root(stacked, np.zeros(M * K * 2), method="hybr", options={"xtol": 1e-12})
+    assert np.max(np.abs(stacked(root.x))) < 1e-6
+    np.testing.assert_allclose(root.x.reshape(M, K, 2), sol.U, atol=tol.STACKED_ROOT)
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+@pytest.mark.parametrize("players", [2, 3, 4])
+def test_scenarios_seed0_certified(scenario, players):
+    sc = make_scenario(scenario, players, 0)
+    sol = solve_game(GameProblem(sc.spec, sc.x0, sc.theta), options=SolverOptions(certify=True))
+    assert sol.solved, sol.status
+    assert np.all(sol.kkt_residual <= tol.KKT), sol.kkt_residual
+    assert np.all(sol.best_response_gap <= tol.BEST_RESPONSE), sol.best_response_gap
+    assert sol.min_clearance_m >= tol.CLEARANCE
+    assert sol.max_violation <= tol.VIOLATION
+    # the trajectories obey the dynamics exactly as rolled out from the controls
+    np.testing.assert_allclose(dynamics.rollout(sc.x0, sol.U, sc.spec.dt), sol.X, atol=1e-6)
+
+
+def test_certificates_reject_a_non_equilibrium():
+    sc = make_scenario("merging", 3, 0)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    sol = solve_game(pb)
+    U = sol.U.copy()
+    U[1, :, 1] += 0.3  # player 1 accelerates more than it wants
+    bad = dataclasses.replace(sol, U=U, X=dynamics.rollout(sc.x0, U, sc.spec.dt))
+    assert kkt_residual(pb, bad, 1) > 100 * tol.KKT
+    assert best_response_gap(pb, bad, 1) > 10 * tol.BEST_RESPONSE
+    # players whose own controls did not change are still not in equilibrium with the others?
+    # (their residual may be small or not); player 1's must be large, checked above.
+
+
+def test_warm_start_reaches_same_equilibrium_in_fewer_iterations():
+    sc = make_scenario("overtaking", 3, 0)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    first = solve_game(pb)
+    X, U = shifted(first, sc.spec.dt)
+    nxt = GameProblem(sc.spec, X[:, 0], sc.theta)
+    cold = solve_game(nxt)
+    warm = solve_game(nxt, (X, U))
+    assert cold.solved and warm.solved
+    assert warm.iterations < cold.iterations
+    np.testing.assert_allclose(warm.X, cold.X, atol=tol.SAME_EQUILIBRIUM)
+
+
+def test_invalid_parameters_are_refused_with_a_named_field():
+    sc = make_scenario("merging", 2, 0)
+    th = sc.theta.copy()
+    th[1, 2] = 0.0
+    with pytest.raises(InvalidGame, match="aggressiveness"):
+        GameProblem(sc.spec, sc.x0, th)
+    th = sc.theta.copy()
+    th[0, 0] = np.nan
+    with pytest.raises(InvalidGame, match="theta"):
+        GameProblem(sc.spec, sc.x0, th)
+    with pytest.raises(InvalidGame, match=r"x0: shape \(3, 4\)"):
+        GameProblem(sc.spec, np.zeros((3, 4)), sc.theta)
+    with pytest.raises(InvalidGame, match="warm|X"):
+        solve_game(GameProblem(sc.spec, sc.x0, sc.theta), (np.zeros((2, 5, 4)), np.zeros((2, 4, 2))))
+    with pytest.raises(ValueError, match="max_iteratons"):
+        SolverOptions.from_mapping({"max_iteratons": 3})
+    with pytest.raises(ValueError, match="tol_stationarity"):
+        SolverOptions(tol_stationarity=-1.0)
+
+
+def test_non_convergence_is_a_status_not_an_exception():
+    sc = make_scenario("overtaking", 3, 0)
+    sol = solve_game(GameProblem(sc.spec, sc.x0, sc.theta), options=SolverOptions(max_iterations=1))
+    assert sol.status.value == "max_iterations"
+    assert np.all(np.isfinite(sol.X))
+
+
+def test_qp_subproblem_matches_cvxpy():
+    """The first SQP step from Clarabel's direct sparse API equals the same QP modelled in cvxpy."""
+    import cvxpy as cp
+    from scipy import sparse
+
+    from workers.sqp import _QP
+
+    sc = make_scenario("obstacle", 2, 0)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    L = potential.layout_of(pb)
+    z = L.pack(*initial_guess(pb))
+    lin = potential.linearise(pb, z, np.zeros(L.neq), np.zeros(L.nin), 1e-4, 1e3)
+    sol = _QP(L, SolverOptions()).solve(lin.H_convex, lin.grad, lin.A_vals, np.concatenate([-lin.c, lin.g]))
+    P = sparse.csc_matrix((lin.H_convex, L.H.indices, L.H.indptr), shape=L.H.shape)
+    P = (P + sparse.triu(P, 1).T).toarray()
+    A = L.A.matrix(lin.A_vals)
+    d = cp.Variable(L.nz)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(d, cp.psd_wrap(P)) + lin.grad @ d),
+                      [A[: L.neq] @ d == -lin.c, A[L.neq :] @ d <= lin.g])
+    prob.solve(solver=cp.SCS, eps=1e-9, max_iters=200000)
+    assert prob.status == "optimal"
+    np.testing.assert_allclose(np.asarray(sol.x), d.value, atol=1e-3)

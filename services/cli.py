@@ -53,7 +53,56 @@ def cmd_bench(a) -> int:
     return 0
 
 
+def _wait_for_signal(stop_check=None):
+    import signal
+    import threading
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.is_set():
+        if stop_check is not None and stop_check():
+            break
+        stop.wait(0.2)
+
+
+def cmd_worker(a) -> int:
+    import os
+
+    from protocol.keys import namespace
+
+    from .pool import WorkerPool
+
+    namespace(a.namespace)
+    count = a.count or os.cpu_count() or 1
+    if count < 1:
+        raise SystemExit("--count must be >= 1")
+    pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False)
+    print(f"lucidgames: {count} worker(s) in namespace {a.namespace!r}, pids {pool.pids}", flush=True)
+    try:
+        _wait_for_signal(lambda: pool.alive() == 0)
+    finally:
+        pool.stop()
+    return 0
+
+
+def cmd_router(a) -> int:
+    import zenoh
+
+    from protocol.session import config_from_args
+
+    cfg = config_from_args(a, host=True, mode="router")
+    with zenoh.open(cfg):
+        where = a.listen or ["tcp/127.0.0.1:7447"]
+        print(f"lucidgames: Zenoh router listening on {where}", flush=True)
+        _wait_for_signal()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from protocol.keys import DEFAULT_NAMESPACE
+    from protocol.session import add_connection_args
+
     p = argparse.ArgumentParser(prog="lucidgames", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -63,6 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_solve)
+
+    w = sub.add_parser("worker", help="start K stateless GNEP worker processes")
+    w.add_argument("--count", type=int, default=0, help="worker processes (default: one per core)")
+    w.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    add_connection_args(w)
+    w.set_defaults(func=cmd_worker)
+
+    r = sub.add_parser("router", help="run a Zenoh router for pools that span machines")
+    add_connection_args(r)
+    r.set_defaults(func=cmd_router)
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=("solve",))

@@ -1,0 +1,61 @@
+"""MessagePack encoding with numpy arrays as {"__nd__": 1, "dtype", "shape", "data": bytes}."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+
+_DTYPES = {"<f8", "<f4", "<i8", "<i4", "|b1", "|u1"}
+
+
+class DecodeError(ValueError):
+    """A message that cannot be decoded; the text says what is wrong."""
+
+
+def _default(obj):
+    if isinstance(obj, np.ndarray):
+        arr = np.ascontiguousarray(obj)
+        if arr.dtype.byteorder == ">":
+            arr = arr.astype(arr.dtype.newbyteorder("<"))
+        dt = arr.dtype.str
+        if dt not in _DTYPES:
+            raise TypeError(f"cannot encode arrays of dtype {dt}")
+        return {"__nd__": 1, "dtype": dt, "shape": list(arr.shape), "data": arr.tobytes()}
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def _hook(d: dict):
+    if d.get("__nd__") == 1:
+        dt, shape, data = d.get("dtype"), d.get("shape"), d.get("data")
+        if dt not in _DTYPES:
+            raise DecodeError(f"array: unsupported dtype {dt!r}")
+        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+            raise DecodeError(f"array: bad shape {shape!r}")
+        if not isinstance(data, bytes):
+            raise DecodeError("array: data must be bytes")
+        n = math.prod(shape) * np.dtype(dt).itemsize
+        if len(data) != n:
+            raise DecodeError(f"array: {len(data)} bytes for shape {shape} of {dt}, expected {n}")
+        return np.frombuffer(data, dtype=dt).reshape(shape)
+    return d
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, default=_default, use_bin_type=True)
+
+
+def unpack(data: bytes):
+    try:
+        return msgpack.unpackb(data, object_hook=_hook, raw=False, strict_map_key=True)
+    except DecodeError:
+        raise
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise DecodeError(f"not a MessagePack message: {type(exc).__name__}: {exc}") from None

@@ -1,0 +1,328 @@
+"""The wire contract: versioned messages, encoded with `protocol.codec`.
+
+Every message is a MessagePack map with `v` (protocol version) and `kind`. New fields get
+defaults so that older peers' messages still decode; a different major version is refused.
+Decoding validates types, shapes and finiteness and raises `DecodeError` naming the field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from workers.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road, Step
+from workers.solution import GameSolution, SolverOptions
+
+from .codec import DecodeError, pack, unpack
+
+PROTOCOL_VERSION = 1
+BELIEF_SCHEMA = "lucidgames.belief/1"
+
+
+def _field(d: dict, name: str, types, where: str, optional: bool = False):
+    if name not in d:
+        if optional:
+            return None
+        raise DecodeError(f"{where}: missing field {name!r}")
+    v = d[name]
+    if optional and v is None:
+        return None
+    if not isinstance(v, types) or (isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,))):
+        raise DecodeError(f"{where}.{name}: expected {types}, got {type(v).__name__}")
+    return v
+
+
+def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False) -> np.ndarray | None:
+    v = _field(d, name, np.ndarray, where, optional)
+    if v is None:
+        return None
+    if v.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, v.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise DecodeError(f"{where}.{name}: shape {tuple(v.shape)}, expected {want}")
+    if v.dtype.kind != "f":
+        raise DecodeError(f"{where}.{name}: expected a float array, got {v.dtype}")
+    if not np.all(np.isfinite(v)):
+        raise DecodeError(f"{where}.{name}: contains NaN or infinite values")
+    return v.astype(np.float64)
+
+
+def _envelope(data: bytes, kind: str) -> dict:
+    msg = unpack(data)
+    if not isinstance(msg, dict):
+        raise DecodeError(f"{kind}: expected a map, got {type(msg).__name__}")
+    v = msg.get("v")
+    if v != PROTOCOL_VERSION:
+        raise DecodeError(f"{kind}: protocol version {v!r} not supported (this peer speaks {PROTOCOL_VERSION})")
+    if msg.get("kind") != kind:
+        raise DecodeError(f"expected a {kind!r} message, got kind {msg.get('kind')!r}")
+    return msg
+
+
+def _strict(cls, d, where):
+    if not isinstance(d, dict):
+        raise DecodeError(f"{where}: expected a map")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise DecodeError(f"{where}: unknown field(s) {unknown}")
+    return d
+
+
+# --- game spec <-> plain map
+def spec_to_wire(spec: GameSpec) -> dict:
+    r = spec.road
+    return {
+        "radii": list(spec.radii), "n_knots": spec.n_knots, "dt": spec.dt,
+        "road": {"y_base": r.y_base, "y_max": r.y_max, "lane_width": r.lane_width,
+                 "steps": [[s.x_start, s.x_end, s.height] for s in r.steps]},
+        "weights": {"q": list(spec.weights.q), "q_terminal": list(spec.weights.q_terminal),
+                    "r": list(spec.weights.r), "eta": spec.weights.eta},
+        "bounds": {f.name: getattr(spec.bounds, f.name) for f in fields(Bounds)},
+    }
+
+
+def _floats(v, where, n=None):
+    if not isinstance(v, (list, tuple)) or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+        raise DecodeError(f"{where}: expected a list of numbers")
+    if n is not None and len(v) != n:
+        raise DecodeError(f"{where}: expected {n} numbers, got {len(v)}")
+    if not all(np.isfinite(x) for x in v):
+        raise DecodeError(f"{where}: contains NaN or infinite values")
+    return tuple(float(x) for x in v)
+
+
+def spec_from_wire(d) -> GameSpec:
+    _strict(GameSpec, d, "spec")
+    try:
+        road = _strict(Road, d["road"], "spec.road")
+        steps = tuple(Step(*_floats(s, "spec.road.steps[]", 3)) for s in road.get("steps", []))
+        w = _strict(CostWeights, d.get("weights", {}), "spec.weights")
+        b = _strict(Bounds, d.get("bounds", {}), "spec.bounds")
+        weights = CostWeights(
+            q=_floats(w.get("q", CostWeights.q), "spec.weights.q", 3),
+            q_terminal=_floats(w.get("q_terminal", CostWeights.q_terminal), "spec.weights.q_terminal", 3),
+            r=_floats(w.get("r", CostWeights.r), "spec.weights.r", 2),
+            eta=_floats([w.get("eta", CostWeights.eta)], "spec.weights.eta", 1)[0],
+        )
+        bounds = Bounds(**{k: _floats([v], f"spec.bounds.{k}", 1)[0] for k, v in b.items()})
+        n_knots = d.get("n_knots", 21)
+        if isinstance(n_knots, bool) or not isinstance(n_knots, int):
+            raise DecodeError("spec.n_knots: expected an integer")
+        return GameSpec(
+            radii=_floats(d["radii"], "spec.radii"),
+            road=Road(y_base=_floats([road["y_base"]], "spec.road.y_base", 1)[0],
+                      y_max=_floats([road["y_max"]], "spec.road.y_max", 1)[0], steps=steps,
+                      lane_width=_floats([road.get("lane_width", 3.6)], "spec.road.lane_width", 1)[0]),
+            n_knots=n_knots, dt=_floats([d.get("dt", 0.15)], "spec.dt", 1)[0], weights=weights, bounds=bounds,
+        )
+    except KeyError as exc:
+        raise DecodeError(f"spec: missing field {exc.args[0]!r}") from None
+    except InvalidGame as exc:
+        raise DecodeError(f"spec: {exc}") from None
+
+
+# --- solve request / reply
+@dataclass(frozen=True)
+class GameJob:
+    """One game of a solve request: an id unique within the batch, the problem, an optional
+    warm start (X (M, N, 4), U (M, N-1, 2)) and solver options."""
+
+    id: str
+    problem: GameProblem
+    warm_start: tuple[np.ndarray, np.ndarray] | None = None
+    options: SolverOptions = SolverOptions()
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    batch: str
+    games: tuple[GameJob, ...]
+
+
+def job_to_wire(job: GameJob) -> dict:
+    pb = job.problem
+    ko = pb.keep_out
+    return {
+        "id": job.id, "spec": spec_to_wire(pb.spec), "x0": pb.x0, "theta": pb.theta,
+        "warm_X": None if job.warm_start is None else np.asarray(job.warm_start[0], float),
+        "warm_U": None if job.warm_start is None else np.asarray(job.warm_start[1], float),
+        "keep_out": None if ko is None else {"player": ko.player, "centers": ko.centers, "shapes": ko.shapes},
+        "options": job.options.to_mapping(),
+    }
+
+
+def encode_solve_request(req: SolveRequest) -> bytes:
+    return pack({"v": PROTOCOL_VERSION, "kind": "solve_request", "batch": req.batch,
+                 "games": [job_to_wire(g) for g in req.games]})
+
+
+def _job_from_wire(g, i: int) -> GameJob:
+    where = f"games[{i}]"
+    if not isinstance(g, dict):
+        raise DecodeError(f"{where}: expected a map")
+    allowed = {"id", "spec", "x0", "theta", "warm_X", "warm_U", "keep_out", "options"}
+    unknown = sorted(set(g) - allowed)
+    if unknown:
+        raise DecodeError(f"{where}: unknown field(s) {unknown}")
+    gid = _field(g, "id", str, where)
+    spec = spec_from_wire(_field(g, "spec", dict, where))
+    M, N = spec.n_players, spec.n_knots
+    x0 = _array(g, "x0", where, (M, 4))
+    theta = _array(g, "theta", where, (M, 3))
+    wx = _array(g, "warm_X", where, (M, N, 4), optional=True)
+    wu = _array(g, "warm_U", where, (M, N - 1, 2), optional=True)
+    if (wx is None) != (wu is None):
+        raise DecodeError(f"{where}: warm_X and warm_U go together")
+    ko = _field(g, "keep_out", dict, where, optional=True)
+    try:
+        keep = None
+        if ko is not None:
+            player = _field(ko, "player", int, where + ".keep_out")
+            keep = KeepOut(player, _array(ko, "centers", where + ".keep_out", (None, N - 1, 2)),
+                           _array(ko, "shapes", where + ".keep_out", (None, N - 1, 2, 2)))
+        problem = GameProblem(spec, x0, theta, keep)
+        options = SolverOptions.from_mapping(_field(g, "options", dict, where, optional=True) or {})
+    except (InvalidGame, ValueError) as exc:
+        if isinstance(exc, DecodeError):
+            raise
+        raise DecodeError(f"{where} ({gid}): {exc}") from None
+    return GameJob(gid, problem, None if wx is None else (wx, wu), options)
+
+
+def decode_solve_request(data: bytes) -> SolveRequest:
+    msg = _envelope(data, "solve_request")
+    batch = _field(msg, "batch", str, "solve_request")
+    games = _field(msg, "games", list, "solve_request")
+    if not games:
+        raise DecodeError("solve_request.games: empty")
+    jobs = tuple(_job_from_wire(g, i) for i, g in enumerate(games))
+    ids = [j.id for j in jobs]
+    if len(set(ids)) != len(ids):
+        raise DecodeError("solve_request.games: duplicate game ids")
+    return SolveRequest(batch, jobs)
+
+
+@dataclass(frozen=True)
+class GameResult:
+    """The reply for one game: a solution summary, or an error message (solution None)."""
+
+    id: str
+    status: str
+    X: np.ndarray | None = None  # (M, N, 4)
+    U: np.ndarray | None = None  # (M, N-1, 2)
+    iterations: int = 0
+    solve_time_s: float = 0.0
+    max_violation: float = float("nan")
+    min_clearance_m: float = float("nan")
+    error: str | None = None
+
+    @property
+    def solved(self) -> bool:
+        return self.status == "solved"
+
+    @classmethod
+    def from_solution(cls, gid: str, sol: GameSolution) -> "GameResult":
+        return cls(gid, sol.status.value, sol.X, sol.U, sol.iterations, sol.solve_time_s,
+                   sol.max_violation, sol.min_clearance_m)
+
+
+@dataclass(frozen=True)
+class SolveReply:
+    batch: str
+    worker: str
+    results: tuple[GameResult, ...]
+
+
+def encode_solve_reply(rep: SolveReply) -> bytes:
+    return pack({"v": PROTOCOL_VERSION, "kind": "solve_reply", "batch": rep.batch, "worker": rep.worker,
+                 "results": [{f.name: getattr(r, f.name) for f in fields(GameResult)} for r in rep.results]})
+
+
+def decode_solve_reply(data: bytes) -> SolveReply:
+    msg = _envelope(data, "solve_reply")
+    out = []
+    for i, r in enumerate(_field(msg, "results", list, "solve_reply")):
+        where = f"solve_reply.results[{i}]"
+        if not isinstance(r, dict):
+            raise DecodeError(f"{where}: expected a map")
+        X = r.get("X")
+        U = r.get("U")
+        if X is not None and not isinstance(X, np.ndarray) or U is not None and not isinstance(U, np.ndarray):
+            raise DecodeError(f"{where}: X and U must be arrays")
+        out.append(GameResult(
+            id=_field(r, "id", str, where), status=_field(r, "status", str, where), X=X, U=U,
+            iterations=int(r.get("iterations", 0)), solve_time_s=float(r.get("solve_time_s", 0.0)),
+            max_violation=float(r.get("max_violation", np.nan)), min_clearance_m=float(r.get("min_clearance_m", np.nan)),
+            error=r.get("error"),
+        ))
+    return SolveReply(_field(msg, "batch", str, "solve_reply"), str(msg.get("worker", "?")), tuple(out))
+
+
+# --- observation, control, prediction, belief
+@dataclass(frozen=True)
+class Observation:
+    """The observed joint state x (M, 4) at step `step`, time t [s]; player 0 is the robot."""
+
+    scene: str
+    step: int
+    t: float
+    x: np.ndarray
+
+
+def encode_observation(o: Observation) -> bytes:
+    return pack({"v": PROTOCOL_VERSION, "kind": "observation", "scene": o.scene, "step": o.step, "t": o.t, "x": np.asarray(o.x, float)})
+
+
+def decode_observation(data: bytes, players: int | None = None) -> Observation:
+    msg = _envelope(data, "observation")
+    step = _field(msg, "step", int, "observation")
+    if step < 0:
+        raise DecodeError("observation.step: must be >= 0")
+    t = _field(msg, "t", (int, float), "observation")
+    if not np.isfinite(t):
+        raise DecodeError("observation.t: not finite")
+    x = _array(msg, "x", "observation", (players, 4))
+    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x)
+
+
+@dataclass(frozen=True)
+class Control:
+    """The robot's control u (2,) to apply after observation `step`, and its plan X (N, 4)."""
+
+    scene: str
+    step: int
+    u: np.ndarray
+    plan: np.ndarray
+
+
+def encode_control(c: Control) -> bytes:
+    return pack({"v": PROTOCOL_VERSION, "kind": "control", "scene": c.scene, "step": c.step,
+                 "u": np.asarray(c.u, float), "plan": np.asarray(c.plan, float)})
+
+
+def decode_control(data: bytes) -> Control:
+    msg = _envelope(data, "control")
+    return Control(_field(msg, "scene", str, "control"), _field(msg, "step", int, "control"),
+                   _array(msg, "u", "control", (2,)), _array(msg, "plan", "control", (None, 4)))
+
+
+def encode_prediction(scene: str, step: int, t: float, X_mean: np.ndarray, X_sigma: np.ndarray,
+                      ellipse_centers: np.ndarray | None, ellipse_shapes: np.ndarray | None) -> bytes:
+    """X_mean (M, N, 4) at the belief mean; X_sigma (S, M, N, 4) per sigma point; ellipses
+    (A, N-1, 2) centres and (A, N-1, 2, 2) shape matrices E ((p-c)^T E (p-c) = 1)."""
+    return pack({"v": PROTOCOL_VERSION, "kind": "prediction", "scene": scene, "step": step, "t": t,
+                 "X_mean": X_mean, "X_sigma": X_sigma, "ellipse_centers": ellipse_centers,
+                 "ellipse_shapes": ellipse_shapes})
+
+
+def belief_map(scene: str, step: int, t: float, agents: list[int], param_names: list[str],
+               mean: np.ndarray, cov: np.ndarray) -> dict:
+    """The belief as plain values only, so any MessagePack (or JSON) client reads it."""
+    return {"schema": BELIEF_SCHEMA, "scene": scene, "step": int(step), "t": float(t),
+            "agents": [int(a) for a in agents], "param_names": list(param_names),
+            "mean": [float(v) for v in mean], "cov": [[float(v) for v in row] for row in cov]}
+
+
+def encode_error(where: str, message: str) -> bytes:
+    return pack({"v": PROTOCOL_VERSION, "kind": "error", "where": where, "error": message})

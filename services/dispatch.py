@@ -1,0 +1,182 @@
+"""Dispatch of games to the worker pool over Zenoh.
+
+Live workers are tracked from their liveliness tokens. Each game goes to the least-loaded
+live worker with at most `max_in_flight` games in flight per worker. A game whose get ends
+with no reply (the worker died, or the query timed out) is re-dispatched, up to
+`max_attempts` times; replies are de-duplicated by game id, since a re-dispatched game can
+be answered twice. An error reply (the worker refused the request) fails that game at once:
+sending the same bytes elsewhere would fail the same way.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import threading
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+
+import zenoh
+
+from protocol import keys
+from protocol.codec import DecodeError
+from protocol.messages import GameJob, GameResult, SolveRequest, decode_solve_reply, encode_solve_request
+
+
+@dataclass(frozen=True)
+class DispatchOptions:
+    max_in_flight: int = 2  # games in flight per worker
+    query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
+    max_attempts: int = 5
+    no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
+
+    def __post_init__(self):
+        if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0:
+            raise ValueError("DispatchOptions: max_in_flight, max_attempts and query_timeout_s must be positive")
+
+
+@dataclass(frozen=True)
+class BatchReport:
+    """Results by game id and the batch's counters."""
+
+    results: dict[str, GameResult]
+    games: int
+    redispatched: int
+    failed: int
+    wall_time_s: float
+    by_worker: dict[str, int] = field(default_factory=dict)
+    worker_solve_time_s: float = 0.0  # sum of the workers' own solve times
+
+
+class Dispatcher:
+    """Owns a liveliness subscriber on `session`; call `close()` (or use `with`)."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions()):
+        self.session, self.ns, self.options = session, keys.namespace(namespace), options
+        self._lock = threading.Lock()
+        self._live: set[str] = set()
+        self._changed = threading.Event()
+        self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), self._on_token, history=True)
+        self._seq = itertools.count()
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        wid = keys.worker_of_token(self.ns, str(sample.key_expr))
+        if wid is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(wid)
+            else:
+                self._live.discard(wid)
+        self._changed.set()
+
+    def live_workers(self) -> list[str]:
+        with self._lock:
+            return sorted(self._live)
+
+    def wait_for_workers(self, n: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while len(self.live_workers()) < n:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._changed.wait(min(left, 0.1))
+            self._changed.clear()
+        return True
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def solve(self, jobs: list[GameJob], batch: str | None = None) -> BatchReport:
+        """Solve every job; returns when each has a result or has failed."""
+        t0 = time.perf_counter()
+        opt = self.options
+        batch = batch or uuid.uuid4().hex[:12]
+        ids = [j.id for j in jobs]
+        if len(set(ids)) != len(ids):
+            raise ValueError("dispatch: duplicate game ids in one batch")
+        by_id = {j.id: j for j in jobs}
+        pending = deque((j.id, 1) for j in jobs)
+        events: queue.Queue = queue.Queue()
+        results: dict[str, GameResult] = {}
+        load: dict[str, int] = {}
+        in_flight: dict[int, tuple[str, str, int]] = {}  # token -> (game id, worker, attempt)
+        redispatched = 0
+        by_worker: dict[str, int] = {}
+        last_worker_seen = time.monotonic()
+
+        def fail(gid: str, why: str):
+            results.setdefault(gid, GameResult(gid, "error", error=why))
+
+        while len(results) < len(jobs):
+            live = self.live_workers()
+            if live:
+                last_worker_seen = time.monotonic()
+            while pending and live:
+                gid, attempt = pending[0]
+                if gid in results:
+                    pending.popleft()
+                    continue
+                wid = min(live, key=lambda w: load.get(w, 0))
+                if load.get(wid, 0) >= opt.max_in_flight:
+                    break
+                pending.popleft()
+                token = next(self._seq)
+                in_flight[token] = (gid, wid, attempt)
+                load[wid] = load.get(wid, 0) + 1
+                payload = encode_solve_request(SolveRequest(f"{batch}-{token}", (by_id[gid],)))
+                handler = zenoh.handlers.Callback(
+                    lambda reply, tk=token: events.put(("reply", tk, reply)),
+                    lambda tk=token: events.put(("done", tk, None)),
+                )
+                self.session.get(keys.worker_solve(self.ns, wid), handler, payload=payload,
+                                 timeout=opt.query_timeout_s,
+                                 encoding=zenoh.Encoding("application/msgpack"))
+            if not live and time.monotonic() - last_worker_seen > opt.no_worker_timeout_s:
+                for gid, _ in pending:
+                    fail(gid, "no live worker")
+                pending.clear()
+                if not in_flight:
+                    break
+            try:
+                kind, token, reply = events.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if token not in in_flight:
+                continue
+            gid, wid, attempt = in_flight[token]
+            if kind == "reply":
+                if reply.ok is not None:
+                    try:
+                        rep = decode_solve_reply(reply.ok.payload.to_bytes())
+                        res = next(r for r in rep.results if r.id == gid)
+                    except (DecodeError, StopIteration) as exc:
+                        fail(gid, f"worker {wid} sent an unreadable reply: {exc}")
+                    else:
+                        if gid not in results:
+                            results[gid] = res
+                            by_worker[wid] = by_worker.get(wid, 0) + 1
+                else:
+                    fail(gid, f"worker {wid}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+                continue
+            # the get is over
+            del in_flight[token]
+            load[wid] = max(0, load.get(wid, 1) - 1)
+            if gid not in results:
+                if attempt < opt.max_attempts:
+                    pending.appendleft((gid, attempt + 1))
+                    redispatched += 1
+                    time.sleep(0.005 * attempt)  # a queryable just announced may not answer yet
+                else:
+                    fail(gid, f"no reply after {attempt} attempts")
+        failed = sum(1 for r in results.values() if r.status == "error")
+        solve_s = sum(r.solve_time_s for r in results.values())
+        return BatchReport(results, len(jobs), redispatched, failed, time.perf_counter() - t0, by_worker, solve_s)

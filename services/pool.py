@@ -1,0 +1,60 @@
+"""Local worker processes, each a separate interpreter (never a fork of a Zenoh process)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+
+def worker_command(namespace: str, connect: list[str], listen: list[str], config: str | None) -> list[str]:
+    cmd = [sys.executable, "-m", "workers", "--namespace", namespace]
+    for ep in connect:
+        cmd += ["--connect", ep]
+    for ep in listen:
+        cmd += ["--listen", ep]
+    if config:
+        cmd += ["--config", config]
+    return cmd
+
+
+class WorkerPool:
+    """K local worker processes; `stop()` ends them (SIGTERM, then SIGKILL)."""
+
+    def __init__(self, count: int, namespace: str, connect: list[str] | None = None,
+                 listen: list[str] | None = None, config: str | None = None, quiet: bool = True):
+        env = dict(os.environ)
+        # one solver thread per process: the pool, not BLAS, spreads work over cores
+        env.setdefault("OMP_NUM_THREADS", "1")
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        env.setdefault("MKL_NUM_THREADS", "1")
+        cmd = worker_command(namespace, connect or [], listen or [], config)
+        out = subprocess.DEVNULL if quiet else None
+        self.procs = [subprocess.Popen(cmd, env=env, stdout=out, stderr=None) for _ in range(count)]
+
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self.procs]
+
+    def alive(self) -> int:
+        return sum(p.poll() is None for p in self.procs)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for p in self.procs:
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()

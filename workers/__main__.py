@@ -1,0 +1,20 @@
+"""`python -m workers`: one worker process (what `lucidgames worker` spawns)."""
+
+import argparse
+
+from protocol.keys import DEFAULT_NAMESPACE
+from protocol.session import add_connection_args
+
+from .worker import run_worker_process
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m workers")
+    p.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    add_connection_args(p)
+    a = p.parse_args(argv)
+    run_worker_process(a.connect, a.listen, a.config, a.namespace)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""A stateless GNEP worker: a Zenoh queryable at `<ns>/workers/<id>/solve`, announced by the
+liveliness token `<ns>/workers/<id>` once the queryable exists.
+
+Every request carries all the worker needs (spec, state, parameters, warm start, options);
+nothing is kept between requests except the QP workspace for each problem shape (a cache
+with no effect on results beyond round-off). A request that does not decode gets an error
+reply naming the problem, and the worker goes on serving.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import threading
+import uuid
+
+import zenoh
+
+from protocol import keys
+from protocol.codec import DecodeError
+from protocol.messages import GameResult, SolveReply, decode_solve_request, encode_solve_reply
+
+from .sqp import solve_game
+
+
+def new_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:24] or "host"
+    return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+def handle_request(payload: bytes, worker: str) -> tuple[bytes | None, str | None]:
+    """(reply bytes, None) for a valid request, (None, error text) for an invalid one."""
+    try:
+        req = decode_solve_request(payload)
+    except DecodeError as exc:
+        return None, f"bad solve request: {exc}"
+    results = []
+    for job in req.games:
+        try:
+            sol = solve_game(job.problem, job.warm_start, job.options)
+            results.append(GameResult.from_solution(job.id, sol))
+        except Exception as exc:  # a solver bug must not take the worker down
+            results.append(GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}"))
+    return encode_solve_reply(SolveReply(req.batch, worker, tuple(results))), None
+
+
+def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
+          stop: threading.Event | None = None, ready: threading.Event | None = None) -> None:
+    """Serve solve requests until `stop` is set or the process is signalled."""
+    worker = keys.worker_id(worker or new_worker_id())
+    stop = stop or threading.Event()
+    with zenoh.open(config) as session:
+        key = keys.worker_solve(namespace, worker)
+        inbox: queue.Queue = queue.Queue()
+        queryable = session.declare_queryable(key, inbox.put)  # tiny callback: hand over only
+        token = session.liveliness().declare_token(keys.worker_token(namespace, worker))
+        if ready is not None:
+            ready.set()
+        try:
+            while not stop.is_set():
+                try:
+                    query = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                try:
+                    payload = query.payload.to_bytes() if query.payload is not None else b""
+                    reply, err = handle_request(payload, worker)
+                    if err is not None:
+                        query.reply_err(err.encode())
+                    else:
+                        query.reply(key, reply, encoding=zenoh.Encoding("application/msgpack"))
+                finally:
+                    query.drop()
+        finally:
+            token.undeclare()
+            queryable.undeclare()
+
+
+def run_worker_process(connect, listen, config_file, namespace: str) -> None:
+    """Entry point of one worker process (spawned, never forked after zenoh is opened)."""
+    from protocol.session import make_config
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    serve(make_config(connect, listen, config_file, host=False), namespace, stop=stop)

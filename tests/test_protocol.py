@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from protocol import codec, keys
+from protocol.codec import DecodeError
+from protocol.messages import (
+    PROTOCOL_VERSION, GameJob, Observation, SolveRequest, decode_observation, decode_solve_request,
+    encode_observation, encode_solve_request, job_to_wire, spec_from_wire, spec_to_wire,
+)
+from services.scenarios import make_scenario
+from workers.game import GameProblem
+from workers.solution import SolverOptions
+
+
+def _request(seed=0, players=3, warm=False):
+    sc = make_scenario("obstacle", players, seed)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    ws = None
+    if warm:
+        N = sc.spec.n_knots
+        ws = (np.ones((players, N, 4)), np.zeros((players, N - 1, 2)))
+    return SolveRequest("b1", (GameJob("g0", pb, ws, SolverOptions(max_iterations=7)),))
+
+
+@settings(max_examples=50, deadline=None)
+@given(hnp.arrays(st.sampled_from([np.float64, np.float32, np.int64]), hnp.array_shapes(min_dims=0, max_dims=4, max_side=5)))
+def test_arrays_round_trip(arr):
+    out = codec.unpack(codec.pack({"a": arr}))["a"]
+    assert out.dtype == arr.dtype and out.shape == arr.shape
+    np.testing.assert_array_equal(out, arr)
+
+
+def test_solve_request_round_trip():
+    req = _request(warm=True)
+    back = decode_solve_request(encode_solve_request(req))
+    g, h = req.games[0], back.games[0]
+    assert back.batch == "b1" and h.id == "g0"
+    assert h.problem.spec == g.problem.spec
+    np.testing.assert_array_equal(h.problem.x0, g.problem.x0)
+    np.testing.assert_array_equal(h.warm_start[0], g.warm_start[0])
+    assert h.options == g.options
+
+
+def test_spec_round_trip_for_every_scenario():
+    for name in ("overtaking", "merging", "obstacle"):
+        spec = make_scenario(name, 4, 1).spec
+        assert spec_from_wire(spec_to_wire(spec)) == spec
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.binary(max_size=200))
+def test_garbage_is_a_decode_error(data):
+    with pytest.raises(DecodeError):
+        decode_solve_request(data)
+
+
+def _mutated(mutate):
+    msg = codec.unpack(encode_solve_request(_request()))
+    mutate(msg)
+    return codec.pack(msg)
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda m: m.update(v=PROTOCOL_VERSION + 1), "protocol version"),
+    (lambda m: m.update(kind="observation"), "expected a 'solve_request'"),
+    (lambda m: m["games"][0].update(x0=np.full((3, 4), np.nan)), r"x0: contains NaN"),
+    (lambda m: m["games"][0].update(x0=np.zeros((2, 4))), r"x0: shape \(2, 4\), expected \(3, 4\)"),
+    (lambda m: m["games"][0].update(theta=np.array([[25.0, 1.8, -1.0]] * 3)), "aggressiveness"),
+    (lambda m: m["games"][0].update(bogus=1), "unknown field"),
+    (lambda m: m["games"][0]["options"].update(max_iteratons=3), "max_iteratons"),
+    (lambda m: m["games"][0]["spec"]["road"].update(y_max="high"), "y_max"),
+    (lambda m: m["games"][0].pop("theta"), "missing field 'theta'"),
+    (lambda m: m.update(games=[]), "empty"),
+])
+def test_invalid_requests_name_the_problem(mutate, match):
+    with pytest.raises(DecodeError, match=match):
+        decode_solve_request(_mutated(mutate))
+
+
+def test_truncated_array_bytes_are_refused():
+    msg = codec.unpack(encode_solve_request(_request()))
+    wire = job_to_wire(_request().games[0])
+    wire["x0"] = {"__nd__": 1, "dtype": "<f8", "shape": [3, 4], "data": b"\x00" * 8}
+    msg["games"] = [wire]
+    with pytest.raises(DecodeError, match="bytes for shape"):
+        decode_solve_request(codec.pack(msg))
+
+
+def test_observation_round_trip_and_validation():
+    o = Observation("demo", 3, 0.45, np.arange(12.0).reshape(3, 4))
+    back = decode_observation(encode_observation(o), players=3)
+    assert back.step == 3 and back.t == 0.45
+    np.testing.assert_array_equal(back.x, o.x)
+    with pytest.raises(DecodeError, match=r"shape \(3, 4\), expected \(4, 4\)"):
+        decode_observation(encode_observation(o), players=4)
+
+
+def test_keys_are_namespaced_and_refuse_wildcards():
+    assert keys.worker_solve("lucid", "w1") == "lucid/workers/w1/solve"
+    assert keys.belief("lucid", "demo") == "lucid/demo/belief"
+    assert keys.worker_of_token("lucid", "lucid/workers/w1") == "w1"
+    for bad in ("", "a/*", "a/**", "a b", "a$b"):
+        with pytest.raises(ValueError):
+            keys.namespace(bad)

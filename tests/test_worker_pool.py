@@ -1,0 +1,95 @@
+"""The worker pool over real Zenoh sessions and real worker processes on loopback."""
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from protocol import codec, keys
+from protocol.messages import PROTOCOL_VERSION, GameJob, SolveRequest, decode_solve_reply, encode_solve_request
+from services.dispatch import DispatchOptions, Dispatcher
+from services.scenarios import make_scenario
+from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
+from workers.game import GameProblem
+from workers.sqp import solve_game
+
+GET_TIMEOUT_S = 20.0
+
+
+def _jobs(n, players=3, scenario="merging"):
+    out = []
+    for seed in range(n):
+        sc = make_scenario(scenario, players, seed)
+        out.append(GameJob(f"g{seed}", GameProblem(sc.spec, sc.x0, sc.theta)))
+    return out
+
+
+def test_batch_on_two_workers_equals_in_process():
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(6)
+    with host_session(ep) as s, workers(2, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(2, 30.0)
+        rep = d.solve(jobs)
+    assert rep.failed == 0 and len(rep.by_worker) == 2
+    for job in jobs:
+        local = solve_game(job.problem, job.warm_start, job.options)
+        remote = rep.results[job.id]
+        assert remote.status == local.status.value == "solved"
+        # same code, same data; the QP workspace is reused across games, so allow round-off
+        np.testing.assert_allclose(remote.X, local.X, atol=1e-6)
+        np.testing.assert_allclose(remote.U, local.U, atol=1e-6)
+
+
+def test_worker_killed_mid_batch_loses_no_game():
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(16, players=4)
+    with host_session(ep) as s, workers(2, ns, ep) as pool, Dispatcher(s, ns, DispatchOptions(query_timeout_s=10.0)) as d:
+        assert d.wait_for_workers(2, 30.0)
+        out = {}
+        th = threading.Thread(target=lambda: out.update(rep=d.solve(jobs)))
+        th.start()
+        time.sleep(0.5)  # both workers are busy with games in flight by now
+        os.kill(pool.pids[0], signal.SIGKILL)
+        th.join(120.0)
+        assert not th.is_alive(), "the batch did not complete"
+    rep = out["rep"]
+    assert rep.failed == 0
+    assert rep.redispatched >= 1
+    assert all(r.status == "solved" for r in rep.results.values())
+    assert set(rep.results) == {j.id for j in jobs}
+
+
+def _get(session, key, payload):
+    replies = list(session.get(key, payload=payload, timeout=GET_TIMEOUT_S))
+    assert len(replies) == 1
+    return replies[0]
+
+
+def test_bad_requests_get_error_replies_and_the_worker_goes_on():
+    ns, ep = unique_namespace(), free_endpoint()
+    good = _jobs(1, players=2)
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        key = keys.worker_solve(ns, d.live_workers()[0])
+        valid = encode_solve_request(SolveRequest("ok", tuple(good)))
+        msg = codec.unpack(valid)
+        msg["v"] = PROTOCOL_VERSION + 7
+        wrong_version = codec.pack(msg)
+        msg = codec.unpack(valid)
+        x0 = np.array(msg["games"][0]["x0"])
+        x0[1, 3] = np.nan
+        msg["games"][0]["x0"] = x0
+        nan_state = codec.pack(msg)
+        for payload, why in [(b"\x93\xff garbage", "MessagePack"), (wrong_version, "protocol version"),
+                             (nan_state, "x0: contains NaN")]:
+            r = _get(s, key, payload)
+            assert r.err is not None
+            assert why in r.err.payload.to_bytes().decode()
+            # and the worker still answers a valid request
+            ok = _get(s, key, valid)
+            assert ok.ok is not None
+            rep = decode_solve_reply(ok.ok.payload.to_bytes())
+            assert rep.results[0].status == "solved"

@@ -47,6 +47,10 @@ def cmd_bench(a) -> int:
 
         with tqdm(total=len(a.players) * a.games, disable=a.json, desc="bench solve") as bar:
             out = bench_solve(a.players, a.games, a.scenario, progress=bar.update)
+    elif a.what == "dispatch":
+        from .bench_dispatch import bench_dispatch
+
+        out = bench_dispatch(a.workers, a.games, a.players[0], a.scenario)
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
     print(json.dumps(out) if a.json else json.dumps(out, indent=2))
@@ -124,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_router)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=("solve",))
+    b.add_argument("what", choices=("solve", "dispatch"))
+    b.add_argument("--workers", type=int, default=2)
     b.add_argument("--players", type=_players_list, default=[2, 3, 4])
     b.add_argument("--games", type=int, default=20)
     b.add_argument("--scenario", choices=SCENARIOS, default="merging")

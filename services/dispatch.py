@@ -48,6 +48,7 @@ class BatchReport:
     wall_time_s: float
     by_worker: dict[str, int] = field(default_factory=dict)
     worker_solve_time_s: float = 0.0  # sum of the workers' own solve times
+    round_trip_s: dict[str, float] = field(default_factory=dict)  # send of the answered attempt -> reply
 
 
 class Dispatcher:
@@ -109,6 +110,8 @@ class Dispatcher:
         results: dict[str, GameResult] = {}
         load: dict[str, int] = {}
         in_flight: dict[int, tuple[str, str, int]] = {}  # token -> (game id, worker, attempt)
+        sent_at: dict[int, float] = {}
+        round_trip: dict[str, float] = {}
         redispatched = 0
         by_worker: dict[str, int] = {}
         last_worker_seen = time.monotonic()
@@ -131,6 +134,7 @@ class Dispatcher:
                 pending.popleft()
                 token = next(self._seq)
                 in_flight[token] = (gid, wid, attempt)
+                sent_at[token] = time.perf_counter()
                 load[wid] = load.get(wid, 0) + 1
                 payload = encode_solve_request(SolveRequest(f"{batch}-{token}", (by_id[gid],)))
                 handler = zenoh.handlers.Callback(
@@ -163,6 +167,7 @@ class Dispatcher:
                     else:
                         if gid not in results:
                             results[gid] = res
+                            round_trip[gid] = time.perf_counter() - sent_at[token]
                             by_worker[wid] = by_worker.get(wid, 0) + 1
                 else:
                     fail(gid, f"worker {wid}: {reply.err.payload.to_bytes().decode(errors='replace')}")
@@ -179,4 +184,4 @@ class Dispatcher:
                     fail(gid, f"no reply after {attempt} attempts")
         failed = sum(1 for r in results.values() if r.status == "error")
         solve_s = sum(r.solve_time_s for r in results.values())
-        return BatchReport(results, len(jobs), redispatched, failed, time.perf_counter() - t0, by_worker, solve_s)
+        return BatchReport(results, len(jobs), redispatched, failed, time.perf_counter() - t0, by_worker, solve_s, round_trip)

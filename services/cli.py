@@ -103,6 +103,27 @@ def cmd_router(a) -> int:
     return 0
 
 
+def cmd_run(a) -> int:
+    from tqdm import tqdm
+
+    from protocol.keys import namespace
+
+    from .episode import EpisodeConfig, run_episode, write_trace
+
+    namespace(a.namespace)
+    cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
+                        tuple(a.listen), tuple(a.connect), a.config)
+    ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"))
+    if a.trace:
+        write_trace(ep, a.trace)
+    if a.plot:
+        from .plotting import plot_episode
+
+        plot_episode(ep, a.plot)
+    print(json.dumps({"summary": ep.summary}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from protocol.keys import DEFAULT_NAMESPACE
     from protocol.session import add_connection_args
@@ -126,6 +147,23 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("router", help="run a Zenoh router for pools that span machines")
     add_connection_args(r)
     r.set_defaults(func=cmd_router)
+
+    from .coordinator import METHODS
+    from protocol.keys import DEFAULT_SCENE
+
+    r = sub.add_parser("run", help="run one closed-loop episode on the embedded default")
+    r.add_argument("--scenario", choices=SCENARIOS, default="merging")
+    r.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
+    r.add_argument("--method", choices=METHODS, default="robust")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--duration", type=float, default=8.0, help="episode length [s]")
+    r.add_argument("--workers", type=int, default=2, help="local worker processes (0: use running workers)")
+    r.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    r.add_argument("--scene", default=DEFAULT_SCENE)
+    r.add_argument("--trace", default=None, metavar="FILE", help="write JSON lines, one per step")
+    r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
+    add_connection_args(r)
+    r.set_defaults(func=cmd_run)
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=("solve", "dispatch"))

@@ -1,0 +1,239 @@
+"""The coordinator: estimator and planner each step, as a pure core and a Zenoh service.
+
+Methods (`--method`):
+- `lucidgames`: UKF estimate of the agents' parameters, game at the belief mean;
+- `robust`: the same, with safety ellipses around the sigma-point predictions;
+- `oracle`: the game with the agents' true parameters;
+- `prior`: the game with the belief frozen at the prior;
+- `constant-velocity`: agents on straight constant-speed lines, the robot plans around them.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.codec import DecodeError, pack
+from protocol.messages import (
+    Control, GameJob, Observation, belief_map, decode_observation, encode_control, encode_error, encode_prediction,
+)
+from workers import dynamics
+from workers.game import GameProblem, GameSpec
+from workers.solution import GameSolution, SolverOptions
+from workers.sqp import solve_game
+
+from .dispatch import BatchReport
+from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch
+from .planner import Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
+
+METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
+BatchSolver = Callable[[list[GameJob]], BatchReport]
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    step: int
+    t: float
+    u: np.ndarray  # (2,) robot control to apply [rad/s, m/s^2]
+    plan: np.ndarray  # (N, 4) robot's planned states
+    prediction: np.ndarray  # (M, N, 4) predicted joint trajectory (agents' rows are the prediction)
+    belief: Belief | None
+    ellipses: Ellipses | None
+    sigma_trajectories: np.ndarray | None  # (S, M, N, 4) from the current state
+    step_time_s: float
+    games: int
+    redispatched: int
+    failed: int
+    plan_status: str
+    robust_fallback: bool
+
+
+def _shift(X: np.ndarray, U: np.ndarray, dt: float):
+    Xs = np.concatenate([X[..., 1:, :], dynamics.step(X[..., -1, :], U[..., -1, :], dt)[..., None, :]], -2)
+    Us = np.concatenate([U[..., 1:, :], U[..., -1:, :]], -2)
+    return Xs, Us
+
+
+class CoordinatorCore:
+    """Consumes observations in order; `solve_batch` sends a list of games to the pool."""
+
+    def __init__(self, spec: GameSpec, robot_theta: np.ndarray, method: str, solve_batch: BatchSolver,
+                 theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
+                 solver: SolverOptions = SolverOptions()):
+        if method not in METHODS:
+            raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
+        if method == "oracle" and theta_true is None:
+            raise ValueError("method oracle needs the true parameters")
+        self.spec, self.method, self.solve_batch, self.solver = spec, method, solve_batch, solver
+        self.robot_theta = np.asarray(robot_theta, float)
+        self.est = Estimator(spec, self.robot_theta, estimator, solver)
+        self.belief = self.est.space.prior()
+        self.theta_true = None if theta_true is None else np.asarray(theta_true, float)
+        self.prev_x: np.ndarray | None = None
+        self.prev_u: np.ndarray | None = None
+        self.prev_step = -1
+        self.plan_warm: tuple[np.ndarray, np.ndarray] | None = None
+        self.sigma_warm: list | None = None
+
+    @property
+    def estimates(self) -> bool:
+        return self.method in ("lucidgames", "robust")
+
+    def _theta_for_plan(self) -> np.ndarray:
+        if self.method == "oracle":
+            return self.theta_true
+        return self.est.space.theta(self.belief.mean, self.robot_theta)
+
+    def _run_batch(self, b: SigmaBatch):
+        rep = self.solve_batch(list(b.jobs))
+        warm = []
+        for j in b.jobs:
+            r = rep.results.get(j.id)
+            warm.append(_shift(r.X, r.U, self.spec.dt) if r is not None and r.solved else None)
+        self.sigma_warm = warm if all(w is not None for w in warm) else None
+        return rep
+
+    def step(self, obs: Observation) -> StepOutput:
+        t0 = time.perf_counter()
+        x = np.asarray(obs.x, float)
+        if x.shape != (self.spec.n_players, 4):
+            raise ValueError(f"observation: x has shape {x.shape}, expected {(self.spec.n_players, 4)}")
+        if obs.step <= self.prev_step:
+            raise ValueError(f"observation: step {obs.step} is not after {self.prev_step}")
+        games = redis = failed = 0
+        sigma_traj = None
+        sp = None
+        if self.estimates:
+            if self.prev_x is not None:
+                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm)
+                rep = self._run_batch(b)
+                res: EstimatorStep = self.est.finish(b, rep.results, x)
+                self.belief = res.belief
+                sigma_traj = shift_trajectories(res.trajectories)
+                sp = b.sigma
+                games, redis, failed = rep.games, rep.redispatched, rep.failed
+            elif self.method == "robust":
+                # first step: sigma-point predictions from the prior at the current state
+                b = self.est.batch(self.belief, x, np.zeros(2), obs.step, None)
+                rep = self._run_batch(b)
+                traj = np.stack([rep.results[j.id].X if rep.results[j.id].solved else rep.results[b.jobs[0].id].X
+                                 for j in b.jobs]) if rep.results[b.jobs[0].id].solved else None
+                sigma_traj, sp = traj, b.sigma
+                games, redis, failed = rep.games, rep.redispatched, rep.failed
+                self.sigma_warm = None
+        ellipses = None
+        fallback = False
+        if self.method == "constant-velocity":
+            sol, pred = plan_constant_velocity(self.spec, x, self.robot_theta,
+                                               self.plan_warm, self.solver)
+            prediction = np.concatenate([sol.X, pred], 0)
+        else:
+            theta = self._theta_for_plan()
+            keep = None
+            if self.method == "robust" and sigma_traj is not None:
+                keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc)
+            sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver)
+            if keep is not None and not sol.solved:
+                fallback = True  # ellipses made the plan infeasible: plan without them this step
+                sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver)
+            prediction = sol.X
+        games += 1
+        if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < 1e-3:
+            u = sol.U[0, 0].copy()
+            self.plan_warm = _shift(sol.X, sol.U, self.spec.dt)
+        elif self.plan_warm is not None:
+            u = self.plan_warm[1][0, 0].copy()  # keep following the previous plan
+            self.plan_warm = _shift(*self.plan_warm, self.spec.dt)
+        else:
+            u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
+        if sol.status.value != "solved":
+            failed += 0  # plan failures are reported through plan_status, not as dispatch failures
+        self.prev_x, self.prev_u, self.prev_step = x, u, obs.step
+        return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
+                          ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
+                          sol.status.value, fallback)
+
+
+def belief_snapshot(core: CoordinatorCore, scene: str, out: StepOutput | None) -> dict:
+    b = core.belief if core.method != "oracle" else Belief(core.theta_true[1:].ravel(), np.zeros((core.est.space.q,) * 2))
+    return belief_map(scene, -1 if out is None else out.step, 0.0 if out is None else out.t,
+                      core.est.space.agents, core.est.space.names, b.mean, b.cov)
+
+
+class CoordinatorService:
+    """Binds a core to Zenoh: observations in, control/belief/prediction out, belief queryable."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, scene: str, core: CoordinatorCore,
+                 on_step: Callable[[StepOutput], None] | None = None):
+        self.session, self.ns, self.scene, self.core, self.on_step = session, namespace, scene, core, on_step
+        self._inbox: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._belief = belief_snapshot(core, scene, None)
+        self._sub = session.declare_subscriber(keys.observation(namespace, scene), self._on_obs)
+        self._qbl = session.declare_queryable(keys.belief(namespace, scene), self._on_belief_query)
+        self.errors = 0
+
+    def _on_obs(self, sample: zenoh.Sample):
+        self._inbox.put(sample.payload.to_bytes())
+
+    def _on_belief_query(self, query: zenoh.Query):
+        with self._lock:
+            snap = self._belief
+        try:
+            fmt = query.parameters.get("format")
+            if fmt == "json":
+                query.reply(query.key_expr, json.dumps(snap).encode(), encoding=zenoh.Encoding("application/json"))
+            elif fmt in (None, "msgpack"):
+                query.reply(query.key_expr, pack(snap), encoding=zenoh.Encoding("application/msgpack"))
+            else:
+                query.reply_err(f"unknown format {fmt!r}; use msgpack or json".encode())
+        finally:
+            query.drop()
+
+    def _error(self, message: str):
+        self.errors += 1
+        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error("observation", message))
+
+    def handle(self, payload: bytes) -> StepOutput | None:
+        try:
+            obs = decode_observation(payload, self.core.spec.n_players)
+            if obs.scene != self.scene:
+                raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            out = self.core.step(obs)
+        except (DecodeError, ValueError) as exc:
+            self._error(str(exc))
+            return None
+        ns, sc = self.ns, self.scene
+        self.session.put(keys.control(ns, sc), encode_control(Control(sc, out.step, out.u, out.plan)))
+        snap = belief_snapshot(self.core, sc, out)
+        with self._lock:
+            self._belief = snap
+        self.session.put(keys.belief(ns, sc), pack(snap))
+        ell = out.ellipses
+        self.session.put(keys.prediction(ns, sc), encode_prediction(
+            sc, out.step, out.t, out.prediction,
+            out.sigma_trajectories if out.sigma_trajectories is not None else np.zeros((0,) + out.prediction.shape),
+            None if ell is None else ell.centers, None if ell is None else ell.shapes))
+        if self.on_step is not None:
+            self.on_step(out)
+        return out
+
+    def serve(self, stop: threading.Event):
+        while not stop.is_set():
+            try:
+                payload = self._inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.handle(payload)
+
+    def close(self):
+        self._sub.undeclare()
+        self._qbl.undeclare()

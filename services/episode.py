@@ -1,0 +1,182 @@
+"""One closed-loop episode on Zenoh: simulator, coordinator and (optionally) local workers.
+
+This is what `lucidgames run` does; the Monte Carlo evaluation calls it too.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from protocol.session import make_config
+from workers.game import PARAM_NAMES
+
+from .coordinator import CoordinatorCore, CoordinatorService, StepOutput
+from .dispatch import DispatchOptions, Dispatcher
+from .pool import WorkerPool
+from .scenarios import make_scenario
+from .simulator import SimulatorService, World
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    scenario: str = "merging"
+    players: int = 3
+    method: str = "robust"
+    seed: int = 0
+    duration_s: float = 8.0
+    workers: int = 2
+    namespace: str = "lucid"
+    scene: str = "demo"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    worker_wait_s: float = 60.0
+
+
+@dataclass
+class Episode:
+    config: EpisodeConfig
+    rows: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+    outputs: list[StepOutput] = field(default_factory=list)
+    truth: list[dict] = field(default_factory=list)
+    theta_true: np.ndarray | None = None
+    spec: object = None
+
+
+def _worker_endpoint(listen: tuple[str, ...], connect: tuple[str, ...]) -> list[str]:
+    if connect:
+        return list(connect)
+    ep = listen[0] if listen else "tcp/127.0.0.1:7447"
+    return [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")]
+
+
+def prediction_errors(outputs: list[StepOutput], truth: list[dict], n_knots: int) -> list[float | None]:
+    """Mean l2 distance over agents and knots 1..N-1 between the prediction made at step t and
+    the observed positions at t+1..t+N-1; None while that future is not known."""
+    obs = {r["step"]: r["obs"] for r in truth}
+    out = []
+    for o in outputs:
+        fut = [obs.get(o.step + k) for k in range(1, n_knots)]
+        if any(f is None for f in fut):
+            out.append(None)
+            continue
+        actual = np.stack([f[1:, :2] for f in fut], 1)  # (A, N-1, 2)
+        pred = o.prediction[1:, 1:, :2]
+        out.append(float(np.mean(np.linalg.norm(pred - actual, axis=-1))))
+    return out
+
+
+def run_episode(cfg: EpisodeConfig, progress_factory=None) -> Episode:
+    sc = make_scenario(cfg.scenario, cfg.players, cfg.seed)
+    spec = sc.spec
+    steps = int(round(cfg.duration_s / spec.dt))
+    ep = Episode(cfg, theta_true=sc.theta, spec=spec)
+    conf = make_config(list(cfg.connect), list(cfg.listen), cfg.config_file, host=True)
+    pool = None
+    with zenoh.open(conf) as session:
+        try:
+            if cfg.workers > 0:
+                pool = WorkerPool(cfg.workers, cfg.namespace, connect=_worker_endpoint(cfg.listen, cfg.connect),
+                                  config=cfg.config_file)
+            with Dispatcher(session, cfg.namespace, DispatchOptions()) as disp:
+                need = max(1, cfg.workers)
+                if cfg.method in ("lucidgames", "robust") and not disp.wait_for_workers(need, cfg.worker_wait_s):
+                    raise RuntimeError(f"no worker joined namespace {cfg.namespace!r} within {cfg.worker_wait_s} s")
+                reports = []
+
+                def solve_batch(jobs):
+                    rep = disp.solve(jobs)
+                    reports.append(rep)
+                    return rep
+
+                core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta)
+                service = CoordinatorService(session, cfg.namespace, cfg.scene, core, on_step=ep.outputs.append)
+                stop = threading.Event()
+                th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
+                th.start()
+                sim = SimulatorService(session, cfg.namespace, cfg.scene, World(sc, cfg.seed))
+                time.sleep(0.05)  # the coordinator's subscriber is declared; let routes settle
+                bar = progress_factory(steps) if progress_factory else None
+                try:
+                    sim.run(steps, progress=(lambda: bar.update(1)) if bar else None)
+                finally:
+                    if bar:
+                        bar.close()
+                    stop.set()
+                    th.join(10.0)
+                    sim.close()
+                    service.close()
+                ep.truth = sim.truth
+                missed = sim.missed_controls
+        finally:
+            if pool is not None:
+                pool.stop()
+    _finish(ep, reports, missed)
+    return ep
+
+
+def _finish(ep: Episode, reports, missed: int) -> None:
+    spec, cfg = ep.spec, ep.config
+    errs = prediction_errors(ep.outputs, ep.truth, spec.n_knots)
+    truth_by_step = {r["step"]: r for r in ep.truth}
+    theta_true = ep.theta_true[1:].ravel().tolist()
+    names = [f"agent{a}.{n}" for a in range(1, spec.n_players) for n in PARAM_NAMES]
+    for o, e in zip(ep.outputs, errs):
+        b = o.belief
+        tr = truth_by_step.get(o.step)
+        ep.rows.append({
+            "step": o.step, "t": o.t, "theta_true": theta_true, "param_names": names,
+            "belief_mean": None if b is None else b.mean.tolist(),
+            "belief_cov": None if b is None else b.cov.tolist(),
+            "step_time_s": o.step_time_s, "prediction_error_m": e,
+            "min_clearance_m": None if tr is None else tr["clearance"],
+            "u": o.u.tolist(), "plan_status": o.plan_status, "robust_fallback": o.robust_fallback,
+            "games": o.games, "redispatched": o.redispatched, "failed": o.failed,
+            "robot_speed_mps": None if tr is None else float(tr["x"][0, 3]),
+        })
+    clear = [r["clearance"] for r in ep.truth]
+    st = [o.step_time_s for o in ep.outputs]
+    ep.summary = {
+        "scenario": cfg.scenario, "players": cfg.players, "method": cfg.method, "seed": cfg.seed,
+        "steps": len(ep.outputs), "duration_s": cfg.duration_s,
+        "games": int(sum(o.games for o in ep.outputs)),
+        "redispatched": int(sum(o.redispatched for o in ep.outputs)),
+        "failed": int(sum(o.failed for o in ep.outputs)),
+        "plan_not_solved": int(sum(o.plan_status != "solved" for o in ep.outputs)),
+        "robust_fallbacks": int(sum(o.robust_fallback for o in ep.outputs)),
+        "missed_controls": missed,
+        "collisions": int(sum(c < 0 for c in clear)),
+        "min_clearance_m": float(min(clear)) if clear else None,
+        "step_mean_ms": 1e3 * float(np.mean(st)) if st else None,
+        "step_std_ms": 1e3 * float(np.std(st)) if st else None,
+        "progress_m": float(ep.truth[-1]["x"][0, 0] - ep.truth[0]["x"][0, 0]) if ep.truth else 0.0,
+    }
+    if ep.outputs and ep.outputs[0].belief is not None:
+        first, last = ep.outputs[0].belief.mean, ep.outputs[-1].belief.mean
+        tt = ep.theta_true[1:].ravel()
+        ep.summary["initial_rel_error"] = relative_errors(first, tt, spec.road.lane_width)
+        ep.summary["final_rel_error"] = relative_errors(last, tt, spec.road.lane_width)
+
+
+def relative_errors(mean: np.ndarray, true: np.ndarray, lane_width: float) -> dict:
+    """Per parameter kind, the mean over agents of |estimate - true| / |true| (lane: / lane width)."""
+    m, t = np.asarray(mean).reshape(-1, 3), np.asarray(true).reshape(-1, 3)
+    return {
+        "speed": float(np.mean(np.abs(m[:, 0] - t[:, 0]) / np.abs(t[:, 0]))),
+        "lane": float(np.mean(np.abs(m[:, 1] - t[:, 1]) / lane_width)),
+        "aggressiveness": float(np.mean(np.abs(m[:, 2] - t[:, 2]) / np.abs(t[:, 2]))),
+    }
+
+
+def write_trace(ep: Episode, path: str) -> None:
+    with open(path, "w") as f:
+        for r in ep.rows:
+            f.write(json.dumps(r) + "\n")
+        f.write(json.dumps({"summary": ep.summary}) + "\n")

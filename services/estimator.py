@@ -1,0 +1,146 @@
+"""LUCIDGames' parameter estimator (paper Algorithm 1) around the pure UKF parts.
+
+The belief is Gaussian over theta = (speed [m/s], lane [m], aggressiveness [-]) of every
+agent (players 1..M-1), q = 3(M-1). Process model: random walk. Measurement model: for each
+sigma point, the game at the previous observed state x_{t-1} with the agents' parameters set
+to that sigma point (the robot's own parameters are known), and every agent's first control
+applied for one step; the robot's step uses the control it actually applied.
+
+Validity: a sigma point is projected onto the box speed in [0, speed_max], lane between the
+road edges (less the radius), aggressiveness in [gamma_min, gamma_max] before its game is
+solved; the filter keeps the unprojected points, so the unscented transform is unchanged
+inside the box. The updated mean is projected onto the same box.
+
+Failed sigma-point solves (no reply, or a solver status other than solved): the prediction of
+a failed sigma point is replaced by that of the central one (that direction carries no
+information this step); if the central one failed, the step does the time update only. The
+counts are reported; no NaN ever enters the belief.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.messages import GameJob, GameResult
+from workers import dynamics
+from workers.game import PARAM_NAMES, GameProblem, GameSpec
+from workers.solution import SolverOptions
+
+from .ukf import SigmaPoints, UKFOptions, angle_residual, measurement_update, nearest_spd, sigma_points
+
+
+@dataclass(frozen=True)
+class EstimatorOptions:
+    ukf: UKFOptions = field(default_factory=UKFOptions)
+    process_std: tuple[float, float, float] = (0.05, 0.02, 0.02)  # per step: [m/s], [m], [-]
+    measurement_std: tuple[float, float, float, float] = (0.05, 0.05, 0.01, 0.05)  # [m] [m] [rad] [m/s]
+    gamma_min: float = 0.05
+    gamma_max: float = 20.0
+    prior_speed: float = 20.0  # [m/s]
+    prior_std: tuple[float, float, float] = (5.0, 3.6, 1.0)  # [m/s], [m], [-]
+    prior_gamma: float = 1.5
+
+
+@dataclass(frozen=True)
+class Belief:
+    mean: np.ndarray  # (q,)
+    cov: np.ndarray  # (q, q)
+
+
+class ParameterSpace:
+    """Layout of theta for the agents of one game spec."""
+
+    def __init__(self, spec: GameSpec, opts: EstimatorOptions):
+        self.spec, self.opts = spec, opts
+        self.M = spec.n_players
+        self.agents = list(range(1, self.M))
+        self.q = 3 * len(self.agents)
+        self.names = [f"agent{a}.{n}" for a in self.agents for n in PARAM_NAMES]
+        r = max(spec.radii)
+        road = spec.road
+        low = road.y_base + sum(min(0.0, s.height) for s in road.steps)
+        lo = np.array([0.0, low + r, opts.gamma_min])
+        hi = np.array([spec.bounds.speed_max, road.y_max - r, opts.gamma_max])
+        self.lo, self.hi = np.tile(lo, len(self.agents)), np.tile(hi, len(self.agents))
+
+    def project(self, vec: np.ndarray) -> np.ndarray:
+        return np.clip(vec, self.lo, self.hi)
+
+    def theta(self, vec: np.ndarray, robot_theta: np.ndarray) -> np.ndarray:
+        """Full theta (M, 3): the robot's known row and the agents' from vec (q,)."""
+        th = np.empty((self.M, 3))
+        th[0] = robot_theta
+        th[1:] = self.project(vec).reshape(-1, 3)
+        return th
+
+    def prior(self) -> Belief:
+        o = self.opts
+        road = self.spec.road
+        centre = 0.5 * (max(road.y_base, 0.0) + road.y_max)
+        mean = np.tile([o.prior_speed, centre, o.prior_gamma], len(self.agents))
+        return Belief(mean, np.diag(np.tile(np.square(o.prior_std), len(self.agents))))
+
+
+@dataclass(frozen=True)
+class SigmaBatch:
+    """The games of one estimator step and what is needed to finish it."""
+
+    sigma: SigmaPoints
+    jobs: tuple[GameJob, ...]
+    x_prev: np.ndarray  # (M, 4)
+    u_robot: np.ndarray  # (2,) the control the robot applied from x_prev
+
+
+@dataclass(frozen=True)
+class EstimatorStep:
+    belief: Belief
+    trajectories: np.ndarray  # (2q+1, M, N, 4) sigma-point trajectories from x_prev (failed: central's)
+    failed: int
+    updated: bool
+
+
+class Estimator:
+    def __init__(self, spec: GameSpec, robot_theta: np.ndarray, opts: EstimatorOptions = EstimatorOptions(),
+                 solver: SolverOptions = SolverOptions()):
+        self.space = ParameterSpace(spec, opts)
+        self.spec, self.robot_theta, self.opts, self.solver = spec, np.asarray(robot_theta, float), opts, solver
+        self.Q = np.diag(np.tile(np.square(opts.process_std), len(self.space.agents)))
+        self.R = np.diag(np.tile(np.square(opts.measurement_std), len(self.space.agents)))
+        self.residual = angle_residual(np.arange(2, 4 * len(self.space.agents), 4))
+
+    def batch(self, belief: Belief, x_prev: np.ndarray, u_robot: np.ndarray, step: int,
+              warm: list[tuple[np.ndarray, np.ndarray]] | None = None) -> SigmaBatch:
+        sp = sigma_points(belief.mean, nearest_spd(belief.cov + self.Q), self.opts.ukf)
+        jobs = []
+        for i, pt in enumerate(sp.points):
+            pb = GameProblem(self.spec, x_prev, self.space.theta(pt, self.robot_theta))
+            ws = None if warm is None or i >= len(warm) else warm[i]
+            jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver))
+        return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), np.asarray(u_robot, float))
+
+    def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray) -> EstimatorStep:
+        """Measurement update with the observed state x_obs (M, 4)."""
+        agents = self.space.agents
+        n = len(b.jobs)
+        ok = [results.get(j.id) is not None and results[j.id].solved for j in b.jobs]
+        sp = b.sigma
+        prior = Belief(sp.wm @ sp.points, nearest_spd((sp.wc[:, None] * (sp.points - sp.wm @ sp.points)).T
+                                                      @ (sp.points - sp.wm @ sp.points)))
+        N = self.spec.n_knots
+        traj = np.empty((n, self.spec.n_players, N, 4))
+        if not ok[0]:
+            traj[:] = dynamics.rollout(b.x_prev, np.zeros((self.spec.n_players, N - 1, 2)), self.spec.dt)
+            return EstimatorStep(prior, traj, n - sum(ok), False)
+        for i, j in enumerate(b.jobs):
+            traj[i] = results[j.id].X if ok[i] else results[b.jobs[0].id].X
+        chi = np.empty((n, 4 * len(agents)))
+        for i, j in enumerate(b.jobs):
+            r = results[j.id] if ok[i] else results[b.jobs[0].id]
+            nxt = dynamics.step(b.x_prev[agents], r.U[agents, 0], self.spec.dt)
+            chi[i] = nxt.ravel()
+        upd = measurement_update(sp, chi, np.asarray(x_obs, float)[agents].ravel(), self.R, self.residual)
+        if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
+            return EstimatorStep(prior, traj, n - sum(ok), False)
+        return EstimatorStep(Belief(self.space.project(upd.mean), upd.cov), traj, n - sum(ok), True)

@@ -1,0 +1,85 @@
+"""The robot's planners: the game at the belief mean, optionally with safety ellipses fitted
+to the sigma-point predictions (the paper's robust planner), and a constant-velocity
+baseline that plans around straight-line predictions of the agents."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from workers import dynamics
+from workers.game import GameProblem, GameSpec, KeepOut
+from workers.solution import GameSolution, SolverOptions
+from workers.sqp import solve_game
+
+CHI2_2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
+MIN_STD = 0.05  # [m] floor on an ellipse's spread, so that agreeing sigma points still make a disk
+
+
+@dataclass(frozen=True)
+class Ellipses:
+    """Per agent a and knot k = 1..N-1: centre (A, N-1, 2) [m], semi-axes (A, N-1, 2) [m]
+    along the columns of `axes` (A, N-1, 2, 2), and E = the keep-out shape matrix."""
+
+    centers: np.ndarray
+    semi_axes: np.ndarray
+    axes: np.ndarray
+    shapes: np.ndarray
+
+
+def fit_ellipses(positions: np.ndarray, wm: np.ndarray, wc: np.ndarray, inflate: np.ndarray) -> Ellipses:
+    """positions (S, A, K, 2) of S sigma points; inflate (A,) [m] the radii to add.
+
+    The ellipse is the 95 % confidence ellipse of the weighted sample, enlarged if needed so
+    that it contains every sigma point, then its semi-axes grown by `inflate`, which contains
+    the Minkowski sum of the ellipse and a disk of that radius."""
+    c = np.einsum("s,sakd->akd", wm, positions)
+    d = positions - c[None]
+    S = np.einsum("s,sakd,sake->akde", wc, d, d)
+    w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
+    w = np.maximum(w, MIN_STD**2)
+    # Mahalanobis distance of every sigma point; the scale covers the farthest and the 95 % level
+    proj = np.einsum("akde,sakd->sake", V, d)
+    m2 = np.max(np.sum(proj**2 / w[None], -1), axis=0)
+    scale = np.maximum(CHI2_2_95, m2 * (1 + 1e-9))
+    semi = np.sqrt(scale[..., None] * w) + inflate[:, None, None]
+    E = np.einsum("akdi,aki,akei->akde", V, 1.0 / semi**2, V)
+    return Ellipses(c, semi, V, E)
+
+
+def shift_trajectories(X: np.ndarray) -> np.ndarray:
+    """Trajectories from x_{t-1} (..., N, 4) re-indexed to start at x_t: drop the first knot,
+    extrapolate the last one by its final increment."""
+    out = np.concatenate([X[..., 1:, :], X[..., -1:, :] + (X[..., -1:, :] - X[..., -2:-1, :])], axis=-2)
+    return out
+
+
+def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.ndarray) -> tuple[KeepOut, Ellipses]:
+    """Safety ellipses for the robot (player 0) from sigma trajectories (S, M, N, 4) that
+    already start at the current state."""
+    pos = sigma_X[:, 1:, 1:, :2]  # agents, knots 1..N-1
+    r = np.asarray(spec.radii)
+    ell = fit_ellipses(pos, wm, wc, r[1:] + r[0])
+    return KeepOut(0, ell.centers, ell.shapes), ell
+
+
+def constant_velocity_predictions(x: np.ndarray, n_knots: int, dt: float) -> np.ndarray:
+    """Straight constant-speed lines: x (A, 4) -> X (A, N, 4)."""
+    U = np.zeros((x.shape[0], n_knots - 1, 2))
+    return dynamics.rollout(x, U, dt)
+
+
+def plan_constant_velocity(spec: GameSpec, x: np.ndarray, robot_theta: np.ndarray,
+                           warm: tuple[np.ndarray, np.ndarray] | None, options: SolverOptions):
+    """The robot alone, keeping out of disks around the agents' straight-line predictions.
+    Returns (solution of the one-player problem, predicted agents' X (A, N, 4))."""
+    pred = constant_velocity_predictions(x[1:], spec.n_knots, spec.dt)
+    r = np.asarray(spec.radii)
+    A, K = pred.shape[0], spec.n_knots - 1
+    E = np.zeros((A, K, 2, 2))
+    E[..., 0, 0] = E[..., 1, 1] = 1.0 / (r[1:] + r[0])[:, None] ** 2
+    solo = GameSpec(radii=(spec.radii[0],), road=spec.road, n_knots=spec.n_knots, dt=spec.dt,
+                    weights=spec.weights, bounds=spec.bounds)
+    pb = GameProblem(solo, x[:1], robot_theta[None], KeepOut(0, pred[:, 1:, :2], E))
+    return solve_game(pb, warm, options), pred

@@ -1,0 +1,140 @@
+"""The world: ideal agents that each solve the game with their own true parameters and noisy
+estimates of the others', unicycle dynamics with process noise, and noisy observations.
+
+The coordinator sees only the observation messages, so a real robot's perception can take
+the simulator's place.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.codec import DecodeError
+from protocol.messages import Observation, decode_control, encode_observation
+from workers import dynamics
+from workers.game import GameProblem
+from workers.solution import SolverOptions
+from workers.sqp import solve_game
+
+from .scenarios import Scenario
+
+
+@dataclass(frozen=True)
+class WorldOptions:
+    dynamics_std: tuple[float, float, float, float] = (0.02, 0.02, 0.002, 0.02)  # per step [m] [m] [rad] [m/s]
+    observation_std: tuple[float, float, float, float] = (0.03, 0.03, 0.005, 0.03)
+    others_std: tuple[float, float, float] = (1.0, 0.3, 0.3)  # agents' error on others' (speed, lane, log gamma)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+
+
+def _true_clearance(spec, x: np.ndarray) -> float:
+    r = np.asarray(spec.radii)
+    best = np.inf
+    for i in range(len(r)):
+        for j in range(i + 1, len(r)):
+            best = min(best, float(np.linalg.norm(x[i, :2] - x[j, :2]) - r[i] - r[j]))
+    return best
+
+
+class World:
+    def __init__(self, scenario: Scenario, seed: int, options: WorldOptions = WorldOptions()):
+        self.sc, self.opts = scenario, options
+        self.spec = scenario.spec
+        self.rng = np.random.default_rng(seed + 7919)
+        self.x = scenario.x0.copy()
+        self.t, self.step_index = 0.0, 0
+        M = self.spec.n_players
+        self.seen = []  # seen[i]: the parameters agent i assumes for everyone (its own are true)
+        for i in range(M):
+            th = scenario.theta.copy()
+            for j in range(M):
+                if j != i:
+                    e = self.rng.normal(0.0, options.others_std)
+                    th[j] = (max(0.0, th[j, 0] + e[0]), th[j, 1] + e[1], th[j, 2] * np.exp(e[2]))
+            self.seen.append(th)
+        self.warm: list = [None] * M
+
+    def observe(self) -> Observation:
+        noise = self.rng.normal(0.0, self.opts.observation_std, size=self.x.shape)
+        return Observation("", self.step_index, self.t, self.x + noise)
+
+    def clearance(self) -> float:
+        return _true_clearance(self.spec, self.x)
+
+    def advance(self, u_robot: np.ndarray) -> None:
+        M, dt = self.spec.n_players, self.spec.dt
+        u = np.zeros((M, 2))
+        u[0] = u_robot
+        for i in range(1, M):
+            sol = solve_game(GameProblem(self.spec, self.x, self.seen[i]), self.warm[i], self.opts.solver)
+            if np.all(np.isfinite(sol.U)):
+                u[i] = sol.U[i, 0]
+                Xs = np.concatenate([sol.X[:, 1:], dynamics.step(sol.X[:, -1], sol.U[:, -1], dt)[:, None]], 1)
+                self.warm[i] = (Xs, np.concatenate([sol.U[:, 1:], sol.U[:, -1:]], 1))
+        b = self.spec.bounds
+        u[:, 0] = np.clip(u[:, 0], -b.yaw_rate_max, b.yaw_rate_max)
+        u[:, 1] = np.clip(u[:, 1], b.accel_min, b.accel_max)
+        nxt = dynamics.step(self.x, u, dt) + self.rng.normal(0.0, self.opts.dynamics_std, size=self.x.shape)
+        nxt[:, 3] = np.maximum(nxt[:, 3], 0.0)
+        self.x = nxt
+        self.t += dt
+        self.step_index += 1
+
+
+class SimulatorService:
+    """Lockstep over Zenoh: publish an observation, wait for the robot's control, advance."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, scene: str, world: World,
+                 control_timeout_s: float = 60.0):
+        self.session, self.ns, self.scene, self.world = session, namespace, scene, world
+        self.timeout = control_timeout_s
+        self._controls: queue.Queue = queue.Queue()
+        self._sub = session.declare_subscriber(keys.control(namespace, scene), lambda s: self._controls.put(s.payload.to_bytes()))
+        self.missed_controls = 0
+        self.truth: list[dict] = []
+
+    def _wait_control(self, step: int):
+        deadline = time.monotonic() + self.timeout
+        while time.monotonic() < deadline:
+            try:
+                c = decode_control(self._controls.get(timeout=0.1))
+            except queue.Empty:
+                continue
+            except DecodeError:
+                continue
+            if c.scene == self.scene and c.step == step:
+                return c
+        return None
+
+    def run(self, steps: int, progress=None, stop=None) -> None:
+        last_u = np.zeros(2)
+        for _ in range(steps + 1):
+            w = self.world
+            obs = w.observe()
+            self.truth.append({"step": w.step_index, "t": w.t, "x": w.x.copy(), "obs": obs.x.copy(),
+                               "clearance": w.clearance()})
+            if w.step_index == steps:
+                break
+            self.session.put(keys.observation(self.ns, self.scene),
+                             encode_observation(Observation(self.scene, obs.step, obs.t, obs.x)))
+            c = self._wait_control(obs.step)
+            if c is None:
+                self.missed_controls += 1
+                u = last_u
+            else:
+                u = c.u
+            last_u = u
+            w.advance(u)
+            if progress is not None:
+                progress()
+            if stop is not None and stop.is_set():
+                break
+
+    def close(self):
+        self._sub.undeclare()

@@ -1,0 +1,105 @@
+"""Unscented Kalman filter from pure parts: scaled sigma points and the measurement update.
+
+Shapes: mean (q,), cov (q, q), sigma points Theta (2q+1, q), predicted measurements
+chi (2q+1, m), measurement z (m,). The measurement function is not called here: the caller
+evaluates it on the sigma points (locally in tests, on the worker pool in the service).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class UKFOptions:
+    """Scaled sigma points (Wan & van der Merwe): lambda = alpha^2 (q + kappa) - q."""
+
+    alpha: float = 1.0
+    beta: float = 2.0
+    kappa: float = 0.0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.alpha) and self.alpha > 0 and np.isfinite(self.beta) and np.isfinite(self.kappa)):
+            raise ValueError("UKFOptions: alpha must be > 0; alpha, beta, kappa finite")
+
+
+@dataclass(frozen=True)
+class SigmaPoints:
+    points: np.ndarray  # (2q+1, q)
+    wm: np.ndarray  # (2q+1,) mean weights
+    wc: np.ndarray  # (2q+1,) covariance weights
+
+
+def nearest_spd(cov: np.ndarray, floor: float = 1e-10) -> np.ndarray:
+    """Symmetric, with eigenvalues at least `floor`."""
+    c = 0.5 * (cov + cov.T)
+    w, V = np.linalg.eigh(c)
+    if w.min() >= floor:
+        return c
+    return (V * np.maximum(w, floor)) @ V.T
+
+
+def sigma_points(mean: np.ndarray, cov: np.ndarray, opts: UKFOptions) -> SigmaPoints:
+    q = mean.size
+    lam = opts.alpha**2 * (q + opts.kappa) - q
+    if q + lam <= 0:
+        raise ValueError("UKFOptions: q + lambda must be positive")
+    L = np.linalg.cholesky(nearest_spd((q + lam) * cov))
+    pts = np.vstack([mean, mean + L.T, mean - L.T])  # columns of L are the square-root directions
+    wm = np.full(2 * q + 1, 1.0 / (2 * (q + lam)))
+    wc = wm.copy()
+    wm[0] = lam / (q + lam)
+    wc[0] = lam / (q + lam) + (1 - opts.alpha**2 + opts.beta)
+    return SigmaPoints(pts, wm, wc)
+
+
+Residual = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def plain_residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a - b
+
+
+def angle_residual(angle_index: np.ndarray) -> Residual:
+    """Residual that wraps the components at `angle_index` to [-pi, pi)."""
+
+    def res(a, b):
+        d = a - b
+        d[..., angle_index] = (d[..., angle_index] + np.pi) % (2 * np.pi) - np.pi
+        return d
+
+    return res
+
+
+def weighted_mean(chi: np.ndarray, wm: np.ndarray, residual: Residual) -> np.ndarray:
+    """Weighted mean that respects the residual: the naive mean, corrected by the mean residual."""
+    ref = chi[0]
+    return ref + wm @ residual(chi, ref[None, :])
+
+
+@dataclass(frozen=True)
+class UKFUpdate:
+    mean: np.ndarray
+    cov: np.ndarray
+    predicted: np.ndarray  # (m,) predicted measurement
+    innovation_cov: np.ndarray  # (m, m)
+    gain: np.ndarray  # (q, m)
+
+
+def measurement_update(sp: SigmaPoints, chi: np.ndarray, z: np.ndarray, R: np.ndarray,
+                       residual: Residual = plain_residual) -> UKFUpdate:
+    """Update the belief whose sigma points are `sp` with measurement z."""
+    mu = sp.wm @ sp.points
+    zbar = weighted_mean(chi, sp.wm, residual)
+    dz = residual(chi, zbar[None, :])
+    dth = sp.points - mu
+    P = (sp.wc[:, None] * dz).T @ dz + R
+    S = (sp.wc[:, None] * dth).T @ dz
+    K = np.linalg.solve(P.T, S.T).T
+    mean = mu + K @ residual(z[None, :], zbar[None, :])[0]
+    cov_pts = (sp.wc[:, None] * dth).T @ dth
+    cov = nearest_spd(cov_pts - K @ P @ K.T)
+    return UKFUpdate(mean, cov, zbar, P, K)

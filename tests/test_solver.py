@@ -152,7 +152,7 @@ def test_qp_subproblem_matches_cvxpy():
     L = potential.layout_of(pb)
     z = L.pack(*initial_guess(pb))
     lin = potential.linearise(pb, z, np.zeros(L.neq), np.zeros(L.nin), 1e-4, 1e3)
-    sol = _QP(L, SolverOptions()).solve(lin.H_convex, lin.grad, lin.A_vals, np.concatenate([-lin.c, lin.g]))
+    sol = _QP(L, L.H, SolverOptions()).solve(lin.H_convex, lin.grad, lin.A_vals, np.concatenate([-lin.c, lin.g]))
     P = sparse.csc_matrix((lin.H_convex, L.H.indices, L.H.indptr), shape=L.H.shape)
     P = (P + sparse.triu(P, 1).T).toarray()
     A = L.A.matrix(lin.A_vals)

@@ -153,9 +153,8 @@ class Layout:
         pc_ = np.zeros((self.neq, 6), dtype=np.int64)
         pc_[er[order], pos] = ec[order]
         rows.append(np.repeat(pc_[:, :, None], 6, -1).ravel()); cols.append(np.repeat(pc_[:, None, :], 6, -2).ravel())
-        self.n_h_plain = sum(r.size for r in rows[:-1])
-        r_all, c_all = np.concatenate(rows), np.concatenate(cols)
-        self.H = _Pattern(r_all, c_all, (self.nz, self.nz), upper=True)
+        self.H = _Pattern(np.concatenate(rows[:-1]), np.concatenate(cols[:-1]), (self.nz, self.nz), upper=True)
+        self.HJ = _Pattern(np.concatenate(rows), np.concatenate(cols), (self.nz, self.nz), upper=True)
 
     # --- packing
     def unpack(self, z: np.ndarray, x0: np.ndarray):
@@ -198,8 +197,8 @@ class Linearisation:
     c: np.ndarray
     g: np.ndarray
     A_vals: np.ndarray  # entries of [Jc ; -G] in Layout.A order
-    H_exact: np.ndarray  # CSC data (upper triangle) of the augmented exact Lagrangian Hessian
-    H_convex: np.ndarray  # CSC data of the blockwise convexified Hessian
+    H_exact: np.ndarray  # CSC data (Layout.HJ, upper triangle) of the augmented exact Lagrangian Hessian
+    H_convex: np.ndarray  # CSC data (Layout.H) of the blockwise convexified Hessian
 
 
 def _weights(problem: GameProblem, L: Layout):
@@ -327,8 +326,7 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     pen_exact = pen_gn + np.block([[Kt, -Kt], [-Kt, Kt]])
     jtj_v = np.concatenate([eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
     jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
-    H_exact = L.H.data(np.concatenate([diag, blk.ravel(), b0.ravel(), pen_exact.ravel(), jtj.ravel()]))
-    zeros = np.zeros(jtj.size)
+    H_exact = L.HJ.data(np.concatenate([diag, blk.ravel(), b0.ravel(), pen_exact.ravel(), jtj.ravel()]))
     H_convex = L.H.data(np.concatenate([diag, _psd_clip(blk, hessian_floor).ravel(),
-                                        _psd_clip(b0, hessian_floor).ravel(), pen_gn.ravel(), zeros]))
+                                        _psd_clip(b0, hessian_floor).ravel(), pen_gn.ravel()]))
     return Linearisation(float(val), grad, c, g, A_vals, H_exact, H_convex)

@@ -20,7 +20,7 @@ class SolverOptions:
     """Every tolerance and limit of the SQP, with its default."""
 
     max_iterations: int = 60
-    tol_stationarity: float = 1e-6  # inf-norm of the potential's Lagrangian gradient
+    tol_stationarity: float = 1e-5  # inf-norm of the potential's Lagrangian gradient / max(1, inf-norm of its gradient)
     tol_feasibility: float = 1e-6  # [m] or [rad], [m/s]: largest constraint violation
     tol_complementarity: float = 1e-6
     hessian_floor: float = 1e-4  # smallest eigenvalue kept in each convexified block
@@ -32,6 +32,7 @@ class SolverOptions:
     min_step: float = 1e-6
     qp_tolerance: float = 1e-9
     qp_max_iterations: int = 100
+    qp_refinement: bool = False  # Clarabel's iterative refinement of each KKT solve
     certify: bool = False  # compute per-player KKT residuals and best-response gaps
 
     def __post_init__(self):

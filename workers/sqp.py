@@ -24,8 +24,8 @@ _QP_OK = {"Solved", "AlmostSolved"}
 class _QP:
     """A Clarabel solver whose sparsity pattern is fixed; data are overwritten per solve."""
 
-    def __init__(self, L: potential.Layout, options: SolverOptions):
-        self.L = L
+    def __init__(self, L: potential.Layout, pattern, options: SolverOptions):
+        self.L, self.pattern = L, pattern
         self.cones = [clarabel.ZeroConeT(L.neq), clarabel.NonnegativeConeT(L.nin)]
         s = clarabel.DefaultSettings()
         s.verbose = False
@@ -33,6 +33,8 @@ class _QP:
         s.input_sparse_dropzeros = False
         s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = options.qp_tolerance
         s.max_iter = options.qp_max_iterations
+        # refinement costs a third of the solve; the SQP's line search absorbs the difference
+        s.iterative_refinement_enable = options.qp_refinement
         self.settings = s
         self.solver = None
 
@@ -40,7 +42,8 @@ class _QP:
         L = self.L
         A_data = L.A.data(A_vals)
         if self.solver is None:
-            P = sparse.csc_matrix((H_data, L.H.indices, L.H.indptr), shape=L.H.shape)
+            H = self.pattern
+            P = sparse.csc_matrix((H_data, H.indices, H.indptr), shape=H.shape)
             A = sparse.csc_matrix((A_data, L.A.indices, L.A.indptr), shape=L.A.shape)
             self.solver = clarabel.DefaultSolver(P, q, A, b, self.cones, self.settings)
         else:
@@ -95,10 +98,11 @@ def solve_game(
         if y.size != L.neq or mu.size != L.nin:
             y, mu = np.zeros(L.neq), np.zeros(L.nin)
     cache = _qp_cache if _qp_cache is not None else _DEFAULT_CACHE
-    key = (L.M, L.N, L.K, L.ko_player, options.qp_tolerance, options.qp_max_iterations)
-    qp = cache.get(key)
-    if qp is None:
-        qp = cache[key] = _QP(L, options)
+    key = (L.M, L.N, L.K, L.ko_player, options.qp_tolerance, options.qp_max_iterations, options.qp_refinement)
+    qps = cache.get(key)
+    if qps is None:
+        qps = cache[key] = (_QP(L, L.HJ, options), _QP(L, L.H, options))
+    qp_exact, qp_convex = qps
     nu = options.merit_penalty_init
     status = SolveStatus.MAX_ITERATIONS
     qp_iters = 0
@@ -110,7 +114,8 @@ def solve_game(
         # KKT of the potential problem with the current multipliers
         Jc = L.A.matrix(lin.A_vals)
         r = lin.grad + Jc.T @ np.concatenate([y, mu])  # A = [Jc; -G] so A^T [y; mu] = Jc^T y - G^T mu
-        stat = float(np.max(np.abs(r)))
+        # relative to the cost gradient's scale: QP round-off limits the absolute residual
+        stat = float(np.max(np.abs(r))) / max(1.0, float(np.max(np.abs(lin.grad))))
         _, linf = _violation(lin.c, lin.g)
         comp = float(np.max(np.abs(mu * np.maximum(lin.g, 0.0)), initial=0.0))
         if stat <= options.tol_stationarity and linf <= options.tol_feasibility and comp <= options.tol_complementarity:
@@ -123,14 +128,14 @@ def solve_game(
         l1, _ = _violation(lin.c, lin.g)
         ok = False
         if use_exact:
-            sol = qp.solve(lin.H_exact, lin.grad, lin.A_vals, bvec)
+            sol = qp_exact.solve(lin.H_exact, lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
             ok = str(sol.status) in _QP_OK
             d = np.asarray(sol.x)
             ok = ok and float(lin.grad @ d) - nu * l1 < 0.0
         if not ok:
             # the augmented exact Hessian was not convex enough here: blockwise convexified
-            sol = qp.solve(lin.H_convex, lin.grad, lin.A_vals, bvec)
+            sol = qp_convex.solve(lin.H_convex, lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
             if str(sol.status) not in _QP_OK:
                 status = SolveStatus.QP_FAILED
@@ -146,7 +151,8 @@ def solve_game(
         while alpha >= options.min_step:
             ev = potential.evaluate(problem, z + alpha * d)
             l1a, _ = _violation(ev.c, ev.g)
-            if ev.value + nu * l1a <= merit0 + options.armijo * alpha * min(slope, 0.0):
+            # the last term admits steps whose change is lost in floating-point round-off
+            if ev.value + nu * l1a <= merit0 + options.armijo * alpha * min(slope, 0.0) + 1e-12 * max(1.0, abs(merit0)):
                 accepted = True
                 break
             alpha *= options.backtrack

@@ -124,6 +124,83 @@ def cmd_run(a) -> int:
     return 0
 
 
+def cmd_coordinator(a) -> int:
+    import threading
+
+    import zenoh
+
+    from protocol.session import config_from_args
+
+    from .coordinator import CoordinatorCore, CoordinatorService
+    from .dispatch import Dispatcher
+    from .scenarios import make_scenario
+
+    sc = make_scenario(a.scenario, a.players, a.seed)
+    with zenoh.open(config_from_args(a, host=True)) as session, Dispatcher(session, a.namespace) as disp:
+        core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta)
+        service = CoordinatorService(session, a.namespace, a.scene, core,
+                                     on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True))
+        stop = threading.Event()
+        th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
+        th.start()
+        print(f"lucidgames: coordinator for scene {a.scene!r} in namespace {a.namespace!r} ({a.method})", flush=True)
+        try:
+            _wait_for_signal()
+        finally:
+            stop.set()
+            th.join(5.0)
+            service.close()
+    return 0
+
+
+def cmd_simulate(a) -> int:
+    from tqdm import tqdm
+    import zenoh
+
+    from protocol.session import config_from_args
+
+    from .scenarios import make_scenario
+    from .simulator import SimulatorService, World
+
+    sc = make_scenario(a.scenario, a.players, a.seed)
+    steps = int(round(a.duration / sc.spec.dt))
+    with zenoh.open(config_from_args(a)) as session:
+        sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed), control_timeout_s=a.control_timeout)
+        with tqdm(total=steps, desc="simulate", unit="step") as bar:
+            sim.run(steps, progress=lambda: bar.update(1))
+        sim.close()
+    clear = [r["clearance"] for r in sim.truth]
+    print(json.dumps({"steps": steps, "missed_controls": sim.missed_controls,
+                      "collisions": int(sum(c < 0 for c in clear)), "min_clearance_m": float(min(clear))}))
+    return 0
+
+
+def cmd_belief(a) -> int:
+    import zenoh
+
+    from protocol import keys
+    from protocol.codec import unpack
+    from protocol.session import config_from_args
+
+    with zenoh.open(config_from_args(a)) as session:
+        deadline_replies = []
+        import time
+
+        end = time.monotonic() + a.timeout
+        while time.monotonic() < end and not deadline_replies:
+            deadline_replies = list(session.get(keys.belief(a.namespace, a.scene), timeout=min(2.0, a.timeout)))
+            if not deadline_replies:
+                time.sleep(0.2)
+        for r in deadline_replies:
+            if r.ok is not None:
+                print(json.dumps(unpack(r.ok.payload.to_bytes())))
+                return 0
+            print(f"error: {r.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
+            return 1
+    print(f"error: no belief at {keys.belief(a.namespace, a.scene)} within {a.timeout} s", file=sys.stderr)
+    return 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     from protocol.keys import DEFAULT_NAMESPACE
     from protocol.session import add_connection_args
@@ -164,6 +241,34 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
     add_connection_args(r)
     r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("coordinator", help="run the coordinator service (estimator + planner)")
+    c.add_argument("--scenario", choices=SCENARIOS, default="merging")
+    c.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
+    c.add_argument("--method", choices=METHODS, default="robust")
+    c.add_argument("--seed", type=int, default=0, help="scenario sample (the road and the robot's own objective)")
+    c.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    c.add_argument("--scene", default=DEFAULT_SCENE)
+    add_connection_args(c)
+    c.set_defaults(func=cmd_coordinator)
+
+    m = sub.add_parser("simulate", help="run the simulated world against a running coordinator")
+    m.add_argument("--scenario", choices=SCENARIOS, default="merging")
+    m.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--duration", type=float, default=8.0)
+    m.add_argument("--control-timeout", type=float, default=60.0, help="[s] wait for the robot's control")
+    m.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    m.add_argument("--scene", default=DEFAULT_SCENE)
+    add_connection_args(m)
+    m.set_defaults(func=cmd_simulate)
+
+    q = sub.add_parser("belief", help="query the current belief and print it as JSON")
+    q.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    q.add_argument("--scene", default=DEFAULT_SCENE)
+    q.add_argument("--timeout", type=float, default=10.0)
+    add_connection_args(q)
+    q.set_defaults(func=cmd_belief)
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=("solve", "dispatch"))

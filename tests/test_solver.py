@@ -103,11 +103,12 @@ def test_certificates_reject_a_non_equilibrium():
 def test_warm_start_reaches_same_equilibrium_in_fewer_iterations():
     sc = make_scenario("overtaking", 3, 0)
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
-    first = solve_game(pb)
+    tight = SolverOptions(tol_stationarity=1e-8)  # so that "the same" is decided by the game, not the tolerance
+    first = solve_game(pb, options=tight)
     X, U = shifted(first, sc.spec.dt)
     nxt = GameProblem(sc.spec, X[:, 0], sc.theta)
-    cold = solve_game(nxt)
-    warm = solve_game(nxt, (X, U))
+    cold = solve_game(nxt, options=tight)
+    warm = solve_game(nxt, (X, U), tight)
     assert cold.solved and warm.solved
     assert warm.iterations < cold.iterations
     np.testing.assert_allclose(warm.X, cold.X, atol=tol.SAME_EQUILIBRIUM)

@@ -38,9 +38,9 @@ def test_batch_on_two_workers_equals_in_process():
         local = solve_game(job.problem, job.warm_start, job.options)
         remote = rep.results[job.id]
         assert remote.status == local.status.value == "solved"
-        # same code, same data; the QP workspace is reused across games, so allow round-off
-        np.testing.assert_allclose(remote.X, local.X, atol=1e-6)
-        np.testing.assert_allclose(remote.U, local.U, atol=1e-6)
+        # same code, same data, no state kept between requests: the same numbers
+        np.testing.assert_allclose(remote.X, local.X, atol=1e-12)
+        np.testing.assert_allclose(remote.U, local.U, atol=1e-12)
 
 
 def test_worker_killed_mid_batch_loses_no_game():

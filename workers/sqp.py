@@ -22,7 +22,10 @@ _QP_OK = {"Solved", "AlmostSolved"}
 
 
 class _QP:
-    """A Clarabel solver whose sparsity pattern is fixed; data are overwritten per solve."""
+    """A Clarabel solver whose sparsity pattern is fixed; set up on the first QP of a game
+    solve and updated in place for the next ones. It lives for one solve only, so a result
+    never depends on which games were solved before (Clarabel keeps the equilibration of its
+    first data)."""
 
     def __init__(self, L: potential.Layout, pattern, options: SolverOptions):
         self.L, self.pattern = L, pattern
@@ -71,7 +74,6 @@ def solve_game(
     warm_start: tuple[np.ndarray, np.ndarray] | None = None,
     options: SolverOptions = SolverOptions(),
     warm_duals: tuple[np.ndarray, np.ndarray] | None = None,
-    _qp_cache: dict | None = None,
 ) -> GameSolution:
     """Solve the game from a cold start or from a warm start (X (M, N, 4), U (M, N-1, 2)).
 
@@ -97,12 +99,7 @@ def solve_game(
         mu = np.asarray(warm_duals[1], float).copy()
         if y.size != L.neq or mu.size != L.nin:
             y, mu = np.zeros(L.neq), np.zeros(L.nin)
-    cache = _qp_cache if _qp_cache is not None else _DEFAULT_CACHE
-    key = (L.M, L.N, L.K, L.ko_player, options.qp_tolerance, options.qp_max_iterations, options.qp_refinement)
-    qps = cache.get(key)
-    if qps is None:
-        qps = cache[key] = (_QP(L, L.HJ, options), _QP(L, L.H, options))
-    qp_exact, qp_convex = qps
+    qp_exact, qp_convex = _QP(L, L.HJ, options), _QP(L, L.H, options)
     nu = options.merit_penalty_init
     status = SolveStatus.MAX_ITERATIONS
     qp_iters = 0
@@ -182,5 +179,3 @@ def solve_game(
         solution = certify(problem, solution)
     return solution
 
-
-_DEFAULT_CACHE: dict = {}

@@ -2,8 +2,8 @@
 liveliness token `<ns>/workers/<id>` once the queryable exists.
 
 Every request carries all the worker needs (spec, state, parameters, warm start, options);
-nothing is kept between requests except the QP workspace for each problem shape (a cache
-with no effect on results beyond round-off). A request that does not decode gets an error
+nothing is kept between requests but the index layouts of each problem shape, which are pure
+functions of the shape. A request that does not decode gets an error
 reply naming the problem, and the worker goes on serving.
 """
 

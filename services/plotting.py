@@ -1,0 +1,77 @@
+"""PNG figures of an episode: road, trajectories, safety ellipses, estimates over time."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Ellipse as EllipsePatch  # noqa: E402
+
+from workers.game import PARAM_NAMES  # noqa: E402
+
+COLOURS = ["tab:orange", "tab:blue", "tab:green", "tab:purple"]
+
+
+def _road(ax, spec, x_lo, x_hi):
+    xs = np.linspace(x_lo, x_hi, 400)
+    low, _ = spec.road.lower(xs)
+    ax.fill_between(xs, low, spec.road.y_max, color="0.93", zorder=0)
+    ax.plot(xs, low, "k-", lw=1.5)
+    ax.axhline(spec.road.y_max, color="k", lw=1.5)
+    w = spec.road.lane_width
+    for y in np.arange(max(spec.road.y_base, 0.0) + w, spec.road.y_max - 1e-6, w):
+        ax.axhline(y, color="0.6", lw=0.8, ls="--")
+
+
+def plot_episode(ep, path: str) -> None:
+    spec = ep.spec
+    xs = np.stack([r["x"] for r in ep.truth])  # (T, M, 4)
+    fig, axes = plt.subplots(2, 1, figsize=(11, 8), gridspec_kw={"height_ratios": [1.1, 1]})
+    ax = axes[0]
+    _road(ax, spec, xs[..., 0].min() - 5, xs[..., 0].max() + 10)
+    for p in range(spec.n_players):
+        ax.plot(xs[:, p, 0], xs[:, p, 1], "-", color=COLOURS[p % 4], lw=2,
+                label="robot" if p == 0 else f"agent {p}")
+        ax.add_patch(plt.Circle(xs[0, p, :2], spec.radii[p], color=COLOURS[p % 4], alpha=0.4))
+    # safety ellipses of the first step that had them
+    for o in ep.outputs:
+        if o.ellipses is not None:
+            e = o.ellipses
+            for a in range(e.centers.shape[0]):
+                for k in range(0, e.centers.shape[1], 4):
+                    V = e.axes[a, k]
+                    ang = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
+                    ax.add_patch(EllipsePatch(e.centers[a, k], 2 * e.semi_axes[a, k, 1], 2 * e.semi_axes[a, k, 0],
+                                              angle=ang, fill=False, color="tab:green", lw=0.8, alpha=0.7))
+            ax.plot(o.plan[:, 0], o.plan[:, 1], ".", color=COLOURS[0], ms=3, label="first robust plan")
+            break
+    low = spec.road.y_base + min(0.0, sum(min(0.0, st.height) for st in spec.road.steps))
+    ax.set_ylim(low - 1.0, spec.road.y_max + 1.0)
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
+    ax.set_title(f"{ep.config.scenario}, {spec.n_players} players, method {ep.config.method}, seed {ep.config.seed}")
+    ax.legend(loc="upper left", fontsize=8)
+    ax = axes[1]
+    rows = [r for r in ep.rows if r["belief_mean"] is not None]
+    if rows:
+        t = np.array([r["t"] for r in rows])
+        mean = np.array([r["belief_mean"] for r in rows])
+        true = np.array(rows[0]["theta_true"])
+        for i, name in enumerate(rows[0]["param_names"]):
+            kind = name.split(".")[-1]
+            agent = int(name.split(".")[0].replace("agent", ""))
+            scale = spec.road.lane_width if kind == "lane" else abs(true[i])
+            err = np.abs(mean[:, i] - true[i]) / scale
+            ax.semilogy(t, np.maximum(err, 1e-6), color=COLOURS[agent % 4],
+                        ls=["-", "--", ":"][PARAM_NAMES.index(kind)], label=name)
+        ax.set_xlabel("t [s]"); ax.set_ylabel("relative error of the estimate")
+        ax.legend(fontsize=7, ncol=3)
+        ax.grid(True, which="both", alpha=0.3)
+    else:
+        sp = np.array([r["robot_speed_mps"] for r in ep.rows])
+        ax.plot([r["t"] for r in ep.rows], sp)
+        ax.set_xlabel("t [s]"); ax.set_ylabel("robot speed [m/s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

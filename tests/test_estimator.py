@@ -1,0 +1,81 @@
+import numpy as np
+
+from protocol.messages import GameResult
+from services.estimator import Estimator, EstimatorOptions
+from services.scenarios import make_scenario
+from workers import dynamics
+from workers.game import GameProblem
+from workers.sqp import solve_game
+
+
+def _solve_all(jobs):
+    return {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options)) for j in jobs}
+
+
+def test_estimator_recovers_parameters_from_data_generated_with_them():
+    sc = make_scenario("merging", 2, 4)
+    spec = sc.spec
+    est = Estimator(spec, sc.theta[0], EstimatorOptions())
+    belief = est.space.prior()
+    rng = np.random.default_rng(0)
+    x = sc.x0.copy()
+    first = np.abs(belief.mean - sc.theta[1])
+    failed = solves = 0
+    for step in range(1, 30):
+        sol = solve_game(GameProblem(spec, x, sc.theta))  # every player plays the true game
+        u = sol.U[:, 0]
+        x_next = dynamics.step(x, u, spec.dt) + rng.normal(0, 0.01, size=x.shape)
+        b = est.batch(belief, x, u[0], step)
+        res = est.finish(b, _solve_all(b.jobs), x_next)
+        assert res.updated
+        failed += res.failed
+        solves += len(b.jobs)
+        belief = res.belief
+        x = x_next
+    assert failed <= 0.1 * solves  # the policy absorbs a few non-converged sigma points
+    err = np.abs(belief.mean - sc.theta[1])
+    assert err[0] / sc.theta[1, 0] < 0.02, (belief.mean, sc.theta[1])  # speed within 2 %
+    assert err[1] < 0.25  # lane within 0.25 m
+    assert err[0] < first[0] / 5 and err[1] < first[1] / 5
+    assert np.all(np.linalg.eigvalsh(belief.cov) > 0)
+
+
+def test_failed_sigma_point_solves_follow_the_policy():
+    sc = make_scenario("obstacle", 3, 0)
+    est = Estimator(sc.spec, sc.theta[0])
+    belief = est.space.prior()
+    x = sc.x0
+    u = np.zeros(2)
+    b = est.batch(belief, x, u, 1)
+    full = _solve_all(b.jobs)
+    assert full[b.jobs[0].id].solved
+    bad_already = sum(not r.solved for r in full.values())  # hard cold sigma games may not converge
+    x_next = dynamics.step(x, np.zeros((3, 2)), sc.spec.dt)
+    # some non-central sigma points lost: update still happens, no NaN, failures counted
+    part = {k: v for i, (k, v) in enumerate(full.items()) if i not in (2, 5)}
+    part[b.jobs[7].id] = GameResult(b.jobs[7].id, "max_iterations", full[b.jobs[7].id].X, full[b.jobs[7].id].U)
+    r = est.finish(b, part, x_next)
+    assert r.updated and r.failed >= 3 and r.failed <= 3 + bad_already
+    assert np.all(np.isfinite(r.belief.mean)) and np.all(np.isfinite(r.belief.cov))
+    assert np.all(np.linalg.eigvalsh(r.belief.cov) > 0)
+    # the central sigma point lost: time update only, the belief is the predicted one
+    no_centre = {k: v for k, v in full.items() if k != b.jobs[0].id}
+    r = est.finish(b, no_centre, x_next)
+    assert not r.updated and r.failed == 1 + bad_already
+    np.testing.assert_allclose(r.belief.mean, belief.mean, atol=1e-9)
+    np.testing.assert_allclose(r.belief.cov, belief.cov + est.Q, atol=1e-9)
+    # nothing at all came back
+    r = est.finish(b, {}, x_next)
+    assert not r.updated and r.failed == len(b.jobs) and np.all(np.isfinite(r.trajectories))
+
+
+def test_sigma_points_are_projected_to_valid_parameters_before_solving():
+    sc = make_scenario("merging", 3, 0)
+    est = Estimator(sc.spec, sc.theta[0])
+    belief = est.space.prior()
+    wide = type(belief)(belief.mean, belief.cov * 100.0)  # sigma points far outside the box
+    b = est.batch(wide, sc.x0, np.zeros(2), 1)
+    for j in b.jobs:
+        th = j.problem.theta
+        assert np.all(th[1:, 2] >= est.opts.gamma_min) and np.all(th[1:, 0] >= 0)
+    assert np.any(b.sigma.points[:, 2] < 0), "the filter keeps the unprojected points"

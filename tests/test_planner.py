@@ -1,0 +1,66 @@
+import numpy as np
+
+from services.estimator import Estimator
+from services.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
+from services.scenarios import make_scenario
+from services.ukf import UKFOptions, sigma_points
+from workers.game import GameProblem
+from workers.sqp import solve_game
+
+
+def test_ellipses_contain_their_sigma_points_and_the_inflation():
+    rng = np.random.default_rng(0)
+    sp = sigma_points(np.zeros(3), np.diag([4.0, 1.0, 0.25]), UKFOptions())
+    pos = rng.normal(size=(sp.points.shape[0], 2, 5, 2)) * [3.0, 0.5]
+    inflate = np.array([2.2, 1.0])
+    e = fit_ellipses(pos, sp.wm, sp.wc, inflate)
+    d = pos - e.centers[None]
+    m = np.einsum("sakd,akde,sake->sak", d, e.shapes, d)
+    assert np.all(m <= 1.0 + 1e-9)
+    # the inflated ellipse keeps every point at least `inflate` inside: points pushed out by
+    # the radius along any direction are still inside
+    for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+        shifted = pos + 0.999 * inflate[None, :, None, None] * np.array([np.cos(ang), np.sin(ang)])
+        ds = shifted - e.centers[None]
+        assert np.all(np.einsum("sakd,akde,sake->sak", ds, e.shapes, ds) <= 1.0 + 1e-9)
+    assert np.all(e.semi_axes >= inflate[:, None, None])
+
+
+def test_ellipse_is_the_95_percent_level_of_a_wide_sample():
+    rng = np.random.default_rng(1)
+    S = 2000
+    pos = rng.normal(size=(S, 1, 1, 2)) * [2.0, 1.0]
+    w = np.full(S, 1.0 / S)
+    e = fit_ellipses(pos, w, w, np.zeros(1))
+    d = pos - e.centers[None]
+    inside = np.einsum("sakd,akde,sake->sak", d, e.shapes, d) <= 1.0
+    # with this many samples the farthest point sets the scale, so at least 95 % lie inside
+    assert inside.mean() >= 0.95
+    assert np.max(e.semi_axes) >= np.sqrt(CHI2_2_95) * 2.0 * 0.9
+
+
+def test_robust_plan_respects_the_ellipses():
+    sc = make_scenario("obstacle", 2, 0)
+    est = Estimator(sc.spec, sc.theta[0])
+    b = est.batch(est.space.prior(), sc.x0, np.zeros(2), 0)
+    traj = np.stack([solve_game(j.problem).X for j in b.jobs])
+    keep, ell = robust_keep_out(sc.spec, traj, b.sigma.wm, b.sigma.wc)
+    theta = est.space.theta(est.space.prior().mean, sc.theta[0])
+    sol = solve_game(GameProblem(sc.spec, sc.x0, theta, keep))
+    assert sol.solved
+    p = sol.X[0, 1:, :2]
+    d = p[None] - keep.centers
+    m = np.einsum("ktd,ktde,kte->kt", d, keep.shapes, d)
+    assert np.all(m >= 1.0 - 1e-5)
+    # and the constraint mattered: without it the plan enters an ellipse
+    free = solve_game(GameProblem(sc.spec, sc.x0, theta))
+    df = free.X[0, 1:, :2][None] - keep.centers
+    assert np.min(np.einsum("ktd,ktde,kte->kt", df, keep.shapes, df)) < 1.0
+
+
+def test_constant_velocity_predictions_are_straight_lines():
+    x = np.array([[0.0, 1.0, 0.1, 20.0]])
+    X = constant_velocity_predictions(x, 5, 0.5)
+    t = 0.5 * np.arange(5)
+    np.testing.assert_allclose(X[0, :, 0], 20.0 * np.cos(0.1) * t, atol=1e-9)
+    np.testing.assert_allclose(X[0, :, 1], 1.0 + 20.0 * np.sin(0.1) * t, atol=1e-9)

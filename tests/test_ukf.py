@@ -1,0 +1,61 @@
+import numpy as np
+
+from services.ukf import UKFOptions, angle_residual, measurement_update, sigma_points
+from tests import tolerances as tol
+
+
+def test_sigma_points_reproduce_mean_and_covariance():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(5, 5))
+    cov = A @ A.T + np.eye(5)
+    mean = rng.normal(size=5)
+    for opts in (UKFOptions(), UKFOptions(alpha=0.5, beta=2.0, kappa=1.0)):
+        sp = sigma_points(mean, cov, opts)
+        assert sp.points.shape == (11, 5)
+        np.testing.assert_allclose(sp.wm @ sp.points, mean, atol=1e-12)
+        d = sp.points - mean
+        np.testing.assert_allclose((sp.wc[:, None] * d).T @ d - (1 - opts.alpha**2 + opts.beta) * np.outer(d[0], d[0]),
+                                   cov, atol=1e-10)
+
+
+def test_ukf_equals_kalman_filter_on_a_linear_gaussian_model():
+    """Random-walk parameters, linear measurements: the unscented update is exact."""
+    rng = np.random.default_rng(1)
+    q, m = 4, 6
+    H = rng.normal(size=(m, q))
+    Q = 0.01 * np.eye(q)
+    R = np.diag(rng.uniform(0.05, 0.2, m))
+    theta = rng.normal(size=q)
+    mu_u = mu_k = np.zeros(q)
+    S_u = S_k = 4.0 * np.eye(q)
+    for _ in range(25):
+        theta = theta + rng.multivariate_normal(np.zeros(q), Q)
+        z = H @ theta + rng.multivariate_normal(np.zeros(m), R)
+        # Kalman filter
+        Sp = S_k + Q
+        K = Sp @ H.T @ np.linalg.inv(H @ Sp @ H.T + R)
+        mu_k = mu_k + K @ (z - H @ mu_k)
+        S_k = (np.eye(q) - K @ H) @ Sp
+        # UKF with the measurement function evaluated on the sigma points
+        sp = sigma_points(mu_u, S_u + Q, UKFOptions(alpha=0.7, beta=2.0, kappa=0.5))
+        upd = measurement_update(sp, sp.points @ H.T, z, R)
+        mu_u, S_u = upd.mean, upd.cov
+        np.testing.assert_allclose(mu_u, mu_k, atol=tol.KF_MATCH)
+        np.testing.assert_allclose(S_u, S_k, atol=tol.KF_MATCH)
+
+
+def test_angle_residual_wraps_headings():
+    res = angle_residual(np.array([1]))
+    d = res(np.array([[0.0, np.pi - 0.1]]), np.array([[0.0, -np.pi + 0.1]]))
+    np.testing.assert_allclose(d, [[0.0, -0.2]], atol=1e-12)
+
+
+def test_heading_measurement_across_the_wrap_updates_like_a_small_residual():
+    """A heading observed at -pi+0.01 when predicted at pi-0.01 is a 0.02 rad residual."""
+    res = angle_residual(np.array([0]))
+    mean, cov = np.array([0.0]), np.array([[1.0]])
+    sp = sigma_points(mean, cov, UKFOptions())
+    chi = (np.pi - 0.01 + 0.01 * sp.points) % (2 * np.pi)  # near +pi, some wrapped
+    upd = measurement_update(sp, chi, np.array([-np.pi + 0.01]), np.array([[1e-4]]), res)
+    assert abs(upd.mean[0]) < 5.0  # a 2 pi jump would send the estimate hundreds of units away
+    assert upd.mean[0] > 0.5  # it moved the right way: a larger heading explains the observation

@@ -1,0 +1,134 @@
+"""Coordinator and closed loop over real Zenoh sessions and real worker processes."""
+
+import os
+import signal
+import threading
+import time
+
+import msgpack
+import numpy as np
+import zenoh
+
+from protocol import codec, keys
+from protocol.messages import Observation, decode_control, encode_observation
+from services.coordinator import CoordinatorCore, CoordinatorService
+from services.dispatch import Dispatcher
+from services.episode import EpisodeConfig, run_episode
+from services.scenarios import make_scenario
+from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
+
+TIMEOUT_S = 30.0
+
+
+def _plain_client(endpoint: str) -> zenoh.Session:
+    """A client that uses no project code: stock config, client mode, loopback only."""
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(c)
+
+
+def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
+    ns, ep = unique_namespace(), free_endpoint()
+    sc = make_scenario("overtaking", 2, 0)
+    with host_session(ep) as s, Dispatcher(s, ns) as d:
+        core = CoordinatorCore(sc.spec, sc.theta[0], "prior", d.solve)
+        svc = CoordinatorService(s, ns, "demo", core)
+        errors, controls = [], []
+        sub_e = s.declare_subscriber(keys.coordinator_error(ns, "demo"), lambda smp: errors.append(codec.unpack(smp.payload.to_bytes())))
+        sub_c = s.declare_subscriber(keys.control(ns, "demo"), lambda smp: controls.append(decode_control(smp.payload.to_bytes())))
+        stop = threading.Event()
+        th = threading.Thread(target=svc.serve, args=(stop,), daemon=True)
+        th.start()
+        try:
+            nan_x = sc.x0.copy()
+            nan_x[1, 0] = np.nan
+            bad = [
+                b"\x00\x01 not msgpack",
+                encode_observation(Observation("demo", 0, 0.0, np.zeros((3, 4)))),  # wrong player count
+                encode_observation(Observation("demo", 0, 0.0, nan_x)),
+                encode_observation(Observation("other-scene", 0, 0.0, sc.x0)),
+            ]
+            for payload in bad:
+                s.put(keys.observation(ns, "demo"), payload)
+            s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 0, 0.0, sc.x0)))
+            deadline = time.monotonic() + TIMEOUT_S
+            while time.monotonic() < deadline and not (len(errors) >= 4 and controls):
+                time.sleep(0.05)
+        finally:
+            stop.set()
+            th.join(5.0)
+            sub_e.undeclare(); sub_c.undeclare()
+            svc.close()
+    texts = [e["error"] for e in errors]
+    assert len(texts) == 4, texts
+    assert "MessagePack" in texts[0]
+    assert "shape (3, 4), expected (2, 4)" in texts[1]
+    assert "NaN" in texts[2]
+    assert "other-scene" in texts[3]
+    assert len(controls) == 1 and controls[0].step == 0 and np.all(np.isfinite(controls[0].u))
+
+
+def test_plain_zenoh_client_reads_the_belief_during_a_run():
+    ns, ep = unique_namespace(), free_endpoint()
+    got = {}
+
+    def query_during_run(bar_total):
+        class Bar:
+            n = 0
+
+            def update(self, k):
+                self.n += k
+                if self.n == 4 and "belief" not in got:
+                    with _plain_client(ep) as c:
+                        r = list(c.get(f"{ns}/demo/belief", timeout=TIMEOUT_S))
+                        got["belief"] = msgpack.unpackb(r[0].ok.payload.to_bytes())
+                        r = list(c.get(f"{ns}/demo/belief?format=json", timeout=TIMEOUT_S))
+                        got["json"] = r[0].ok.payload.to_bytes().decode()
+
+            def close(self):
+                pass
+
+        return Bar()
+
+    cfg = EpisodeConfig(scenario="merging", players=2, method="lucidgames", seed=2, duration_s=1.2, workers=2,
+                        namespace=ns, listen=(ep,))
+    epi = run_episode(cfg, progress_factory=query_during_run)
+    b = got["belief"]
+    assert b["schema"].startswith("lucidgames.belief/") and b["scene"] == "demo"
+    assert b["param_names"] == ["agent1.speed", "agent1.lane", "agent1.aggressiveness"]
+    assert len(b["mean"]) == 3 and len(b["cov"]) == 3 and all(len(r) == 3 for r in b["cov"])
+    assert 0 <= b["step"] <= 4
+    assert '"param_names"' in got["json"]
+    assert epi.summary["failed"] == 0
+
+
+def test_worker_killed_mid_episode_costs_no_step():
+    ns, ep = unique_namespace(), free_endpoint()
+    with workers(2, ns, ep) as pool:
+        killed = {}
+
+        def kill_at_step_3(total):
+            class Bar:
+                n = 0
+
+                def update(self, k):
+                    self.n += k
+                    if self.n == 3:
+                        os.kill(pool.pids[0], signal.SIGKILL)
+                        killed["at"] = self.n
+
+                def close(self):
+                    pass
+
+            return Bar()
+
+        cfg = EpisodeConfig(scenario="overtaking", players=2, method="lucidgames", seed=0, duration_s=1.5,
+                            workers=0, namespace=ns, listen=(ep,))
+        epi = run_episode(cfg, progress_factory=kill_at_step_3)
+    assert killed
+    s = epi.summary
+    assert s["failed"] == 0 and s["missed_controls"] == 0
+    assert s["steps"] == 10
+    assert all(o.belief is not None and np.all(np.isfinite(o.belief.mean)) for o in epi.outputs)

@@ -51,6 +51,10 @@ def cmd_bench(a) -> int:
         from .bench_dispatch import bench_dispatch
 
         out = bench_dispatch(a.workers, a.games, a.players[0], a.scenario)
+    elif a.what == "step":
+        from .bench_step import bench_step
+
+        out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method)
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
     print(json.dumps(out) if a.json else json.dumps(out, indent=2))
@@ -271,7 +275,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_belief)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=("solve", "dispatch"))
+    b.add_argument("what", choices=("solve", "dispatch", "step"))
+    b.add_argument("--duration", type=float, default=4.0, help="[s] episode length for bench step")
+    b.add_argument("--seeds", type=int, default=1, help="episodes per player count for bench step")
+    b.add_argument("--method", choices=METHODS, default="lucidgames")
     b.add_argument("--workers", type=int, default=2)
     b.add_argument("--players", type=_players_list, default=[2, 3, 4])
     b.add_argument("--games", type=int, default=20)

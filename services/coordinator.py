@@ -35,6 +35,9 @@ from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, Sigma
 from .planner import Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
+# Games in the loop only need their first steps to well within the measurement noise
+# (0.05 m): a relative stationarity of 1e-3 gives that at about one SQP iteration less.
+LOOP_SOLVER = SolverOptions(tol_stationarity=1e-3)
 BatchSolver = Callable[[list[GameJob]], BatchReport]
 
 
@@ -67,7 +70,7 @@ class CoordinatorCore:
 
     def __init__(self, spec: GameSpec, robot_theta: np.ndarray, method: str, solve_batch: BatchSolver,
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
-                 solver: SolverOptions = SolverOptions()):
+                 solver: SolverOptions = LOOP_SOLVER):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -154,8 +157,6 @@ class CoordinatorCore:
             self.plan_warm = _shift(*self.plan_warm, self.spec.dt)
         else:
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
-        if sol.status.value != "solved":
-            failed += 0  # plan failures are reported through plan_status, not as dispatch failures
         self.prev_x, self.prev_u, self.prev_step = x, u, obs.step
         return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,

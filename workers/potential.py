@@ -13,7 +13,7 @@ shape; it is built once per shape and cached.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy import sparse
@@ -129,6 +129,7 @@ class Layout:
         rows = np.concatenate([er, self.neq + np.concatenate(ir)])
         cols = np.concatenate([ec, np.concatenate(ic)])
         self.A = _Pattern(rows, cols, (self.neq + self.nin, self.nz), upper=False)
+        self.A_rows, self.A_cols = rows, cols
         self.n_eq_entries = er.size
         self._eq_rows, self._eq_cols = er, ec
 
@@ -190,15 +191,33 @@ class Evaluation:
     g: np.ndarray
 
 
-@dataclass(frozen=True)
 class Linearisation:
-    value: float
-    grad: np.ndarray
-    c: np.ndarray
-    g: np.ndarray
-    A_vals: np.ndarray  # entries of [Jc ; -G] in Layout.A order
-    H_exact: np.ndarray  # CSC data (Layout.HJ, upper triangle) of the augmented exact Lagrangian Hessian
-    H_convex: np.ndarray  # CSC data (Layout.H) of the blockwise convexified Hessian
+    """Values and derivatives at one point. A_vals are the entries of [Jc ; -G] in Layout.A
+    order; the two Hessian models (CSC data, upper triangle) are built on first use."""
+
+    def __init__(self, L: Layout, value, grad, c, g, A_vals, parts: dict, hessian_floor: float):
+        self.L, self.value, self.grad, self.c, self.g, self.A_vals = L, value, grad, c, g, A_vals
+        self._p, self._floor = parts, hessian_floor
+
+    def transpose_times(self, w: np.ndarray) -> np.ndarray:
+        """[Jc ; -G]^T w without building the matrix."""
+        return np.bincount(self.L.A_cols, self.A_vals * w[self.L.A_rows], minlength=self.L.nz)
+
+    @cached_property
+    def H_exact(self) -> np.ndarray:
+        """Layout.HJ data: tracking, dynamics curvature (-y . d2f), exact penalty and collision
+        curvature, plus rho Jc^T Jc, which leaves the QP's solution unchanged (Jc d = -c is
+        fixed) but convexifies the reduced problem."""
+        p = self._p
+        return self.L.HJ.data(np.concatenate([p["diag"], p["blk"].ravel(), p["b0"].ravel(),
+                                              p["pen_exact"].ravel(), p["jtj"].ravel()]))
+
+    @cached_property
+    def H_convex(self) -> np.ndarray:
+        """Layout.H data: every block made positive semidefinite on its own."""
+        p = self._p
+        return self.L.H.data(np.concatenate([p["diag"], _psd_clip(p["blk"], self._floor).ravel(),
+                                             _psd_clip(p["b0"], self._floor).ravel(), p["pen_gn"].ravel()]))
 
 
 def _weights(problem: GameProblem, L: Layout):
@@ -302,10 +321,7 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
         G_parts += [(Ed[..., 0] / sq).ravel(), (Ed[..., 1] / sq).ravel()]
     G_parts.append(L.bound_sign)
     A_vals = np.concatenate([eq_vals, -np.concatenate(G_parts)])
-    # Hessian of the Lagrangian P + y.c - mu.g. "exact": tracking, dynamics curvature
-    # (-y . d2f), exact penalty and collision-constraint curvature, plus rho * Jc^T Jc, which
-    # leaves the QP's solution unchanged (Jc d = -c is fixed) but convexifies the reduced
-    # problem. "convex": every block made positive semidefinite on its own (fallback).
+    # pieces of the Hessian of the Lagrangian P + y.c - mu.g (see Linearisation)
     diag = np.zeros(L.nz)
     diag[L.ix[:, :, 1]] = Q[:, :, 1]
     diag[L.ix[:, -1, 2:4]] = Q[:, -1, 2:4]
@@ -326,7 +342,5 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     pen_exact = pen_gn + np.block([[Kt, -Kt], [-Kt, Kt]])
     jtj_v = np.concatenate([eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
     jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
-    H_exact = L.HJ.data(np.concatenate([diag, blk.ravel(), b0.ravel(), pen_exact.ravel(), jtj.ravel()]))
-    H_convex = L.H.data(np.concatenate([diag, _psd_clip(blk, hessian_floor).ravel(),
-                                        _psd_clip(b0, hessian_floor).ravel(), pen_gn.ravel()]))
-    return Linearisation(float(val), grad, c, g, A_vals, H_exact, H_convex)
+    parts = {"diag": diag, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact, "jtj": jtj}
+    return Linearisation(L, float(val), grad, c, g, A_vals, parts, hessian_floor)

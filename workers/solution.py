@@ -25,6 +25,7 @@ class SolverOptions:
     tol_complementarity: float = 1e-6
     hessian_floor: float = 1e-4  # smallest eigenvalue kept in each convexified block
     exact_switch: float = 1e-1  # use the exact Hessian after a full step with l1 violation below this (relative)
+    skip_failed_exact: bool = True
     augmentation: float = 1e3  # rho of the rho * Jc^T Jc term added to the exact Hessian
     merit_penalty_init: float = 10.0
     armijo: float = 1e-4

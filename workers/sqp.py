@@ -109,8 +109,7 @@ def solve_game(
     lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
     while True:
         # KKT of the potential problem with the current multipliers
-        Jc = L.A.matrix(lin.A_vals)
-        r = lin.grad + Jc.T @ np.concatenate([y, mu])  # A = [Jc; -G] so A^T [y; mu] = Jc^T y - G^T mu
+        r = lin.grad + lin.transpose_times(np.concatenate([y, mu]))  # Jc^T y - G^T mu
         # relative to the cost gradient's scale: QP round-off limits the absolute residual
         stat = float(np.max(np.abs(r))) / max(1.0, float(np.max(np.abs(lin.grad))))
         _, linf = _violation(lin.c, lin.g)
@@ -158,7 +157,10 @@ def solve_game(
             break
         z = z + alpha * d
         # Newton-like phase once the convexified model takes full steps near feasibility
-        use_exact = alpha == 1.0 and l1 <= options.exact_switch * max(1.0, abs(lin.value))
+        # an exact model that just failed is skipped once, so one QP is spent per iteration
+        exact_failed = use_exact and not ok
+        use_exact = (alpha == 1.0 and l1 <= options.exact_switch * max(1.0, abs(lin.value))
+                     and not (exact_failed and options.skip_failed_exact))
         y = y + alpha * (y_qp - y)
         mu = mu + alpha * (mu_qp - mu)
         lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)

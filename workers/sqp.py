@@ -22,10 +22,10 @@ _QP_OK = {"Solved", "AlmostSolved"}
 
 
 class _QP:
-    """A Clarabel solver whose sparsity pattern is fixed; set up on the first QP of a game
-    solve and updated in place for the next ones. It lives for one solve only, so a result
-    never depends on which games were solved before (Clarabel keeps the equilibration of its
-    first data)."""
+    """A Clarabel solver whose sparsity pattern is fixed, set up once per problem shape and
+    updated in place for every later QP. Equilibration is off: Clarabel would keep the
+    scaling of its first data, so a result would depend on which games came before; without
+    it a reused workspace gives bit-identical results to a fresh one (tested)."""
 
     def __init__(self, L: potential.Layout, pattern, options: SolverOptions):
         self.L, self.pattern = L, pattern
@@ -34,6 +34,7 @@ class _QP:
         s.verbose = False
         s.presolve_enable = False
         s.input_sparse_dropzeros = False
+        s.equilibrate_enable = False
         s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = options.qp_tolerance
         s.max_iter = options.qp_max_iterations
         # refinement costs a third of the solve; the SQP's line search absorbs the difference
@@ -52,6 +53,20 @@ class _QP:
         else:
             self.solver.update(P=H_data, q=q, A=A_data, b=b)
         return self.solver.solve()
+
+
+_WORKSPACES: dict = {}
+
+
+def _workspaces(L: potential.Layout, options: SolverOptions) -> tuple[_QP, _QP]:
+    """The (exact, convex) QP workspaces of a problem shape; a cache of setup work only."""
+    key = (L.M, L.N, L.K, L.ko_player, options.qp_tolerance, options.qp_max_iterations, options.qp_refinement)
+    ws = _WORKSPACES.get(key)
+    if ws is None:
+        if len(_WORKSPACES) > 32:
+            _WORKSPACES.clear()
+        ws = _WORKSPACES[key] = (_QP(L, L.HJ, options), _QP(L, L.H, options))
+    return ws
 
 
 def _violation(ev_c: np.ndarray, ev_g: np.ndarray) -> tuple[float, float]:
@@ -99,7 +114,7 @@ def solve_game(
         mu = np.asarray(warm_duals[1], float).copy()
         if y.size != L.neq or mu.size != L.nin:
             y, mu = np.zeros(L.neq), np.zeros(L.nin)
-    qp_exact, qp_convex = _QP(L, L.HJ, options), _QP(L, L.H, options)
+    qp_exact, qp_convex = _workspaces(L, options)
     nu = options.merit_penalty_init
     status = SolveStatus.MAX_ITERATIONS
     qp_iters = 0

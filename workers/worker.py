@@ -2,8 +2,8 @@
 liveliness token `<ns>/workers/<id>` once the queryable exists.
 
 Every request carries all the worker needs (spec, state, parameters, warm start, options);
-nothing is kept between requests but the index layouts of each problem shape, which are pure
-functions of the shape. A request that does not decode gets an error
+nothing is kept between requests but the index layouts and QP workspaces of each problem
+shape, which change no result (see `workers.sqp._QP`). A request that does not decode gets an error
 reply naming the problem, and the worker goes on serving.
 """
 

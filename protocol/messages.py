@@ -132,6 +132,7 @@ class GameJob:
     problem: GameProblem
     warm_start: tuple[np.ndarray, np.ndarray] | None = None
     options: SolverOptions = SolverOptions()
+    warm_duals: tuple[np.ndarray, np.ndarray] | None = None  # y (M, N-1, 4), mu (n_in,)
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,8 @@ def job_to_wire(job: GameJob) -> dict:
         "warm_U": None if job.warm_start is None else np.asarray(job.warm_start[1], float),
         "keep_out": None if ko is None else {"player": ko.player, "centers": ko.centers, "shapes": ko.shapes},
         "options": job.options.to_mapping(),
+        "warm_y": None if job.warm_duals is None else np.asarray(job.warm_duals[0], float),
+        "warm_mu": None if job.warm_duals is None else np.asarray(job.warm_duals[1], float),
     }
 
 
@@ -161,7 +164,7 @@ def _job_from_wire(g, i: int) -> GameJob:
     where = f"games[{i}]"
     if not isinstance(g, dict):
         raise DecodeError(f"{where}: expected a map")
-    allowed = {"id", "spec", "x0", "theta", "warm_X", "warm_U", "keep_out", "options"}
+    allowed = {"id", "spec", "x0", "theta", "warm_X", "warm_U", "keep_out", "options", "warm_y", "warm_mu"}
     unknown = sorted(set(g) - allowed)
     if unknown:
         raise DecodeError(f"{where}: unknown field(s) {unknown}")
@@ -174,6 +177,10 @@ def _job_from_wire(g, i: int) -> GameJob:
     wu = _array(g, "warm_U", where, (M, N - 1, 2), optional=True)
     if (wx is None) != (wu is None):
         raise DecodeError(f"{where}: warm_X and warm_U go together")
+    wy = _array(g, "warm_y", where, (M, N - 1, 4), optional=True)
+    wmu = _array(g, "warm_mu", where, (None,), optional=True)
+    if (wy is None) != (wmu is None):
+        raise DecodeError(f"{where}: warm_y and warm_mu go together")
     ko = _field(g, "keep_out", dict, where, optional=True)
     try:
         keep = None
@@ -187,7 +194,7 @@ def _job_from_wire(g, i: int) -> GameJob:
         if isinstance(exc, DecodeError):
             raise
         raise DecodeError(f"{where} ({gid}): {exc}") from None
-    return GameJob(gid, problem, None if wx is None else (wx, wu), options)
+    return GameJob(gid, problem, None if wx is None else (wx, wu), options, None if wy is None else (wy, wmu))
 
 
 def decode_solve_request(data: bytes) -> SolveRequest:
@@ -216,6 +223,8 @@ class GameResult:
     max_violation: float = float("nan")
     min_clearance_m: float = float("nan")
     error: str | None = None
+    dual_dynamics: np.ndarray | None = None  # (M, N-1, 4)
+    dual_inequality: np.ndarray | None = None  # (n_in,)
 
     @property
     def solved(self) -> bool:
@@ -224,7 +233,7 @@ class GameResult:
     @classmethod
     def from_solution(cls, gid: str, sol: GameSolution) -> "GameResult":
         return cls(gid, sol.status.value, sol.X, sol.U, sol.iterations, sol.solve_time_s,
-                   sol.max_violation, sol.min_clearance_m)
+                   sol.max_violation, sol.min_clearance_m, None, sol.dual_dynamics, sol.dual_inequality)
 
 
 @dataclass(frozen=True)
@@ -246,15 +255,15 @@ def decode_solve_reply(data: bytes) -> SolveReply:
         where = f"solve_reply.results[{i}]"
         if not isinstance(r, dict):
             raise DecodeError(f"{where}: expected a map")
-        X = r.get("X")
-        U = r.get("U")
-        if X is not None and not isinstance(X, np.ndarray) or U is not None and not isinstance(U, np.ndarray):
-            raise DecodeError(f"{where}: X and U must be arrays")
+        arrays = {k: r.get(k) for k in ("X", "U", "dual_dynamics", "dual_inequality")}
+        if any(v is not None and not isinstance(v, np.ndarray) for v in arrays.values()):
+            raise DecodeError(f"{where}: X, U and the duals must be arrays")
+        X, U = arrays["X"], arrays["U"]
         out.append(GameResult(
             id=_field(r, "id", str, where), status=_field(r, "status", str, where), X=X, U=U,
             iterations=int(r.get("iterations", 0)), solve_time_s=float(r.get("solve_time_s", 0.0)),
             max_violation=float(r.get("max_violation", np.nan)), min_clearance_m=float(r.get("min_clearance_m", np.nan)),
-            error=r.get("error"),
+            error=r.get("error"), dual_dynamics=arrays["dual_dynamics"], dual_inequality=arrays["dual_inequality"],
         ))
     return SolveReply(_field(msg, "batch", str, "solve_reply"), str(msg.get("worker", "?")), tuple(out))
 

@@ -27,6 +27,7 @@ from protocol.messages import (
 )
 from workers import dynamics
 from workers.game import GameProblem, GameSpec
+from workers.potential import shift_duals
 from workers.solution import GameSolution, SolverOptions
 from workers.sqp import solve_game
 
@@ -35,9 +36,12 @@ from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, Sigma
 from .planner import Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
-# Games in the loop only need their first steps to well within the measurement noise
-# (0.05 m): a relative stationarity of 1e-3 gives that at about one SQP iteration less.
-LOOP_SOLVER = SolverOptions(tol_stationarity=1e-3)
+# Games in the loop are warm-started every 0.15 s and only need their predictions to well
+# within the measurement noise (0.05 m): relative stationarity 1e-2 and feasibility 1e-4
+# [m] cost about two SQP iterations per warm solve instead of four to five.
+# A game still unsolved after 20 iterations would stall its whole batch; it is reported
+# as not solved and handled by the estimator's policy instead.
+LOOP_SOLVER = SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4, max_iterations=20)
 BatchSolver = Callable[[list[GameJob]], BatchReport]
 
 
@@ -84,6 +88,7 @@ class CoordinatorCore:
         self.prev_u: np.ndarray | None = None
         self.prev_step = -1
         self.plan_warm: tuple[np.ndarray, np.ndarray] | None = None
+        self.plan_duals: tuple[np.ndarray, np.ndarray] | None = None
         self.sigma_warm: list | None = None
 
     @property
@@ -100,8 +105,11 @@ class CoordinatorCore:
         warm = []
         for j in b.jobs:
             r = rep.results.get(j.id)
-            warm.append(_shift(r.X, r.U, self.spec.dt) if r is not None and r.solved else None)
-        self.sigma_warm = warm if all(w is not None for w in warm) else None
+            ok = r is not None and r.solved
+            duals = (shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots)
+                     if ok and r.dual_dynamics is not None else None)
+            warm.append((_shift(r.X, r.U, self.spec.dt), duals) if ok else None)
+        self.sigma_warm = warm  # per sigma index; a failed one starts cold next step
         return rep
 
     def step(self, obs: Observation) -> StepOutput:
@@ -143,18 +151,20 @@ class CoordinatorCore:
             keep = None
             if self.method == "robust" and sigma_traj is not None:
                 keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc)
-            sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver)
+            sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver, self.plan_duals)
             if keep is not None and not sol.solved:
                 fallback = True  # ellipses made the plan infeasible: plan without them this step
-                sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver)
+                sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)
             prediction = sol.X
         games += 1
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < 1e-3:
             u = sol.U[0, 0].copy()
             self.plan_warm = _shift(sol.X, sol.U, self.spec.dt)
+            self.plan_duals = shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots)
         elif self.plan_warm is not None:
             u = self.plan_warm[1][0, 0].copy()  # keep following the previous plan
             self.plan_warm = _shift(*self.plan_warm, self.spec.dt)
+            self.plan_duals = None
         else:
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
         self.prev_x, self.prev_u, self.prev_step = x, u, obs.step

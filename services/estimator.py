@@ -111,13 +111,15 @@ class Estimator:
         self.residual = angle_residual(np.arange(2, 4 * len(self.space.agents), 4))
 
     def batch(self, belief: Belief, x_prev: np.ndarray, u_robot: np.ndarray, step: int,
-              warm: list[tuple[np.ndarray, np.ndarray]] | None = None) -> SigmaBatch:
+              warm: list | None = None) -> SigmaBatch:
+        """warm[i]: None, or ((X, U), duals or None) of sigma point i's previous game, shifted."""
         sp = sigma_points(belief.mean, nearest_spd(belief.cov + self.Q), self.opts.ukf)
         jobs = []
         for i, pt in enumerate(sp.points):
             pb = GameProblem(self.spec, x_prev, self.space.theta(pt, self.robot_theta))
-            ws = None if warm is None or i >= len(warm) else warm[i]
-            jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver))
+            w = None if warm is None or i >= len(warm) else warm[i]  # None: cold start
+            ws, wd = (None, None) if w is None else w
+            jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver, wd))
         return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), np.asarray(u_robot, float))
 
     def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray) -> EstimatorStep:

@@ -19,6 +19,7 @@ from protocol.codec import DecodeError
 from protocol.messages import Observation, decode_control, encode_observation
 from workers import dynamics
 from workers.game import GameProblem
+from workers.potential import shift_duals
 from workers.solution import SolverOptions
 from workers.sqp import solve_game
 
@@ -30,7 +31,7 @@ class WorldOptions:
     dynamics_std: tuple[float, float, float, float] = (0.02, 0.02, 0.002, 0.02)  # per step [m] [m] [rad] [m/s]
     observation_std: tuple[float, float, float, float] = (0.03, 0.03, 0.005, 0.03)
     others_std: tuple[float, float, float] = (1.0, 0.3, 0.3)  # agents' error on others' (speed, lane, log gamma)
-    solver: SolverOptions = field(default_factory=lambda: SolverOptions(tol_stationarity=1e-3))
+    solver: SolverOptions = field(default_factory=lambda: SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4))
 
 
 def _true_clearance(spec, x: np.ndarray) -> float:
@@ -72,11 +73,13 @@ class World:
         u = np.zeros((M, 2))
         u[0] = u_robot
         for i in range(1, M):
-            sol = solve_game(GameProblem(self.spec, self.x, self.seen[i]), self.warm[i], self.opts.solver)
+            ws, wd = self.warm[i] if self.warm[i] is not None else (None, None)
+            sol = solve_game(GameProblem(self.spec, self.x, self.seen[i]), ws, self.opts.solver, wd)
             if np.all(np.isfinite(sol.U)):
                 u[i] = sol.U[i, 0]
                 Xs = np.concatenate([sol.X[:, 1:], dynamics.step(sol.X[:, -1], sol.U[:, -1], dt)[:, None]], 1)
-                self.warm[i] = (Xs, np.concatenate([sol.U[:, 1:], sol.U[:, -1:]], 1))
+                Us = np.concatenate([sol.U[:, 1:], sol.U[:, -1:]], 1)
+                self.warm[i] = ((Xs, Us), shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
         b = self.spec.bounds
         u[:, 0] = np.clip(u[:, 0], -b.yaw_rate_max, b.yaw_rate_max)
         u[:, 1] = np.clip(u[:, 1], b.accel_min, b.accel_max)

@@ -171,6 +171,15 @@ class Layout:
         return z
 
 
+def shift_duals(y: np.ndarray, mu: np.ndarray, n_knots: int) -> tuple[np.ndarray, np.ndarray]:
+    """Multipliers of a solution shifted one knot forward, like its controls: y (M, N-1, 4);
+    every inequality group is laid out (rows, N-1) with the knot last, so mu (n_in,) is too."""
+    T = n_knots - 1
+    ys = np.concatenate([y[:, 1:], y[:, -1:]], 1)
+    m = mu.reshape(-1, T)
+    return ys, np.concatenate([m[:, 1:], m[:, -1:]], 1).ravel()
+
+
 @lru_cache(maxsize=64)
 def layout_for(M: int, N: int, K: int = 0, ko_player: int = 0) -> Layout:
     return Layout(M, N, K, ko_player)

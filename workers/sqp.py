@@ -101,19 +101,22 @@ def solve_game(
         X, U = initial_guess(problem)
     else:
         X, U = check_trajectories(problem.spec, *warm_start)
-        X = X.copy()
-        X[:, 0] = problem.x0
     b = problem.spec.bounds
     U = np.stack([np.clip(U[..., 0], -b.yaw_rate_max, b.yaw_rate_max),
                   np.clip(U[..., 1], b.accel_min, b.accel_max)], -1)
+    if warm_start is not None:
+        # the new x0 pasted onto the old states (re-rolling the controls from x0 instead
+        # drifts over the horizon and measured twice the iterations in the loop)
+        X = X.copy()
+        X[:, 0] = problem.x0
     z = L.pack(X, U)
     y = np.zeros(L.neq)
     mu = np.zeros(L.nin)
     if warm_duals is not None:
-        y = np.asarray(warm_duals[0], float).transpose(1, 0, 2).ravel().copy()
-        mu = np.asarray(warm_duals[1], float).copy()
-        if y.size != L.neq or mu.size != L.nin:
-            y, mu = np.zeros(L.neq), np.zeros(L.nin)
+        wy, wmu = np.asarray(warm_duals[0], float), np.asarray(warm_duals[1], float).ravel()
+        # duals of another problem shape (say, fewer keep-out regions) are of no use here
+        if wy.shape == (L.M, L.N - 1, 4) and wmu.size == L.nin and np.all(np.isfinite(wy)) and np.all(np.isfinite(wmu)):
+            y, mu = wy.transpose(1, 0, 2).ravel().copy(), np.maximum(wmu, 0.0)
     qp_exact, qp_convex = _workspaces(L, options)
     nu = options.merit_penalty_init
     status = SolveStatus.MAX_ITERATIONS

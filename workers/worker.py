@@ -39,7 +39,7 @@ def handle_request(payload: bytes, worker: str) -> tuple[bytes | None, str | Non
     results = []
     for job in req.games:
         try:
-            sol = solve_game(job.problem, job.warm_start, job.options)
+            sol = solve_game(job.problem, job.warm_start, job.options, job.warm_duals)
             results.append(GameResult.from_solution(job.id, sol))
         except Exception as exc:  # a solver bug must not take the worker down
             results.append(GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}"))

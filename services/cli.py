@@ -205,6 +205,27 @@ def cmd_belief(a) -> int:
     return 1
 
 
+def cmd_evaluate(a) -> int:
+    from tqdm import tqdm
+
+    from .evaluation import StudyConfig, run_study
+    from .report import checks
+
+    scen = SCENARIOS if a.scenario == "all" else (a.scenario,)
+    cfg = StudyConfig(scenarios=scen, players=a.players, runs=a.runs, duration_s=a.duration, seed=a.seed,
+                      workers=a.workers, listen=tuple(a.listen) or ("tcp/127.0.0.1:7450",), connect=tuple(a.connect))
+    total = len(scen) * a.runs * len(cfg.methods)
+    with tqdm(total=total, desc="evaluate", unit="episode") as bar:
+        def tick(s, r, m):
+            bar.set_postfix_str(f"{s} run {r} {m}")
+            bar.update(1)
+        summary = run_study(cfg, a.out, progress=tick)
+    for what, target, got, ok in checks(summary):
+        print(f"{'n/a ' if ok is None else ('pass' if ok else 'FAIL')}  {what}: {got} (target {target})")
+    print(f"wrote {a.out}/summary.json, {a.out}/report.md and figures")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from protocol.keys import DEFAULT_NAMESPACE
     from protocol.session import add_connection_args
@@ -273,6 +294,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--timeout", type=float, default=10.0)
     add_connection_args(q)
     q.set_defaults(func=cmd_belief)
+
+    e = sub.add_parser("evaluate", help="Monte Carlo study of every method on the same samples")
+    e.add_argument("--scenario", choices=SCENARIOS + ("all",), default="all")
+    e.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
+    e.add_argument("--runs", type=int, default=50)
+    e.add_argument("--duration", type=float, default=12.0)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--out", required=True, metavar="DIR")
+    add_connection_args(e)
+    e.set_defaults(func=cmd_evaluate)
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=("solve", "dispatch", "step"))

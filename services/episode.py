@@ -73,52 +73,83 @@ def prediction_errors(outputs: list[StepOutput], truth: list[dict], n_knots: int
     return out
 
 
-def run_episode(cfg: EpisodeConfig, progress_factory=None) -> Episode:
+class Infrastructure:
+    """A hosting Zenoh session, a dispatcher and (optionally) local workers, to run one or
+    many episodes on. Close it (or use `with`)."""
+
+    def __init__(self, workers: int, namespace: str, listen=(), connect=(), config_file=None,
+                 wait_s: float = 60.0):
+        self.namespace = namespace
+        self.session = zenoh.open(make_config(list(connect), list(listen), config_file, host=True))
+        self.pool = None
+        self.dispatcher = None
+        try:
+            if workers > 0:
+                self.pool = WorkerPool(workers, namespace, connect=_worker_endpoint(tuple(listen), tuple(connect)),
+                                       config=config_file)
+            self.dispatcher = Dispatcher(self.session, namespace, DispatchOptions())
+            self.workers, self.wait_s = workers, wait_s
+        except BaseException:
+            self.close()
+            raise
+
+    def require_workers(self) -> None:
+        if not self.dispatcher.wait_for_workers(max(1, self.workers), self.wait_s):
+            raise RuntimeError(f"no worker joined namespace {self.namespace!r} within {self.wait_s} s")
+
+    def close(self) -> None:
+        if self.dispatcher is not None:
+            self.dispatcher.close()
+        if self.pool is not None:
+            self.pool.stop()
+        self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure | None = None) -> Episode:
+    """One episode; on `infra` if given (its namespace is used), else on infrastructure of its own."""
+    if infra is None:
+        with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file,
+                            cfg.worker_wait_s) as own:
+            return run_episode(cfg, progress_factory, own)
     sc = make_scenario(cfg.scenario, cfg.players, cfg.seed)
     spec = sc.spec
     steps = int(round(cfg.duration_s / spec.dt))
     ep = Episode(cfg, theta_true=sc.theta, spec=spec)
-    conf = make_config(list(cfg.connect), list(cfg.listen), cfg.config_file, host=True)
-    pool = None
-    with zenoh.open(conf) as session:
-        try:
-            if cfg.workers > 0:
-                pool = WorkerPool(cfg.workers, cfg.namespace, connect=_worker_endpoint(cfg.listen, cfg.connect),
-                                  config=cfg.config_file)
-            with Dispatcher(session, cfg.namespace, DispatchOptions()) as disp:
-                need = max(1, cfg.workers)
-                if cfg.method in ("lucidgames", "robust") and not disp.wait_for_workers(need, cfg.worker_wait_s):
-                    raise RuntimeError(f"no worker joined namespace {cfg.namespace!r} within {cfg.worker_wait_s} s")
-                reports = []
+    session, disp, ns = infra.session, infra.dispatcher, infra.namespace
+    if cfg.method in ("lucidgames", "robust"):
+        infra.require_workers()
+    reports = []
 
-                def solve_batch(jobs):
-                    rep = disp.solve(jobs)
-                    reports.append(rep)
-                    return rep
+    def solve_batch(jobs):
+        rep = disp.solve(jobs)
+        reports.append(rep)
+        return rep
 
-                core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta)
-                service = CoordinatorService(session, cfg.namespace, cfg.scene, core, on_step=ep.outputs.append)
-                stop = threading.Event()
-                th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
-                th.start()
-                sim = SimulatorService(session, cfg.namespace, cfg.scene, World(sc, cfg.seed))
-                time.sleep(0.05)  # the coordinator's subscriber is declared; let routes settle
-                bar = progress_factory(steps) if progress_factory else None
-                try:
-                    sim.run(steps, progress=(lambda: bar.update(1)) if bar else None)
-                finally:
-                    if bar:
-                        bar.close()
-                    stop.set()
-                    th.join(10.0)
-                    sim.close()
-                    service.close()
-                ep.truth = sim.truth
-                missed = sim.missed_controls
-        finally:
-            if pool is not None:
-                pool.stop()
-    _finish(ep, reports, missed)
+    core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta)
+    service = CoordinatorService(session, ns, cfg.scene, core, on_step=ep.outputs.append)
+    stop = threading.Event()
+    th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
+    th.start()
+    sim = SimulatorService(session, ns, cfg.scene, World(sc, cfg.seed))
+    time.sleep(0.05)  # the coordinator's subscriber is declared; let routes settle
+    bar = progress_factory(steps) if progress_factory else None
+    try:
+        sim.run(steps, progress=(lambda: bar.update(1)) if bar else None)
+    finally:
+        if bar:
+            bar.close()
+        stop.set()
+        th.join(10.0)
+        sim.close()
+        service.close()
+    ep.truth = sim.truth
+    _finish(ep, reports, sim.missed_controls)
     return ep
 
 

@@ -1,0 +1,162 @@
+"""Figures and the markdown report of a Monte Carlo study (see `services.evaluation`)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COL = {"lucidgames": "tab:orange", "robust": "tab:red", "oracle": "tab:green", "prior": "tab:blue",
+       "constant-velocity": "tab:gray"}
+KINDS = ("speed", "lane", "aggressiveness")
+
+
+def _arr(v):
+    return np.array([np.nan if x is None else x for x in v], float)
+
+
+def _band(ax, t, q, colour, label, log=False):
+    m, lo, hi = _arr(q["median"]), _arr(q["q1"]), _arr(q["q3"])
+    ax.plot(t, m, color=colour, label=label, marker="o", ms=2)
+    ax.fill_between(t, lo, hi, color=colour, alpha=0.2)
+    if log:
+        ax.set_yscale("log")
+
+
+def write_figures(summary: dict, out: str) -> dict:
+    figs = {}
+    scen = summary["scenarios"]
+    # parameter errors over time, every scenario, estimating method lucidgames
+    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    for name, s in scen.items():
+        m = s["methods"].get("lucidgames")
+        if not m or "speed_rel_error" not in m:
+            continue
+        t = np.array(s["t"])
+        for ax, k in zip(axes, KINDS):
+            _band(ax, t, m[f"{k}_rel_error"], {"overtaking": "tab:blue", "merging": "tab:orange",
+                                               "obstacle": "tab:green"}.get(name, "k"), name, log=True)
+            ax.set_ylabel(f"{k} rel. error")
+    axes[0].legend()
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("LUCIDGames parameter estimation error (median, quartile band)")
+    fig.tight_layout()
+    figs["parameter_error"] = "parameter_error.png"
+    fig.savefig(os.path.join(out, figs["parameter_error"]), dpi=110)
+    plt.close(fig)
+    # prediction error per scenario
+    for name, s in scen.items():
+        fig, ax = plt.subplots(figsize=(9, 4))
+        t = np.array(s["t"])
+        for meth in ("lucidgames", "prior", "constant-velocity", "oracle"):
+            if meth in s["methods"]:
+                _band(ax, t, s["methods"][meth]["prediction_error_m"], COL[meth], meth)
+        ax.set_xlabel("t [s]"); ax.set_ylabel("prediction error [m]")
+        ax.set_title(f"{name}: trajectory prediction error over the 3 s horizon")
+        ax.legend(); ax.grid(alpha=0.3)
+        fig.tight_layout()
+        figs[f"prediction_{name}"] = f"prediction_{name}.png"
+        fig.savefig(os.path.join(out, figs[f"prediction_{name}"]), dpi=110)
+        plt.close(fig)
+    # robust planner in the obstacle scenario: robot speed with and without ellipses
+    if "obstacle" in scen:
+        s = scen["obstacle"]
+        fig, ax = plt.subplots(figsize=(9, 4))
+        t = np.array(s["t"])
+        for meth in ("robust", "lucidgames", "oracle", "constant-velocity"):
+            if meth in s["methods"]:
+                _band(ax, t, s["methods"][meth]["robot_speed_mps"], COL[meth],
+                      {"robust": "robust (ellipses)", "lucidgames": "lucidgames (no ellipses)"}.get(meth, meth))
+        ax.set_xlabel("t [s]"); ax.set_ylabel("robot speed [m/s]")
+        ax.set_title("obstacle: the robot's speed profile")
+        ax.legend(); ax.grid(alpha=0.3)
+        fig.tight_layout()
+        figs["robust_obstacle_speed"] = "robust_obstacle_speed.png"
+        fig.savefig(os.path.join(out, figs["robust_obstacle_speed"]), dpi=110)
+        plt.close(fig)
+    return figs
+
+
+def _fall(q) -> float | None:
+    m = _arr(q["median"])
+    m = m[np.isfinite(m)]
+    if m.size < 2 or m[-1] <= 0:
+        return None
+    return float(m[0] / m[-1])
+
+
+def _ratio_after(a, b, t, t0=1.0) -> float | None:
+    a, b, t = _arr(a["median"]), _arr(b["median"]), np.array(t)
+    k = (t >= t0) & np.isfinite(a) & np.isfinite(b)
+    if not np.any(k):
+        return None
+    return float(np.mean(a[k]) / np.mean(b[k]))
+
+
+def _ratio_end(a, b) -> float | None:
+    a, b = _arr(a["median"]), _arr(b["median"])
+    k = np.flatnonzero(np.isfinite(a) & np.isfinite(b))
+    return None if k.size == 0 else float(a[k[-1]] / b[k[-1]])
+
+
+def checks(summary: dict) -> list[tuple[str, str, str, bool | None]]:
+    """(what, target, measured, passed) for the paper's claims."""
+    out = []
+    fmt = lambda v: "n/a" if v is None else f"{v:.3g}"  # noqa: E731
+    for name, s in summary["scenarios"].items():
+        ms = s["methods"]
+        lg = ms.get("lucidgames")
+        if lg and "speed_rel_error" in lg:
+            for k, target in (("speed", 100), ("lane", 20), ("aggressiveness", 2)):
+                v = _fall(lg[f"{k}_rel_error"])
+                out.append((f"{name}: {k} error falls", f">= {target}x", fmt(v), None if v is None else v >= target))
+        if lg and "oracle" in ms:
+            v = _ratio_after(lg["prediction_error_m"], ms["oracle"]["prediction_error_m"], s["t"])
+            out.append((f"{name}: prediction error vs oracle after 1 s", "<= 1.25x", fmt(v), None if v is None else v <= 1.25))
+        if lg and "prior" in ms:
+            v = _ratio_end(lg["prediction_error_m"], ms["prior"]["prediction_error_m"])
+            out.append((f"{name}: prediction error vs prior at the end", "<= 0.5x", fmt(v), None if v is None else v <= 0.5))
+        if lg and "constant-velocity" in ms and name in ("merging", "obstacle"):
+            v = _ratio_after(lg["prediction_error_m"], ms["constant-velocity"]["prediction_error_m"], s["t"])
+            out.append((f"{name}: prediction error vs constant velocity after 1 s", "< 1x", fmt(v), None if v is None else v < 1.0))
+        if "robust" in ms:
+            c = ms["robust"]["collisions"]
+            out.append((f"{name}: robust runs with a collision", "0", str(c), c == 0))
+    s = summary["scenarios"].get("obstacle")
+    if s and "robust" in s["methods"] and "lucidgames" in s["methods"]:
+        t = np.array(s["t"])
+        k = t <= 2.0
+        r = np.nanmin(_arr(s["methods"]["robust"]["robot_speed_mps"]["median"])[k])
+        l = np.nanmin(_arr(s["methods"]["lucidgames"]["robot_speed_mps"]["median"])[k])
+        out.append(("obstacle: robust slows down early (min median speed in the first 2 s)", "< lucidgames'",
+                    f"{r:.2f} vs {l:.2f} m/s", bool(r < l)))
+    return out
+
+
+def write_report(summary: dict, figs: dict, out: str) -> None:
+    cfg = summary["config"]
+    lines = ["# LUCIDGames Monte Carlo study", "",
+             f"{cfg['runs']} runs per scenario, {cfg['players']} players, {cfg['duration_s']} s, base seed {cfg['seed']}, "
+             f"{cfg['workers']} local workers. Medians over runs; bands are the 1st to 3rd quartiles.", "",
+             "## The paper's claims beside ours", "", "| claim | paper / target | measured | |", "| --- | --- | --- | --- |"]
+    for what, target, got, ok in checks(summary):
+        mark = "n/a" if ok is None else ("pass" if ok else "**fail**")
+        lines.append(f"| {what} | {target} | {got} | {mark} |")
+    lines += ["", "## Per method", "", "| scenario | method | runs | failed runs | runs with collision | progress [m] | step mean [ms] |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, s in summary["scenarios"].items():
+        for m, e in s["methods"].items():
+            prog = "n/a" if e["progress_m"] is None else f"{e['progress_m']:.1f}"
+            st = "n/a" if e["step_mean_ms"] is None else f"{e['step_mean_ms']:.1f}"
+            lines.append(f"| {name} | {m} | {e['runs']} | {e['failed_runs']} | {e['collisions']} | {prog} | {st} |")
+    lines += ["", "The paper's timing (16-core machine): 132 Hz (2 players), 38 Hz (3), 11.4 Hz (4); see "
+              "`lucidgames bench step` for ours.", "", "## Figures", ""]
+    for key, f in figs.items():
+        lines.append(f"![{key}]({f})")
+        lines.append("")
+    with open(os.path.join(out, "report.md"), "w") as fh:
+        fh.write("\n".join(lines) + "\n")

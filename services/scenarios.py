@@ -71,7 +71,8 @@ def merging(M: int, rng: np.random.Generator) -> Scenario:
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
     x0[0] = (0.0, lanes[1] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(22, 25))
-    theta[0] = (rng.uniform(24, 27), lanes[1], 1.0)
+    # the robot is the fastest: a driver stuck behind it could not show its desired speed
+    theta[0] = (rng.uniform(28, 31), lanes[1], 1.0)
     x0[1] = (rng.uniform(2, 8), lanes[0] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 22))
     theta[1] = (rng.uniform(22, 27), lanes[1], rng.uniform(0.5, 3.0))
     others = [(-10.0, 2), (18.0, 1)]
@@ -94,9 +95,9 @@ def obstacle(M: int, rng: np.random.Generator) -> Scenario:
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
     x0[0] = (0.0, lanes[1] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(20, 23))
-    theta[0] = (rng.uniform(22, 25), lanes[1], 1.0)
+    theta[0] = (rng.uniform(25, 28), lanes[1], 1.0)
     x0[1] = (rng.uniform(2, 8), lanes[0] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 23))
-    theta[1] = (rng.uniform(20, 25), lanes[0], rng.uniform(0.5, 3.0))
+    theta[1] = (rng.uniform(19, 24), lanes[0], rng.uniform(0.5, 3.0))
     others = [(-12.0, 1), (20.0, 1)]
     for i in range(2, M):
         gx, ln = others[i - 2]

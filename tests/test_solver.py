@@ -163,3 +163,18 @@ def test_qp_subproblem_matches_cvxpy():
     prob.solve(solver=cp.SCS, eps=1e-9, max_iters=200000)
     assert prob.status == "optimal"
     np.testing.assert_allclose(np.asarray(sol.x), d.value, atol=1e-3)
+
+
+def test_reused_qp_workspaces_change_no_result():
+    """Workers keep QP workspaces per problem shape; a solve must not depend on history."""
+    from workers import sqp
+
+    a, b = make_scenario("merging", 3, 0), make_scenario("merging", 3, 7)
+    pa, pb = GameProblem(a.spec, a.x0, a.theta), GameProblem(b.spec, b.x0, b.theta)
+    sqp._WORKSPACES.clear()
+    fresh = solve_game(pb)
+    solve_game(pa)
+    again = solve_game(pb)
+    assert fresh.iterations == again.iterations
+    np.testing.assert_array_equal(fresh.X, again.X)
+    np.testing.assert_array_equal(fresh.U, again.U)

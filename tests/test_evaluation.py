@@ -1,0 +1,35 @@
+"""A tiny Monte Carlo study end to end: real workers, every output written."""
+
+import json
+import os
+
+from services.evaluation import StudyConfig, run_study
+from services.report import checks
+from tests.zenoh_helpers import free_endpoint, unique_namespace
+
+
+def test_study_writes_summary_figures_and_report(tmp_path):
+    cfg = StudyConfig(scenarios=("obstacle",), players=2, runs=2, duration_s=0.9, workers=2,
+                      namespace=unique_namespace(), listen=(free_endpoint(),))
+    summary = run_study(cfg, str(tmp_path))
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s == json.loads(json.dumps(summary))
+    sc = s["scenarios"]["obstacle"]
+    assert len(sc["t"]) == 6
+    for m in ("lucidgames", "robust", "oracle", "prior", "constant-velocity"):
+        e = sc["methods"][m]
+        assert e["runs"] == 2 and e["failed_runs"] == 0
+        assert set(e["prediction_error_m"]) == {"median", "q1", "q3"}
+        assert len(e["prediction_error_m"]["median"]) == 6
+        assert e["step_mean_ms"] > 0 and e["progress_m"] > 0
+    for k in ("speed", "lane", "aggressiveness"):
+        q = sc["methods"]["lucidgames"][f"{k}_rel_error"]
+        assert all(v is not None and v >= 0 for v in q["median"])
+        assert "speed_rel_error" not in sc["methods"]["oracle"]
+    # the horizon (3 s) is longer than the run: no prediction can be scored yet
+    assert all(v is None for v in sc["methods"]["oracle"]["prediction_error_m"]["median"])
+    for f in ("report.md", "parameter_error.png", "prediction_obstacle.png", "robust_obstacle_speed.png", "runs.jsonl"):
+        assert os.path.getsize(tmp_path / f) > 0
+    report = (tmp_path / "report.md").read_text()
+    assert "| claim |" in report and "obstacle | robust | 2 | 0 |" in report
+    assert any("robust runs with a collision" in c[0] for c in checks(s))

@@ -37,11 +37,13 @@ from .planner import Ellipses, plan_constant_velocity, robust_keep_out, shift_tr
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # Games in the loop are warm-started every 0.15 s and only need their predictions to well
-# within the measurement noise (0.05 m): relative stationarity 1e-2 and feasibility 1e-4
-# [m] cost about two SQP iterations per warm solve instead of four to five.
-# A game still unsolved after 20 iterations would stall its whole batch; it is reported
-# as not solved and handled by the estimator's policy instead.
-LOOP_SOLVER = SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4, max_iterations=20)
+# within the measurement noise (0.05 m): relative stationarity 2e-2, feasibility 1e-3 [m]
+# and complementarity 1e-4 take one or two SQP iterations per warm solve instead of four to
+# five (a real-time-iteration regime; the estimates were measured unchanged). A game still
+# unsolved after 20 iterations would stall its whole batch: it is reported as not solved
+# and handled by the estimator's policy instead.
+LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
+                            max_iterations=20)
 BatchSolver = Callable[[list[GameJob]], BatchReport]
 
 

@@ -31,7 +31,8 @@ class WorldOptions:
     dynamics_std: tuple[float, float, float, float] = (0.02, 0.02, 0.002, 0.02)  # per step [m] [m] [rad] [m/s]
     observation_std: tuple[float, float, float, float] = (0.03, 0.03, 0.005, 0.03)
     others_std: tuple[float, float, float] = (1.0, 0.3, 0.3)  # agents' error on others' (speed, lane, log gamma)
-    solver: SolverOptions = field(default_factory=lambda: SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4))
+    solver: SolverOptions = field(default_factory=lambda: SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4,
+                                                                        max_iterations=30))
 
 
 def _true_clearance(spec, x: np.ndarray) -> float:

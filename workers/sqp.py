@@ -157,7 +157,11 @@ def solve_game(
             d = np.asarray(sol.x)
         duals = np.asarray(sol.z)
         y_qp, mu_qp = duals[: L.neq], np.maximum(duals[L.neq :], 0.0)
-        nu = max(nu, 1.1 * float(np.max(np.abs(duals), initial=0.0)))
+        if ok:
+            # with rho Jc^T Jc in the Hessian the QP's equality duals carry rho Jc^T Jc d =
+            # -rho Jc^T c; the multipliers of the problem itself are y_qp - rho c
+            y_qp = y_qp - options.augmentation * lin.c
+        nu = max(nu, 1.1 * float(max(np.max(np.abs(y_qp), initial=0.0), np.max(mu_qp, initial=0.0))))
         merit0 = lin.value + nu * l1
         slope = float(lin.grad @ d) - nu * l1
         alpha = 1.0

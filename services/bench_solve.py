@@ -6,18 +6,10 @@ import numpy as np
 
 from workers import dynamics
 from workers.game import GameProblem
-from workers.solution import GameSolution, SolverOptions
+from workers.solution import SolverOptions
 from workers.sqp import solve_game
 
 from .scenarios import make_scenario
-
-
-def shifted(sol: GameSolution, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """The solution shifted one knot forward: the last control repeated, the last state
-    propagated with it. X (M, N, 4), U (M, N-1, 2)."""
-    X = np.concatenate([sol.X[:, 1:], dynamics.step(sol.X[:, -1], sol.U[:, -1], dt)[:, None]], 1)
-    U = np.concatenate([sol.U[:, 1:], sol.U[:, -1:]], 1)
-    return X, U
 
 
 def bench_solve(players: list[int], games: int, scenario: str = "merging", progress=None) -> dict:
@@ -30,7 +22,7 @@ def bench_solve(players: list[int], games: int, scenario: str = "merging", progr
             pb = GameProblem(sc.spec, sc.x0, sc.theta)
             cold = solve_game(pb, options=opts)
             # the system moves one step along the plan, then the shifted plan warm-starts
-            X, U = shifted(cold, sc.spec.dt)
+            X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
             warm = solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U), opts)
             failed += (not cold.solved) + (not warm.solved)
             cold_t.append(cold.solve_time_s); warm_t.append(warm.solve_time_s)

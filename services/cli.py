@@ -226,17 +226,32 @@ def cmd_evaluate(a) -> int:
     return 0
 
 
+def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool = True) -> None:
+    from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
+
+    from .coordinator import METHODS
+
+    p.add_argument("--scenario", choices=SCENARIOS, default="merging")
+    p.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
+    p.add_argument("--seed", type=int, default=0, help="scenario sample: initial states and true objectives")
+    if method:
+        p.add_argument("--method", choices=METHODS, default="robust")
+    p.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    if scene:
+        p.add_argument("--scene", default=DEFAULT_SCENE)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from protocol.keys import DEFAULT_NAMESPACE
+    from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
     from protocol.session import add_connection_args
+
+    from .coordinator import METHODS
 
     p = argparse.ArgumentParser(prog="lucidgames", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("solve", help="solve one sampled game from a cold start")
-    s.add_argument("--scenario", choices=SCENARIOS, default="merging")
-    s.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
-    s.add_argument("--seed", type=int, default=0)
+    _scenario_args(s, scene=False)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_solve)
 
@@ -250,41 +265,24 @@ def build_parser() -> argparse.ArgumentParser:
     add_connection_args(r)
     r.set_defaults(func=cmd_router)
 
-    from .coordinator import METHODS
-    from protocol.keys import DEFAULT_SCENE
-
     r = sub.add_parser("run", help="run one closed-loop episode on the embedded default")
-    r.add_argument("--scenario", choices=SCENARIOS, default="merging")
-    r.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
-    r.add_argument("--method", choices=METHODS, default="robust")
-    r.add_argument("--seed", type=int, default=0)
+    _scenario_args(r, method=True)
     r.add_argument("--duration", type=float, default=8.0, help="episode length [s]")
     r.add_argument("--workers", type=int, default=2, help="local worker processes (0: use running workers)")
-    r.add_argument("--namespace", default=DEFAULT_NAMESPACE)
-    r.add_argument("--scene", default=DEFAULT_SCENE)
     r.add_argument("--trace", default=None, metavar="FILE", help="write JSON lines, one per step")
     r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
     add_connection_args(r)
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("coordinator", help="run the coordinator service (estimator + planner)")
-    c.add_argument("--scenario", choices=SCENARIOS, default="merging")
-    c.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
-    c.add_argument("--method", choices=METHODS, default="robust")
-    c.add_argument("--seed", type=int, default=0, help="scenario sample (the road and the robot's own objective)")
-    c.add_argument("--namespace", default=DEFAULT_NAMESPACE)
-    c.add_argument("--scene", default=DEFAULT_SCENE)
+    _scenario_args(c, method=True)
     add_connection_args(c)
     c.set_defaults(func=cmd_coordinator)
 
     m = sub.add_parser("simulate", help="run the simulated world against a running coordinator")
-    m.add_argument("--scenario", choices=SCENARIOS, default="merging")
-    m.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
-    m.add_argument("--seed", type=int, default=0)
+    _scenario_args(m)
     m.add_argument("--duration", type=float, default=8.0)
     m.add_argument("--control-timeout", type=float, default=60.0, help="[s] wait for the robot's control")
-    m.add_argument("--namespace", default=DEFAULT_NAMESPACE)
-    m.add_argument("--scene", default=DEFAULT_SCENE)
     add_connection_args(m)
     m.set_defaults(func=cmd_simulate)
 

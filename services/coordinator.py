@@ -65,12 +65,6 @@ class StepOutput:
     robust_fallback: bool
 
 
-def _shift(X: np.ndarray, U: np.ndarray, dt: float):
-    Xs = np.concatenate([X[..., 1:, :], dynamics.step(X[..., -1, :], U[..., -1, :], dt)[..., None, :]], -2)
-    Us = np.concatenate([U[..., 1:, :], U[..., -1:, :]], -2)
-    return Xs, Us
-
-
 class CoordinatorCore:
     """Consumes observations in order; `solve_batch` sends a list of games to the pool."""
 
@@ -110,7 +104,7 @@ class CoordinatorCore:
             ok = r is not None and r.solved
             duals = (shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots)
                      if ok and r.dual_dynamics is not None else None)
-            warm.append((_shift(r.X, r.U, self.spec.dt), duals) if ok else None)
+            warm.append((dynamics.shift_plan(r.X, r.U, self.spec.dt), duals) if ok else None)
         self.sigma_warm = warm  # per sigma index; a failed one starts cold next step
         return rep
 
@@ -161,11 +155,11 @@ class CoordinatorCore:
         games += 1
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < 1e-3:
             u = sol.U[0, 0].copy()
-            self.plan_warm = _shift(sol.X, sol.U, self.spec.dt)
+            self.plan_warm = dynamics.shift_plan(sol.X, sol.U, self.spec.dt)
             self.plan_duals = shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots)
         elif self.plan_warm is not None:
             u = self.plan_warm[1][0, 0].copy()  # keep following the previous plan
-            self.plan_warm = _shift(*self.plan_warm, self.spec.dt)
+            self.plan_warm = dynamics.shift_plan(*self.plan_warm, self.spec.dt)
             self.plan_duals = None
         else:
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking

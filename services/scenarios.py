@@ -37,6 +37,21 @@ def _spec(road: Road, M: int) -> GameSpec:
     return GameSpec(radii=(RADIUS,) * M, road=road)
 
 
+def _car(rng, x: float, x_jitter: float, y: float, y_jitter: float, speeds: tuple[float, float]) -> tuple:
+    """A sampled state (x [m], y [m], heading 0, speed [m/s])."""
+    return (x + rng.uniform(-x_jitter, x_jitter), y + rng.uniform(-y_jitter, y_jitter), 0.0, rng.uniform(*speeds))
+
+
+def _others(rng, M: int, x0, theta, starts, lanes, speeds, desired, lane_choice) -> None:
+    """Players 2..M-1 from `starts` [(x [m], lane index)]; each keeps its lane or takes
+    `lane_choice` as its desired lane."""
+    for i in range(2, M):
+        gx, ln = starts[i - 2]
+        x0[i] = _car(rng, gx, 2.0, lanes[ln], 0.2, speeds)
+        theta[i] = (rng.uniform(*desired), lanes[rng.choice([ln, lane_choice])] if lane_choice is not None else lanes[ln],
+                    rng.uniform(0.5, 3.0))
+
+
 def _check_players(M: int):
     if not 2 <= M <= 4:
         raise ValueError(f"players: scenarios are defined for 2 to 4 players, got {M}")
@@ -50,13 +65,11 @@ def overtaking(M: int, rng: np.random.Generator) -> Scenario:
     lanes = LANE * (np.arange(3) + 0.5)
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
-    x0[0] = (0.0, lanes[1] + rng.uniform(-0.3, 0.3), 0.0, rng.uniform(24, 27))
+    x0[0] = _car(rng, 0.0, 0.0, lanes[1], 0.3, (24, 27))
     theta[0] = (rng.uniform(29, 32), lanes[rng.choice([0, 2])], 1.0)
-    starts = [(14.0, 1), (6.0, 0), (8.0, 2)]
-    for i in range(1, M):
-        gx, ln = starts[i - 1]
-        x0[i] = (gx + rng.uniform(-2, 2), lanes[ln] + rng.uniform(-0.3, 0.3), 0.0, rng.uniform(21, 25))
-        theta[i] = (rng.uniform(20, 26), lanes[rng.choice([ln, 1])], rng.uniform(0.5, 3.0))
+    x0[1] = _car(rng, 14.0, 2.0, lanes[1], 0.3, (21, 25))
+    theta[1] = (rng.uniform(20, 26), lanes[1], rng.uniform(0.5, 3.0))
+    _others(rng, M, x0, theta, [(6.0, 0), (8.0, 2)], lanes, (21, 25), (20, 26), 1)
     return Scenario("overtaking", _spec(road, M), x0, theta)
 
 
@@ -70,16 +83,12 @@ def merging(M: int, rng: np.random.Generator) -> Scenario:
     lanes = np.array([-0.5 * LANE, 0.5 * LANE, 1.5 * LANE])  # ramp, right, left
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
-    x0[0] = (0.0, lanes[1] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(22, 25))
+    x0[0] = _car(rng, 0.0, 0.0, lanes[1], 0.2, (22, 25))
     # the robot is the fastest: a driver stuck behind it could not show its desired speed
     theta[0] = (rng.uniform(28, 31), lanes[1], 1.0)
-    x0[1] = (rng.uniform(2, 8), lanes[0] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 22))
+    x0[1] = _car(rng, 5.0, 3.0, lanes[0], 0.2, (19, 22))
     theta[1] = (rng.uniform(22, 27), lanes[1], rng.uniform(0.5, 3.0))
-    others = [(-10.0, 2), (18.0, 1)]
-    for i in range(2, M):
-        gx, ln = others[i - 2]
-        x0[i] = (gx + rng.uniform(-2, 2), lanes[ln] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(22, 26))
-        theta[i] = (rng.uniform(22, 28), lanes[rng.choice([ln, 2])], rng.uniform(0.5, 3.0))
+    _others(rng, M, x0, theta, [(-10.0, 2), (18.0, 1)], lanes, (22, 26), (22, 28), 2)
     return Scenario("merging", _spec(road, M), x0, theta)
 
 
@@ -94,15 +103,11 @@ def obstacle(M: int, rng: np.random.Generator) -> Scenario:
     lanes = LANE * (np.arange(2) + 0.5)
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
-    x0[0] = (0.0, lanes[1] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(20, 23))
+    x0[0] = _car(rng, 0.0, 0.0, lanes[1], 0.2, (20, 23))
     theta[0] = (rng.uniform(25, 28), lanes[1], 1.0)
-    x0[1] = (rng.uniform(2, 8), lanes[0] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 23))
+    x0[1] = _car(rng, 5.0, 3.0, lanes[0], 0.2, (19, 23))
     theta[1] = (rng.uniform(19, 24), lanes[0], rng.uniform(0.5, 3.0))
-    others = [(-12.0, 1), (20.0, 1)]
-    for i in range(2, M):
-        gx, ln = others[i - 2]
-        x0[i] = (gx + rng.uniform(-2, 2), lanes[ln] + rng.uniform(-0.2, 0.2), 0.0, rng.uniform(19, 23))
-        theta[i] = (rng.uniform(20, 25), lanes[ln], rng.uniform(0.5, 3.0))
+    _others(rng, M, x0, theta, [(-12.0, 1), (20.0, 1)], lanes, (19, 23), (20, 25), None)
     return Scenario("obstacle", _spec(road, M), x0, theta)
 
 

@@ -78,9 +78,8 @@ class World:
             sol = solve_game(GameProblem(self.spec, self.x, self.seen[i]), ws, self.opts.solver, wd)
             if np.all(np.isfinite(sol.U)):
                 u[i] = sol.U[i, 0]
-                Xs = np.concatenate([sol.X[:, 1:], dynamics.step(sol.X[:, -1], sol.U[:, -1], dt)[:, None]], 1)
-                Us = np.concatenate([sol.U[:, 1:], sol.U[:, -1:]], 1)
-                self.warm[i] = ((Xs, Us), shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
+                self.warm[i] = (dynamics.shift_plan(sol.X, sol.U, dt),
+                                shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
         b = self.spec.bounds
         u[:, 0] = np.clip(u[:, 0], -b.yaw_rate_max, b.yaw_rate_max)
         u[:, 1] = np.clip(u[:, 1], b.accel_min, b.accel_max)

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from services.bench_solve import shifted
 from services.scenarios import SCENARIOS, make_scenario
 from tests import tolerances as tol
 from workers import dynamics, potential
@@ -105,7 +104,7 @@ def test_warm_start_reaches_same_equilibrium_in_fewer_iterations():
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
     tight = SolverOptions(tol_stationarity=1e-8)  # so that "the same" is decided by the game, not the tolerance
     first = solve_game(pb, options=tight)
-    X, U = shifted(first, sc.spec.dt)
+    X, U = dynamics.shift_plan(first.X, first.U, sc.spec.dt)
     nxt = GameProblem(sc.spec, X[:, 0], sc.theta)
     cold = solve_game(nxt, options=tight)
     warm = solve_game(nxt, (X, U), tight)

@@ -89,3 +89,11 @@ def rollout(x0: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
     for k in range(K):
         X[:, k + 1] = step(X[:, k], U[:, k], dt)
     return X
+
+
+def shift_plan(X: np.ndarray, U: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """A plan shifted one knot forward for a warm start: the last control repeated and the
+    last state propagated with it. X (..., N, 4), U (..., N-1, 2)."""
+    Xs = np.concatenate([X[..., 1:, :], step(X[..., -1, :], U[..., -1, :], dt)[..., None, :]], -2)
+    Us = np.concatenate([U[..., 1:, :], U[..., -1:, :]], -2)
+    return Xs, Us

@@ -28,7 +28,7 @@ from protocol.messages import (
 from workers import dynamics
 from workers.game import GameProblem, GameSpec
 from workers.potential import shift_duals
-from workers.solution import GameSolution, SolverOptions
+from workers.solution import SolverOptions
 from workers.sqp import solve_game
 
 from .dispatch import BatchReport

@@ -10,7 +10,7 @@ import numpy as np
 
 from workers import dynamics
 from workers.game import GameProblem, GameSpec, KeepOut
-from workers.solution import GameSolution, SolverOptions
+from workers.solution import SolverOptions
 from workers.sqp import solve_game
 
 CHI2_2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom

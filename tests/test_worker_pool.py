@@ -6,7 +6,6 @@ import threading
 import time
 
 import numpy as np
-import zenoh
 
 from protocol import codec, keys
 from protocol.messages import PROTOCOL_VERSION, GameJob, SolveRequest, decode_solve_reply, encode_solve_request

@@ -134,7 +134,6 @@ class Layout:
         self._eq_rows, self._eq_cols = er, ec
 
     def _build_hessian_pattern(self):
-        M, T = self.M, self.N - 1
         rows, cols = [np.arange(self.nz)], [np.arange(self.nz)]
         # dynamics/tracking blocks over (psi_k, v_k, omega_k, a_k), k = 1..T-1
         bc = np.concatenate([self.ix[:, :-1, 2:4], self.iu[:, 1:, :]], axis=-1)  # (M, T-1, 4)

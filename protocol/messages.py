@@ -8,6 +8,7 @@ Decoding validates types, shapes and finiteness and raises `DecodeError` naming 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from functools import lru_cache
 
 import numpy as np
 
@@ -92,7 +93,44 @@ def _floats(v, where, n=None):
     return tuple(float(x) for x in v)
 
 
+def _freeze(v):
+    if isinstance(v, dict):
+        return tuple(sorted((k, _freeze(x)) for k, x in v.items()))
+    if isinstance(v, (list, tuple)):
+        return ("__seq__",) + tuple(_freeze(x) for x in v)
+    return v
+
+
+def _thaw(v):
+    if isinstance(v, tuple) and v[:1] == ("__seq__",):
+        return [_thaw(x) for x in v[1:]]
+    if isinstance(v, tuple):
+        return {k: _thaw(x) for k, x in v}
+    return v
+
+
+@lru_cache(maxsize=256)
+def _spec_cached(frozen) -> GameSpec:
+    return _spec_from_wire(_thaw(frozen))
+
+
+@lru_cache(maxsize=256)
+def _options_cached(frozen) -> SolverOptions:
+    return SolverOptions.from_mapping(_thaw(frozen))
+
+
 def spec_from_wire(d) -> GameSpec:
+    """Decode and validate a spec map; the games of a batch share their spec, so the result
+    of each distinct map is cached (GameSpec is immutable)."""
+    if not isinstance(d, dict):
+        raise DecodeError("spec: expected a map")
+    try:
+        return _spec_cached(_freeze(d))
+    except TypeError:  # an unhashable leaf (bytes are fine; an array is not): decode directly
+        return _spec_from_wire(d)
+
+
+def _spec_from_wire(d) -> GameSpec:
     _strict(GameSpec, d, "spec")
     try:
         road = _strict(Road, d["road"], "spec.road")
@@ -189,7 +227,11 @@ def _job_from_wire(g, i: int) -> GameJob:
             keep = KeepOut(player, _array(ko, "centers", where + ".keep_out", (None, N - 1, 2)),
                            _array(ko, "shapes", where + ".keep_out", (None, N - 1, 2, 2)))
         problem = GameProblem(spec, x0, theta, keep)
-        options = SolverOptions.from_mapping(_field(g, "options", dict, where, optional=True) or {})
+        opts = _field(g, "options", dict, where, optional=True) or {}
+        try:
+            options = _options_cached(_freeze(opts))
+        except TypeError:
+            options = SolverOptions.from_mapping(opts)
     except (InvalidGame, ValueError) as exc:
         if isinstance(exc, DecodeError):
             raise

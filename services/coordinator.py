@@ -44,6 +44,7 @@ METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # and handled by the estimator's policy instead.
 LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
                             max_iterations=20)
+PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
 BatchSolver = Callable[[list[GameJob]], BatchReport]
 
 
@@ -153,7 +154,8 @@ class CoordinatorCore:
                 sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)
             prediction = sol.X
         games += 1
-        if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < 1e-3:
+        # an unconverged plan from this state still beats an old one, unless it is far off
+        if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
             u = sol.U[0, 0].copy()
             self.plan_warm = dynamics.shift_plan(sol.X, sol.U, self.spec.dt)
             self.plan_duals = shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots)

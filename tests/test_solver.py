@@ -177,3 +177,23 @@ def test_reused_qp_workspaces_change_no_result():
     assert fresh.iterations == again.iterations
     np.testing.assert_array_equal(fresh.X, again.X)
     np.testing.assert_array_equal(fresh.U, again.U)
+
+
+def test_inconsistent_linearisation_takes_an_elastic_step(monkeypatch):
+    """Two cars overlapping side by side cannot part within one step: the linearised
+    collision constraint at the first knot is infeasible. The solver must still return a
+    finite plan that separates them as fast as the bounds allow, not fail."""
+    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-20.0, y_max=20.0))
+    x0 = np.array([[0.0, 0.0, 0.0, 20.0], [0.0, 1.6, 0.0, 20.0]])  # 0.6 m of overlap
+    theta = np.array([[20.0, 0.0, 1.0], [20.0, 1.6, 1.0]])
+    from workers import sqp
+
+    calls = []
+    real = sqp._ElasticQP.solve_elastic
+    monkeypatch.setattr(sqp._ElasticQP, "solve_elastic", lambda self, *a: calls.append(1) or real(self, *a))
+    sol = solve_game(GameProblem(spec, x0, theta))
+    assert calls, "the plain QP was feasible: this test does not reach elastic mode"
+    assert sol.status.value != "qp_failed"
+    assert np.all(np.isfinite(sol.X))
+    gaps = np.linalg.norm(sol.X[0, :, :2] - sol.X[1, :, :2], axis=-1) - 2.2
+    assert gaps[0] < 0 and gaps[-1] >= -1e-6  # overlapping at first, apart by the end

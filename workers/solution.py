@@ -26,6 +26,7 @@ class SolverOptions:
     hessian_floor: float = 1e-4  # smallest eigenvalue kept in each convexified block
     exact_switch: float = 1e-1  # use the exact Hessian after a full step with l1 violation below this (relative)
     skip_failed_exact: bool = True
+    elastic_weight: float = 1e2  # l1 weight of the elastic slacks, times max(1, |grad P|_inf)
     augmentation: float = 1e3  # rho of the rho * Jc^T Jc term added to the exact Hessian
     merit_penalty_init: float = 10.0
     armijo: float = 1e-4

@@ -55,17 +55,51 @@ class _QP:
         return self.solver.solve()
 
 
+class _ElasticQP(_QP):
+    """The QP with elastic slacks t >= 0 on the collision, road and keep-out rows,
+    min ... + w sum(t) s.t. g + G d + t >= 0: always feasible, used when the plain QP is
+    not (two cars too close to part within one step, say). The slack columns come last, so
+    the CSC arrays are the plain ones with columns appended."""
+
+    def __init__(self, L: potential.Layout, options: SolverOptions):
+        super().__init__(L, L.H, options)
+        nt = self.nt = L.nin - L.rows.bounds
+        self.cones = [clarabel.ZeroConeT(L.neq), clarabel.NonnegativeConeT(L.nin + nt)]
+        i = np.arange(nt)
+        H, A = L.H, L.A
+        self.P_idx = np.concatenate([H.indices, L.nz + i])
+        self.P_ptr = np.concatenate([H.indptr, H.indptr[-1] + 1 + i])
+        self.A_idx = np.concatenate([A.indices, np.stack([L.neq + i, L.neq + L.nin + i], 1).ravel()])
+        self.A_ptr = np.concatenate([A.indptr, A.indptr[-1] + 2 * (1 + i)])
+        self.shape_P = (L.nz + nt,) * 2
+        self.shape_A = (L.neq + L.nin + nt, L.nz + nt)
+
+    def solve_elastic(self, H_data, q, A_vals, b, weight):
+        L, nt = self.L, self.nt
+        P_data = np.concatenate([H_data, np.zeros(nt)])
+        A_data = np.concatenate([L.A.data(A_vals), -np.ones(2 * nt)])
+        qq = np.concatenate([q, np.full(nt, weight)])
+        bb = np.concatenate([b, np.zeros(nt)])
+        if self.solver is None:
+            P = sparse.csc_matrix((P_data, self.P_idx, self.P_ptr), shape=self.shape_P)
+            A = sparse.csc_matrix((A_data, self.A_idx, self.A_ptr), shape=self.shape_A)
+            self.solver = clarabel.DefaultSolver(P, qq, A, bb, self.cones, self.settings)
+        else:
+            self.solver.update(P=P_data, q=qq, A=A_data, b=bb)
+        return self.solver.solve()
+
+
 _WORKSPACES: dict = {}
 
 
-def _workspaces(L: potential.Layout, options: SolverOptions) -> tuple[_QP, _QP]:
-    """The (exact, convex) QP workspaces of a problem shape; a cache of setup work only."""
+def _workspaces(L: potential.Layout, options: SolverOptions) -> tuple[_QP, _QP, "_ElasticQP"]:
+    """The (exact, convex, elastic) QP workspaces of a problem shape; a cache of setup work only."""
     key = (L.M, L.N, L.K, L.ko_player, options.qp_tolerance, options.qp_max_iterations, options.qp_refinement)
     ws = _WORKSPACES.get(key)
     if ws is None:
         if len(_WORKSPACES) > 32:
             _WORKSPACES.clear()
-        ws = _WORKSPACES[key] = (_QP(L, L.HJ, options), _QP(L, L.H, options))
+        ws = _WORKSPACES[key] = (_QP(L, L.HJ, options), _QP(L, L.H, options), _ElasticQP(L, options))
     return ws
 
 
@@ -117,7 +151,7 @@ def solve_game(
         # duals of another problem shape (say, fewer keep-out regions) are of no use here
         if wy.shape == (L.M, L.N - 1, 4) and wmu.size == L.nin and np.all(np.isfinite(wy)) and np.all(np.isfinite(wmu)):
             y, mu = wy.transpose(1, 0, 2).ravel().copy(), np.maximum(wmu, 0.0)
-    qp_exact, qp_convex = _workspaces(L, options)
+    qp_exact, qp_convex, qp_elastic = _workspaces(L, options)
     nu = options.merit_penalty_init
     status = SolveStatus.MAX_ITERATIONS
     qp_iters = 0
@@ -152,10 +186,16 @@ def solve_game(
             sol = qp_convex.solve(lin.H_convex, lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
             if str(sol.status) not in _QP_OK:
-                status = SolveStatus.QP_FAILED
-                break
-            d = np.asarray(sol.x)
-        duals = np.asarray(sol.z)
+                # linearised constraints inconsistent: least-violation step (elastic mode)
+                weight = options.elastic_weight * max(1.0, float(np.max(np.abs(lin.grad))))
+                sol = qp_elastic.solve_elastic(lin.H_convex, lin.grad, lin.A_vals, bvec, weight)
+                qp_iters += sol.iterations
+                if str(sol.status) not in _QP_OK:
+                    status = SolveStatus.QP_FAILED
+                    break
+                nu = max(nu, weight)
+            d = np.asarray(sol.x)[: L.nz]
+        duals = np.asarray(sol.z)[: L.neq + L.nin]
         y_qp, mu_qp = duals[: L.neq], np.maximum(duals[L.neq :], 0.0)
         if ok:
             # with rho Jc^T Jc in the Hessian the QP's equality duals carry rho Jc^T Jc d =
@@ -202,4 +242,5 @@ def solve_game(
 
         solution = certify(problem, solution)
     return solution
+
 

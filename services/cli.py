@@ -175,7 +175,8 @@ def cmd_simulate(a) -> int:
         sim.close()
     clear = [r["clearance"] for r in sim.truth]
     print(json.dumps({"steps": steps, "missed_controls": sim.missed_controls,
-                      "collisions": int(sum(c < 0 for c in clear)), "min_clearance_m": float(min(clear))}))
+                      "collisions": int(sum(c < 0 for c in clear)), "min_clearance_m": float(min(clear)),
+                      "agent_collisions": int(sum(r["agent_clearance"] < 0 for r in sim.truth))}))
     return 0
 
 

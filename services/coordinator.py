@@ -147,7 +147,7 @@ class CoordinatorCore:
             theta = self._theta_for_plan()
             keep = None
             if self.method == "robust" and sigma_traj is not None:
-                keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc)
+                keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc, x[0])
             sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver, self.plan_duals)
             if keep is not None and not sol.solved:
                 fallback = True  # ellipses made the plan infeasible: plan without them this step

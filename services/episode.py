@@ -183,7 +183,10 @@ def _finish(ep: Episode, reports, missed: int) -> None:
         "plan_not_solved": int(sum(o.plan_status != "solved" for o in ep.outputs)),
         "robust_fallbacks": int(sum(o.robust_fallback for o in ep.outputs)),
         "missed_controls": missed,
+        # steps in which the robot overlaps an agent (what the robot's method answers for),
+        # and steps in which two agents overlap (the simulated drivers' own doing)
         "collisions": int(sum(c < 0 for c in clear)),
+        "agent_collisions": int(sum(r["agent_clearance"] < 0 for r in ep.truth)),
         "min_clearance_m": float(min(clear)) if clear else None,
         "step_mean_ms": 1e3 * float(np.mean(st)) if st else None,
         "step_std_ms": 1e3 * float(np.std(st)) if st else None,

@@ -99,6 +99,7 @@ def run_study(cfg: StudyConfig, out_dir: str, progress=None) -> dict:
                     entry[f"{k}_rel_error"] = _quartiles([x["series"][f"{k}_rel_error"] for x in runs], n)
             entry["collisions"] = int(sum(x["summary"]["collisions"] > 0 for x in runs))
             entry["collision_steps"] = int(sum(x["summary"]["collisions"] for x in runs))
+            entry["agent_collisions"] = int(sum(x["summary"]["agent_collisions"] > 0 for x in runs))
             entry["progress_m"] = float(np.median([x["summary"]["progress_m"] for x in runs])) if runs else None
             entry["step_mean_ms"] = float(np.mean([x["summary"]["step_mean_ms"] for x in runs])) if runs else None
             entry["games"] = int(sum(x["summary"]["games"] for x in runs))

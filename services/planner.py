@@ -55,12 +55,39 @@ def shift_trajectories(X: np.ndarray) -> np.ndarray:
     return out
 
 
-def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.ndarray) -> tuple[KeepOut, Ellipses]:
+BRAKE_DECEL = 3.0  # [m/s^2] the fallback manoeuvre the safety ellipses must always leave open
+SHRINK_MARGIN = 1e-3
+
+
+def braking_reference(x: np.ndarray, n_knots: int, dt: float, decel: float = BRAKE_DECEL) -> np.ndarray:
+    """Positions (N-1, 2) at knots 1..N-1 of braking straight ahead from x (4,) to a stop."""
+    t = dt * np.arange(1, n_knots)
+    v = max(float(x[3]), 0.0)
+    t_stop = v / decel
+    s = np.where(t < t_stop, v * t - 0.5 * decel * t**2, 0.5 * v * t_stop)
+    return x[:2] + s[:, None] * np.array([np.cos(x[2]), np.sin(x[2])])
+
+
+def shrink_to_admit(ell: Ellipses, ref: np.ndarray) -> Ellipses:
+    """Shrink (scale E up) every ellipse that contains the reference position of its knot,
+    ref (N-1, 2), until the reference lies just outside, so that braking stays feasible."""
+    d = ref[None] - ell.centers
+    m = np.einsum("akd,akde,ake->ak", d, ell.shapes, d)
+    scale = np.where(m < 1.0, (1.0 + SHRINK_MARGIN) / np.maximum(m, 1e-12), 1.0)
+    return Ellipses(ell.centers, ell.semi_axes / np.sqrt(scale)[..., None], ell.axes, ell.shapes * scale[..., None, None])
+
+
+def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.ndarray,
+                    x_robot: np.ndarray | None = None) -> tuple[KeepOut, Ellipses]:
     """Safety ellipses for the robot (player 0) from sigma trajectories (S, M, N, 4) that
-    already start at the current state."""
+    already start at the current state. With x_robot (4,), ellipses that would forbid
+    braking to a stop are shrunk to let it: under large uncertainty the robot then slows
+    down behind the keep-out zone instead of finding no plan."""
     pos = sigma_X[:, 1:, 1:, :2]  # agents, knots 1..N-1
     r = np.asarray(spec.radii)
     ell = fit_ellipses(pos, wm, wc, r[1:] + r[0])
+    if x_robot is not None:
+        ell = shrink_to_admit(ell, braking_reference(x_robot, spec.n_knots, spec.dt))
     return KeepOut(0, ell.centers, ell.shapes), ell
 
 

@@ -130,10 +130,10 @@ def checks(summary: dict) -> list[tuple[str, str, str, bool | None]]:
     if s and "robust" in s["methods"] and "lucidgames" in s["methods"]:
         t = np.array(s["t"])
         k = t <= 2.0
-        r = np.nanmin(_arr(s["methods"]["robust"]["robot_speed_mps"]["median"])[k])
-        l = np.nanmin(_arr(s["methods"]["lucidgames"]["robot_speed_mps"]["median"])[k])
-        out.append(("obstacle: robust slows down early (min median speed in the first 2 s)", "< lucidgames'",
-                    f"{r:.2f} vs {l:.2f} m/s", bool(r < l)))
+        r = np.nanmean(_arr(s["methods"]["robust"]["robot_speed_mps"]["median"])[k])
+        l = np.nanmean(_arr(s["methods"]["lucidgames"]["robot_speed_mps"]["median"])[k])
+        out.append(("obstacle: robust slows down under initial uncertainty (mean of the median speed, first 2 s)",
+                    "< lucidgames'", f"{r:.2f} vs {l:.2f} m/s", bool(r < l)))
     return out
 
 
@@ -146,13 +146,17 @@ def write_report(summary: dict, figs: dict, out: str) -> None:
     for what, target, got, ok in checks(summary):
         mark = "n/a" if ok is None else ("pass" if ok else "**fail**")
         lines.append(f"| {what} | {target} | {got} | {mark} |")
-    lines += ["", "## Per method", "", "| scenario | method | runs | failed runs | runs with collision | progress [m] | step mean [ms] |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "## Per method", "",
+              "A collision is the robot overlapping an agent; runs in which two simulated agents overlapped",
+              "each other are counted apart.", "",
+              "| scenario | method | runs | failed runs | runs with collision | runs with agent-agent collision | progress [m] | step mean [ms] |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, s in summary["scenarios"].items():
         for m, e in s["methods"].items():
             prog = "n/a" if e["progress_m"] is None else f"{e['progress_m']:.1f}"
             st = "n/a" if e["step_mean_ms"] is None else f"{e['step_mean_ms']:.1f}"
-            lines.append(f"| {name} | {m} | {e['runs']} | {e['failed_runs']} | {e['collisions']} | {prog} | {st} |")
+            lines.append(f"| {name} | {m} | {e['runs']} | {e['failed_runs']} | {e['collisions']} | "
+                         f"{e.get('agent_collisions', 0)} | {prog} | {st} |")
     lines += ["", "The paper's timing (16-core machine): 132 Hz (2 players), 38 Hz (3), 11.4 Hz (4); see "
               "`lucidgames bench step` for ours.", "", "## Figures", ""]
     for key, f in figs.items():

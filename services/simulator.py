@@ -35,12 +35,15 @@ class WorldOptions:
                                                                         max_iterations=30))
 
 
-def _true_clearance(spec, x: np.ndarray) -> float:
+def _true_clearance(spec, x: np.ndarray, robot: bool) -> float:
+    """Smallest distance minus radii [m] over the pairs with the robot (robot=True) or
+    over the pairs of agents (robot=False)."""
     r = np.asarray(spec.radii)
     best = np.inf
     for i in range(len(r)):
         for j in range(i + 1, len(r)):
-            best = min(best, float(np.linalg.norm(x[i, :2] - x[j, :2]) - r[i] - r[j]))
+            if (i == 0) == robot:
+                best = min(best, float(np.linalg.norm(x[i, :2] - x[j, :2]) - r[i] - r[j]))
     return best
 
 
@@ -67,7 +70,12 @@ class World:
         return Observation("", self.step_index, self.t, self.x + noise)
 
     def clearance(self) -> float:
-        return _true_clearance(self.spec, self.x)
+        """The robot's clearance to the nearest agent [m]."""
+        return _true_clearance(self.spec, self.x, robot=True)
+
+    def agent_clearance(self) -> float:
+        """The smallest clearance between two agents [m] (inf with one agent)."""
+        return _true_clearance(self.spec, self.x, robot=False)
 
     def advance(self, u_robot: np.ndarray) -> None:
         M, dt = self.spec.n_players, self.spec.dt
@@ -121,7 +129,7 @@ class SimulatorService:
             w = self.world
             obs = w.observe()
             self.truth.append({"step": w.step_index, "t": w.t, "x": w.x.copy(), "obs": obs.x.copy(),
-                               "clearance": w.clearance()})
+                               "clearance": w.clearance(), "agent_clearance": w.agent_clearance()})
             if w.step_index == steps:
                 break
             self.session.put(keys.observation(self.ns, self.scene),

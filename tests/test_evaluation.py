@@ -31,5 +31,5 @@ def test_study_writes_summary_figures_and_report(tmp_path):
     for f in ("report.md", "parameter_error.png", "prediction_obstacle.png", "robust_obstacle_speed.png", "runs.jsonl"):
         assert os.path.getsize(tmp_path / f) > 0
     report = (tmp_path / "report.md").read_text()
-    assert "| claim |" in report and "obstacle | robust | 2 | 0 |" in report
+    assert "| claim |" in report and "obstacle | robust | 2 | 0 | 0 |" in report
     assert any("robust runs with a collision" in c[0] for c in checks(s))

@@ -64,3 +64,28 @@ def test_constant_velocity_predictions_are_straight_lines():
     t = 0.5 * np.arange(5)
     np.testing.assert_allclose(X[0, :, 0], 20.0 * np.cos(0.1) * t, atol=1e-9)
     np.testing.assert_allclose(X[0, :, 1], 1.0 + 20.0 * np.sin(0.1) * t, atol=1e-9)
+
+
+def test_shrunk_ellipses_always_leave_braking_open():
+    from services.planner import Ellipses, braking_reference, shrink_to_admit
+
+    slow = braking_reference(np.array([0.0, 1.8, 0.0, 6.0]), 21, 0.15)  # stops after 2 s
+    assert np.all(np.diff(slow[:, 0]) >= 0) and slow[-1, 0] == pytest_approx(6.0**2 / (2 * 3.0))
+    x = np.array([0.0, 1.8, 0.0, 25.0])
+    ref = braking_reference(x, 21, 0.15)
+    assert ref[-1, 0] == pytest_approx(25.0 * 3.0 - 0.5 * 3.0 * 3.0**2)
+    c = ref[None].copy() + np.array([1.0, 0.5])  # ellipses sitting on the braking path
+    E = np.tile(np.diag([0.1, 0.1]), (1, 20, 1, 1))
+    ell = Ellipses(c, np.full((1, 20, 2), np.sqrt(10.0)), np.tile(np.eye(2), (1, 20, 1, 1)), E)
+    out = shrink_to_admit(ell, ref)
+    d = ref[None] - out.centers
+    m = np.einsum("akd,akde,ake->ak", d, out.shapes, d)
+    assert np.all(m >= 1.0)  # the reference is outside every ellipse
+    assert np.all(m <= 1.0 + 1e-2)  # and only just: the zone is kept as large as possible
+    np.testing.assert_allclose(out.centers, ell.centers)
+
+
+def pytest_approx(v):
+    import pytest
+
+    return pytest.approx(v, rel=1e-9)

@@ -106,7 +106,7 @@ class Dispatcher:
             raise ValueError("dispatch: duplicate game ids in one batch")
         by_id = {j.id: j for j in jobs}
         pending = deque((j.id, 1) for j in jobs)
-        events: queue.Queue = queue.Queue()
+        events: queue.SimpleQueue = queue.SimpleQueue()
         results: dict[str, GameResult] = {}
         load: dict[str, int] = {}
         in_flight: dict[int, tuple[str, str, int]] = {}  # token -> (game id, worker, attempt)

@@ -53,7 +53,7 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
     stop = stop or threading.Event()
     with zenoh.open(config) as session:
         key = keys.worker_solve(namespace, worker)
-        inbox: queue.Queue = queue.Queue()
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
         queryable = session.declare_queryable(key, inbox.put)  # tiny callback: hand over only
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker))
         if ready is not None:

@@ -58,8 +58,14 @@ def test_worker_killed_mid_batch_loses_no_game():
     rep = out["rep"]
     assert rep.failed == 0
     assert rep.redispatched >= 1
-    assert all(r.status == "solved" for r in rep.results.values())
     assert set(rep.results) == {j.id for j in jobs}
+    # every game has the answer it gets in-process (a few hard cold games end unsolved
+    # either way: that is the solver's status, not a lost game)
+    for j in jobs:
+        local = solve_game(j.problem, j.warm_start, j.options)
+        assert rep.results[j.id].status == local.status.value
+        np.testing.assert_array_equal(rep.results[j.id].U, local.U)
+    assert sum(r.status == "solved" for r in rep.results.values()) >= 0.8 * len(jobs)
 
 
 def _get(session, key, payload):

@@ -44,13 +44,13 @@ def test_batch_on_two_workers_equals_in_process():
 
 def test_worker_killed_mid_batch_loses_no_game():
     ns, ep = unique_namespace(), free_endpoint()
-    jobs = _jobs(40, players=4, scenario="overtaking")  # about 2 s of work for two workers
+    jobs = _jobs(60, players=4, scenario="overtaking")  # 1-3 s of work for two workers
     with host_session(ep) as s, workers(2, ns, ep) as pool, Dispatcher(s, ns, DispatchOptions(query_timeout_s=10.0)) as d:
         assert d.wait_for_workers(2, 30.0)
         out = {}
         th = threading.Thread(target=lambda: out.update(rep=d.solve(jobs)))
         th.start()
-        time.sleep(0.4)  # both workers are busy with games in flight by now
+        time.sleep(0.3)  # both workers are busy with games in flight by now
         assert th.is_alive(), "the batch ended before the kill: the test needs more work"
         os.kill(pool.pids[0], signal.SIGKILL)
         th.join(120.0)

@@ -97,8 +97,8 @@ class CoordinatorCore:
             return self.theta_true
         return self.est.space.theta(self.belief.mean, self.robot_theta)
 
-    def _run_batch(self, b: SigmaBatch):
-        rep = self.solve_batch(list(b.jobs))
+    def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = ()):
+        rep = self.solve_batch(list(b.jobs) + list(extra))
         warm = []
         for j in b.jobs:
             r = rep.results.get(j.id)
@@ -119,10 +119,19 @@ class CoordinatorCore:
         games = redis = failed = 0
         sigma_traj = None
         sp = None
+        planned = None
         if self.estimates:
             if self.prev_x is not None:
                 b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm)
-                rep = self._run_batch(b)
+                extra = ()
+                if self.method == "lucidgames":
+                    # the paper's order: plan at the current belief mean, then update it, so
+                    # the plan rides in the sigma-point batch instead of after it
+                    extra = (GameJob(f"p{obs.step}", GameProblem(self.spec, x, self._theta_for_plan()),
+                                     self.plan_warm, self.solver, self.plan_duals),)
+                rep = self._run_batch(b, extra)
+                if extra:
+                    planned = rep.results.get(extra[0].id)
                 res: EstimatorStep = self.est.finish(b, rep.results, x)
                 self.belief = res.belief
                 sigma_traj = shift_trajectories(res.trajectories)
@@ -142,23 +151,29 @@ class CoordinatorCore:
         if self.method == "constant-velocity":
             sol, pred = plan_constant_velocity(self.spec, x, self.robot_theta,
                                                self.plan_warm, self.solver)
+            sol = _Plan.of(sol)
             prediction = np.concatenate([sol.X, pred], 0)
         else:
             theta = self._theta_for_plan()
             keep = None
-            if self.method == "robust" and sigma_traj is not None:
-                keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc, x[0])
-            sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver, self.plan_duals)
-            if keep is not None and not sol.solved:
-                fallback = True  # ellipses made the plan infeasible: plan without them this step
-                sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)
+            if planned is not None and planned.X is not None:
+                sol = _Plan.of(planned)
+            else:
+                if self.method == "robust" and sigma_traj is not None:
+                    keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc, x[0])
+                sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver, self.plan_duals)
+                if keep is not None and not sol.solved:
+                    fallback = True  # ellipses made the plan infeasible: plan without them this step
+                    sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)
+                sol = _Plan.of(sol)
             prediction = sol.X
-        games += 1
+        games += planned is None
         # an unconverged plan from this state still beats an old one, unless it is far off
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
             u = sol.U[0, 0].copy()
             self.plan_warm = dynamics.shift_plan(sol.X, sol.U, self.spec.dt)
-            self.plan_duals = shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots)
+            self.plan_duals = (None if sol.dual_dynamics is None else
+                               shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
         elif self.plan_warm is not None:
             u = self.plan_warm[1][0, 0].copy()  # keep following the previous plan
             self.plan_warm = dynamics.shift_plan(*self.plan_warm, self.spec.dt)
@@ -168,7 +183,29 @@ class CoordinatorCore:
         self.prev_x, self.prev_u, self.prev_step = x, u, obs.step
         return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
-                          sol.status.value, fallback)
+                          sol.status, fallback)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What the coordinator needs of a plan, solved here (GameSolution) or on a worker
+    (GameResult)."""
+
+    X: np.ndarray
+    U: np.ndarray
+    status: str
+    max_violation: float
+    dual_dynamics: np.ndarray | None
+    dual_inequality: np.ndarray | None
+
+    @property
+    def solved(self) -> bool:
+        return self.status == "solved"
+
+    @classmethod
+    def of(cls, s) -> "_Plan":
+        status = s.status.value if hasattr(s.status, "value") else s.status
+        return cls(s.X, s.U, status, s.max_violation, s.dual_dynamics, s.dual_inequality)
 
 
 def belief_snapshot(core: CoordinatorCore, scene: str, out: StepOutput | None) -> dict:

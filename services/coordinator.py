@@ -257,6 +257,9 @@ class CoordinatorService:
         except (DecodeError, ValueError) as exc:
             self._error(str(exc))
             return None
+        except Exception as exc:  # a bug in one step must not stop the service
+            self._error(f"step failed: {type(exc).__name__}: {exc}")
+            return None
         ns, sc = self.ns, self.scene
         self.session.put(keys.control(ns, sc), encode_control(Control(sc, out.step, out.u, out.plan)))
         snap = belief_snapshot(self.core, sc, out)

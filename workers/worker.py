@@ -13,6 +13,7 @@ import os
 import queue
 import signal
 import socket
+import sys
 import threading
 import uuid
 
@@ -71,6 +72,8 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
                         query.reply_err(err.encode())
                     else:
                         query.reply(key, reply, encoding=zenoh.Encoding("application/msgpack"))
+                except Exception as exc:  # the querier may be gone; keep serving the others
+                    print(f"lucidgames worker {worker}: could not answer a query: {exc}", file=sys.stderr, flush=True)
                 finally:
                     query.drop()
         finally:

@@ -1,0 +1,45 @@
+"""The command line's JSON contracts, run as a user would."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def _run(*args, timeout=300):
+    out = subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return out
+
+
+def test_solve_json_has_the_promised_fields():
+    out = _run("solve", "--scenario", "obstacle", "--players", "2", "--seed", "0", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    for k in ("status", "iterations", "solve_time_s", "kkt_residual", "best_response_gap", "min_clearance_m", "max_violation"):
+        assert k in d
+    assert d["status"] == "solved" and len(d["kkt_residual"]) == 2 and len(d["best_response_gap"]) == 2
+
+
+def test_bench_solve_json_schema():
+    out = _run("bench", "solve", "--players", "2", "--games", "2", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["benchmark"] == "solve"
+    (r,) = d["results"]
+    for k in ("players", "games", "cold_median_ms", "warm_median_ms", "cold_median_iterations", "warm_median_iterations"):
+        assert k in r
+    assert r["players"] == 2 and r["games"] == 2 and r["warm_median_ms"] > 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (("solve", "--scenario", "roundabout"), "invalid choice"),
+    (("solve", "--players", "7"), "invalid choice"),
+    (("bench", "solve", "--players", "2,9"), "between 2 and 4"),
+    (("run", "--namespace", "a/*"), "wildcards"),
+])
+def test_bad_arguments_are_refused_with_a_message(args, message):
+    out = _run(*args)
+    assert out.returncode == 2
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr

@@ -70,27 +70,35 @@ def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
     assert len(controls) == 1 and controls[0].step == 0 and np.all(np.isfinite(controls[0].u))
 
 
+def _at_step(n: int, action):
+    """A progress factory for run_episode that calls `action()` once, after step n."""
+
+    class Bar:
+        done = 0
+
+        def update(self, k):
+            self.done += k
+            if self.done == n:
+                action()
+
+        def close(self):
+            pass
+
+    return lambda total: Bar()
+
+
 def test_plain_zenoh_client_reads_the_belief_during_a_run():
     ns, ep = unique_namespace(), free_endpoint()
     got = {}
 
-    def query_during_run(bar_total):
-        class Bar:
-            n = 0
+    def query():
+        with _plain_client(ep) as c:
+            r = list(c.get(f"{ns}/demo/belief", timeout=TIMEOUT_S))
+            got["belief"] = msgpack.unpackb(r[0].ok.payload.to_bytes())
+            r = list(c.get(f"{ns}/demo/belief?format=json", timeout=TIMEOUT_S))
+            got["json"] = r[0].ok.payload.to_bytes().decode()
 
-            def update(self, k):
-                self.n += k
-                if self.n == 4 and "belief" not in got:
-                    with _plain_client(ep) as c:
-                        r = list(c.get(f"{ns}/demo/belief", timeout=TIMEOUT_S))
-                        got["belief"] = msgpack.unpackb(r[0].ok.payload.to_bytes())
-                        r = list(c.get(f"{ns}/demo/belief?format=json", timeout=TIMEOUT_S))
-                        got["json"] = r[0].ok.payload.to_bytes().decode()
-
-            def close(self):
-                pass
-
-        return Bar()
+    query_during_run = _at_step(4, query)
 
     cfg = EpisodeConfig(scenario="merging", players=2, method="lucidgames", seed=2, duration_s=1.2, workers=2,
                         namespace=ns, listen=(ep,))
@@ -109,20 +117,11 @@ def test_worker_killed_mid_episode_costs_no_step():
     with workers(2, ns, ep) as pool:
         killed = {}
 
-        def kill_at_step_3(total):
-            class Bar:
-                n = 0
+        def kill():
+            os.kill(pool.pids[0], signal.SIGKILL)
+            killed["at"] = 3
 
-                def update(self, k):
-                    self.n += k
-                    if self.n == 3:
-                        os.kill(pool.pids[0], signal.SIGKILL)
-                        killed["at"] = self.n
-
-                def close(self):
-                    pass
-
-            return Bar()
+        kill_at_step_3 = _at_step(3, kill)
 
         cfg = EpisodeConfig(scenario="overtaking", players=2, method="lucidgames", seed=0, duration_s=1.5,
                             workers=0, namespace=ns, listen=(ep,))

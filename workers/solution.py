@@ -28,6 +28,7 @@ class SolverOptions:
     skip_failed_exact: bool = True
     elastic_weight: float = 1e2  # l1 weight of the elastic slacks, times max(1, |grad P|_inf)
     augmentation: float = 1e3  # rho of the rho * Jc^T Jc term added to the exact Hessian
+    local_acceptance: float = 0.5  # take a full exact step that multiplies the KKT residual by at most this (1: never)
     merit_penalty_init: float = 10.0
     armijo: float = 1e-4
     backtrack: float = 0.5

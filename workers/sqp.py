@@ -111,6 +111,21 @@ def _violation(ev_c: np.ndarray, ev_g: np.ndarray) -> tuple[float, float]:
     return l1, linf
 
 
+def _kkt(lin: potential.Linearisation, y: np.ndarray, mu: np.ndarray) -> tuple[float, float, float]:
+    """(stationarity, feasibility, complementarity) of the potential problem at a
+    linearisation point with multipliers y, mu; stationarity relative to the cost
+    gradient's scale, since QP round-off limits the absolute residual."""
+    r = lin.grad + lin.transpose_times(np.concatenate([y, mu]))  # Jc^T y - G^T mu
+    stat = float(np.max(np.abs(r))) / max(1.0, float(np.max(np.abs(lin.grad))))
+    _, linf = _violation(lin.c, lin.g)
+    comp = float(np.max(np.abs(mu * np.maximum(lin.g, 0.0)), initial=0.0))
+    return stat, linf, comp
+
+
+def _kkt_norm(kkt: tuple[float, float, float]) -> float:
+    return max(kkt)
+
+
 def initial_guess(problem: GameProblem) -> tuple[np.ndarray, np.ndarray]:
     """Cold start: zero controls rolled out from x0 (constant speed, straight)."""
     M, N = problem.spec.n_players, problem.spec.n_knots
@@ -159,13 +174,8 @@ def solve_game(
     stat = np.inf
     use_exact = warm_start is not None
     lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
+    stat, linf, comp = _kkt(lin, y, mu)
     while True:
-        # KKT of the potential problem with the current multipliers
-        r = lin.grad + lin.transpose_times(np.concatenate([y, mu]))  # Jc^T y - G^T mu
-        # relative to the cost gradient's scale: QP round-off limits the absolute residual
-        stat = float(np.max(np.abs(r))) / max(1.0, float(np.max(np.abs(lin.grad))))
-        _, linf = _violation(lin.c, lin.g)
-        comp = float(np.max(np.abs(mu * np.maximum(lin.g, 0.0)), initial=0.0))
         if stat <= options.tol_stationarity and linf <= options.tol_feasibility and comp <= options.tol_complementarity:
             status = SolveStatus.SOLVED
             break
@@ -206,7 +216,15 @@ def solve_game(
         slope = float(lin.grad @ d) - nu * l1
         alpha = 1.0
         accepted = False
-        while alpha >= options.min_step:
+        trial = None
+        if ok and options.local_acceptance < 1.0:
+            # near the solution the full exact step is a Newton step on the KKT conditions,
+            # which the l1 merit can refuse for its second-order constraint violation (the
+            # Maratos effect); it is taken when it cuts the KKT residual enough instead
+            trial = potential.linearise(problem, z + d, y_qp, mu_qp, options.hessian_floor, options.augmentation)
+            kkt_t = _kkt(trial, y_qp, mu_qp)
+            accepted = _kkt_norm(kkt_t) <= options.local_acceptance * _kkt_norm((stat, linf, comp))
+        while not accepted and alpha >= options.min_step:
             ev = potential.evaluate(problem, z + alpha * d)
             l1a, _ = _violation(ev.c, ev.g)
             # the last term admits steps whose change is lost in floating-point round-off
@@ -225,7 +243,11 @@ def solve_game(
                      and not (exact_failed and options.skip_failed_exact))
         y = y + alpha * (y_qp - y)
         mu = mu + alpha * (mu_qp - mu)
-        lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
+        if alpha == 1.0 and trial is not None:
+            lin, (stat, linf, comp) = trial, kkt_t
+        else:
+            lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
+            stat, linf, comp = _kkt(lin, y, mu)
     X, U = L.unpack(z, problem.x0)
     ev = potential.evaluate(problem, z)
     _, linf = _violation(ev.c, ev.g)

@@ -51,7 +51,8 @@ class _QP:
             A = sparse.csc_matrix((A_data, L.A.indices, L.A.indptr), shape=L.A.shape)
             self.solver = clarabel.DefaultSolver(P, q, A, b, self.cones, self.settings)
         else:
-            self.solver.update(P=H_data, q=q, A=A_data, b=b)
+            # Python lists cross into Clarabel in half the time numpy arrays take
+            self.solver.update(P=H_data.tolist(), q=q.tolist(), A=A_data.tolist(), b=b.tolist())
         return self.solver.solve()
 
 
@@ -85,7 +86,7 @@ class _ElasticQP(_QP):
             A = sparse.csc_matrix((A_data, self.A_idx, self.A_ptr), shape=self.shape_A)
             self.solver = clarabel.DefaultSolver(P, qq, A, bb, self.cones, self.settings)
         else:
-            self.solver.update(P=P_data, q=qq, A=A_data, b=bb)
+            self.solver.update(P=P_data.tolist(), q=qq.tolist(), A=A_data.tolist(), b=bb.tolist())
         return self.solver.solve()
 
 

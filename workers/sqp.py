@@ -19,6 +19,7 @@ from .game import GameProblem, check_trajectories
 from .solution import GameSolution, SolverOptions, SolveStatus
 
 _QP_OK = {"Solved", "AlmostSolved"}
+_MAX_BACKOFF = 8  # iterations without the exact model after repeated failures of it
 
 
 class _QP:
@@ -174,6 +175,7 @@ def solve_game(
     it = 0
     stat = np.inf
     use_exact = warm_start is not None
+    skip, backoff_len = 0, 1
     lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
     stat, linf, comp = _kkt(lin, y, mu)
     while True:
@@ -237,11 +239,17 @@ def solve_game(
             status = SolveStatus.LINE_SEARCH_FAILED
             break
         z = z + alpha * d
-        # Newton-like phase once the convexified model takes full steps near feasibility
-        # an exact model that just failed is skipped once, so one QP is spent per iteration
-        exact_failed = use_exact and not ok
-        use_exact = (alpha == 1.0 and l1 <= options.exact_switch * max(1.0, abs(lin.value))
-                     and not (exact_failed and options.skip_failed_exact))
+        # Newton-like phase once the convexified model takes full steps near feasibility.
+        # An exact step that failed or needed backtracking says the iterate is not yet in
+        # the exact model's region: the next 1, 2, 4, ... iterations (doubling with each
+        # such step in a row) use the convexified model, so QPs are not spent on it in turn.
+        if use_exact:
+            if ok and alpha == 1.0:
+                backoff_len = 1
+            elif options.skip_failed_exact:
+                skip, backoff_len = backoff_len, min(2 * backoff_len, _MAX_BACKOFF)
+        use_exact = alpha == 1.0 and l1 <= options.exact_switch * max(1.0, abs(lin.value)) and skip == 0
+        skip = max(0, skip - 1)
         y = y + alpha * (y_qp - y)
         mu = mu + alpha * (mu_qp - mu)
         if alpha == 1.0 and trial is not None:

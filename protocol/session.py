@@ -56,3 +56,12 @@ def make_config(connect: list[str] | None = None, listen: list[str] | None = Non
 
 def config_from_args(a, host: bool = False, mode: str = "peer") -> zenoh.Config:
     return make_config(a.connect, a.listen, a.config, host=host, mode=mode)
+
+
+def direct_callback(fn, drop=None) -> zenoh.handlers.Callback:
+    """A Zenoh callback run on the network thread that received the data. Zenoh's default
+    hands each item to a Python thread of its own first, which measured 0.15 ms per get
+    round trip here (0.30 -> 0.16 ms); every callback of the project only hands data over
+    to a queue, which is safe on the network thread."""
+    return zenoh.handlers.Callback(fn, drop, indirect=False)
+

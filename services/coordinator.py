@@ -25,6 +25,7 @@ from protocol.codec import DecodeError, pack
 from protocol.messages import (
     Control, GameJob, Observation, belief_map, decode_observation, encode_control, encode_error, encode_prediction,
 )
+from protocol.session import direct_callback
 from workers import dynamics
 from workers.game import GameProblem, GameSpec
 from workers.potential import shift_duals
@@ -224,7 +225,7 @@ class CoordinatorService:
         self._inbox: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
         self._belief = belief_snapshot(core, scene, None)
-        self._sub = session.declare_subscriber(keys.observation(namespace, scene), self._on_obs)
+        self._sub = session.declare_subscriber(keys.observation(namespace, scene), direct_callback(self._on_obs))
         self._qbl = session.declare_queryable(keys.belief(namespace, scene), self._on_belief_query)
         self.errors = 0
 

@@ -23,6 +23,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import DecodeError
 from protocol.messages import GameJob, GameResult, SolveRequest, decode_solve_reply, encode_solve_request
+from protocol.session import direct_callback
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,8 @@ class Dispatcher:
         self._lock = threading.Lock()
         self._live: set[str] = set()
         self._changed = threading.Event()
-        self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), self._on_token, history=True)
+        self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), direct_callback(self._on_token),
+                                                            history=True)
         self._seq = itertools.count()
 
     def _on_token(self, sample: zenoh.Sample) -> None:
@@ -137,7 +139,7 @@ class Dispatcher:
                 sent_at[token] = time.perf_counter()
                 load[wid] = load.get(wid, 0) + 1
                 payload = encode_solve_request(SolveRequest(f"{batch}-{token}", (by_id[gid],)))
-                handler = zenoh.handlers.Callback(
+                handler = direct_callback(
                     lambda reply, tk=token: events.put(("reply", tk, reply)),
                     lambda tk=token: events.put(("done", tk, None)),
                 )

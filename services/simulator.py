@@ -17,6 +17,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import DecodeError
 from protocol.messages import Observation, decode_control, encode_observation
+from protocol.session import direct_callback
 from workers import dynamics
 from workers.game import GameProblem
 from workers.potential import shift_duals
@@ -109,7 +110,8 @@ class SimulatorService:
         self.session, self.ns, self.scene, self.world = session, namespace, scene, world
         self.timeout = control_timeout_s
         self._controls: queue.Queue = queue.Queue()
-        self._sub = session.declare_subscriber(keys.control(namespace, scene), lambda s: self._controls.put(s.payload.to_bytes()))
+        self._sub = session.declare_subscriber(keys.control(namespace, scene),
+                                               direct_callback(lambda s: self._controls.put(s.payload.to_bytes())))
         self.missed_controls = 0
         self.truth: list[dict] = []
 

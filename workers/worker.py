@@ -22,6 +22,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import DecodeError
 from protocol.messages import GameResult, SolveReply, decode_solve_request, encode_solve_reply
+from protocol.session import direct_callback
 
 from .sqp import solve_game
 
@@ -55,7 +56,7 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
     with zenoh.open(config) as session:
         key = keys.worker_solve(namespace, worker)
         inbox: queue.SimpleQueue = queue.SimpleQueue()
-        queryable = session.declare_queryable(key, inbox.put)  # tiny callback: hand over only
+        queryable = session.declare_queryable(key, direct_callback(inbox.put))  # tiny callback: hand over only
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker))
         if ready is not None:
             ready.set()

@@ -113,6 +113,23 @@ def test_warm_start_reaches_same_equilibrium_in_fewer_iterations():
     np.testing.assert_allclose(warm.X, cold.X, atol=tol.SAME_EQUILIBRIUM)
 
 
+@pytest.mark.parametrize("scenario,seed", [("merging", 1), ("overtaking", 2)])
+def test_full_steps_taken_on_the_kkt_residual_change_the_path_not_the_equilibrium(scenario, seed):
+    """Full exact steps accepted because they cut the KKT residual (not the merit) must
+    still end at the equilibrium the merit-only line search finds, with the certificates."""
+    sc = make_scenario(scenario, 3, seed)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    tight = SolverOptions(tol_stationarity=1e-8)
+    first = solve_game(pb, options=tight)
+    X, U = dynamics.shift_plan(first.X, first.U, sc.spec.dt)
+    nxt = GameProblem(sc.spec, X[:, 0], sc.theta)
+    local = solve_game(nxt, (X, U), SolverOptions(tol_stationarity=1e-8, certify=True))
+    merit_only = solve_game(nxt, (X, U), SolverOptions(tol_stationarity=1e-8, local_acceptance=1.0))
+    assert local.solved and merit_only.solved
+    np.testing.assert_allclose(local.X, merit_only.X, atol=tol.SAME_EQUILIBRIUM)
+    assert np.all(local.kkt_residual <= tol.KKT) and np.all(local.best_response_gap <= tol.BEST_RESPONSE)
+
+
 def test_invalid_parameters_are_refused_with_a_named_field():
     sc = make_scenario("merging", 2, 0)
     th = sc.theta.copy()

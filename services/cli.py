@@ -57,6 +57,9 @@ def cmd_bench(a) -> int:
         out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method)
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
+    from .machine import describe
+
+    out["machine"] = describe()
     print(json.dumps(out) if a.json else json.dumps(out, indent=2))
     return 0
 

@@ -30,6 +30,8 @@ def test_bench_solve_json_schema():
     for k in ("players", "games", "cold_median_ms", "warm_median_ms", "cold_median_iterations", "warm_median_iterations"):
         assert k in r
     assert r["players"] == 2 and r["games"] == 2 and r["warm_median_ms"] > 0
+    m = d["machine"]  # what the figures were measured on, with a reference QP time
+    assert m["cores"] >= 1 and m["reference_qp_ms"] > 0 and m["clarabel"] != "?"
 
 
 @pytest.mark.parametrize("args, message", [

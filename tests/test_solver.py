@@ -179,6 +179,38 @@ def test_qp_subproblem_matches_cvxpy():
     prob.solve(solver=cp.SCS, eps=1e-9, max_iters=200000)
     assert prob.status == "optimal"
     np.testing.assert_allclose(np.asarray(sol.x), d.value, atol=1e-3)
+    # the rows are rescaled for Clarabel: its multipliers must come back in the QP's units
+    lam = prob.constraints[1].dual_value
+    np.testing.assert_allclose(sol.z[L.neq:], lam, atol=1e-3 * max(1.0, np.max(np.abs(lam))))
+
+
+def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
+    """Every QP a reused Clarabel workspace solves, failures included, gets the answer a
+    fresh workspace gives. (A solver that failed once, then updated with the next QP, was
+    seen failing on every later one; merging seed 5 has such a failure of the exact model.)"""
+    from workers import sqp
+
+    real = sqp._QP.solve
+    checked, statuses = [], []
+
+    def compare(self, H, q, A, b):
+        reused = self.solver is not None
+        out = real(self, H, q, A, b)
+        statuses.append(out.status)
+        if reused:
+            fresh = real(sqp._QP(self.L, self.pattern, SolverOptions()), H, q, A, b)
+            # a failed QP's iterate means nothing; a solved one must be bit-identical
+            same = out.status == fresh.status and (not out.ok or np.array_equal(out.x, fresh.x))
+            checked.append((same, out.status, fresh.status))
+        return out
+
+    monkeypatch.setattr(sqp._QP, "solve", compare)
+    sc = make_scenario("merging", 3, 5)
+    cold = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+    X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
+    solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U))
+    assert any(status not in ("Solved", "AlmostSolved") for status in statuses), "no QP failed: the case is not exercised"
+    assert checked and all(c[0] for c in checked), [c for c in checked if not c[0]]
 
 
 def test_reused_qp_workspaces_change_no_result():

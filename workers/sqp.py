@@ -9,6 +9,7 @@ with a backtracking line search on the l1 exact-penalty merit function.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import clarabel
 import numpy as np
@@ -43,9 +44,16 @@ class _QP:
         self.settings = s
         self.solver = None
 
-    def solve(self, H_data, q, A_vals, b):
+    def solve(self, H_data, q, A_vals, b) -> "_QPResult":
         L = self.L
-        A_data = L.A.data(A_vals)
+        # each inequality row g + G d >= 0 divided by max(1, g): an equivalent QP in which
+        # far-inactive rows (a car 30 m away) no longer set the interior point's scale; a
+        # third fewer interior-point iterations measured. It depends on this QP's data only,
+        # and the multipliers are scaled back.
+        r = np.ones(L.neq + L.nin)
+        r[L.neq:] = 1.0 / np.maximum(1.0, b[L.neq:])
+        A_data = L.A.data(A_vals) * r[L.A.indices]
+        b = r * b
         if self.solver is None:
             H = self.pattern
             P = sparse.csc_matrix((H_data, H.indices, H.indptr), shape=H.shape)
@@ -54,7 +62,26 @@ class _QP:
         else:
             # Python lists cross into Clarabel in half the time numpy arrays take
             self.solver.update(P=H_data.tolist(), q=q.tolist(), A=A_data.tolist(), b=b.tolist())
-        return self.solver.solve()
+        return self._finish(self.solver.solve(), r)
+
+    def _finish(self, sol, r) -> "_QPResult":
+        if str(sol.status) not in _QP_OK:
+            # a Clarabel solver that failed once was measured failing every later QP it
+            # was updated with (NumericalError after one iteration): set up anew instead
+            self.solver = None
+        return _QPResult(str(sol.status), np.asarray(sol.x), r * np.asarray(sol.z), sol.iterations)
+
+
+@dataclass(frozen=True)
+class _QPResult:
+    status: str  # Clarabel's
+    x: np.ndarray
+    z: np.ndarray  # multipliers of [c-rows ; g-rows (; elastic rows)]
+    iterations: int
+
+    @property
+    def ok(self) -> bool:
+        return self.status in _QP_OK
 
 
 class _ElasticQP(_QP):
@@ -88,7 +115,7 @@ class _ElasticQP(_QP):
             self.solver = clarabel.DefaultSolver(P, qq, A, bb, self.cones, self.settings)
         else:
             self.solver.update(P=P_data.tolist(), q=qq.tolist(), A=A_data.tolist(), b=bb.tolist())
-        return self.solver.solve()
+        return self._finish(self.solver.solve(), 1.0)
 
 
 _WORKSPACES: dict = {}
@@ -191,24 +218,24 @@ def solve_game(
         if use_exact:
             sol = qp_exact.solve(lin.H_exact, lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
-            ok = str(sol.status) in _QP_OK
-            d = np.asarray(sol.x)
+            ok = sol.ok
+            d = sol.x
             ok = ok and float(lin.grad @ d) - nu * l1 < 0.0
         if not ok:
             # the augmented exact Hessian was not convex enough here: blockwise convexified
             sol = qp_convex.solve(lin.H_convex, lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
-            if str(sol.status) not in _QP_OK:
+            if not sol.ok:
                 # linearised constraints inconsistent: least-violation step (elastic mode)
                 weight = options.elastic_weight * max(1.0, float(np.max(np.abs(lin.grad))))
                 sol = qp_elastic.solve_elastic(lin.H_convex, lin.grad, lin.A_vals, bvec, weight)
                 qp_iters += sol.iterations
-                if str(sol.status) not in _QP_OK:
+                if not sol.ok:
                     status = SolveStatus.QP_FAILED
                     break
                 nu = max(nu, weight)
-            d = np.asarray(sol.x)[: L.nz]
-        duals = np.asarray(sol.z)[: L.neq + L.nin]
+            d = sol.x[: L.nz]
+        duals = sol.z[: L.neq + L.nin]
         y_qp, mu_qp = duals[: L.neq], np.maximum(duals[L.neq :], 0.0)
         if ok:
             # with rho Jc^T Jc in the Hessian the QP's equality duals carry rho Jc^T Jc d =

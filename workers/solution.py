@@ -33,7 +33,7 @@ class SolverOptions:
     armijo: float = 1e-4
     backtrack: float = 0.5
     min_step: float = 1e-6
-    qp_tolerance: float = 1e-9
+    qp_tolerance: float = 1e-8  # Clarabel gap and feasibility tolerances, 100x below tol_feasibility
     qp_max_iterations: int = 100
     qp_refinement: bool = False  # Clarabel's iterative refinement of each KKT solve
     certify: bool = False  # compute per-player KKT residuals and best-response gaps

@@ -42,8 +42,8 @@ METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # and complementarity 1e-4 take one or two SQP iterations per warm solve instead of four to
 # five (a real-time-iteration regime; the estimates were measured unchanged). A game still
 # unsolved after 20 iterations would stall its whole batch: it is reported as not solved
-# and handled by the estimator's policy instead. QPs solved to 1e-6 rather than 1e-9 save
-# two interior-point iterations in fifteen and nothing at these tolerances.
+# and handled by the estimator's policy instead. QPs solved to 1e-6 rather than 1e-8 save
+# interior-point iterations and lose nothing at these tolerances.
 LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
                             max_iterations=20, qp_tolerance=1e-6)
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed

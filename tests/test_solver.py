@@ -1,6 +1,7 @@
 import dataclasses
 
 import numpy as np
+from scipy import sparse
 import pytest
 from scipy import optimize
 
@@ -39,6 +40,36 @@ def test_potential_derivatives_match_finite_differences():
         assert abs((p.value - m.value) / (2 * e) - lin.grad @ dz) < 1e-5 * max(1, abs(lin.grad @ dz))
         np.testing.assert_allclose((p.c - m.c) / (2 * e), A[: L.neq] @ dz, atol=1e-6)
         np.testing.assert_allclose((p.g - m.g) / (2 * e), -(A[L.neq :] @ dz), atol=1e-6)
+
+
+@pytest.mark.parametrize("scenario", ["merging", "obstacle"])
+def test_lagrangian_hessian_matches_finite_differences(scenario):
+    """The exact model's Hessian (rho = 0) times a direction equals the central difference
+    of the Lagrangian gradient grad P + [Jc ; -G]^T [y ; mu], with multipliers on every
+    row: dynamics, proximity penalty, collision disks and the ramp's curved edge."""
+    sc = make_scenario(scenario, 3, 3)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    L = potential.layout_of(pb)
+    rng = np.random.default_rng(1)
+    X, U = initial_guess(pb)
+    X = X.copy()
+    X[:, 1:, 1] += 0.3 * rng.normal(size=X[:, 1:, 1].shape)  # off the lane centres
+    z = L.pack(X, U) + 0.01 * rng.normal(size=L.nz)
+    y, mu = rng.normal(size=L.neq), rng.uniform(0.0, 2.0, size=L.nin)
+    lin = potential.linearise(pb, z, y, mu, 1e-4, 0.0)
+    assert np.any(pb.spec.road.lower_curvature(X[:, 1:, 0]) != 0) or not pb.spec.road.steps
+    Hu = sparse.csc_matrix((lin.H_exact, L.HJ.indices, L.HJ.indptr), shape=L.HJ.shape)
+    H = Hu + sparse.triu(Hu, 1).T
+
+    def grad_lagrangian(zz):
+        li = potential.linearise(pb, zz, y, mu, 1e-4, 0.0)
+        return li.grad + li.transpose_times(np.concatenate([y, mu]))
+
+    e = 1e-6
+    for _ in range(3):
+        dz = rng.normal(size=L.nz)
+        fd = (grad_lagrangian(z + e * dz) - grad_lagrangian(z - e * dz)) / (2 * e)
+        np.testing.assert_allclose(H @ dz, fd, atol=tol.FD_HESSIAN * max(1.0, np.max(np.abs(fd))))
 
 
 def test_unconstrained_equilibrium_equals_stacked_stationarity_root():

@@ -64,6 +64,16 @@ class Road:
             dy = dy + np.where(inside, s.height * (6 * t - 6 * t**2) / L, 0.0)
         return y, dy
 
+    def lower_curvature(self, px: np.ndarray) -> np.ndarray:
+        """d^2(lower)/d(px)^2 [1/m] at px [m]."""
+        d2 = np.zeros(np.shape(px))
+        for s in self.steps:
+            L = s.x_end - s.x_start
+            t = (px - s.x_start) / L
+            inside = (px > s.x_start) & (px < s.x_end)
+            d2 = d2 + np.where(inside, s.height * (6 - 12 * t) / L**2, 0.0)
+        return d2
+
 
 @dataclass(frozen=True)
 class CostWeights:

@@ -217,7 +217,7 @@ class Linearisation:
         curvature, plus rho Jc^T Jc, which leaves the QP's solution unchanged (Jc d = -c is
         fixed) but convexifies the reduced problem."""
         p = self._p
-        return self.L.HJ.data(np.concatenate([p["diag"], p["blk"].ravel(), p["b0"].ravel(),
+        return self.L.HJ.data(np.concatenate([p["diag_exact"], p["blk"].ravel(), p["b0"].ravel(),
                                               p["pen_exact"].ravel(), p["jtj"].ravel()]))
 
     @cached_property
@@ -333,6 +333,16 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     diag = np.zeros(L.nz)
     diag[L.ix[:, :, 1]] = Q[:, :, 1]
     diag[L.ix[:, -1, 2:4]] = Q[:, -1, 2:4]
+    diag_exact = diag
+    if spec.road.steps:
+        # curvature of the rows py - r - lower(px) >= 0 along a taper, weighted by -mu: it
+        # is what an SQP misses when a car presses on the lower edge of a ramp (exact model
+        # only, since it has either sign)
+        r = L.rows
+        start = r.collision + r.road_upper
+        mu_low = mu[start: start + r.road_lower].reshape(M, T)
+        diag_exact = diag.copy()
+        diag_exact[L.ix[:, :, 0]] += mu_low * spec.road.lower_curvature(X[:, 1:, 0])
     ym = y.reshape(T, M, 4).transpose(1, 0, 2)
     curv = -dynamics.step_hessian_weighted(xk, uk, ym, dt)  # (M, T, 4, 4) over (psi, v, om, a)
     blk = curv[:, 1:].copy()
@@ -350,5 +360,5 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     pen_exact = pen_gn + np.block([[Kt, -Kt], [-Kt, Kt]])
     jtj_v = np.concatenate([eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
     jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
-    parts = {"diag": diag, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact, "jtj": jtj}
+    parts = {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact, "jtj": jtj}
     return Linearisation(L, float(val), grad, c, g, A_vals, parts, hessian_floor)

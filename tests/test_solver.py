@@ -9,7 +9,7 @@ from services.scenarios import SCENARIOS, make_scenario
 from tests import tolerances as tol
 from workers import dynamics, potential
 from workers.certificates import best_response_gap, kkt_residual, player_cost
-from workers.game import Bounds, GameProblem, GameSpec, InvalidGame, Road
+from workers.game import Bounds, GameProblem, GameSpec, InvalidGame, KeepOut, Road
 from workers.solution import SolverOptions
 from workers.sqp import initial_guess, solve_game
 
@@ -42,15 +42,23 @@ def test_potential_derivatives_match_finite_differences():
         np.testing.assert_allclose((p.g - m.g) / (2 * e), -(A[L.neq :] @ dz), atol=1e-6)
 
 
-@pytest.mark.parametrize("scenario", ["merging", "obstacle"])
-def test_lagrangian_hessian_matches_finite_differences(scenario):
+@pytest.mark.parametrize("scenario,keep_out", [("merging", False), ("obstacle", False), ("overtaking", True)])
+def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out):
     """The exact model's Hessian (rho = 0) times a direction equals the central difference
     of the Lagrangian gradient grad P + [Jc ; -G]^T [y ; mu], with multipliers on every
-    row: dynamics, proximity penalty, collision disks and the ramp's curved edge."""
+    row: dynamics, proximity penalty, collision disks, the road's curved edge and the
+    robust planner's keep-out ellipses."""
     sc = make_scenario(scenario, 3, 3)
-    pb = GameProblem(sc.spec, sc.x0, sc.theta)
-    L = potential.layout_of(pb)
+    ko = None
     rng = np.random.default_rng(1)
+    if keep_out:
+        X0, _ = initial_guess(GameProblem(sc.spec, sc.x0, sc.theta))
+        centers = X0[1:, 1:, :2] + rng.normal(size=X0[1:, 1:, :2].shape)  # around the agents
+        A = rng.normal(size=centers.shape[:2] + (2, 2))
+        shapes = 0.1 * np.einsum("ktij,ktlj->ktil", A, A) + 0.05 * np.eye(2)  # positive definite
+        ko = KeepOut(0, centers, shapes)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta, ko)
+    L = potential.layout_of(pb)
     X, U = initial_guess(pb)
     X = X.copy()
     X[:, 1:, 1] += 0.3 * rng.normal(size=X[:, 1:, 1].shape)  # off the lane centres

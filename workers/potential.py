@@ -358,6 +358,19 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     Kt = (np.eye(2) - n[..., :, None] * n[..., None, :]) / np.maximum(d, 1e-9)[..., None, None]
     Kt = Kt * (-2.0 * gap - mu_col)[..., None, None]
     pen_exact = pen_gn + np.block([[Kt, -Kt], [-Kt, Kt]])
+    if ko_geom is not None:
+        # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu; their 2x2
+        # position blocks ride in the first pair block that holds that player
+        Ed, sq = ko_geom
+        q = problem.keep_out.player
+        r = L.rows
+        start = r.collision + r.road_upper + r.road_lower
+        mu_ko = mu[start: start + r.keep_out].reshape(Ed.shape[:2])
+        hess = problem.keep_out.shapes / sq[..., None, None] - Ed[..., :, None] * Ed[..., None, :] / sq[..., None, None] ** 3
+        pair = int(np.flatnonzero((L.pi == q) | (L.pj == q))[0])
+        o = 0 if L.pi[pair] == q else 2
+        pen_exact = pen_exact.copy()
+        pen_exact[pair, :, o:o + 2, o:o + 2] -= np.sum(mu_ko[..., None, None] * hess, axis=0)
     jtj_v = np.concatenate([eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
     jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
     parts = {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact, "jtj": jtj}

@@ -42,8 +42,9 @@ def test_potential_derivatives_match_finite_differences():
         np.testing.assert_allclose((p.g - m.g) / (2 * e), -(A[L.neq :] @ dz), atol=1e-6)
 
 
-@pytest.mark.parametrize("scenario,keep_out", [("merging", False), ("obstacle", False), ("overtaking", True)])
-def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out):
+@pytest.mark.parametrize("scenario,keep_out,players", [("merging", False, 3), ("obstacle", False, 3),
+                                                       ("overtaking", True, 3), ("overtaking", True, 1)])
+def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out, players):
     """The exact model's Hessian (rho = 0) times a direction equals the central difference
     of the Lagrangian gradient grad P + [Jc ; -G]^T [y ; mu], with multipliers on every
     row: dynamics, proximity penalty, collision disks, the road's curved edge and the
@@ -54,6 +55,9 @@ def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out):
     if keep_out:
         X0, _ = initial_guess(GameProblem(sc.spec, sc.x0, sc.theta))
         centers = X0[1:, 1:, :2] + rng.normal(size=X0[1:, 1:, :2].shape)  # around the agents
+        if players == 1:  # the robot alone around predictions (the constant-velocity planner)
+            sc = dataclasses.replace(sc, spec=dataclasses.replace(sc.spec, radii=sc.spec.radii[:1]),
+                                     x0=sc.x0[:1], theta=sc.theta[:1])
         A = rng.normal(size=centers.shape[:2] + (2, 2))
         shapes = 0.1 * np.einsum("ktij,ktlj->ktil", A, A) + 0.05 * np.eye(2)  # positive definite
         ko = KeepOut(0, centers, shapes)

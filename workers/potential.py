@@ -153,7 +153,12 @@ class Layout:
         pc_ = np.zeros((self.neq, 6), dtype=np.int64)
         pc_[er[order], pos] = ec[order]
         rows.append(np.repeat(pc_[:, :, None], 6, -1).ravel()); cols.append(np.repeat(pc_[:, None, :], 6, -2).ravel())
-        self.H = _Pattern(np.concatenate(rows[:-1]), np.concatenate(cols[:-1]), (self.nz, self.nz), upper=True)
+        # (px, py) of the keep-out player at every knot: the ellipses' curvature (exact model)
+        if self.K:
+            pp = self.ix[self.ko_player, :, 0:2]  # (T, 2)
+            rows.append(np.repeat(pp[:, :, None], 2, -1).ravel()); cols.append(np.repeat(pp[:, None, :], 2, -2).ravel())
+        n_convex = 4  # diagonal, dynamics blocks, first controls, pair blocks
+        self.H = _Pattern(np.concatenate(rows[:n_convex]), np.concatenate(cols[:n_convex]), (self.nz, self.nz), upper=True)
         self.HJ = _Pattern(np.concatenate(rows), np.concatenate(cols), (self.nz, self.nz), upper=True)
 
     # --- packing
@@ -218,7 +223,7 @@ class Linearisation:
         fixed) but convexifies the reduced problem."""
         p = self._p
         return self.L.HJ.data(np.concatenate([p["diag_exact"], p["blk"].ravel(), p["b0"].ravel(),
-                                              p["pen_exact"].ravel(), p["jtj"].ravel()]))
+                                              p["pen_exact"].ravel(), p["jtj"].ravel(), p["ko"].ravel()]))
 
     @cached_property
     def H_convex(self) -> np.ndarray:
@@ -358,20 +363,17 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     Kt = (np.eye(2) - n[..., :, None] * n[..., None, :]) / np.maximum(d, 1e-9)[..., None, None]
     Kt = Kt * (-2.0 * gap - mu_col)[..., None, None]
     pen_exact = pen_gn + np.block([[Kt, -Kt], [-Kt, Kt]])
+    ko_hess = np.zeros((0,))
     if ko_geom is not None:
-        # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu; their 2x2
-        # position blocks ride in the first pair block that holds that player
+        # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu: (T, 2, 2)
         Ed, sq = ko_geom
-        q = problem.keep_out.player
         r = L.rows
         start = r.collision + r.road_upper + r.road_lower
         mu_ko = mu[start: start + r.keep_out].reshape(Ed.shape[:2])
         hess = problem.keep_out.shapes / sq[..., None, None] - Ed[..., :, None] * Ed[..., None, :] / sq[..., None, None] ** 3
-        pair = int(np.flatnonzero((L.pi == q) | (L.pj == q))[0])
-        o = 0 if L.pi[pair] == q else 2
-        pen_exact = pen_exact.copy()
-        pen_exact[pair, :, o:o + 2, o:o + 2] -= np.sum(mu_ko[..., None, None] * hess, axis=0)
+        ko_hess = -np.sum(mu_ko[..., None, None] * hess, axis=0)
     jtj_v = np.concatenate([eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
     jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
-    parts = {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact, "jtj": jtj}
+    parts = {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact, "jtj": jtj,
+             "ko": ko_hess}
     return Linearisation(L, float(val), grad, c, g, A_vals, parts, hessian_floor)

@@ -375,5 +375,17 @@ def belief_map(scene: str, step: int, t: float, agents: list[int], param_names: 
             "mean": [float(v) for v in mean], "cov": [[float(v) for v in row] for row in cov]}
 
 
-def encode_error(where: str, message: str) -> bytes:
-    return pack({"v": PROTOCOL_VERSION, "kind": "error", "where": where, "error": message})
+def encode_error(where: str, message: str, step: int | None = None) -> bytes:
+    """An error report; `step` is the observation's step when it is known (a message that
+    did not decode has none), so that whoever waits for that step's control can stop."""
+    return pack({"v": PROTOCOL_VERSION, "kind": "error", "where": where, "error": message, "step": step})
+
+
+def error_step(data: bytes) -> int | None:
+    """The step an error report is about, or None (not known, or not an error report)."""
+    try:
+        msg = _envelope(data, "error")
+    except DecodeError:
+        return None
+    step = msg.get("step")
+    return step if isinstance(step, int) and not isinstance(step, bool) else None

@@ -246,21 +246,23 @@ class CoordinatorService:
         finally:
             query.drop()
 
-    def _error(self, message: str):
+    def _error(self, message: str, step: int | None = None):
         self.errors += 1
-        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error("observation", message))
+        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error("observation", message, step))
 
     def handle(self, payload: bytes) -> StepOutput | None:
+        step = None
         try:
             obs = decode_observation(payload, self.core.spec.n_players)
             if obs.scene != self.scene:
                 raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            step = obs.step
             out = self.core.step(obs)
         except (DecodeError, ValueError) as exc:
-            self._error(str(exc))
+            self._error(str(exc), step)
             return None
         except Exception as exc:  # a bug in one step must not stop the service
-            self._error(f"step failed: {type(exc).__name__}: {exc}")
+            self._error(f"step failed: {type(exc).__name__}: {exc}", step)
             return None
         ns, sc = self.ns, self.scene
         self.session.put(keys.control(ns, sc), encode_control(Control(sc, out.step, out.u, out.plan)))

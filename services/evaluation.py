@@ -76,6 +76,10 @@ def run_study(cfg: StudyConfig, out_dir: str, progress=None) -> dict:
                     try:
                         ep = run_episode(ec, infra=infra)
                         dt = ep.spec.dt
+                        missed = ep.summary["missed_controls"]
+                        if missed:  # the method's controller did not answer: not its result
+                            raise RuntimeError(f"the coordinator answered no control in {missed} of "
+                                               f"{ep.summary['steps']} steps")
                         raw[scen][m].append({"seed": ec.seed, "summary": ep.summary, "series": _series(ep)})
                     except Exception as exc:  # a failed run is recorded, never dropped
                         fails[scen][m].append({"seed": ec.seed, "error": f"{type(exc).__name__}: {exc}",

@@ -16,7 +16,7 @@ import zenoh
 
 from protocol import keys
 from protocol.codec import DecodeError
-from protocol.messages import Observation, decode_control, encode_observation
+from protocol.messages import Observation, decode_control, encode_observation, error_step
 from protocol.session import direct_callback
 from workers import dynamics
 from workers.game import GameProblem
@@ -112,17 +112,30 @@ class SimulatorService:
         self._controls: queue.Queue = queue.Queue()
         self._sub = session.declare_subscriber(keys.control(namespace, scene),
                                                direct_callback(lambda s: self._controls.put(s.payload.to_bytes())))
+        # a coordinator that refused an observation says so; its control will not come
+        self._refused: queue.Queue = queue.Queue()
+        self._sub_err = session.declare_subscriber(keys.coordinator_error(namespace, scene),
+                                                   direct_callback(lambda s: self._refused.put(s.payload.to_bytes())))
         self.missed_controls = 0
         self.truth: list[dict] = []
 
+    def _refused_step(self, step: int) -> bool:
+        while True:
+            try:
+                if error_step(self._refused.get_nowait()) == step:
+                    return True
+            except queue.Empty:
+                return False
+
     def _wait_control(self, step: int):
+        """The control for `step`, or None on timeout or when the coordinator refused it."""
         deadline = time.monotonic() + self.timeout
         while time.monotonic() < deadline:
+            if self._refused_step(step):
+                return None
             try:
-                c = decode_control(self._controls.get(timeout=0.1))
-            except queue.Empty:
-                continue
-            except DecodeError:
+                c = decode_control(self._controls.get(timeout=0.05))
+            except (queue.Empty, DecodeError):
                 continue
             if c.scene == self.scene and c.step == step:
                 return c
@@ -154,3 +167,4 @@ class SimulatorService:
 
     def close(self):
         self._sub.undeclare()
+        self._sub_err.undeclare()

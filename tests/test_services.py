@@ -131,3 +131,36 @@ def test_worker_killed_mid_episode_costs_no_step():
     assert s["failed"] == 0 and s["missed_controls"] == 0
     assert s["steps"] == 10
     assert all(o.belief is not None and np.all(np.isfinite(o.belief.mean)) for o in epi.outputs)
+
+
+def test_a_refused_step_ends_the_simulators_wait_at_once():
+    """A coordinator whose step fails says so on its error key with the step; the simulator
+    counts the control as missed and goes on instead of waiting out its control timeout."""
+    from services.simulator import SimulatorService, World
+
+    ns, ep = unique_namespace(), free_endpoint()
+    sc = make_scenario("overtaking", 2, 0)
+
+    def broken(jobs):
+        raise RuntimeError("the pool is on fire")
+
+    with host_session(ep) as s:
+        core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", broken)
+        svc = CoordinatorService(s, ns, "demo", core)
+        stop = threading.Event()
+        th = threading.Thread(target=svc.serve, args=(stop,), daemon=True)
+        th.start()
+        # the first step plans locally (no batch yet); the later ones need the broken pool
+        sim = SimulatorService(s, ns, "demo", World(sc, 0), control_timeout_s=TIMEOUT_S)
+        try:
+            time.sleep(0.1)
+            t0 = time.monotonic()
+            sim.run(3)
+            waited = time.monotonic() - t0
+        finally:
+            stop.set()
+            th.join(5.0)
+            sim.close()
+            svc.close()
+    assert sim.missed_controls == 2 and svc.errors == 2
+    assert waited < TIMEOUT_S  # not one control timeout was waited out

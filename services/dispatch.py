@@ -32,10 +32,13 @@ class DispatchOptions:
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
     max_attempts: int = 5
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
+    suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
 
     def __post_init__(self):
         if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0:
             raise ValueError("DispatchOptions: max_in_flight, max_attempts and query_timeout_s must be positive")
+        if self.suspect_s < 0:
+            raise ValueError("DispatchOptions: suspect_s must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -116,6 +119,7 @@ class Dispatcher:
         round_trip: dict[str, float] = {}
         redispatched = 0
         by_worker: dict[str, int] = {}
+        suspect_until: dict[str, float] = {}
         last_worker_seen = time.monotonic()
 
         def fail(gid: str, why: str):
@@ -130,7 +134,11 @@ class Dispatcher:
                 if gid in results:
                     pending.popleft()
                     continue
-                wid = min(live, key=lambda w: load.get(w, 0))
+                # a worker whose get just ended without a reply is likely dead, and it looks
+                # the least loaded until its liveliness token goes: others first, for a while
+                now = time.monotonic()
+                trusted = [w for w in live if suspect_until.get(w, 0.0) <= now] or live
+                wid = min(trusted, key=lambda w: load.get(w, 0))
                 if load.get(wid, 0) >= opt.max_in_flight:
                     break
                 pending.popleft()
@@ -178,6 +186,7 @@ class Dispatcher:
             del in_flight[token]
             load[wid] = max(0, load.get(wid, 1) - 1)
             if gid not in results:
+                suspect_until[wid] = time.monotonic() + opt.suspect_s
                 if attempt < opt.max_attempts:
                     pending.appendleft((gid, attempt + 1))
                     redispatched += 1

@@ -340,9 +340,8 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     diag[L.ix[:, -1, 2:4]] = Q[:, -1, 2:4]
     diag_exact = diag
     if spec.road.steps:
-        # curvature of the rows py - r - lower(px) >= 0 along a taper, weighted by -mu: it
-        # is what an SQP misses when a car presses on the lower edge of a ramp (exact model
-        # only, since it has either sign)
+        # curvature of the rows py - r - lower(px) >= 0 where the edge bends (a ramp's
+        # taper, an obstacle's step), weighted by -mu; exact model only, it has either sign
         r = L.rows
         start = r.collision + r.road_upper
         mu_low = mu[start: start + r.road_lower].reshape(M, T)

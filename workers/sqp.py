@@ -1,9 +1,11 @@
 """Sequential quadratic programming on the weighted-potential problem.
 
-Each iteration linearises dynamics and constraints, convexifies the Lagrangian Hessian per
-(player, knot) block, solves the QP with Clarabel's interior-point method (direct sparse
-API, one persistent solver per problem shape whose data are updated in place), and globalises
-with a backtracking line search on the l1 exact-penalty merit function.
+Each iteration linearises dynamics and constraints, takes the exact Lagrangian Hessian near
+the solution and one convexified per (player, knot) block far from it, solves the QP with
+Clarabel's interior-point method (direct sparse API, one persistent solver per problem shape
+whose data are updated in place), and globalises with a backtracking line search on the l1
+exact-penalty merit function; near the solution a full exact step that cuts the KKT residual
+is taken as it is.
 """
 
 from __future__ import annotations
@@ -151,10 +153,6 @@ def _kkt(lin: potential.Linearisation, y: np.ndarray, mu: np.ndarray) -> tuple[f
     return stat, linf, comp
 
 
-def _kkt_norm(kkt: tuple[float, float, float]) -> float:
-    return max(kkt)
-
-
 def initial_guess(problem: GameProblem) -> tuple[np.ndarray, np.ndarray]:
     """Cold start: zero controls rolled out from x0 (constant speed, straight)."""
     M, N = problem.spec.n_players, problem.spec.n_knots
@@ -200,7 +198,6 @@ def solve_game(
     status = SolveStatus.MAX_ITERATIONS
     qp_iters = 0
     it = 0
-    stat = np.inf
     use_exact = warm_start is not None
     skip, backoff_len = 0, 1
     lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
@@ -253,7 +250,7 @@ def solve_game(
             # Maratos effect); it is taken when it cuts the KKT residual enough instead
             trial = potential.linearise(problem, z + d, y_qp, mu_qp, options.hessian_floor, options.augmentation)
             kkt_t = _kkt(trial, y_qp, mu_qp)
-            accepted = _kkt_norm(kkt_t) <= options.local_acceptance * _kkt_norm((stat, linf, comp))
+            accepted = max(kkt_t) <= options.local_acceptance * max(stat, linf, comp)
         while not accepted and alpha >= options.min_step:
             ev = potential.evaluate(problem, z + alpha * d)
             l1a, _ = _violation(ev.c, ev.g)

@@ -68,6 +68,23 @@ def test_worker_killed_mid_batch_loses_no_game():
     assert sum(r.status == "solved" for r in rep.results.values()) >= 0.8 * len(jobs)
 
 
+def test_a_worker_that_answers_nothing_is_passed_over():
+    """A token with no queryable behind it (a dead worker whose liveliness has not gone yet)
+    looks the least loaded after each get it leaves unanswered; the games must still all
+    reach the live worker, within their attempts."""
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(8)
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns, DispatchOptions(max_attempts=3)) as d:
+        ghost = s.liveliness().declare_token(keys.worker_token(ns, "ghost-0"))
+        try:
+            assert d.wait_for_workers(2, 30.0)
+            rep = d.solve(jobs)
+        finally:
+            ghost.undeclare()
+    assert rep.failed == 0 and set(rep.results) == {j.id for j in jobs}
+    assert rep.redispatched >= 1 and "ghost-0" not in rep.by_worker
+
+
 def _get(session, key, payload):
     replies = list(session.get(key, payload=payload, timeout=GET_TIMEOUT_S))
     assert len(replies) == 1

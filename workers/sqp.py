@@ -45,6 +45,25 @@ class _QP:
         s.iterative_refinement_enable = options.qp_refinement
         self.settings = s
         self.solver = None
+        self.P_idx, self.P_ptr, self.shape_P = pattern.indices, pattern.indptr, pattern.shape
+        self.A_idx, self.A_ptr, self.shape_A = L.A.indices, L.A.indptr, L.A.shape
+
+    def _run(self, P_data, q, A_data, b, r) -> "_QPResult":
+        """Set up (first use, or after a failure) or update in place, solve; multipliers
+        times the row scales r."""
+        if self.solver is None:
+            P = sparse.csc_matrix((P_data, self.P_idx, self.P_ptr), shape=self.shape_P)
+            A = sparse.csc_matrix((A_data, self.A_idx, self.A_ptr), shape=self.shape_A)
+            self.solver = clarabel.DefaultSolver(P, q, A, b, self.cones, self.settings)
+        else:
+            # Python lists cross into Clarabel in half the time numpy arrays take
+            self.solver.update(P=P_data.tolist(), q=q.tolist(), A=A_data.tolist(), b=b.tolist())
+        sol = self.solver.solve()
+        if str(sol.status) not in _QP_OK:
+            # a Clarabel solver that failed once was measured failing every later QP it
+            # was updated with (NumericalError after one iteration): set up anew instead
+            self.solver = None
+        return _QPResult(str(sol.status), np.asarray(sol.x), r * np.asarray(sol.z), sol.iterations)
 
     def solve(self, H_data, q, A_vals, b) -> "_QPResult":
         L = self.L
@@ -54,24 +73,7 @@ class _QP:
         # and the multipliers are scaled back.
         r = np.ones(L.neq + L.nin)
         r[L.neq:] = 1.0 / np.maximum(1.0, b[L.neq:])
-        A_data = L.A.data(A_vals) * r[L.A.indices]
-        b = r * b
-        if self.solver is None:
-            H = self.pattern
-            P = sparse.csc_matrix((H_data, H.indices, H.indptr), shape=H.shape)
-            A = sparse.csc_matrix((A_data, L.A.indices, L.A.indptr), shape=L.A.shape)
-            self.solver = clarabel.DefaultSolver(P, q, A, b, self.cones, self.settings)
-        else:
-            # Python lists cross into Clarabel in half the time numpy arrays take
-            self.solver.update(P=H_data.tolist(), q=q.tolist(), A=A_data.tolist(), b=b.tolist())
-        return self._finish(self.solver.solve(), r)
-
-    def _finish(self, sol, r) -> "_QPResult":
-        if str(sol.status) not in _QP_OK:
-            # a Clarabel solver that failed once was measured failing every later QP it
-            # was updated with (NumericalError after one iteration): set up anew instead
-            self.solver = None
-        return _QPResult(str(sol.status), np.asarray(sol.x), r * np.asarray(sol.z), sol.iterations)
+        return self._run(H_data, q, L.A.data(A_vals) * r[L.A.indices], r * b, r)
 
 
 @dataclass(frozen=True)
@@ -107,17 +109,8 @@ class _ElasticQP(_QP):
 
     def solve_elastic(self, H_data, q, A_vals, b, weight):
         L, nt = self.L, self.nt
-        P_data = np.concatenate([H_data, np.zeros(nt)])
-        A_data = np.concatenate([L.A.data(A_vals), -np.ones(2 * nt)])
-        qq = np.concatenate([q, np.full(nt, weight)])
-        bb = np.concatenate([b, np.zeros(nt)])
-        if self.solver is None:
-            P = sparse.csc_matrix((P_data, self.P_idx, self.P_ptr), shape=self.shape_P)
-            A = sparse.csc_matrix((A_data, self.A_idx, self.A_ptr), shape=self.shape_A)
-            self.solver = clarabel.DefaultSolver(P, qq, A, bb, self.cones, self.settings)
-        else:
-            self.solver.update(P=P_data.tolist(), q=qq.tolist(), A=A_data.tolist(), b=bb.tolist())
-        return self._finish(self.solver.solve(), 1.0)
+        return self._run(np.concatenate([H_data, np.zeros(nt)]), np.concatenate([q, np.full(nt, weight)]),
+                         np.concatenate([L.A.data(A_vals), -np.ones(2 * nt)]), np.concatenate([b, np.zeros(nt)]), 1.0)
 
 
 _WORKSPACES: dict = {}
@@ -252,7 +245,8 @@ def solve_game(
             kkt_t = _kkt(trial, y_qp, mu_qp)
             accepted = max(kkt_t) <= options.local_acceptance * max(stat, linf, comp)
         while not accepted and alpha >= options.min_step:
-            ev = potential.evaluate(problem, z + alpha * d)
+            # the full step's values are in the trial linearisation already
+            ev = trial if alpha == 1.0 and trial is not None else potential.evaluate(problem, z + alpha * d)
             l1a, _ = _violation(ev.c, ev.g)
             # the last term admits steps whose change is lost in floating-point round-off
             if ev.value + nu * l1a <= merit0 + options.armijo * alpha * min(slope, 0.0) + 1e-12 * max(1.0, abs(merit0)):

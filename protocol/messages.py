@@ -93,30 +93,14 @@ def _floats(v, where, n=None):
     return tuple(float(x) for x in v)
 
 
-def _freeze(v):
-    if isinstance(v, dict):
-        return tuple(sorted((k, _freeze(x)) for k, x in v.items()))
-    if isinstance(v, (list, tuple)):
-        return ("__seq__",) + tuple(_freeze(x) for x in v)
-    return v
-
-
-def _thaw(v):
-    if isinstance(v, tuple) and v[:1] == ("__seq__",):
-        return [_thaw(x) for x in v[1:]]
-    if isinstance(v, tuple):
-        return {k: _thaw(x) for k, x in v}
-    return v
+@lru_cache(maxsize=256)
+def _spec_cached(key: bytes) -> GameSpec:
+    return _spec_from_wire(unpack(key))
 
 
 @lru_cache(maxsize=256)
-def _spec_cached(frozen) -> GameSpec:
-    return _spec_from_wire(_thaw(frozen))
-
-
-@lru_cache(maxsize=256)
-def _options_cached(frozen) -> SolverOptions:
-    return SolverOptions.from_mapping(_thaw(frozen))
+def _options_cached(key: bytes) -> SolverOptions:
+    return SolverOptions.from_mapping(unpack(key))
 
 
 def spec_from_wire(d) -> GameSpec:
@@ -124,10 +108,9 @@ def spec_from_wire(d) -> GameSpec:
     of each distinct map is cached (GameSpec is immutable)."""
     if not isinstance(d, dict):
         raise DecodeError("spec: expected a map")
-    try:
-        return _spec_cached(_freeze(d))
-    except TypeError:  # an unhashable leaf (bytes are fine; an array is not): decode directly
-        return _spec_from_wire(d)
+    # the cache key is the map's own MessagePack: one C call, and unlike a key built on
+    # equality it keeps 1, 1.0 and True apart, so a cached map never admits a wrong type
+    return _spec_cached(pack(d))
 
 
 def _spec_from_wire(d) -> GameSpec:
@@ -228,10 +211,7 @@ def _job_from_wire(g, i: int) -> GameJob:
                            _array(ko, "shapes", where + ".keep_out", (None, N - 1, 2, 2)))
         problem = GameProblem(spec, x0, theta, keep)
         opts = _field(g, "options", dict, where, optional=True) or {}
-        try:
-            options = _options_cached(_freeze(opts))
-        except TypeError:
-            options = SolverOptions.from_mapping(opts)
+        options = _options_cached(pack(opts))
     except (InvalidGame, ValueError) as exc:
         if isinstance(exc, DecodeError):
             raise

@@ -80,6 +80,18 @@ def test_invalid_requests_name_the_problem(mutate, match):
         decode_solve_request(_mutated(mutate))
 
 
+def test_decoded_specs_and_options_are_not_confused_by_equal_values():
+    # the decoders cache by map; a boolean option given as 1 must still be refused after the
+    # same map with True was accepted (1 == True in Python)
+    good = _mutated(lambda m: m["games"][0]["options"].update(certify=True))
+    assert decode_solve_request(good).games[0].options.certify is True
+    with pytest.raises(DecodeError, match="certify: expected a boolean"):
+        decode_solve_request(_mutated(lambda m: m["games"][0]["options"].update(certify=1)))
+    # an integer where the spec has a float is the same game
+    back = decode_solve_request(_mutated(lambda m: m["games"][0]["spec"].update(dt=1)))
+    assert back.games[0].problem.spec.dt == 1.0
+
+
 def test_truncated_array_bytes_are_refused():
     msg = codec.unpack(encode_solve_request(_request()))
     wire = job_to_wire(_request().games[0])

@@ -22,7 +22,8 @@ def _jobs(games: int, players: int, scenario: str) -> list[GameJob]:
     return out
 
 
-def _throughput(session, ns: str, workers: int, jobs, connect) -> float:
+def _throughput(session, ns: str, workers: int, jobs, connect) -> tuple[float, float]:
+    """(games per second, wall time per game not spent solving on some worker [s])."""
     pool = WorkerPool(workers, ns, connect=connect)
     try:
         with Dispatcher(session, ns) as d:
@@ -32,7 +33,7 @@ def _throughput(session, ns: str, workers: int, jobs, connect) -> float:
             rep = d.solve(jobs)
             if rep.failed:
                 raise RuntimeError(f"{rep.failed} games failed")
-            return len(jobs) / rep.wall_time_s
+            return len(jobs) / rep.wall_time_s, (rep.wall_time_s - rep.worker_solve_time_s / workers) / len(jobs)
     finally:
         pool.stop()
 
@@ -53,8 +54,11 @@ def bench_dispatch(workers: int, games: int, players: int, scenario: str = "merg
                     over.append(rep.round_trip_s[j.id] - rep.results[j.id].solve_time_s)
         finally:
             pool.stop()
-        rate_k = _throughput(s, namespace + "k", workers, jobs, [endpoint])
-        rate_1 = rate_k if workers == 1 else _throughput(s, namespace + "1", 1, jobs, [endpoint])
+        rate_k, idle_k = _throughput(s, namespace + "k", workers, jobs, [endpoint])
+        rate_1, idle_1 = _throughput(s, namespace + "1", 1, jobs, [endpoint]) if workers > 1 else (rate_k, idle_k)
     return {"benchmark": "dispatch", "workers": workers, "games": games, "players": players,
             "games_per_s": rate_k, "overhead_median_ms": 1e3 * float(np.median(over)),
-            "speedup_vs_1_worker": rate_k / rate_1}
+            "speedup_vs_1_worker": rate_k / rate_1,
+            # with two games in flight a worker has the next request at hand when it replies:
+            # what one pipelined worker spends per game on anything but solving
+            "pipelined_overhead_ms": 1e3 * idle_1}

@@ -234,14 +234,17 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
     from workers import sqp
 
     real = sqp._QP.solve
-    checked, statuses = [], []
+    checked, statuses, tolerances = [], [], []
 
     def compare(self, H, q, A, b):
         reused = self.solver is not None
+        tolerances.append(self.tolerance)
         out = real(self, H, q, A, b)
         statuses.append(out.status)
         if reused:
-            fresh = real(sqp._QP(self.L, self.pattern, SolverOptions()), H, q, A, b)
+            new = sqp._QP(self.L, self.pattern, SolverOptions())
+            new.set_tolerance(self.tolerance)  # the adaptive tolerance this QP was given
+            fresh = real(new, H, q, A, b)
             # a failed QP's iterate means nothing; a solved one must be bit-identical
             same = out.status == fresh.status and (not out.ok or np.array_equal(out.x, fresh.x))
             checked.append((same, out.status, fresh.status))
@@ -253,6 +256,7 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
     X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
     solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U))
     assert any(status not in ("Solved", "AlmostSolved") for status in statuses), "no QP failed: the case is not exercised"
+    assert len(set(tolerances)) > 1, "the QP tolerance never changed: settings updates are not exercised"
     assert checked and all(c[0] for c in checked), [c for c in checked if not c[0]]
 
 

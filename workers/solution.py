@@ -33,7 +33,9 @@ class SolverOptions:
     armijo: float = 1e-4
     backtrack: float = 0.5
     min_step: float = 1e-6
-    qp_tolerance: float = 1e-8  # Clarabel gap and feasibility tolerances, 100x below tol_feasibility
+    qp_tolerance: float = 1e-8  # Clarabel gap and feasibility tolerances (the finest, if adaptive), 100x below tol_feasibility
+    qp_adaptive: bool = True  # QP tolerance follows the KKT residual (see qp_forcing)
+    qp_forcing: float = 1e-2  # QP tolerance = this times the KKT residual, at least qp_tolerance
     qp_max_iterations: int = 100
     qp_refinement: bool = False  # Clarabel's iterative refinement of each KKT solve
     certify: bool = False  # compute per-player KKT residuals and best-response gaps

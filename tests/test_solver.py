@@ -84,6 +84,47 @@ def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out, playe
         np.testing.assert_allclose(H @ dz, fd, atol=tol.FD_HESSIAN * max(1.0, np.max(np.abs(fd))))
 
 
+def test_partial_curvature_model_drops_only_concave_pair_and_keep_out_terms():
+    """H_mid is H_exact less the pair terms' tangential curvature and the keep-out rows'
+    curvature, all concave: on a straight road (no curved edge) H_exact - H_mid is negative
+    semidefinite, and non-zero when pairs are close and multipliers are on."""
+    sc = make_scenario("overtaking", 3, 3)
+    rng = np.random.default_rng(2)
+    X0, _ = initial_guess(GameProblem(sc.spec, sc.x0, sc.theta))
+    centers = X0[1:, 1:, :2] + rng.normal(size=X0[1:, 1:, :2].shape)
+    A = rng.normal(size=centers.shape[:2] + (2, 2))
+    ko = KeepOut(0, centers, 0.1 * np.einsum("ktij,ktlj->ktil", A, A) + 0.05 * np.eye(2))
+    pb = GameProblem(sc.spec, sc.x0, sc.theta, ko)
+    assert not pb.spec.road.steps
+    L = potential.layout_of(pb)
+    X, U = initial_guess(pb)
+    z = L.pack(X, U) + 0.01 * rng.normal(size=L.nz)
+    lin = potential.linearise(pb, z, rng.normal(size=L.neq), rng.uniform(0.0, 2.0, size=L.nin), 1e-4, 1e3)
+
+    def full(data):
+        Hu = sparse.csc_matrix((data, L.HJ.indices, L.HJ.indptr), shape=L.HJ.shape)
+        return (Hu + sparse.triu(Hu, 1).T).toarray()
+
+    diff = full(lin.H_exact) - full(lin.H_mid)
+    eig = np.linalg.eigvalsh(diff)
+    assert eig[0] < -1e-3, "nothing was dropped: the case is not exercised"
+    assert eig[-1] <= 1e-9 * max(1.0, -eig[0])
+    # where no pair term or keep-out row reaches, the two models agree entry by entry
+    touched = np.zeros(L.nz, bool)
+    touched[L.ix[:, :, 0:2].ravel()] = True
+    np.testing.assert_array_equal(diff[~touched][:, ~touched], 0.0)
+
+
+def test_partial_curvature_model_reaches_the_same_equilibrium():
+    sc = make_scenario("overtaking", 3, 0)
+    pb = GameProblem(sc.spec, sc.x0, sc.theta)
+    exact = solve_game(pb)
+    partial = solve_game(pb, options=SolverOptions(pair_curvature=False, max_iterations=200, certify=True))
+    assert exact.solved and partial.solved
+    assert np.max(partial.kkt_residual) <= 1e-4 and np.max(partial.best_response_gap) <= 1e-3
+    np.testing.assert_allclose(partial.X, exact.X, atol=1e-3)  # [m], [rad], [m/s]: both at tolerance 1e-5
+
+
 def test_unconstrained_equilibrium_equals_stacked_stationarity_root():
     pb = small_interacting_game()
     sol = solve_game(pb, options=SolverOptions(tol_stationarity=1e-9))

@@ -226,6 +226,14 @@ class Linearisation:
                                               p["pen_exact"].ravel(), p["jtj"].ravel(), p["ko"].ravel()]))
 
     @cached_property
+    def H_mid(self) -> np.ndarray:
+        """Layout.HJ data: H_exact without the concave curvature of the pair terms and
+        keep-out rows (Gauss-Newton there), exact in the dynamics and the costs."""
+        p = self._p
+        return self.L.HJ.data(np.concatenate([p["diag"], p["blk"].ravel(), p["b0"].ravel(),
+                                              p["pen_gn"].ravel(), p["jtj"].ravel(), np.zeros(p["ko"].size)]))
+
+    @cached_property
     def H_convex(self) -> np.ndarray:
         """Layout.H data: every block made positive semidefinite on its own."""
         p = self._p

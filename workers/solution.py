@@ -27,6 +27,9 @@ class SolverOptions:
     exact_switch: float = 1e-1  # use the exact Hessian after a full step with l1 violation below this (relative)
     skip_failed_exact: bool = True
     elastic_weight: float = 1e2  # l1 weight of the elastic slacks, times max(1, |grad P|_inf)
+    # the exact model's concave curvature of the pair terms and keep-out rows; without it
+    # the model is Gauss-Newton there (converges linearly, but Clarabel solves it reliably)
+    pair_curvature: bool = True
     augmentation: float = 1e3  # rho of the rho * Jc^T Jc term added to the exact Hessian
     local_acceptance: float = 0.5  # take a full exact step that multiplies the KKT residual by at most this (1: never)
     merit_penalty_init: float = 10.0

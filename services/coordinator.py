@@ -43,12 +43,12 @@ METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # five (a real-time-iteration regime; the estimates were measured unchanged). A game still
 # unsolved after 20 iterations would stall its whole batch: it is reported as not solved
 # and handled by the estimator's policy instead. QPs solved to 1e-6 rather than 1e-8 save
-# interior-point iterations and lose nothing at these tolerances. Without the concave
-# curvature of the pair terms Clarabel fails on 1 QP in 1000 instead of 1 in 7 (a failure
-# costs a fallback QP), for 14-17 % less solve time at these tolerances; the tight default
-# keeps it for its quadratic convergence.
+# interior-point iterations and lose nothing at these tolerances. With half the concave
+# curvature of the pair terms Clarabel fails on 1 QP in 40 instead of 1 in 7 (a failure
+# costs a fallback QP), for 15-25 % less solve time at these tolerances (none of it: 1 in
+# 1000, but linear convergence); the tight default keeps it all for quadratic convergence.
 LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
-                            max_iterations=20, qp_tolerance=1e-6, pair_curvature=False)
+                            max_iterations=20, qp_tolerance=1e-6, pair_curvature=0.5)
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
 BatchSolver = Callable[[list[GameJob]], BatchReport]
 

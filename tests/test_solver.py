@@ -84,10 +84,11 @@ def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out, playe
         np.testing.assert_allclose(H @ dz, fd, atol=tol.FD_HESSIAN * max(1.0, np.max(np.abs(fd))))
 
 
-def test_partial_curvature_model_drops_only_concave_pair_and_keep_out_terms():
-    """H_mid is H_exact less the pair terms' tangential curvature and the keep-out rows'
-    curvature, all concave: on a straight road (no curved edge) H_exact - H_mid is negative
-    semidefinite, and non-zero when pairs are close and multipliers are on."""
+def test_damped_curvature_model_drops_only_concave_pair_and_keep_out_terms():
+    """H_damped(0) is H_exact less the pair terms' tangential curvature and the keep-out
+    rows' curvature, all concave: on a straight road (no curved edge) H_exact - H_damped(0)
+    is negative semidefinite, and non-zero when pairs are close and multipliers are on;
+    H_damped(k) goes linearly from one to the other."""
     sc = make_scenario("overtaking", 3, 3)
     rng = np.random.default_rng(2)
     X0, _ = initial_guess(GameProblem(sc.spec, sc.x0, sc.theta))
@@ -105,7 +106,9 @@ def test_partial_curvature_model_drops_only_concave_pair_and_keep_out_terms():
         Hu = sparse.csc_matrix((data, L.HJ.indices, L.HJ.indptr), shape=L.HJ.shape)
         return (Hu + sparse.triu(Hu, 1).T).toarray()
 
-    diff = full(lin.H_exact) - full(lin.H_mid)
+    diff = full(lin.H_exact) - full(lin.H_damped(0.0))
+    np.testing.assert_array_equal(lin.H_damped(1.0), lin.H_exact)
+    np.testing.assert_allclose(full(lin.H_exact) - full(lin.H_damped(0.25)), 0.75 * diff, atol=1e-9)
     eig = np.linalg.eigvalsh(diff)
     assert eig[0] < -1e-3, "nothing was dropped: the case is not exercised"
     assert eig[-1] <= 1e-9 * max(1.0, -eig[0])
@@ -115,11 +118,12 @@ def test_partial_curvature_model_drops_only_concave_pair_and_keep_out_terms():
     np.testing.assert_array_equal(diff[~touched][:, ~touched], 0.0)
 
 
-def test_partial_curvature_model_reaches_the_same_equilibrium():
+@pytest.mark.parametrize("keep", [0.0, 0.5])
+def test_damped_curvature_model_reaches_the_same_equilibrium(keep):
     sc = make_scenario("overtaking", 3, 0)
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
     exact = solve_game(pb)
-    partial = solve_game(pb, options=SolverOptions(pair_curvature=False, max_iterations=200, certify=True))
+    partial = solve_game(pb, options=SolverOptions(pair_curvature=keep, max_iterations=200, certify=True))
     assert exact.solved and partial.solved
     assert np.max(partial.kkt_residual) <= 1e-4 and np.max(partial.best_response_gap) <= 1e-3
     np.testing.assert_allclose(partial.X, exact.X, atol=1e-3)  # [m], [rad], [m/s]: both at tolerance 1e-5

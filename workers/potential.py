@@ -206,7 +206,7 @@ class Evaluation:
 
 class Linearisation:
     """Values and derivatives at one point. A_vals are the entries of [Jc ; -G] in Layout.A
-    order; the two Hessian models (CSC data, upper triangle) are built on first use."""
+    order; the Hessian models (CSC data, upper triangle) are built on demand."""
 
     def __init__(self, L: Layout, value, grad, c, g, A_vals, parts: dict, hessian_floor: float):
         self.L, self.value, self.grad, self.c, self.g, self.A_vals = L, value, grad, c, g, A_vals
@@ -221,17 +221,20 @@ class Linearisation:
         """Layout.HJ data: tracking, dynamics curvature (-y . d2f), exact penalty and collision
         curvature, plus rho Jc^T Jc, which leaves the QP's solution unchanged (Jc d = -c is
         fixed) but convexifies the reduced problem."""
-        p = self._p
-        return self.L.HJ.data(np.concatenate([p["diag_exact"], p["blk"].ravel(), p["b0"].ravel(),
-                                              p["pen_exact"].ravel(), p["jtj"].ravel(), p["ko"].ravel()]))
+        return self.H_damped(1.0)
 
-    @cached_property
-    def H_mid(self) -> np.ndarray:
-        """Layout.HJ data: H_exact without the concave curvature of the pair terms and
-        keep-out rows (Gauss-Newton there), exact in the dynamics and the costs."""
+    def H_damped(self, keep: float) -> np.ndarray:
+        """Layout.HJ data: H_exact with the curvature of the constraint rows and the pair
+        penalty beyond Gauss-Newton (the pairs' tangential curvature and the keep-out
+        rows', both concave, and the road edge's) times keep in [0, 1]; the dynamics and
+        costs stay exact."""
+        if keep == 1.0 and "H_exact" in self.__dict__:
+            return self.__dict__["H_exact"]
         p = self._p
-        return self.L.HJ.data(np.concatenate([p["diag"], p["blk"].ravel(), p["b0"].ravel(),
-                                              p["pen_gn"].ravel(), p["jtj"].ravel(), np.zeros(p["ko"].size)]))
+        diag = p["diag"] + keep * (p["diag_exact"] - p["diag"])
+        pen = p["pen_gn"] + keep * (p["pen_exact"] - p["pen_gn"])
+        return self.L.HJ.data(np.concatenate([diag, p["blk"].ravel(), p["b0"].ravel(), pen.ravel(),
+                                              p["jtj"].ravel(), keep * p["ko"].ravel()]))
 
     @cached_property
     def H_convex(self) -> np.ndarray:

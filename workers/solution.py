@@ -27,9 +27,10 @@ class SolverOptions:
     exact_switch: float = 1e-1  # use the exact Hessian after a full step with l1 violation below this (relative)
     skip_failed_exact: bool = True
     elastic_weight: float = 1e2  # l1 weight of the elastic slacks, times max(1, |grad P|_inf)
-    # the exact model's concave curvature of the pair terms and keep-out rows; without it
-    # the model is Gauss-Newton there (converges linearly, but Clarabel solves it reliably)
-    pair_curvature: bool = True
+    # share of the concave curvature of the pair terms and keep-out rows in the exact model,
+    # in [0, 1]: 1 exact (quadratic convergence), 0 Gauss-Newton there (linear convergence,
+    # but Clarabel fails far less often on the QPs)
+    pair_curvature: float = 1.0
     augmentation: float = 1e3  # rho of the rho * Jc^T Jc term added to the exact Hessian
     local_acceptance: float = 0.5  # take a full exact step that multiplies the KKT residual by at most this (1: never)
     merit_penalty_init: float = 10.0
@@ -46,7 +47,10 @@ class SolverOptions:
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.type in ("int", "float") and (not np.isfinite(v) or v <= 0):
+            if f.name == "pair_curvature":
+                if not 0.0 <= v <= 1.0:
+                    raise ValueError(f"SolverOptions.pair_curvature: must be in [0, 1], got {v}")
+            elif f.type in ("int", "float") and (not np.isfinite(v) or v <= 0):
                 raise ValueError(f"SolverOptions.{f.name}: must be positive and finite, got {v}")
 
     @classmethod

@@ -1,8 +1,9 @@
 """Sequential quadratic programming on the weighted-potential problem.
 
 Each iteration linearises dynamics and constraints, takes the exact Lagrangian Hessian near
-the solution (or, with `pair_curvature` off, the exact one less the concave curvature of the
-pair terms and keep-out rows) and one convexified per (player, knot) block far from it, solves the QP with
+the solution (optionally with the concave curvature of the pair terms and keep-out rows
+damped: `pair_curvature`) and one convexified per (player, knot) block far from it, solves
+the QP with
 Clarabel's interior-point method (direct sparse API, one persistent solver per problem shape
 whose data are updated in place), and globalises with a backtracking line search on the l1
 exact-penalty merit function; near the solution a full exact step that cuts the KKT residual
@@ -227,7 +228,8 @@ def solve_game(
             qp.set_tolerance(tol)  # set every time: the workspaces are shared between solves
         ok = False
         if use_exact:
-            sol = qp_exact.solve(lin.H_exact if options.pair_curvature else lin.H_mid, lin.grad, lin.A_vals, bvec)
+            H = lin.H_exact if options.pair_curvature == 1.0 else lin.H_damped(options.pair_curvature)
+            sol = qp_exact.solve(H, lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
             ok = sol.ok
             d = sol.x

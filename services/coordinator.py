@@ -92,6 +92,10 @@ class CoordinatorCore:
         self.plan_warm: tuple[np.ndarray, np.ndarray] | None = None
         self.plan_duals: tuple[np.ndarray, np.ndarray] | None = None
         self.sigma_warm: list | None = None
+        # ((X, U), duals) of the last plan, from the state it was solved at: the next step's
+        # sigma-point games start there too, at the belief mean, so it warm-starts those
+        # that have no warm start of their own (the first step's, a failed one's)
+        self.plan_here: tuple | None = None
 
     @property
     def estimates(self) -> bool:
@@ -101,6 +105,11 @@ class CoordinatorCore:
         if self.method == "oracle":
             return self.theta_true
         return self.est.space.theta(self.belief.mean, self.robot_theta)
+
+    def _sigma_starts(self) -> list:
+        own = self.sigma_warm or []
+        n = 2 * self.est.space.q + 1
+        return [own[i] if i < len(own) and own[i] is not None else self.plan_here for i in range(n)]
 
     def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = ()):
         rep = self.solve_batch(list(b.jobs) + list(extra))
@@ -127,7 +136,7 @@ class CoordinatorCore:
         planned = None
         if self.estimates:
             if self.prev_x is not None:
-                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm)
+                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self._sigma_starts())
                 extra = ()
                 if self.method == "lucidgames":
                     # the paper's order: plan at the current belief mean, then update it, so
@@ -176,14 +185,17 @@ class CoordinatorCore:
         # an unconverged plan from this state still beats an old one, unless it is far off
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
             u = sol.U[0, 0].copy()
+            self.plan_here = ((sol.X, sol.U), None if sol.dual_dynamics is None else (sol.dual_dynamics, sol.dual_inequality))
             self.plan_warm = dynamics.shift_plan(sol.X, sol.U, self.spec.dt)
             self.plan_duals = (None if sol.dual_dynamics is None else
                                shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
         elif self.plan_warm is not None:
+            self.plan_here = None
             u = self.plan_warm[1][0, 0].copy()  # keep following the previous plan
             self.plan_warm = dynamics.shift_plan(*self.plan_warm, self.spec.dt)
             self.plan_duals = None
         else:
+            self.plan_here = None
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
         self.prev_x, self.prev_u, self.prev_step = x, u, obs.step
         return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,

@@ -5,7 +5,10 @@ live worker with at most `max_in_flight` games in flight per worker. A game whos
 with no reply (the worker died, or the query timed out) is re-dispatched, up to
 `max_attempts` times; replies are de-duplicated by game id, since a re-dispatched game can
 be answered twice. An error reply (the worker refused the request) fails that game at once:
-sending the same bytes elsewhere would fail the same way.
+sending the same bytes elsewhere would fail the same way. At the end of a batch a worker
+that has run dry gets a copy of a game still queued behind another on a busy worker (a
+backup task): the first answer counts, so a batch is not held up by the order games were
+handed out in.
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ class DispatchOptions:
     max_attempts: int = 5
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
     suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
+    # once nothing is left to send, an idle worker also gets a copy of a game queued behind
+    # another on a busy worker; the first answer counts
+    backup_tail: bool = True
 
     def __post_init__(self):
         if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0:
@@ -53,6 +59,7 @@ class BatchReport:
     by_worker: dict[str, int] = field(default_factory=dict)
     worker_solve_time_s: float = 0.0  # sum of the workers' own solve times
     round_trip_s: dict[str, float] = field(default_factory=dict)  # send of the answered attempt -> reply
+    backups: int = 0  # copies sent to idle workers at the end of the batch
 
 
 class Dispatcher:
@@ -122,8 +129,23 @@ class Dispatcher:
         suspect_until: dict[str, float] = {}
         last_worker_seen = time.monotonic()
 
+        backed_up: set[str] = set()
+
         def fail(gid: str, why: str):
             results.setdefault(gid, GameResult(gid, "error", error=why))
+
+        def send(gid: str, wid: str, attempt: int):
+            token = next(self._seq)
+            in_flight[token] = (gid, wid, attempt)
+            sent_at[token] = time.perf_counter()
+            load[wid] = load.get(wid, 0) + 1
+            payload = encode_solve_request(SolveRequest(f"{batch}-{token}", (by_id[gid],)))
+            handler = direct_callback(
+                lambda reply, tk=token: events.put(("reply", tk, reply)),
+                lambda tk=token: events.put(("done", tk, None)),
+            )
+            self.session.get(keys.worker_solve(self.ns, wid), handler, payload=payload,
+                             timeout=opt.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"))
 
         while len(results) < len(jobs):
             live = self.live_workers()
@@ -142,18 +164,20 @@ class Dispatcher:
                 if load.get(wid, 0) >= opt.max_in_flight:
                     break
                 pending.popleft()
-                token = next(self._seq)
-                in_flight[token] = (gid, wid, attempt)
-                sent_at[token] = time.perf_counter()
-                load[wid] = load.get(wid, 0) + 1
-                payload = encode_solve_request(SolveRequest(f"{batch}-{token}", (by_id[gid],)))
-                handler = direct_callback(
-                    lambda reply, tk=token: events.put(("reply", tk, reply)),
-                    lambda tk=token: events.put(("done", tk, None)),
-                )
-                self.session.get(keys.worker_solve(self.ns, wid), handler, payload=payload,
-                                 timeout=opt.query_timeout_s,
-                                 encoding=zenoh.Encoding("application/msgpack"))
+                send(gid, wid, attempt)
+            if opt.backup_tail and live and not any(g not in results for g, _ in pending):
+                now = time.monotonic()
+                for idle in [w for w in live if load.get(w, 0) == 0 and suspect_until.get(w, 0.0) <= now]:
+                    # the game sent last to a worker with two or more in flight waits behind
+                    # another one there; sent to the idle worker too, it may be done sooner
+                    queued = None
+                    for gid, wid, attempt in in_flight.values():  # in the order sent
+                        if wid != idle and load.get(wid, 0) >= 2 and gid not in results and gid not in backed_up:
+                            queued = (gid, attempt)
+                    if queued is None:
+                        break
+                    backed_up.add(queued[0])
+                    send(queued[0], idle, queued[1])
             if not live and time.monotonic() - last_worker_seen > opt.no_worker_timeout_s:
                 for gid, _ in pending:
                     fail(gid, "no live worker")
@@ -195,4 +219,5 @@ class Dispatcher:
                     fail(gid, f"no reply after {attempt} attempts")
         failed = sum(1 for r in results.values() if r.status == "error")
         solve_s = sum(r.solve_time_s for r in results.values())
-        return BatchReport(results, len(jobs), redispatched, failed, time.perf_counter() - t0, by_worker, solve_s, round_trip)
+        return BatchReport(results, len(jobs), redispatched, failed, time.perf_counter() - t0, by_worker, solve_s, round_trip,
+                           len(backed_up))

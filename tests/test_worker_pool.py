@@ -42,6 +42,31 @@ def test_batch_on_two_workers_equals_in_process():
         np.testing.assert_allclose(remote.U, local.U, atol=1e-12)
 
 
+def test_an_idle_worker_takes_a_copy_of_a_queued_game():
+    """One long game and short ones on two workers, two in flight each: the short ones run
+    out while the game queued behind the long one still waits, so the idle worker is sent
+    a copy; every game keeps its in-process answer and is counted once."""
+    ns, ep = unique_namespace(), free_endpoint()
+    long = _jobs(1, players=4, scenario="overtaking")  # cold, tens of iterations
+    short = [GameJob(f"s{j.id}", j.problem) for j in _jobs(3)]
+    jobs = [long[0]] + short
+    with host_session(ep) as s, workers(2, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(2, 30.0)
+        d.solve(_jobs(2), batch="warmup")  # imports and workspaces, so timing is the games'
+        rep = d.solve(jobs)
+        plain = Dispatcher(s, ns, DispatchOptions(backup_tail=False))
+        try:
+            rep_plain = plain.solve(jobs)
+        finally:
+            plain.close()
+    assert rep.backups >= 1 and rep_plain.backups == 0
+    assert rep.failed == 0 and set(rep.results) == {j.id for j in jobs}
+    assert sum(rep.by_worker.values()) == len(jobs)
+    for j in jobs:
+        local = solve_game(j.problem, j.warm_start, j.options)
+        np.testing.assert_array_equal(rep.results[j.id].U, local.U)
+
+
 def test_worker_killed_mid_batch_loses_no_game():
     ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(60, players=4, scenario="overtaking")  # 1-3 s of work for two workers

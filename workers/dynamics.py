@@ -11,6 +11,8 @@ Arrays broadcast over any leading axes: x (..., 4), u (..., 2).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 _C = np.array([1.0, 4.0, 1.0])
@@ -39,24 +41,7 @@ def step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
 
 def step_jacobians(x: np.ndarray, u: np.ndarray, dt: float):
     """Jacobians of `step`: A = df/dx (..., 4, 4), B = df/du (..., 4, 2)."""
-    s, _, g, w, c, sn = _stages(x, u, dt)
-    lead = x.shape[:-1]
-    A = np.zeros(lead + (4, 4))
-    A[..., 0, 0] = 1.0
-    A[..., 1, 1] = 1.0
-    A[..., 2, 2] = 1.0
-    A[..., 3, 3] = 1.0
-    A[..., 0, 2] = -np.sum(g * sn, axis=-1)
-    A[..., 1, 2] = np.sum(g * c, axis=-1)
-    A[..., 0, 3] = np.sum(w * c, axis=-1)
-    A[..., 1, 3] = np.sum(w * sn, axis=-1)
-    B = np.zeros(lead + (4, 2))
-    B[..., 0, 0] = -np.sum(g * s * sn, axis=-1)
-    B[..., 1, 0] = np.sum(g * s * c, axis=-1)
-    B[..., 0, 1] = np.sum(w * s * c, axis=-1)
-    B[..., 1, 1] = np.sum(w * s * sn, axis=-1)
-    B[..., 2, 0] = dt
-    B[..., 3, 1] = dt
+    _, A, B, _ = step_derivatives(x, u, None, dt)
     return A, B
 
 
@@ -65,20 +50,64 @@ def step_hessian_weighted(x: np.ndarray, u: np.ndarray, lam: np.ndarray, dt: flo
 
     lam (..., 4); only the position rows of f are nonlinear, so lam[..., 2:] is unused.
     """
-    s, _, g, w, c, sn = _stages(x, u, dt)
+    return step_derivatives(x, u, lam, dt)[3]
+
+
+@lru_cache(maxsize=16)
+def _moments(dt: float):
+    """Stage times s (3,), [1, s] (3, 2), [w, w s] (3, 2) and [1, s, s^2] (3, 3)."""
+    s = np.array([0.0, 0.5 * dt, dt])
+    w = (dt / 6.0) * _C
+    return s, np.stack([np.ones(3), s], 1), np.stack([w, w * s], 1), np.stack([np.ones(3), s, s * s], 1)
+
+
+def step_derivatives(x: np.ndarray, u: np.ndarray, lam: np.ndarray | None, dt: float):
+    """`step`, its Jacobians A (..., 4, 4), B (..., 4, 2) and, with lam (..., 4), the
+    weighted Hessian of `step_hessian_weighted` (else None), from one set of stage values:
+    every entry is a sum over the three Simpson stages, taken as one matrix product."""
+    s, S1, W1, S2 = _moments(float(dt))
+    psi, v = x[..., 2:3], x[..., 3:4]
+    om, a = u[..., 0:1], u[..., 1:2]
+    th = psi + om * s  # (..., 3)
+    g = (dt / 6.0) * _C * (v + a * s)  # weighted speed at each stage
+    c, sn = np.cos(th), np.sin(th)
+    gc, gs = (g * c) @ S1, (g * sn) @ S1  # (..., 2): sum_k g c, sum_k g c s
+    wc, ws = c @ W1, sn @ W1  # sum_k w c, sum_k w c s
+    lead = x.shape[:-1]
+    f = np.empty(lead + (4,))
+    f[..., 0] = x[..., 0] + gc[..., 0]
+    f[..., 1] = x[..., 1] + gs[..., 0]
+    f[..., 2] = x[..., 2] + dt * u[..., 0]
+    f[..., 3] = x[..., 3] + dt * u[..., 1]
+    A = np.zeros(lead + (4, 4))
+    A[..., [0, 1, 2, 3], [0, 1, 2, 3]] = 1.0
+    A[..., 0, 2] = -gs[..., 0]
+    A[..., 1, 2] = gc[..., 0]
+    A[..., 0, 3] = wc[..., 0]
+    A[..., 1, 3] = ws[..., 0]
+    B = np.zeros(lead + (4, 2))
+    B[..., 0, 0] = -gs[..., 1]
+    B[..., 1, 0] = gc[..., 1]
+    B[..., 0, 1] = wc[..., 1]
+    B[..., 1, 1] = ws[..., 1]
+    B[..., 2, 0] = dt
+    B[..., 3, 1] = dt
+    if lam is None:
+        return f, A, B, None
     lx, ly = lam[..., 0:1], lam[..., 1:2]
-    # second derivatives of g*cos(th) (x row) and g*sin(th) (y row); th = psi + om*s,
-    # g = w*(v + a*s): d/dpsi th = 1, d/dom th = s, d/dv g = w, d/da g = w*s.
-    cc = lx * c + ly * sn  # combination of cos-like terms
-    ss = -lx * sn + ly * c  # derivative of the combination w.r.t. th
-    dth = np.stack([np.ones_like(s), np.zeros_like(s), s, np.zeros_like(s)])  # (4, 3)
-    dg = np.stack([np.zeros_like(s), np.ones_like(s), np.zeros_like(s), s])  # (4, 3) times w
-    # d2/dwi dwj [g * F(th)] = g F'' dthi dthj + w (dgi dthj + dgj dthi) F'
-    gF2 = -g * cc  # g * F''(th)
-    wF1 = w * ss  # w * F'(th)
-    H = np.einsum("...k,ik,jk->...ij", gF2, dth, dth)
-    cross = np.einsum("...k,ik,jk->...ij", wF1, dg, dth)
-    return H + cross + np.swapaxes(cross, -1, -2)
+    # d2/dwi dwj [g F(th)], F = lx cos + ly sin, th = psi + om s, g = w (v + a s):
+    # g F'' dth_i dth_j + w F' (dg_i dth_j + dg_j dth_i), dth = (1, 0, s, 0), dg = (0, 1, 0, s)
+    m2 = (-g * (lx * c + ly * sn)) @ S2  # sum_k g F'' * (1, s, s^2)
+    m1 = ((-lx * sn + ly * c) * (dt / 6.0) * _C) @ S2  # sum_k w F' * (1, s, s^2)
+    H = np.zeros(lead + (4, 4))
+    H[..., 0, 0] = m2[..., 0]
+    H[..., 0, 2] = H[..., 2, 0] = m2[..., 1]
+    H[..., 2, 2] = m2[..., 2]
+    H[..., 0, 1] = H[..., 1, 0] = m1[..., 0]
+    H[..., 0, 3] = H[..., 3, 0] = m1[..., 1]
+    H[..., 1, 2] = H[..., 2, 1] = m1[..., 1]
+    H[..., 2, 3] = H[..., 3, 2] = m1[..., 2]
+    return f, A, B, H
 
 
 def rollout(x0: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:

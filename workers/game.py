@@ -52,27 +52,25 @@ class Road:
     steps: tuple[Step, ...] = ()
     lane_width: float = 3.6  # [m]
 
-    def lower(self, px: np.ndarray):
-        """Lower edge [m] and its slope d(lower)/d(px) [-] at px [m]; any shape."""
+    def lower(self, px: np.ndarray, curvature: bool = False):
+        """Lower edge [m] and its slope d(lower)/d(px) [-] at px [m], any shape; with
+        curvature, also d^2(lower)/d(px)^2 [1/m] (0 outside the steps)."""
         y = np.full(np.shape(px), float(self.y_base))
         dy = np.zeros(np.shape(px))
+        d2 = np.zeros(np.shape(px)) if curvature else None
         for s in self.steps:
             L = s.x_end - s.x_start
             t = np.clip((px - s.x_start) / L, 0.0, 1.0)
-            y = y + s.height * (3 * t**2 - 2 * t**3)
-            inside = (px > s.x_start) & (px < s.x_end)
-            dy = dy + np.where(inside, s.height * (6 * t - 6 * t**2) / L, 0.0)
-        return y, dy
+            tt = t * t
+            y += s.height * (3.0 * tt - 2.0 * tt * t)
+            dy += (6.0 * s.height / L) * (t - tt)  # zero where t is clipped
+            if curvature:
+                d2 += np.where((t > 0.0) & (t < 1.0), (6.0 * s.height / L**2) * (1.0 - 2.0 * t), 0.0)
+        return (y, dy, d2) if curvature else (y, dy)
 
     def lower_curvature(self, px: np.ndarray) -> np.ndarray:
         """d^2(lower)/d(px)^2 [1/m] at px [m]."""
-        d2 = np.zeros(np.shape(px))
-        for s in self.steps:
-            L = s.x_end - s.x_start
-            t = (px - s.x_start) / L
-            inside = (px > s.x_start) & (px < s.x_end)
-            d2 = d2 + np.where(inside, s.height * (6 - 12 * t) / L**2, 0.0)
-        return d2
+        return self.lower(px, curvature=True)[2]
 
 
 @dataclass(frozen=True)

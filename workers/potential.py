@@ -268,11 +268,11 @@ def _pair_geometry(X: np.ndarray, L: Layout, problem: GameProblem):
     return d, n, rsum
 
 
-def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem, d, rsum):
+def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem, d, rsum, curvature=False):
     spec = problem.spec
     r = np.asarray(spec.radii)[:, None]
     px, py, v = X[:, 1:, 0], X[:, 1:, 1], X[:, 1:, 3]
-    low, dlow = spec.road.lower(px)
+    low, dlow, *d2low = spec.road.lower(px, curvature)
     parts = [(d - rsum).ravel(), (spec.road.y_max - r - py).ravel(), (py - r - low).ravel()]
     ko_geom = None
     ko = problem.keep_out
@@ -286,7 +286,7 @@ def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem,
     om, a = U[:, :, 0].ravel(), U[:, :, 1].ravel()
     vv = v.ravel()
     parts += [b.yaw_rate_max - om, om + b.yaw_rate_max, b.accel_max - a, a - b.accel_min, vv, b.speed_max - vv]
-    return np.concatenate(parts), dlow, ko_geom
+    return np.concatenate(parts), (dlow, *d2low), ko_geom
 
 
 def evaluate(problem: GameProblem, z: np.ndarray) -> Evaluation:
@@ -330,14 +330,16 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     np.add.at(grad, L.ix[L.pj, :, 0:2], -gp)
     # dynamics
     xk, uk = X[:, :-1], U
-    c = (X[:, 1:] - dynamics.step(xk, uk, dt)).transpose(1, 0, 2).ravel()
-    Ad, Bd = dynamics.step_jacobians(xk, uk, dt)
+    ym = y.reshape(T, M, 4).transpose(1, 0, 2)
+    fk, Ad, Bd, curv = dynamics.step_derivatives(xk, uk, ym, dt)
+    c = (X[:, 1:] - fk).transpose(1, 0, 2).ravel()
+    curv = -curv  # (M, T, 4, 4) over (psi, v, om, a)
     eq_vals = np.concatenate([
         np.ones(L.neq),
         -Ad[:, 1:, L.a_ent[:, 0], L.a_ent[:, 1]].ravel(),
         -Bd[:, :, L.b_ent[:, 0], L.b_ent[:, 1]].ravel(),
     ])
-    g, dlow, ko_geom = _inequalities(X, U, L, problem, d, rsum)
+    g, (dlow, *d2low), ko_geom = _inequalities(X, U, L, problem, d, rsum, curvature=bool(spec.road.steps))
     G_parts = [n[..., 0].ravel(), n[..., 1].ravel(), -n[..., 0].ravel(), -n[..., 1].ravel(),
                -np.ones(M * T), -dlow.ravel(), np.ones(M * T)]
     if ko_geom is not None:
@@ -357,9 +359,7 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
         start = r.collision + r.road_upper
         mu_low = mu[start: start + r.road_lower].reshape(M, T)
         diag_exact = diag.copy()
-        diag_exact[L.ix[:, :, 0]] += mu_low * spec.road.lower_curvature(X[:, 1:, 0])
-    ym = y.reshape(T, M, 4).transpose(1, 0, 2)
-    curv = -dynamics.step_hessian_weighted(xk, uk, ym, dt)  # (M, T, 4, 4) over (psi, v, om, a)
+        diag_exact[L.ix[:, :, 0]] += mu_low * d2low[0]
     blk = curv[:, 1:].copy()
     idx = np.arange(4)
     blk[..., idx, idx] += np.concatenate([Q[:, :-1, 2:4], R[:, :, :].repeat(T - 1, 1)], -1)
@@ -372,7 +372,11 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     # d2 ||dp|| = (I - n n^T) / d on dp = p_i - p_j; penalty weight -2 gap, constraint -mu
     Kt = (np.eye(2) - n[..., :, None] * n[..., None, :]) / np.maximum(d, 1e-9)[..., None, None]
     Kt = Kt * (-2.0 * gap - mu_col)[..., None, None]
-    pen_exact = pen_gn + np.block([[Kt, -Kt], [-Kt, Kt]])
+    pen_exact = pen_gn.copy()
+    pen_exact[..., :2, :2] += Kt
+    pen_exact[..., 2:, 2:] += Kt
+    pen_exact[..., :2, 2:] -= Kt
+    pen_exact[..., 2:, :2] -= Kt
     ko_hess = np.zeros((0,))
     if ko_geom is not None:
         # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu: (T, 2, 2)

@@ -34,7 +34,7 @@ from workers.sqp import solve_game
 
 from .dispatch import BatchReport
 from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch
-from .planner import Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
+from .planner import BRAKE_DECEL, Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # Games in the loop are warm-started every 0.15 s and only need their predictions to well
@@ -43,10 +43,10 @@ METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # five (a real-time-iteration regime; the estimates were measured unchanged). A game still
 # unsolved after 20 iterations would stall its whole batch: it is reported as not solved
 # and handled by the estimator's policy instead. QPs solved to 1e-6 rather than 1e-8 save
-# interior-point iterations and lose nothing at these tolerances. With half the concave
-# curvature of the pair terms Clarabel fails on 1 QP in 40 instead of 1 in 7 (a failure
-# costs a fallback QP), for 15-25 % less solve time at these tolerances (none of it: 1 in
-# 1000, but linear convergence); the tight default keeps it all for quadratic convergence.
+# interior-point iterations and lose nothing at these tolerances. With half of the concave
+# curvature of the pair terms Clarabel fails on 1 QP in 40 instead of 1 in 7 (each failure
+# costs a fallback QP): 10-25 % less solve time at these tolerances. With none of it the QPs
+# fail even less but convergence is linear and slower; the tight default keeps all of it.
 LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
                             max_iterations=20, qp_tolerance=1e-6, pair_curvature=0.5)
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
@@ -92,10 +92,6 @@ class CoordinatorCore:
         self.plan_warm: tuple[np.ndarray, np.ndarray] | None = None
         self.plan_duals: tuple[np.ndarray, np.ndarray] | None = None
         self.sigma_warm: list | None = None
-        # ((X, U), duals) of the last plan, from the state it was solved at: the next step's
-        # sigma-point games start there too, at the belief mean, so it warm-starts those
-        # that have no warm start of their own (the first step's, a failed one's)
-        self.plan_here: tuple | None = None
 
     @property
     def estimates(self) -> bool:
@@ -105,11 +101,6 @@ class CoordinatorCore:
         if self.method == "oracle":
             return self.theta_true
         return self.est.space.theta(self.belief.mean, self.robot_theta)
-
-    def _sigma_starts(self) -> list:
-        own = self.sigma_warm or []
-        n = 2 * self.est.space.q + 1
-        return [own[i] if i < len(own) and own[i] is not None else self.plan_here for i in range(n)]
 
     def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = ()):
         rep = self.solve_batch(list(b.jobs) + list(extra))
@@ -136,7 +127,7 @@ class CoordinatorCore:
         planned = None
         if self.estimates:
             if self.prev_x is not None:
-                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self._sigma_starts())
+                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm)
                 extra = ()
                 if self.method == "lucidgames":
                     # the paper's order: plan at the current belief mean, then update it, so
@@ -177,30 +168,67 @@ class CoordinatorCore:
                     keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc, x[0])
                 sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver, self.plan_duals)
                 if keep is not None and not sol.solved:
+                    # the ellipses always admit braking straight ahead (shrink_to_admit): try
+                    # again from that manoeuvre before giving them up
+                    again = solve_game(GameProblem(self.spec, x, theta, keep),
+                                       braking_start(self.spec, x, prediction_of(self.plan_warm, x, self.spec)),
+                                       self.solver)
+                    if again.solved:
+                        sol = again
+                if keep is not None and not sol.solved:
                     fallback = True  # ellipses made the plan infeasible: plan without them this step
                     sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)
+                    if not sol.solved:
+                        # no plan with or without the ellipses: brake straight ahead, the
+                        # manoeuvre they leave open, rather than follow an unconverged iterate
+                        sol = _braking_plan(self.spec, x)
                 sol = _Plan.of(sol)
             prediction = sol.X
         games += planned is None
         # an unconverged plan from this state still beats an old one, unless it is far off
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
             u = sol.U[0, 0].copy()
-            self.plan_here = ((sol.X, sol.U), None if sol.dual_dynamics is None else (sol.dual_dynamics, sol.dual_inequality))
             self.plan_warm = dynamics.shift_plan(sol.X, sol.U, self.spec.dt)
             self.plan_duals = (None if sol.dual_dynamics is None else
                                shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
         elif self.plan_warm is not None:
-            self.plan_here = None
             u = self.plan_warm[1][0, 0].copy()  # keep following the previous plan
             self.plan_warm = dynamics.shift_plan(*self.plan_warm, self.spec.dt)
             self.plan_duals = None
         else:
-            self.plan_here = None
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
         self.prev_x, self.prev_u, self.prev_step = x, u, obs.step
         return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
                           sol.status, fallback)
+
+
+def prediction_of(warm: tuple[np.ndarray, np.ndarray] | None, x: np.ndarray, spec: GameSpec) -> np.ndarray:
+    """Joint states (M, N, 4) for the agents' part of a start: the previous plan's, else
+    constant velocity from x."""
+    if warm is not None:
+        return warm[0]
+    return dynamics.rollout(x, np.zeros((x.shape[0], spec.n_knots - 1, 2)), spec.dt)
+
+
+def braking_start(spec: GameSpec, x: np.ndarray, X_agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A start (X (M, N, 4), U (M, N-1, 2)): the robot braking straight ahead at BRAKE_DECEL
+    to a stop, the agents as in X_agents."""
+    M, N = spec.n_players, spec.n_knots
+    U = np.zeros((M, N - 1, 2))
+    v, t = max(float(x[0, 3]), 0.0), spec.dt * np.arange(N - 1)
+    # decelerate while the speed lasts, the last partial step at the rate that stops exactly
+    U[0, :, 1] = -np.clip((v - BRAKE_DECEL * t) / spec.dt, 0.0, BRAKE_DECEL)
+    X = np.array(X_agents, float, copy=True)
+    X[0] = dynamics.rollout(x[:1], U[:1], spec.dt)[0]
+    X[:, 0] = x
+    return X, U
+
+
+def _braking_plan(spec: GameSpec, x: np.ndarray) -> "_Plan":
+    """The robust planner's last resort (status "braking"); agents at constant velocity."""
+    X, U = braking_start(spec, x, prediction_of(None, x, spec))
+    return _Plan(X, U, "braking", 0.0, None, None)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,6 @@
 import numpy as np
 
-from protocol.messages import GameResult, Observation
-from services.coordinator import CoordinatorCore
-from services.dispatch import BatchReport
+from protocol.messages import GameResult
 from services.estimator import Estimator, EstimatorOptions
 from services.scenarios import make_scenario
 from workers import dynamics
@@ -81,28 +79,3 @@ def test_sigma_points_are_projected_to_valid_parameters_before_solving():
         th = j.problem.theta
         assert np.all(th[1:, 2] >= est.opts.gamma_min) and np.all(th[1:, 0] >= 0)
     assert np.any(b.sigma.points[:, 2] < 0), "the filter keeps the unprojected points"
-
-
-def test_first_sigma_point_games_start_from_the_last_plan():
-    """The first estimator step has no sigma-point solutions to warm-start from; the plan of
-    the step before was solved from the same state at the belief mean, the centre of the
-    sigma points, and is the start they get (fewer iterations than cold)."""
-    sc = make_scenario("merging", 2, 0)
-    batches = []
-
-    def solve_batch(jobs):
-        batches.append(jobs)
-        return BatchReport(_solve_all(jobs), len(jobs), 0, 0, 0.0)
-
-    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch)
-    out0 = core.step(Observation("demo", 0, 0.0, sc.x0))
-    x1 = dynamics.step(sc.x0, np.zeros((2, 2)), sc.spec.dt)
-    core.step(Observation("demo", 1, sc.spec.dt, x1))
-    sigma = [j for j in batches[0] if j.id.startswith("s")]
-    assert len(sigma) == 7
-    for j in sigma:
-        np.testing.assert_array_equal(j.warm_start[0], out0.prediction)
-        assert j.warm_duals is not None
-    warm = sum(_solve_all([j])[j.id].iterations for j in sigma)
-    cold = sum(solve_game(j.problem, None, j.options).iterations for j in sigma)
-    assert warm < cold, (warm, cold)

@@ -89,3 +89,45 @@ def pytest_approx(v):
     import pytest
 
     return pytest.approx(v, rel=1e-9)
+
+
+def test_braking_start_follows_the_braking_reference_the_ellipses_admit():
+    from services.coordinator import braking_start
+    from services.planner import BRAKE_DECEL, braking_reference
+
+    sc = make_scenario("overtaking", 3, 0)
+    spec = sc.spec
+    for v in (25.0, 4.0):  # stops beyond the horizon / within it
+        x = sc.x0.copy()
+        x[0, 3] = v
+        X, U = braking_start(spec, x, constant_velocity_predictions(x, spec.n_knots, spec.dt))
+        ref = braking_reference(x[0], spec.n_knots, spec.dt)
+        t = spec.dt * np.arange(1, spec.n_knots)
+        before = t <= v / BRAKE_DECEL  # knots reached while still braking at the full rate
+        np.testing.assert_allclose(X[0, 1:, :2][before], ref[before], atol=1e-9)  # RK4 is exact here
+        assert np.all(np.diff(X[0, :, 3]) <= 1e-12) and np.all(X[0, :, 3] >= -1e-12)
+        assert np.all(U[0, :, 1] >= -BRAKE_DECEL - 1e-12) and np.all(U[0, :, 0] == 0.0)
+        np.testing.assert_array_equal(X[1:], constant_velocity_predictions(x, spec.n_knots, spec.dt)[1:])
+
+
+def test_robust_planner_brakes_when_no_plan_converges():
+    """A plan solver that cannot converge (one iteration allowed) leaves the robust planner
+    without a plan with or without ellipses: it brakes straight ahead instead of following
+    an unconverged iterate. (The sigma-point games, on the pool, converge.)"""
+    from protocol.messages import GameResult, Observation
+    from services.coordinator import CoordinatorCore
+    from services.dispatch import BatchReport
+    from services.planner import BRAKE_DECEL
+    from workers.solution import SolverOptions
+
+    sc = make_scenario("overtaking", 3, 2)
+
+    def solve_batch(jobs):
+        return BatchReport({j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start))
+                            for j in jobs}, len(jobs), 0, 0, 0.0)
+
+    core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, solver=SolverOptions(max_iterations=1))
+    out = core.step(Observation("demo", 0, 0.0, sc.x0))
+    assert out.ellipses is not None
+    assert out.plan_status == "braking" and out.robust_fallback
+    np.testing.assert_allclose(out.u, [0.0, -BRAKE_DECEL])

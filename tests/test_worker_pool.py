@@ -47,8 +47,9 @@ def test_an_idle_worker_takes_a_copy_of_a_queued_game():
     out while the game queued behind the long one still waits, so the idle worker is sent
     a copy; every game keeps its in-process answer and is counted once."""
     ns, ep = unique_namespace(), free_endpoint()
-    long = _jobs(1, players=4, scenario="overtaking")  # cold, tens of iterations
-    short = [GameJob(f"s{j.id}", j.problem) for j in _jobs(3)]
+    sc = make_scenario("overtaking", 4, 2)
+    long = [GameJob("long", GameProblem(sc.spec, sc.x0, sc.theta))]  # cold: some 40 iterations
+    short = [GameJob(f"s{j.id}", j.problem) for j in _jobs(3, players=2)]  # a few iterations each
     jobs = [long[0]] + short
     with host_session(ep) as s, workers(2, ns, ep), Dispatcher(s, ns) as d:
         assert d.wait_for_workers(2, 30.0)

@@ -272,7 +272,7 @@ def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem,
     spec = problem.spec
     r = np.asarray(spec.radii)[:, None]
     px, py, v = X[:, 1:, 0], X[:, 1:, 1], X[:, 1:, 3]
-    low, dlow, *d2low = spec.road.lower(px, curvature)
+    low, dlow, d2low = spec.road.lower(px, curvature) if curvature else (*spec.road.lower(px), None)
     parts = [(d - rsum).ravel(), (spec.road.y_max - r - py).ravel(), (py - r - low).ravel()]
     ko_geom = None
     ko = problem.keep_out
@@ -286,7 +286,7 @@ def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem,
     om, a = U[:, :, 0].ravel(), U[:, :, 1].ravel()
     vv = v.ravel()
     parts += [b.yaw_rate_max - om, om + b.yaw_rate_max, b.accel_max - a, a - b.accel_min, vv, b.speed_max - vv]
-    return np.concatenate(parts), (dlow, *d2low), ko_geom
+    return np.concatenate(parts), dlow, d2low, ko_geom
 
 
 def evaluate(problem: GameProblem, z: np.ndarray) -> Evaluation:
@@ -299,7 +299,7 @@ def evaluate(problem: GameProblem, z: np.ndarray) -> Evaluation:
     eta = problem.spec.weights.eta
     val += np.sum(np.maximum(0.0, eta * rsum - d) ** 2)
     c = (X[:, 1:] - dynamics.step(X[:, :-1], U, problem.spec.dt)).transpose(1, 0, 2).ravel()
-    g, _, _ = _inequalities(X, U, L, problem, d, rsum)
+    g, _, _, _ = _inequalities(X, U, L, problem, d, rsum)
     return Evaluation(float(val), c, g)
 
 
@@ -339,7 +339,7 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
         -Ad[:, 1:, L.a_ent[:, 0], L.a_ent[:, 1]].ravel(),
         -Bd[:, :, L.b_ent[:, 0], L.b_ent[:, 1]].ravel(),
     ])
-    g, (dlow, *d2low), ko_geom = _inequalities(X, U, L, problem, d, rsum, curvature=bool(spec.road.steps))
+    g, dlow, d2low, ko_geom = _inequalities(X, U, L, problem, d, rsum, curvature=bool(spec.road.steps))
     G_parts = [n[..., 0].ravel(), n[..., 1].ravel(), -n[..., 0].ravel(), -n[..., 1].ravel(),
                -np.ones(M * T), -dlow.ravel(), np.ones(M * T)]
     if ko_geom is not None:
@@ -359,7 +359,7 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
         start = r.collision + r.road_upper
         mu_low = mu[start: start + r.road_lower].reshape(M, T)
         diag_exact = diag.copy()
-        diag_exact[L.ix[:, :, 0]] += mu_low * d2low[0]
+        diag_exact[L.ix[:, :, 0]] += mu_low * d2low
     blk = curv[:, 1:].copy()
     idx = np.arange(4)
     blk[..., idx, idx] += np.concatenate([Q[:, :-1, 2:4], R[:, :, :].repeat(T - 1, 1)], -1)

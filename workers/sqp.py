@@ -3,11 +3,10 @@
 Each iteration linearises dynamics and constraints, takes the exact Lagrangian Hessian near
 the solution (optionally with the concave curvature of the pair terms and keep-out rows
 damped: `pair_curvature`) and one convexified per (player, knot) block far from it, solves
-the QP with
-Clarabel's interior-point method (direct sparse API, one persistent solver per problem shape
-whose data are updated in place), and globalises with a backtracking line search on the l1
-exact-penalty merit function; near the solution a full exact step that cuts the KKT residual
-is taken as it is.
+the QP with Clarabel's interior-point method (direct sparse API, one persistent solver per
+problem shape whose data are updated in place, to a tolerance that follows the KKT
+residual), and globalises with a backtracking line search on the l1 exact-penalty merit
+function; near the solution a full exact step that cuts the KKT residual is taken as it is.
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ from workers.sqp import solve_game
 
 from .dispatch import BatchReport
 from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch
-from .planner import BRAKE_DECEL, Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
+from .planner import Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # Games in the loop are warm-started every 0.15 s and only need their predictions to well
@@ -168,20 +168,8 @@ class CoordinatorCore:
                     keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc, x[0])
                 sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver, self.plan_duals)
                 if keep is not None and not sol.solved:
-                    # the ellipses always admit braking straight ahead (shrink_to_admit): try
-                    # again from that manoeuvre before giving them up
-                    again = solve_game(GameProblem(self.spec, x, theta, keep),
-                                       braking_start(self.spec, x, prediction_of(self.plan_warm, x, self.spec)),
-                                       self.solver)
-                    if again.solved:
-                        sol = again
-                if keep is not None and not sol.solved:
                     fallback = True  # ellipses made the plan infeasible: plan without them this step
                     sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)
-                    if not sol.solved:
-                        # no plan with or without the ellipses: brake straight ahead, the
-                        # manoeuvre they leave open, rather than follow an unconverged iterate
-                        sol = _braking_plan(self.spec, x)
                 sol = _Plan.of(sol)
             prediction = sol.X
         games += planned is None
@@ -201,34 +189,6 @@ class CoordinatorCore:
         return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
                           sol.status, fallback)
-
-
-def prediction_of(warm: tuple[np.ndarray, np.ndarray] | None, x: np.ndarray, spec: GameSpec) -> np.ndarray:
-    """Joint states (M, N, 4) for the agents' part of a start: the previous plan's, else
-    constant velocity from x."""
-    if warm is not None:
-        return warm[0]
-    return dynamics.rollout(x, np.zeros((x.shape[0], spec.n_knots - 1, 2)), spec.dt)
-
-
-def braking_start(spec: GameSpec, x: np.ndarray, X_agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A start (X (M, N, 4), U (M, N-1, 2)): the robot braking straight ahead at BRAKE_DECEL
-    to a stop, the agents as in X_agents."""
-    M, N = spec.n_players, spec.n_knots
-    U = np.zeros((M, N - 1, 2))
-    v, t = max(float(x[0, 3]), 0.0), spec.dt * np.arange(N - 1)
-    # decelerate while the speed lasts, the last partial step at the rate that stops exactly
-    U[0, :, 1] = -np.clip((v - BRAKE_DECEL * t) / spec.dt, 0.0, BRAKE_DECEL)
-    X = np.array(X_agents, float, copy=True)
-    X[0] = dynamics.rollout(x[:1], U[:1], spec.dt)[0]
-    X[:, 0] = x
-    return X, U
-
-
-def _braking_plan(spec: GameSpec, x: np.ndarray) -> "_Plan":
-    """The robust planner's last resort (status "braking"); agents at constant velocity."""
-    X, U = braking_start(spec, x, prediction_of(None, x, spec))
-    return _Plan(X, U, "braking", 0.0, None, None)
 
 
 @dataclass(frozen=True)

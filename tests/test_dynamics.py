@@ -49,3 +49,13 @@ def test_weighted_hessian_matches_finite_differences_of_jacobian():
             up[:, i - 2] += e; um[:, i - 2] -= e
         np.testing.assert_allclose(H[:, :, i], (lam_grad(xp, up) - lam_grad(xm, um)) / (2 * e), atol=1e-6)
     np.testing.assert_allclose(H, np.swapaxes(H, -1, -2), atol=1e-12)
+
+
+def test_step_derivatives_state_agrees_with_step():
+    """linearise takes the dynamics residual from step_derivatives, evaluate from step: two
+    codings of the same RK4 step (a sum over stages and a matrix product)."""
+    rng = np.random.default_rng(3)
+    x, u, lam = rng.normal(size=(3, 7, 4)), rng.normal(size=(3, 7, 2)), rng.normal(size=(3, 7, 4))
+    f, _, _, H = dynamics.step_derivatives(x, u, lam, 0.15)
+    np.testing.assert_allclose(f, dynamics.step(x, u, 0.15), rtol=0, atol=1e-12)
+    assert H is not None and dynamics.step_derivatives(x, u, None, 0.15)[3] is None

@@ -55,7 +55,8 @@ def step_hessian_weighted(x: np.ndarray, u: np.ndarray, lam: np.ndarray, dt: flo
 
 @lru_cache(maxsize=16)
 def _moments(dt: float):
-    """Stage times s (3,), [1, s] (3, 2), [w, w s] (3, 2) and [1, s, s^2] (3, 3)."""
+    """Stage times s (3,), [1, s] (3, 2), [w, w s] (3, 2) and [1, s, s^2] (3, 3), w the
+    Simpson weights."""
     s = np.array([0.0, 0.5 * dt, dt])
     w = (dt / 6.0) * _C
     return s, np.stack([np.ones(3), s], 1), np.stack([w, w * s], 1), np.stack([np.ones(3), s, s * s], 1)
@@ -65,12 +66,8 @@ def step_derivatives(x: np.ndarray, u: np.ndarray, lam: np.ndarray | None, dt: f
     """`step`, its Jacobians A (..., 4, 4), B (..., 4, 2) and, with lam (..., 4), the
     weighted Hessian of `step_hessian_weighted` (else None), from one set of stage values:
     every entry is a sum over the three Simpson stages, taken as one matrix product."""
-    s, S1, W1, S2 = _moments(float(dt))
-    psi, v = x[..., 2:3], x[..., 3:4]
-    om, a = u[..., 0:1], u[..., 1:2]
-    th = psi + om * s  # (..., 3)
-    g = (dt / 6.0) * _C * (v + a * s)  # weighted speed at each stage
-    c, sn = np.cos(th), np.sin(th)
+    _, S1, W1, S2 = _moments(float(dt))
+    _, _, g, w, c, sn = _stages(x, u, dt)
     gc, gs = (g * c) @ S1, (g * sn) @ S1  # (..., 2): sum_k g c, sum_k g c s
     wc, ws = c @ W1, sn @ W1  # sum_k w c, sum_k w c s
     lead = x.shape[:-1]
@@ -98,7 +95,7 @@ def step_derivatives(x: np.ndarray, u: np.ndarray, lam: np.ndarray | None, dt: f
     # d2/dwi dwj [g F(th)], F = lx cos + ly sin, th = psi + om s, g = w (v + a s):
     # g F'' dth_i dth_j + w F' (dg_i dth_j + dg_j dth_i), dth = (1, 0, s, 0), dg = (0, 1, 0, s)
     m2 = (-g * (lx * c + ly * sn)) @ S2  # sum_k g F'' * (1, s, s^2)
-    m1 = ((-lx * sn + ly * c) * (dt / 6.0) * _C) @ S2  # sum_k w F' * (1, s, s^2)
+    m1 = ((-lx * sn + ly * c) * w) @ S2  # sum_k w F' * (1, s, s^2)
     H = np.zeros(lead + (4, 4))
     H[..., 0, 0] = m2[..., 0]
     H[..., 0, 2] = H[..., 2, 0] = m2[..., 1]

@@ -228,8 +228,6 @@ class Linearisation:
         penalty beyond Gauss-Newton (the pairs' tangential curvature and the keep-out
         rows', both concave, and the road edge's) times keep in [0, 1]; the dynamics and
         costs stay exact."""
-        if keep == 1.0 and "H_exact" in self.__dict__:
-            return self.__dict__["H_exact"]
         p = self._p
         diag = p["diag"] + keep * (p["diag_exact"] - p["diag"])
         pen = p["pen_gn"] + keep * (p["pen_exact"] - p["pen_gn"])

@@ -229,8 +229,9 @@ class Linearisation:
         rows', both concave, and the road edge's) times keep in [0, 1]; the dynamics and
         costs stay exact."""
         p = self._p
-        diag = p["diag"] + keep * (p["diag_exact"] - p["diag"])
-        pen = p["pen_gn"] + keep * (p["pen_exact"] - p["pen_gn"])
+        # (1 - k) a + k b: exactly a at k = 0 and exactly b at k = 1
+        diag = (1.0 - keep) * p["diag"] + keep * p["diag_exact"]
+        pen = (1.0 - keep) * p["pen_gn"] + keep * p["pen_exact"]
         return self.L.HJ.data(np.concatenate([diag, p["blk"].ravel(), p["b0"].ravel(), pen.ravel(),
                                               p["jtj"].ravel(), keep * p["ko"].ravel()]))
 

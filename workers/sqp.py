@@ -227,8 +227,7 @@ def solve_game(
             qp.set_tolerance(tol)  # set every time: the workspaces are shared between solves
         ok = False
         if use_exact:
-            H = lin.H_exact if options.pair_curvature == 1.0 else lin.H_damped(options.pair_curvature)
-            sol = qp_exact.solve(H, lin.grad, lin.A_vals, bvec)
+            sol = qp_exact.solve(lin.H_damped(options.pair_curvature), lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
             ok = sol.ok
             d = sol.x

@@ -15,6 +15,14 @@ Failed sigma-point solves (no reply, or a solver status other than solved): the 
 a failed sigma point is replaced by that of the central one (that direction carries no
 information this step); if the central one failed, the step does the time update only. The
 counts are reported; no NaN ever enters the belief.
+
+Innovation gating: when an agent's normalised innovation squared (NIS, its 4 measured states
+against their predicted covariance) exceeds the chi-square quantile `nis_quantile`, that
+agent's block of the updated covariance is scaled up by NIS / threshold (at most
+`inflation_max`, never past the prior's variances). Why: a mean stuck where every sigma point
+drives the same saturated control (an estimated desired speed so high that all of them
+accelerate at the bound) has no sensitivity, hence no gain, however wrong the prediction; only a
+wider spread brings points back where the observation tells them apart.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.stats import chi2
 
 from protocol.messages import GameJob, GameResult
 from workers import dynamics
@@ -41,6 +50,14 @@ class EstimatorOptions:
     prior_speed: float = 20.0  # [m/s]
     prior_std: tuple[float, float, float] = (5.0, 3.6, 1.0)  # [m/s], [m], [-]
     prior_gamma: float = 1.5
+    nis_quantile: float | None = 0.999  # None: no innovation gating
+    inflation_max: float = 4.0  # [-] largest variance scale per step
+
+    def __post_init__(self):
+        if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:
+            raise ValueError(f"nis_quantile: need a probability in (0, 1) or None, got {self.nis_quantile}")
+        if not (np.isfinite(self.inflation_max) and self.inflation_max >= 1.0):
+            raise ValueError(f"inflation_max: need a finite scale >= 1, got {self.inflation_max}")
 
 
 @dataclass(frozen=True)
@@ -99,6 +116,7 @@ class EstimatorStep:
     trajectories: np.ndarray  # (2q+1, M, N, 4) sigma-point trajectories from x_prev (failed: central's)
     failed: int
     updated: bool
+    inflated: tuple[int, ...] = ()  # agents whose covariance block the innovation gate widened
 
 
 class Estimator:
@@ -109,6 +127,8 @@ class Estimator:
         self.Q = np.diag(np.tile(np.square(opts.process_std), len(self.space.agents)))
         self.R = np.diag(np.tile(np.square(opts.measurement_std), len(self.space.agents)))
         self.residual = angle_residual(np.arange(2, 4 * len(self.space.agents), 4))
+        self.nis_threshold = None if opts.nis_quantile is None else float(chi2.ppf(opts.nis_quantile, 4))
+        self.prior_var = np.diag(self.space.prior().cov).copy()
 
     def batch(self, belief: Belief, x_prev: np.ndarray, u_robot: np.ndarray, step: int,
               warm: list | None = None) -> SigmaBatch:
@@ -142,7 +162,28 @@ class Estimator:
             r = results[j.id] if ok[i] else results[b.jobs[0].id]
             nxt = dynamics.step(b.x_prev[agents], r.U[agents, 0], self.spec.dt)
             chi[i] = nxt.ravel()
-        upd = measurement_update(sp, chi, np.asarray(x_obs, float)[agents].ravel(), self.R, self.residual)
+        z = np.asarray(x_obs, float)[agents].ravel()
+        upd = measurement_update(sp, chi, z, self.R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
             return EstimatorStep(prior, traj, n - sum(ok), False)
-        return EstimatorStep(Belief(self.space.project(upd.mean), upd.cov), traj, n - sum(ok), True)
+        cov, inflated = self._gate(upd.cov, self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)
+        return EstimatorStep(Belief(self.space.project(upd.mean), cov), traj, n - sum(ok), True, inflated)
+
+    def _gate(self, cov: np.ndarray, nu: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+        """Widen the covariance block of every agent whose innovation nu (4(M-1),) is
+        implausible under its covariance S; see the module docstring."""
+        if self.nis_threshold is None:
+            return cov, ()
+        scale = np.ones(len(cov))
+        inflated = []
+        for a, agent in enumerate(self.space.agents):
+            m = slice(4 * a, 4 * a + 4)
+            nis = float(nu[m] @ np.linalg.solve(S[m, m], nu[m]))
+            if nis > self.nis_threshold:
+                p = slice(3 * a, 3 * a + 3)
+                f = min(nis / self.nis_threshold, self.opts.inflation_max)
+                scale[p] = np.sqrt(np.clip(self.prior_var[p] / np.diag(cov)[p], 1.0, f))
+                inflated.append(agent)
+        if not inflated:
+            return cov, ()
+        return nearest_spd(scale[:, None] * cov * scale[None, :]), tuple(inflated)

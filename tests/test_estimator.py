@@ -79,3 +79,46 @@ def test_sigma_points_are_projected_to_valid_parameters_before_solving():
         th = j.problem.theta
         assert np.all(th[1:, 2] >= est.opts.gamma_min) and np.all(th[1:, 0] >= 0)
     assert np.any(b.sigma.points[:, 2] < 0), "the filter keeps the unprojected points"
+
+
+def _stuck_run(gate: bool, steps: int):
+    """An agent cruising alone at its desired speed, believed 7 m/s faster with 1 m/s std:
+    every sigma point accelerates at the bound, so the prediction cannot tell them apart."""
+    sc = make_scenario("overtaking", 2, 0)
+    spec = sc.spec
+    x = sc.x0.copy()
+    x[1] = [x[0, 0] + 60.0, sc.theta[1, 1], 0.0, sc.theta[1, 0]]  # far ahead, in its lane, at speed
+    opts = EstimatorOptions() if gate else EstimatorOptions(nis_quantile=None)
+    est = Estimator(spec, sc.theta[0], opts)
+    mean = sc.theta[1].copy()
+    mean[0] += 7.0
+    belief = type(est.space.prior())(mean, np.diag([1.0, 0.1, 0.1]) ** 2)
+    inflated = []
+    for step in range(1, steps + 1):
+        sol = solve_game(GameProblem(spec, x, sc.theta))
+        u = sol.U[:, 0]
+        x_next = dynamics.step(x, u, spec.dt)
+        b = est.batch(belief, x, u[0], step)
+        res = est.finish(b, _solve_all(b.jobs), x_next)
+        inflated.append(res.inflated)
+        belief, x = res.belief, x_next
+    return belief, inflated, sc.theta[1, 0]
+
+
+def test_innovation_gate_widens_a_belief_stuck_where_the_prediction_is_flat():
+    stuck, none_inflated, v = _stuck_run(gate=False, steps=12)
+    gated, inflated, _ = _stuck_run(gate=True, steps=12)
+    assert all(i == () for i in none_inflated)
+    assert inflated[0] == (1,), "the first implausible innovation widens the agent's block"
+    # without the gate the mean barely moves: every sigma point predicted the same control
+    assert abs(stuck.mean[0] - v) > 5.0, stuck.mean
+    assert abs(gated.mean[0] - v) < 0.5, gated.mean
+    assert gated.cov[0, 0] <= EstimatorOptions().prior_std[0] ** 2  # never wider than the prior
+
+
+def test_invalid_gate_options_are_refused_by_name():
+    import pytest
+    with pytest.raises(ValueError, match="nis_quantile"):
+        EstimatorOptions(nis_quantile=1.5)
+    with pytest.raises(ValueError, match="inflation_max"):
+        EstimatorOptions(inflation_max=0.5)

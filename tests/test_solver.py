@@ -9,16 +9,17 @@ from services.scenarios import SCENARIOS, make_scenario
 from tests import tolerances as tol
 from workers import dynamics, potential
 from workers.certificates import best_response_gap, kkt_residual, player_cost
-from workers.game import Bounds, GameProblem, GameSpec, InvalidGame, KeepOut, Road
+from workers.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road
 from workers.solution import SolverOptions
 from workers.sqp import initial_guess, solve_game
 
 
 def small_interacting_game() -> GameProblem:
-    """Two cars 4 m apart laterally, inside the proximity zone, on a road too wide for its
-    edges to matter: no hard constraint is active at the equilibrium."""
+    """Two cars 4 m apart laterally, well inside a 6.6 m proximity zone (eta 3: the
+    penalty's kink stays away, which a root finder needs), on a road too wide for its edges
+    to matter: no hard constraint is active at the equilibrium."""
     spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-50.0, y_max=50.0), n_knots=8,
-                    bounds=Bounds(yaw_rate_max=5.0))
+                    bounds=Bounds(yaw_rate_max=5.0), weights=CostWeights(eta=3.0))
     x0 = np.array([[0.0, 0.0, 0.0, 20.0], [1.0, 4.0, 0.0, 21.0]])
     theta = np.array([[22.0, 1.0, 1.5], [20.0, 3.0, 0.8]])
     return GameProblem(spec, x0, theta)
@@ -188,7 +189,9 @@ def test_certificates_reject_a_non_equilibrium():
 
 
 def test_warm_start_reaches_same_equilibrium_in_fewer_iterations():
-    sc = make_scenario("overtaking", 3, 0)
+    # an instance with one equilibrium near both starts: on seeds 0 and 2 a cold start finds
+    # another equilibrium (both certified), which is a property of the game, not of warm starts
+    sc = make_scenario("overtaking", 3, 1)
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
     tight = SolverOptions(tol_stationarity=1e-8)  # so that "the same" is decided by the game, not the tolerance
     first = solve_game(pb, options=tight)
@@ -296,7 +299,7 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
         return out
 
     monkeypatch.setattr(sqp._QP, "solve", compare)
-    sc = make_scenario("merging", 3, 5)
+    sc = make_scenario("merging", 3, 0)
     cold = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
     X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
     solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U))

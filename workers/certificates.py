@@ -16,7 +16,7 @@ from . import dynamics, potential
 from .game import GameProblem
 from .solution import GameSolution
 
-ACTIVE_TOL = 1e-5  # a constraint counts as active below this value [m]
+NEAR_ACTIVE = 1e-3  # constraints below this value [m] may carry a multiplier; each pays complementarity
 FD_STEP = 1e-6
 
 
@@ -45,8 +45,8 @@ def _player_columns(L: potential.Layout, v: int) -> np.ndarray:
 
 
 def kkt_residual(problem: GameProblem, sol: GameSolution, v: int) -> float:
-    """Player v's stationarity residual with its own best multipliers, relative to
-    max(1, ||grad J^v||_inf)."""
+    """Player v's KKT residual (stationarity and complementarity) with its own best
+    multipliers, relative to max(1, ||grad J^v||_inf)."""
     L = potential.layout_of(problem)
     z = L.pack(sol.X, sol.U)
     cols = _player_columns(L, v)
@@ -61,12 +61,18 @@ def kkt_residual(problem: GameProblem, sol: GameSolution, v: int) -> float:
     A = L.A.matrix(lin.A_vals).tocsr()[:, cols]  # rows [Jc ; -G] restricted to v's columns
     touches = np.asarray(abs(A).sum(axis=1)).ravel() > 0
     eq = np.flatnonzero(touches[: L.neq])
-    ineq = np.flatnonzero(touches[L.neq :] & (lin.g <= ACTIVE_TOL))
+    ineq = np.flatnonzero(touches[L.neq :] & (lin.g <= NEAR_ACTIVE))
     rows = np.concatenate([eq, L.neq + ineq])
-    At = A[rows].toarray().T  # grad + At @ [lam; nu] = 0 with nu >= 0
+    # grad + At @ [lam; nu] = 0 and nu_i g_i = 0 with nu >= 0, in the least-squares sense: a
+    # constraint an interior-point solver leaves 1e-5 m off its bound still carries its
+    # multiplier, and pays for it in the complementarity rows
+    At = A[rows].toarray().T
+    comp = np.zeros((ineq.size, rows.size))
+    comp[np.arange(ineq.size), eq.size + np.arange(ineq.size)] = lin.g[ineq]
     lb = np.concatenate([np.full(eq.size, -np.inf), np.zeros(ineq.size)])
-    res = optimize.lsq_linear(At, -grad, bounds=(lb, np.full(rows.size, np.inf)), tol=1e-14, method="bvls")
-    r = grad + At @ res.x
+    res = optimize.lsq_linear(np.vstack([At, comp]), np.concatenate([-grad, np.zeros(ineq.size)]),
+                              bounds=(lb, np.full(rows.size, np.inf)), tol=1e-14, method="bvls")
+    r = np.concatenate([grad + At @ res.x, comp @ res.x])
     return float(np.max(np.abs(r)) / max(1.0, np.max(np.abs(grad))))
 
 

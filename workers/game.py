@@ -82,12 +82,12 @@ class CostWeights:
     q: tuple[float, float, float] = (0.05, 1.0, 0.2)
     q_terminal: tuple[float, float, float] = (0.5, 5.0, 1.0)
     r: tuple[float, float] = (2.0, 0.2)
-    # activation distance eta (r_v + r_mu) = 4.4 m for two 1.1 m cars, 1.2 lane widths: a car
-    # in the next lane counts only when nearly alongside. With 3 (6.6 m) every car in the next
-    # lane within 5.5 m pushed: interactions that persisted for whole episodes, in which desired
-    # speed and aggressiveness trade against each other and the estimator could not tell them
-    # apart (obstacle scenario: speed error fell 4x instead of 50x)
-    eta: float = 2.0
+    # activation distance eta (r_v + r_mu) = 6.6 m for two 1.1 m cars, 1.8 lane widths. With
+    # 2 (4.4 m, nearer the reference code's 2.5-3 car radii) cars in the next lane interact
+    # far less and the desired speeds are identified 2-12x better, but the wider berth is what
+    # keeps drivers that each play their own open-loop equilibrium apart: the robust planner
+    # then collided in 2 of 8 overtaking runs (the oracle in 1), none with 3
+    eta: float = 3.0
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from workers.sqp import solve_game
 
 from .dispatch import BatchReport
 from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch
-from .planner import Ellipses, plan_constant_velocity, robust_keep_out, shift_trajectories
+from .planner import Ellipses, braking_start, plan_constant_velocity, robust_keep_out, shift_trajectories
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # Games in the loop are warm-started every 0.15 s and only need their predictions to well
@@ -167,6 +167,12 @@ class CoordinatorCore:
                 if self.method == "robust" and sigma_traj is not None:
                     keep, ellipses = robust_keep_out(self.spec, sigma_traj, sp.wm, sp.wc, x[0])
                 sol = solve_game(GameProblem(self.spec, x, theta, keep), self.plan_warm, self.solver, self.plan_duals)
+                if keep is not None and not sol.solved and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.U)):
+                    # the keep-out rows are not convex: from a start inside an ellipse the SQP
+                    # can stall on their violation; braking straight ahead is outside them all
+                    # (robust_keep_out shrank the ellipses to admit it), so start there
+                    sol = solve_game(GameProblem(self.spec, x, theta, keep), braking_start(self.spec, x, sol),
+                                     self.solver)
                 if keep is not None and not sol.solved:
                     fallback = True  # ellipses made the plan infeasible: plan without them this step
                     sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)

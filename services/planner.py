@@ -68,6 +68,23 @@ def braking_reference(x: np.ndarray, n_knots: int, dt: float, decel: float = BRA
     return x[:2] + s[:, None] * np.array([np.cos(x[2]), np.sin(x[2])])
 
 
+def braking_start(spec: GameSpec, x: np.ndarray, guess) -> tuple[np.ndarray, np.ndarray]:
+    """A warm start (X (M, N, 4), U (M, N-1, 2)): the robot (player 0) braking straight
+    ahead at BRAKE_DECEL from x[0] (to a stop, then standing), the agents as in guess (any
+    object with X and U)."""
+    X, U = np.array(guess.X, float), np.array(guess.U, float)
+    N = spec.n_knots
+    ref = braking_reference(x[0], N, spec.dt)
+    t = spec.dt * np.arange(1, N)
+    X[0, 0] = x[0]
+    X[0, 1:, :2] = ref
+    X[0, 1:, 2] = x[0, 2]
+    X[0, 1:, 3] = np.maximum(float(x[0, 3]) - BRAKE_DECEL * t, 0.0)
+    U[0] = 0.0
+    U[0, :, 1] = np.where(X[0, 1:, 3] > 0.0, -BRAKE_DECEL, 0.0)
+    return X, U
+
+
 def shrink_to_admit(ell: Ellipses, ref: np.ndarray) -> Ellipses:
     """Shrink (scale E up) every ellipse that contains the reference position of its knot,
     ref (N-1, 2), until the reference lies just outside, so that braking stays feasible."""

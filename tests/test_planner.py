@@ -89,3 +89,35 @@ def pytest_approx(v):
     import pytest
 
     return pytest.approx(v, rel=1e-9)
+
+
+def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
+    from dataclasses import replace
+
+    from services.coordinator import LOOP_SOLVER
+    from services.estimator import Estimator
+    from services.planner import braking_start, robust_keep_out
+    from services.simulator import World
+    from workers.game import CostWeights
+
+    # the robot closes in on a slower car in its lane under the prior's wide ellipses; with a
+    # smaller proximity zone (eta 2) the SQP started cold stalls on the keep-out violation
+    sc = make_scenario("overtaking", 3, 2)
+    spec = replace(sc.spec, weights=CostWeights(eta=2.0))
+    x0 = World(replace(sc, spec=spec), 2).observe().x  # the first observation of that episode
+    est = Estimator(spec, sc.theta[0])
+    b = est.batch(est.space.prior(), x0, np.zeros(2), 0)
+    res = [solve_game(j.problem, None, LOOP_SOLVER) for j in b.jobs]
+    assert res[0].solved
+    X = np.stack([r.X if r.solved else res[0].X for r in res])
+    keep, _ = robust_keep_out(spec, X, b.sigma.wm, b.sigma.wc, x0[0])
+    pb = GameProblem(spec, x0, est.space.theta(b.sigma.points[0], sc.theta[0]), keep)
+    cold = solve_game(pb, None, LOOP_SOLVER)
+    assert not cold.solved and cold.max_violation > 1e-2, "the stall is not exercised"
+    start = braking_start(spec, x0, cold)
+    d = start[0][0, 1:, :2][None] - keep.centers
+    assert np.all(np.einsum("kti,ktij,ktj->kt", d, keep.shapes, d) >= 1.0)  # outside every ellipse
+    sol = solve_game(pb, start, LOOP_SOLVER)
+    assert sol.solved and sol.max_violation <= LOOP_SOLVER.tol_feasibility
+    d = sol.X[0, 1:, :2][None] - keep.centers
+    assert np.min(np.einsum("kti,ktij,ktj->kt", d, keep.shapes, d)) >= 1.0 - 1e-3

@@ -14,7 +14,7 @@ import json
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -32,7 +32,7 @@ from workers.potential import shift_duals
 from workers.solution import SolverOptions
 from workers.sqp import solve_game
 
-from .dispatch import BatchReport
+from .dispatch import BatchReport, merge_reports
 from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch
 from .planner import Ellipses, braking_start, plan_constant_velocity, robust_keep_out, shift_trajectories
 
@@ -92,6 +92,7 @@ class CoordinatorCore:
         self.plan_warm: tuple[np.ndarray, np.ndarray] | None = None
         self.plan_duals: tuple[np.ndarray, np.ndarray] | None = None
         self.sigma_warm: list | None = None
+        self.sigma_points: np.ndarray | None = None  # (S, q) the parameters sigma_warm was solved for
 
     @property
     def estimates(self) -> bool:
@@ -103,7 +104,21 @@ class CoordinatorCore:
         return self.est.space.theta(self.belief.mean, self.robot_theta)
 
     def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = ()):
-        rep = self.solve_batch(list(b.jobs) + list(extra))
+        if b.central_first:
+            # after a large update no earlier game is near the new sigma points; the central
+            # one solved first is (about one batch of warm games instead of one of cold ones)
+            first = self.solve_batch([b.jobs[0]])
+            r0 = first.results.get(b.jobs[0].id)
+            if r0 is not None and r0.solved:
+                b = b.rewarm(r0)
+                # the plan rides along at the mean the central game was solved for, one step on
+                duals = (None if r0.dual_dynamics is None
+                         else shift_duals(r0.dual_dynamics, r0.dual_inequality, self.spec.n_knots))
+                extra = tuple(replace(j, warm_start=dynamics.shift_plan(r0.X, r0.U, self.spec.dt), warm_duals=duals)
+                              for j in extra)
+            rep = merge_reports(first, self.solve_batch(list(b.jobs[1:]) + list(extra)))
+        else:
+            rep = self.solve_batch(list(b.jobs) + list(extra))
         warm = []
         for j in b.jobs:
             r = rep.results.get(j.id)
@@ -112,6 +127,7 @@ class CoordinatorCore:
                      if ok and r.dual_dynamics is not None else None)
             warm.append((dynamics.shift_plan(r.X, r.U, self.spec.dt), duals) if ok else None)
         self.sigma_warm = warm  # per sigma index; a failed one starts cold next step
+        self.sigma_points = b.sigma.points
         return rep
 
     def step(self, obs: Observation) -> StepOutput:
@@ -127,7 +143,8 @@ class CoordinatorCore:
         planned = None
         if self.estimates:
             if self.prev_x is not None:
-                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm)
+                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm,
+                                   self.sigma_points)
                 extra = ()
                 if self.method == "lucidgames":
                     # the paper's order: plan at the current belief mean, then update it, so

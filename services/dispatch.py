@@ -62,6 +62,17 @@ class BatchReport:
     backups: int = 0  # copies sent to idle workers at the end of the batch
 
 
+def merge_reports(a: BatchReport, b: BatchReport) -> BatchReport:
+    """One report for two batches sent one after the other (wall times add)."""
+    by = dict(a.by_worker)
+    for w, n in b.by_worker.items():
+        by[w] = by.get(w, 0) + n
+    return BatchReport({**a.results, **b.results}, a.games + b.games, a.redispatched + b.redispatched,
+                       a.failed + b.failed, a.wall_time_s + b.wall_time_s, by,
+                       a.worker_solve_time_s + b.worker_solve_time_s, {**a.round_trip_s, **b.round_trip_s},
+                       a.backups + b.backups)
+
+
 class Dispatcher:
     """Owns a liveliness subscriber on `session`; call `close()` (or use `with`)."""
 

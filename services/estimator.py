@@ -27,7 +27,7 @@ wider spread brings points back where the observation tells them apart.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.stats import chi2
@@ -38,6 +38,9 @@ from workers.game import PARAM_NAMES, GameProblem, GameSpec
 from workers.solution import SolverOptions
 
 from .ukf import SigmaPoints, UKFOptions, angle_residual, measurement_update, nearest_spd, sigma_points
+
+
+CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviations), see SigmaBatch.central_first
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,31 @@ class SigmaBatch:
     jobs: tuple[GameJob, ...]
     x_prev: np.ndarray  # (M, 4)
     u_robot: np.ndarray  # (2,) the control the robot applied from x_prev
+    # per job: squared distance, in the metric of the belief, from its sigma point to the
+    # parameters its warm start was solved for (inf: cold)
+    warm_distance: tuple[float, ...] = ()
+    metric: np.ndarray | None = None  # (q, q) the inverse covariance of that metric
+
+    @property
+    def central_first(self) -> bool:
+        """The central game's start is far off (cold, or the belief moved more than three
+        standard deviations since): solve it alone first and start the others from it."""
+        return bool(self.warm_distance) and self.warm_distance[0] > CENTRAL_FIRST_DISTANCE
+
+    def rewarm(self, central: GameResult) -> "SigmaBatch":
+        """The batch with every other job nearer to the central point than to its own start
+        warm-started from the central game's solution (from the same state, unshifted)."""
+        pts = self.sigma.points
+        duals = None if central.dual_dynamics is None else (central.dual_dynamics, central.dual_inequality)
+        jobs = [self.jobs[0]]
+        dist = list(self.warm_distance)
+        for i, j in enumerate(self.jobs[1:], 1):
+            d = float((pts[i] - pts[0]) @ self.metric @ (pts[i] - pts[0]))
+            if d < dist[i]:
+                j = replace(j, warm_start=(central.X, central.U), warm_duals=duals)
+                dist[i] = d
+            jobs.append(j)
+        return replace(self, jobs=tuple(jobs), warm_distance=tuple(dist))
 
 
 @dataclass(frozen=True)
@@ -131,16 +159,24 @@ class Estimator:
         self.prior_var = np.diag(self.space.prior().cov).copy()
 
     def batch(self, belief: Belief, x_prev: np.ndarray, u_robot: np.ndarray, step: int,
-              warm: list | None = None) -> SigmaBatch:
-        """warm[i]: None, or ((X, U), duals or None) of sigma point i's previous game, shifted."""
-        sp = sigma_points(belief.mean, nearest_spd(belief.cov + self.Q), self.opts.ukf)
-        jobs = []
+              warm: list | None = None, warm_points: np.ndarray | None = None) -> SigmaBatch:
+        """warm[i]: None, or ((X, U), duals or None) of sigma point i's previous game, shifted,
+        solved for the parameters warm_points[i] (q,) (None: distances unknown, taken as 0)."""
+        cov = nearest_spd(belief.cov + self.Q)
+        sp = sigma_points(belief.mean, cov, self.opts.ukf)
+        inv = np.linalg.inv(cov)
+        jobs, dist = [], []
         for i, pt in enumerate(sp.points):
             pb = GameProblem(self.spec, x_prev, self.space.theta(pt, self.robot_theta))
             w = None if warm is None or i >= len(warm) else warm[i]  # None: cold start
+            d = np.inf
+            if w is not None:
+                d = 0.0 if warm_points is None else float((pt - warm_points[i]) @ inv @ (pt - warm_points[i]))
             ws, wd = (None, None) if w is None else w
             jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver, wd))
-        return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), np.asarray(u_robot, float))
+            dist.append(d)
+        return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), np.asarray(u_robot, float),
+                          tuple(dist), inv)
 
     def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray) -> EstimatorStep:
         """Measurement update with the observed state x_obs (M, 4)."""

@@ -122,3 +122,59 @@ def test_invalid_gate_options_are_refused_by_name():
         EstimatorOptions(nis_quantile=1.5)
     with pytest.raises(ValueError, match="inflation_max"):
         EstimatorOptions(inflation_max=0.5)
+
+
+def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_there():
+    from services.coordinator import CoordinatorCore
+    from services.dispatch import BatchReport
+    from services.simulator import World
+
+    sc = make_scenario("merging", 2, 4)
+    calls = []
+
+    def solve_batch(jobs):
+        calls.append(list(jobs))
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta)
+    world = World(sc, 4)
+    sizes = []
+    for _ in range(6):
+        calls.clear()
+        out = core.step(world.observe())
+        world.advance(out.u)
+        sizes.append([len(c) for c in calls])
+        if len(calls) == 2:
+            central = calls[0][0]
+            first = solve_game(central.problem, central.warm_start, central.options, central.warm_duals)
+            restarted = [j for j in calls[1] if j.id.startswith("s") and j.warm_start is not None
+                         and np.array_equal(j.warm_start[0], first.X)]
+            assert restarted, "no sigma game was started from the central one"
+    n = 2 * 3 + 1
+    # step 0 plans only; step 1 has no earlier sigma games: its central game goes first
+    assert sizes[0] == [] and sizes[1] == [1, n], sizes
+    # once the belief settles the batch is one call again, sigma games and plan together
+    assert sizes[-1] == [n + 1], sizes
+    assert out.belief is not None and np.all(np.isfinite(out.belief.mean))
+
+
+def test_central_first_follows_the_distance_of_the_central_start():
+    sc = make_scenario("merging", 2, 4)
+    est = Estimator(sc.spec, sc.theta[0])
+    belief = est.space.prior()
+    cold = est.batch(belief, sc.x0, np.zeros(2), 1)
+    assert cold.central_first and all(np.isinf(cold.warm_distance))
+    sol = solve_game(cold.jobs[0].problem)
+    start = ((sol.X, sol.U), None)
+    n = len(cold.jobs)
+    same = est.batch(belief, sc.x0, np.zeros(2), 2, [start] * n, cold.sigma.points)
+    assert not same.central_first and same.warm_distance[0] < 1e-6
+    moved = type(belief)(belief.mean + 4.0 * np.sqrt(np.diag(belief.cov)), belief.cov)
+    far = est.batch(moved, sc.x0, np.zeros(2), 3, [start] * n, cold.sigma.points)
+    assert far.central_first
+    # rewarm: a job nearer to the central point than to its own start takes the central's
+    re = far.rewarm(GameResult.from_solution(far.jobs[0].id, sol))
+    assert all(a <= b for a, b in zip(re.warm_distance, far.warm_distance))
+    assert any(a < b for a, b in zip(re.warm_distance, far.warm_distance))

@@ -105,8 +105,8 @@ class CoordinatorCore:
 
     def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = ()):
         if b.central_first:
-            # after a large update no earlier game is near the new sigma points; the central
-            # one solved first is (about one batch of warm games instead of one of cold ones)
+            # after a large update no earlier game is near the new sigma points, but the
+            # central game, solved first, is: the others then start warm (about half the work)
             first = self.solve_batch([b.jobs[0]])
             r0 = first.results.get(b.jobs[0].id)
             if r0 is not None and r0.solved:

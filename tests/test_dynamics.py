@@ -21,7 +21,7 @@ def test_closed_form_equals_textbook_rk4():
 def test_jacobians_match_finite_differences():
     rng = np.random.default_rng(1)
     x, u, dt, e = rng.normal(size=(20, 4)) * [10, 3, 1, 20], rng.normal(size=(20, 2)), 0.15, 1e-6
-    A, B = dynamics.step_jacobians(x, u, dt)
+    _, A, B, _ = dynamics.step_derivatives(x, u, None, dt)
     for i in range(4):
         d = np.zeros(4); d[i] = e
         fd = (dynamics.step(x + d, u, dt) - dynamics.step(x - d, u, dt)) / (2 * e)
@@ -35,10 +35,10 @@ def test_jacobians_match_finite_differences():
 def test_weighted_hessian_matches_finite_differences_of_jacobian():
     rng = np.random.default_rng(2)
     x, u, lam, dt, e = rng.normal(size=(10, 4)), rng.normal(size=(10, 2)), rng.normal(size=(10, 4)), 0.15, 1e-6
-    H = dynamics.step_hessian_weighted(x, u, lam, dt)
+    H = dynamics.step_derivatives(x, u, lam, dt)[3]
 
     def lam_grad(x, u):  # d/dw (lam . f) for w = (psi, v, omega, a)
-        A, B = dynamics.step_jacobians(x, u, dt)
+        _, A, B, _ = dynamics.step_derivatives(x, u, None, dt)
         return np.einsum("ni,nij->nj", lam, np.concatenate([A[..., :, 2:4], B], -1))
 
     for i in range(4):

@@ -70,7 +70,7 @@ def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out, playe
     z = L.pack(X, U) + 0.01 * rng.normal(size=L.nz)
     y, mu = rng.normal(size=L.neq), rng.uniform(0.0, 2.0, size=L.nin)
     lin = potential.linearise(pb, z, y, mu, 1e-4, 0.0)
-    assert np.any(pb.spec.road.lower_curvature(X[:, 1:, 0]) != 0) or not pb.spec.road.steps
+    assert np.any(pb.spec.road.lower(X[:, 1:, 0], curvature=True)[2] != 0) or not pb.spec.road.steps
     Hu = sparse.csc_matrix((lin.H_exact, L.HJ.indices, L.HJ.indptr), shape=L.HJ.shape)
     H = Hu + sparse.triu(Hu, 1).T
 

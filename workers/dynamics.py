@@ -39,20 +39,6 @@ def step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
-def step_jacobians(x: np.ndarray, u: np.ndarray, dt: float):
-    """Jacobians of `step`: A = df/dx (..., 4, 4), B = df/du (..., 4, 2)."""
-    _, A, B, _ = step_derivatives(x, u, None, dt)
-    return A, B
-
-
-def step_hessian_weighted(x: np.ndarray, u: np.ndarray, lam: np.ndarray, dt: float) -> np.ndarray:
-    """sum_i lam_i * d^2 f_i / dw^2 for w = (psi, v, omega, a): (..., 4, 4).
-
-    lam (..., 4); only the position rows of f are nonlinear, so lam[..., 2:] is unused.
-    """
-    return step_derivatives(x, u, lam, dt)[3]
-
-
 @lru_cache(maxsize=16)
 def _moments(dt: float):
     """Stage times s (3,), [1, s] (3, 2), [w, w s] (3, 2) and [1, s, s^2] (3, 3), w the
@@ -64,7 +50,7 @@ def _moments(dt: float):
 
 def step_derivatives(x: np.ndarray, u: np.ndarray, lam: np.ndarray | None, dt: float):
     """`step`, its Jacobians A (..., 4, 4), B (..., 4, 2) and, with lam (..., 4), the
-    weighted Hessian of `step_hessian_weighted` (else None), from one set of stage values:
+    weighted Hessian sum_i lam_i d^2 f_i / dw^2 over w = (psi, v, omega, a) (else None), from one set of stage values:
     every entry is a sum over the three Simpson stages, taken as one matrix product."""
     _, S1, W1, S2 = _moments(float(dt))
     _, _, g, w, c, sn = _stages(x, u, dt)

@@ -68,10 +68,6 @@ class Road:
                 d2 += np.where((t > 0.0) & (t < 1.0), (6.0 * s.height / L**2) * (1.0 - 2.0 * t), 0.0)
         return (y, dy, d2) if curvature else (y, dy)
 
-    def lower_curvature(self, px: np.ndarray) -> np.ndarray:
-        """d^2(lower)/d(px)^2 [1/m] at px [m]."""
-        return self.lower(px, curvature=True)[2]
-
 
 @dataclass(frozen=True)
 class CostWeights:

@@ -19,6 +19,9 @@ from .codec import DecodeError, pack, unpack
 
 PROTOCOL_VERSION = 1
 BELIEF_SCHEMA = "lucidgames.belief/1"
+# a worker's error reply to a solve request it cannot decode starts with this; any other
+# error reply on a solve key (a timeout, say) did not come from a worker's judgement
+REFUSAL_PREFIX = "bad solve request: "
 
 
 def _field(d: dict, name: str, types, where: str, optional: bool = False):

@@ -2,10 +2,13 @@
 
 Live workers are tracked from their liveliness tokens. Each game goes to the least-loaded
 live worker with at most `max_in_flight` games in flight per worker. A game whose get ends
-with no reply (the worker died, or the query timed out) is re-dispatched, up to
-`max_attempts` times; replies are de-duplicated by game id, since a re-dispatched game can
-be answered twice. An error reply (the worker refused the request) fails that game at once:
-sending the same bytes elsewhere would fail the same way. At the end of a batch a worker
+without an answer (the worker died, the query timed out, the reply did not decode) is
+re-dispatched after a growing pause, up to `max_attempts` times: just after a worker dies
+or appears, gets can end empty for a moment, and retrying at once would spend the attempts
+inside that moment. Replies are de-duplicated by game id, since a re-dispatched game can be
+answered twice. A refusal (the worker's error reply to a request it cannot decode) fails
+that game at once: sending the same bytes elsewhere would fail the same way. Every failed
+game is logged with its reason. At the end of a batch a worker
 that has run dry gets a copy of a game still queued behind another on a busy worker (a
 backup task): the first answer counts, so a batch is not held up by the order games were
 handed out in.
@@ -14,6 +17,7 @@ handed out in.
 from __future__ import annotations
 
 import itertools
+import logging
 import queue
 import threading
 import time
@@ -25,15 +29,20 @@ import zenoh
 
 from protocol import keys
 from protocol.codec import DecodeError
-from protocol.messages import GameJob, GameResult, SolveRequest, decode_solve_reply, encode_solve_request
+from protocol.messages import (REFUSAL_PREFIX, GameJob, GameResult, SolveRequest, decode_solve_reply,
+                               encode_solve_request)
 from protocol.session import direct_callback
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class DispatchOptions:
     max_in_flight: int = 2  # games in flight per worker
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
-    max_attempts: int = 5
+    max_attempts: int = 8
+    retry_pause_s: float = 0.01  # before attempt k+1: retry_pause_s * 2**(k-1), at most retry_pause_max_s
+    retry_pause_max_s: float = 0.5
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
     suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
     # once nothing is left to send, an idle worker also gets a copy of a game queued behind
@@ -43,8 +52,8 @@ class DispatchOptions:
     def __post_init__(self):
         if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0:
             raise ValueError("DispatchOptions: max_in_flight, max_attempts and query_timeout_s must be positive")
-        if self.suspect_s < 0:
-            raise ValueError("DispatchOptions: suspect_s must be >= 0")
+        if self.suspect_s < 0 or self.retry_pause_s < 0 or self.retry_pause_max_s < 0:
+            raise ValueError("DispatchOptions: suspect_s, retry_pause_s and retry_pause_max_s must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -141,6 +150,8 @@ class Dispatcher:
         last_worker_seen = time.monotonic()
 
         backed_up: set[str] = set()
+        retry_at: list[tuple[float, str, int]] = []  # (monotonic time, game id, attempt) waiting to go again
+        last_error: dict[str, str] = {}
 
         def fail(gid: str, why: str):
             results.setdefault(gid, GameResult(gid, "error", error=why))
@@ -159,9 +170,14 @@ class Dispatcher:
                              timeout=opt.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"))
 
         while len(results) < len(jobs):
+            now = time.monotonic()
+            due = [r for r in retry_at if r[0] <= now]
+            if due:
+                retry_at[:] = [r for r in retry_at if r[0] > now]
+                pending.extendleft((gid, attempt) for _, gid, attempt in reversed(due))
             live = self.live_workers()
             if live:
-                last_worker_seen = time.monotonic()
+                last_worker_seen = now
             while pending and live:
                 gid, attempt = pending[0]
                 if gid in results:
@@ -169,15 +185,13 @@ class Dispatcher:
                     continue
                 # a worker whose get just ended without a reply is likely dead, and it looks
                 # the least loaded until its liveliness token goes: others first, for a while
-                now = time.monotonic()
                 trusted = [w for w in live if suspect_until.get(w, 0.0) <= now] or live
                 wid = min(trusted, key=lambda w: load.get(w, 0))
                 if load.get(wid, 0) >= opt.max_in_flight:
                     break
                 pending.popleft()
                 send(gid, wid, attempt)
-            if opt.backup_tail and live and not any(g not in results for g, _ in pending):
-                now = time.monotonic()
+            if opt.backup_tail and live and not retry_at and not any(g not in results for g, _ in pending):
                 for idle in [w for w in live if load.get(w, 0) == 0 and suspect_until.get(w, 0.0) <= now]:
                     # the game sent last to a worker with two or more in flight waits behind
                     # another one there; sent to the idle worker too, it may be done sooner
@@ -189,14 +203,18 @@ class Dispatcher:
                         break
                     backed_up.add(queued[0])
                     send(queued[0], idle, queued[1])
-            if not live and time.monotonic() - last_worker_seen > opt.no_worker_timeout_s:
+            if not live and now - last_worker_seen > opt.no_worker_timeout_s:
                 for gid, _ in pending:
                     fail(gid, "no live worker")
+                for _, gid, _ in retry_at:
+                    fail(gid, f"no live worker (last: {last_error.get(gid, 'no reply')})")
                 pending.clear()
+                retry_at.clear()
                 if not in_flight:
                     break
+            wait = 0.05 if not retry_at else min(0.05, max(0.0, min(r[0] for r in retry_at) - time.monotonic()))
             try:
-                kind, token, reply = events.get(timeout=0.05)
+                kind, token, reply = events.get(timeout=wait)
             except queue.Empty:
                 continue
             if token not in in_flight:
@@ -208,27 +226,36 @@ class Dispatcher:
                         rep = decode_solve_reply(reply.ok.payload.to_bytes())
                         res = next(r for r in rep.results if r.id == gid)
                     except (DecodeError, StopIteration) as exc:
-                        fail(gid, f"worker {wid} sent an unreadable reply: {exc}")
+                        last_error[gid] = f"worker {wid} sent an unreadable reply: {exc!r}"
                     else:
                         if gid not in results:
                             results[gid] = res
                             round_trip[gid] = time.perf_counter() - sent_at[token]
                             by_worker[wid] = by_worker.get(wid, 0) + 1
                 else:
-                    fail(gid, f"worker {wid}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+                    why = reply.err.payload.to_bytes().decode(errors="replace")
+                    if why.startswith(REFUSAL_PREFIX):
+                        fail(gid, f"worker {wid}: {why}")
+                    else:  # not the worker's own refusal (a timeout, a lost route): worth another try
+                        last_error[gid] = f"worker {wid}: {why}"
                 continue
             # the get is over
             del in_flight[token]
             load[wid] = max(0, load.get(wid, 1) - 1)
-            if gid not in results:
+            if gid not in results and not any(g == gid for g, _, _ in in_flight.values()):
                 suspect_until[wid] = time.monotonic() + opt.suspect_s
                 if attempt < opt.max_attempts:
-                    pending.appendleft((gid, attempt + 1))
+                    pause = min(opt.retry_pause_max_s, opt.retry_pause_s * 2 ** (attempt - 1))
+                    retry_at.append((time.monotonic() + pause, gid, attempt + 1))
                     redispatched += 1
-                    time.sleep(0.005 * attempt)  # a queryable just announced may not answer yet
                 else:
-                    fail(gid, f"no reply after {attempt} attempts")
+                    fail(gid, f"no reply after {attempt} attempts (last: {last_error.get(gid, 'no reply')})")
+            elif gid not in results:
+                suspect_until[wid] = time.monotonic() + opt.suspect_s  # a copy is still out elsewhere
         failed = sum(1 for r in results.values() if r.status == "error")
+        for r in results.values():
+            if r.status == "error":
+                log.warning("game %s failed: %s", r.id, r.error)
         solve_s = sum(r.solve_time_s for r in results.values())
         return BatchReport(results, len(jobs), redispatched, failed, time.perf_counter() - t0, by_worker, solve_s, round_trip,
                            len(backed_up))

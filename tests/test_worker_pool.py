@@ -1,6 +1,8 @@
 """The worker pool over real Zenoh sessions and real worker processes on loopback."""
 
+import contextlib
 import os
+import queue
 import signal
 import threading
 import time
@@ -8,12 +10,14 @@ import time
 import numpy as np
 
 from protocol import codec, keys
-from protocol.messages import PROTOCOL_VERSION, GameJob, SolveRequest, decode_solve_reply, encode_solve_request
+from protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveRequest, decode_solve_reply,
+                               encode_solve_request)
 from services.dispatch import DispatchOptions, Dispatcher
 from services.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 from workers.game import GameProblem
 from workers.sqp import solve_game
+from workers.worker import handle_request
 
 GET_TIMEOUT_S = 20.0
 
@@ -142,3 +146,78 @@ def test_bad_requests_get_error_replies_and_the_worker_goes_on():
             assert ok.ok is not None
             rep = decode_solve_reply(ok.ok.payload.to_bytes())
             assert rep.results[0].status == "solved"
+
+
+@contextlib.contextmanager
+def _scripted_worker(session, ns, wid, answer):
+    """A worker on `session` whose queryable lets `answer(query number, seconds since its
+    first query)` choose: "drop" (the get ends with no reply), "err" (an error reply that is
+    not a refusal), "refuse" (the worker's own refusal) or "solve" (the real worker code)."""
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    key = keys.worker_solve(ns, wid)
+    qbl = session.declare_queryable(key, inbox.put)
+    token = session.liveliness().declare_token(keys.worker_token(ns, wid))
+    stop = threading.Event()
+    seen = []
+
+    def serve():
+        while not stop.is_set():
+            try:
+                q = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            now = time.monotonic()
+            seen.append(now)
+            what = answer(len(seen) - 1, now - seen[0])
+            if what == "err":
+                q.reply_err(b"route lost")
+            elif what == "refuse":
+                q.reply_err((REFUSAL_PREFIX + "x0: contains NaN").encode())
+            elif what == "solve":
+                reply, err = handle_request(q.payload.to_bytes(), wid)
+                q.reply(key, reply)
+            q.drop()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        yield seen
+    finally:
+        stop.set()
+        th.join(5.0)
+        token.undeclare()
+        qbl.undeclare()
+
+
+def test_a_game_outlives_a_moment_of_empty_gets():
+    """Gets that end empty for 0.3 s (as just after a worker dies or appears) must not use up
+    a game's attempts: they are spread out, so a later one is answered."""
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(1, players=2)
+    with host_session(ep) as s, Dispatcher(s, ns) as d, \
+            _scripted_worker(s, ns, "flaky-0", lambda i, t: "drop" if t < 0.3 else "solve") as seen:
+        assert d.wait_for_workers(1, 10.0)
+        rep = d.solve(jobs)
+    assert rep.failed == 0 and rep.results["g0"].status == "solved"
+    assert rep.redispatched == len(seen) - 1 >= 3
+    assert seen[-1] - seen[0] >= 0.3
+    local = solve_game(jobs[0].problem)
+    np.testing.assert_array_equal(rep.results["g0"].U, local.U)
+
+
+def test_an_error_reply_is_retried_but_a_refusal_fails_at_once():
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(1, players=2)
+    with host_session(ep) as s, Dispatcher(s, ns) as d:
+        with _scripted_worker(s, ns, "err-0", lambda i, t: "err" if i == 0 else "solve"):
+            assert d.wait_for_workers(1, 10.0)
+            rep = d.solve(jobs)
+        assert rep.failed == 0 and rep.redispatched == 1 and rep.results["g0"].status == "solved"
+        with _scripted_worker(s, ns, "refuse-0", lambda i, t: "refuse") as seen:
+            deadline = time.monotonic() + 10.0
+            while d.live_workers() != ["refuse-0"] and time.monotonic() < deadline:
+                time.sleep(0.01)  # the first one's token going
+            assert d.live_workers() == ["refuse-0"]
+            rep = d.solve(jobs)
+        assert rep.failed == 1 and rep.redispatched == 0 and len(seen) == 1
+        assert "x0: contains NaN" in rep.results["g0"].error

@@ -21,7 +21,7 @@ import zenoh
 
 from protocol import keys
 from protocol.codec import DecodeError
-from protocol.messages import GameResult, SolveReply, decode_solve_request, encode_solve_reply
+from protocol.messages import REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
 from protocol.session import direct_callback
 
 from .sqp import solve_game
@@ -37,7 +37,7 @@ def handle_request(payload: bytes, worker: str) -> tuple[bytes | None, str | Non
     try:
         req = decode_solve_request(payload)
     except DecodeError as exc:
-        return None, f"bad solve request: {exc}"
+        return None, f"{REFUSAL_PREFIX}{exc}"
     results = []
     for job in req.games:
         try:

@@ -104,6 +104,7 @@ class CoordinatorCore:
         return self.est.space.theta(self.belief.mean, self.robot_theta)
 
     def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = ()):
+        k = b.gap  # the next batch's games start at the state this one is measured against
         if b.central_first:
             # after a large update no earlier game is near the new sigma points, but the
             # central game, solved first, is: the others then start warm (about half the work)
@@ -113,8 +114,8 @@ class CoordinatorCore:
                 b = b.rewarm(r0)
                 # the plan rides along at the mean the central game was solved for, one step on
                 duals = (None if r0.dual_dynamics is None
-                         else shift_duals(r0.dual_dynamics, r0.dual_inequality, self.spec.n_knots))
-                extra = tuple(replace(j, warm_start=dynamics.shift_plan(r0.X, r0.U, self.spec.dt), warm_duals=duals)
+                         else shift_duals(r0.dual_dynamics, r0.dual_inequality, self.spec.n_knots, k))
+                extra = tuple(replace(j, warm_start=dynamics.shift_plan(r0.X, r0.U, self.spec.dt, k), warm_duals=duals)
                               for j in extra)
             rep = merge_reports(first, self.solve_batch(list(b.jobs[1:]) + list(extra)))
         else:
@@ -123,9 +124,9 @@ class CoordinatorCore:
         for j in b.jobs:
             r = rep.results.get(j.id)
             ok = r is not None and r.solved
-            duals = (shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots)
+            duals = (shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots, k)
                      if ok and r.dual_dynamics is not None else None)
-            warm.append((dynamics.shift_plan(r.X, r.U, self.spec.dt), duals) if ok else None)
+            warm.append((dynamics.shift_plan(r.X, r.U, self.spec.dt, k), duals) if ok else None)
         self.sigma_warm = warm  # per sigma index; a failed one starts cold next step
         self.sigma_points = b.sigma.points
         return rep
@@ -141,10 +142,21 @@ class CoordinatorCore:
         sigma_traj = None
         sp = None
         planned = None
+        gap = None if self.prev_x is None else obs.step - self.prev_step
+        if gap is not None and gap > 1 and self.plan_warm is not None:
+            # missed observations: the previous plan was shifted for one step only
+            self.plan_warm = dynamics.shift_plan(*self.plan_warm, self.spec.dt, gap - 1)
+            if self.plan_duals is not None:
+                self.plan_duals = shift_duals(*self.plan_duals, self.spec.n_knots, gap - 1)
+        if self.estimates and gap is not None and not self.est.bridges(gap):
+            # too long without observations to measure across: time update, and from here on
+            # as at the first step
+            self.belief = self.est.time_update(self.belief, gap)
+            self.prev_x, self.sigma_warm, self.sigma_points = None, None, None
         if self.estimates:
             if self.prev_x is not None:
                 b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm,
-                                   self.sigma_points)
+                                   self.sigma_points, gap)
                 extra = ()
                 if self.method == "lucidgames":
                     # the paper's order: plan at the current belief mean, then update it, so
@@ -254,6 +266,7 @@ class CoordinatorService:
         self._sub = session.declare_subscriber(keys.observation(namespace, scene), direct_callback(self._on_obs))
         self._qbl = session.declare_queryable(keys.belief(namespace, scene), self._on_belief_query)
         self.errors = 0
+        self.skipped = 0  # valid observations passed over for a newer one that queued behind them
 
     def _on_obs(self, sample: zenoh.Sample):
         self._inbox.put(sample.payload.to_bytes())
@@ -305,13 +318,43 @@ class CoordinatorService:
             self.on_step(out)
         return out
 
+    def newest(self, first: bytes) -> bytes | None:
+        """`first` and whatever queued behind it while a step ran: a source that publishes
+        faster than the steps run would otherwise be answered later and later. Only the
+        newest valid observation gets a step (the estimator measures across the gap); the
+        ones that do not decode are reported as errors."""
+        pending = [first]
+        while True:
+            try:
+                pending.append(self._inbox.get_nowait())
+            except queue.Empty:
+                break
+        if len(pending) == 1:
+            return first
+        best, best_step, valid = None, None, 0
+        for payload in pending:
+            try:
+                obs = decode_observation(payload, self.core.spec.n_players)
+                if obs.scene != self.scene:
+                    raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            except (DecodeError, ValueError) as exc:
+                self._error(str(exc))
+                continue
+            valid += 1
+            if best is None or obs.step > best_step:
+                best, best_step = payload, obs.step
+        self.skipped += max(0, valid - 1)
+        return best
+
     def serve(self, stop: threading.Event):
         while not stop.is_set():
             try:
                 payload = self._inbox.get(timeout=0.1)
             except queue.Empty:
                 continue
-            self.handle(payload)
+            payload = self.newest(payload)
+            if payload is not None:
+                self.handle(payload)
 
     def close(self):
         self._sub.undeclare()

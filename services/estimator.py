@@ -11,6 +11,13 @@ road edges (less the radius), aggressiveness in [gamma_min, gamma_max] before it
 solved; the filter keeps the unprojected points, so the unscented transform is unchanged
 inside the box. The updated mean is projected onto the same box.
 
+Missed observations: when the observation at t follows the previous one by k > 1 steps (up to
+`max_gap_steps`), the measurement model applies each sigma point's first k controls, the
+process noise is taken k times, and the measurement covariance k times (conservative: k steps
+of dynamics noise, and an open-loop prediction where the drivers replanned). A longer gap is
+bridged by the time update alone (covariance + k Q, mean kept), and the next step measures
+from the new state.
+
 Failed sigma-point solves (no reply, or a solver status other than solved): the prediction of
 a failed sigma point is replaced by that of the central one (that direction carries no
 information this step); if the central one failed, the step does the time update only. The
@@ -55,12 +62,15 @@ class EstimatorOptions:
     prior_gamma: float = 1.5
     nis_quantile: float | None = 0.999  # None: no innovation gating
     inflation_max: float = 4.0  # [-] largest variance scale per step
+    max_gap_steps: int = 4  # longest gap between observations [steps] a measurement bridges
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:
             raise ValueError(f"nis_quantile: need a probability in (0, 1) or None, got {self.nis_quantile}")
         if not (np.isfinite(self.inflation_max) and self.inflation_max >= 1.0):
             raise ValueError(f"inflation_max: need a finite scale >= 1, got {self.inflation_max}")
+        if isinstance(self.max_gap_steps, bool) or not isinstance(self.max_gap_steps, int) or self.max_gap_steps < 1:
+            raise ValueError(f"max_gap_steps: need an integer >= 1, got {self.max_gap_steps!r}")
 
 
 @dataclass(frozen=True)
@@ -115,6 +125,7 @@ class SigmaBatch:
     # parameters its warm start was solved for (inf: cold)
     warm_distance: tuple[float, ...] = ()
     metric: np.ndarray | None = None  # (q, q) the inverse covariance of that metric
+    gap: int = 1  # steps from x_prev to the observation this batch is measured against
 
     @property
     def central_first(self) -> bool:
@@ -157,12 +168,25 @@ class Estimator:
         self.residual = angle_residual(np.arange(2, 4 * len(self.space.agents), 4))
         self.nis_threshold = None if opts.nis_quantile is None else float(chi2.ppf(opts.nis_quantile, 4))
         self.prior_var = np.diag(self.space.prior().cov).copy()
+        if opts.max_gap_steps > spec.n_knots - 1:
+            raise ValueError(f"max_gap_steps: {opts.max_gap_steps} is past the horizon of {spec.n_knots - 1} steps")
+
+    def bridges(self, gap: int) -> bool:
+        """Whether an observation `gap` steps after the previous one gets a measurement update."""
+        return 1 <= gap <= self.opts.max_gap_steps
+
+    def time_update(self, belief: Belief, gap: int) -> Belief:
+        """The belief `gap` steps on without a measurement: the random walk's covariance added."""
+        return Belief(belief.mean.copy(), nearest_spd(belief.cov + gap * self.Q))
 
     def batch(self, belief: Belief, x_prev: np.ndarray, u_robot: np.ndarray, step: int,
-              warm: list | None = None, warm_points: np.ndarray | None = None) -> SigmaBatch:
+              warm: list | None = None, warm_points: np.ndarray | None = None, gap: int = 1) -> SigmaBatch:
         """warm[i]: None, or ((X, U), duals or None) of sigma point i's previous game, shifted,
-        solved for the parameters warm_points[i] (q,) (None: distances unknown, taken as 0)."""
-        cov = nearest_spd(belief.cov + self.Q)
+        solved for the parameters warm_points[i] (q,) (None: distances unknown, taken as 0).
+        gap: steps from x_prev to the observation to come (see `bridges`)."""
+        if not self.bridges(gap):
+            raise ValueError(f"estimator: a gap of {gap} steps is not bridged (max_gap_steps {self.opts.max_gap_steps})")
+        cov = nearest_spd(belief.cov + gap * self.Q)
         sp = sigma_points(belief.mean, cov, self.opts.ukf)
         inv = np.linalg.inv(cov)
         jobs, dist = [], []
@@ -176,7 +200,7 @@ class Estimator:
             jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver, wd))
             dist.append(d)
         return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), np.asarray(u_robot, float),
-                          tuple(dist), inv)
+                          tuple(dist), inv, gap)
 
     def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray) -> EstimatorStep:
         """Measurement update with the observed state x_obs (M, 4)."""
@@ -196,10 +220,10 @@ class Estimator:
         chi = np.empty((n, 4 * len(agents)))
         for i, j in enumerate(b.jobs):
             r = results[j.id] if ok[i] else results[b.jobs[0].id]
-            nxt = dynamics.step(b.x_prev[agents], r.U[agents, 0], self.spec.dt)
+            nxt = dynamics.rollout(b.x_prev[agents], r.U[agents, : b.gap], self.spec.dt)[:, -1]
             chi[i] = nxt.ravel()
         z = np.asarray(x_obs, float)[agents].ravel()
-        upd = measurement_update(sp, chi, z, self.R, self.residual)
+        upd = measurement_update(sp, chi, z, b.gap * self.R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
             return EstimatorStep(prior, traj, n - sum(ok), False)
         cov, inflated = self._gate(upd.cov, self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)

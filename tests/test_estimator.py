@@ -178,3 +178,83 @@ def test_central_first_follows_the_distance_of_the_central_start():
     re = far.rewarm(GameResult.from_solution(far.jobs[0].id, sol))
     assert all(a <= b for a, b in zip(re.warm_distance, far.warm_distance))
     assert any(a < b for a, b in zip(re.warm_distance, far.warm_distance))
+
+
+def test_the_estimator_measures_across_missed_observations():
+    """Every other observation lost: each update measures two steps of every sigma point's
+    controls against the observation two steps on, and still recovers the parameters."""
+    sc = make_scenario("merging", 2, 4)
+    spec = sc.spec
+    est = Estimator(spec, sc.theta[0], EstimatorOptions())
+    belief = est.space.prior()
+    rng = np.random.default_rng(0)
+    x = sc.x0.copy()
+    first = np.abs(belief.mean - sc.theta[1])
+    for step in range(2, 60, 2):
+        x_next = x
+        for _ in range(2):  # the drivers replan at every step, observed or not
+            u = solve_game(GameProblem(spec, x_next, sc.theta)).U[:, 0]
+            x_next = dynamics.step(x_next, u, spec.dt) + rng.normal(0, 0.01, size=x.shape)
+        b = est.batch(belief, x, np.zeros(2), step, gap=2)
+        assert b.gap == 2
+        res = est.finish(b, _solve_all(b.jobs), x_next)
+        assert res.updated
+        belief, x = res.belief, x_next
+    err = np.abs(belief.mean - sc.theta[1])
+    assert err[0] / sc.theta[1, 0] < 0.02, (belief.mean, sc.theta[1])  # speed within 2 %
+    assert err[1] < 0.25 and err[0] < first[0] / 5 and err[1] < first[1] / 5
+
+
+def test_a_gap_past_max_gap_steps_is_a_time_update_only():
+    import pytest
+    sc = make_scenario("merging", 2, 0)
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(max_gap_steps=3))
+    belief = est.space.prior()
+    assert est.bridges(1) and est.bridges(3) and not est.bridges(4) and not est.bridges(0)
+    with pytest.raises(ValueError, match="gap of 4 steps"):
+        est.batch(belief, sc.x0, np.zeros(2), 4, gap=4)
+    later = est.time_update(belief, 7)
+    np.testing.assert_array_equal(later.mean, belief.mean)
+    np.testing.assert_allclose(later.cov, belief.cov + 7 * est.Q, atol=1e-12)
+    with pytest.raises(ValueError, match="max_gap_steps"):
+        EstimatorOptions(max_gap_steps=0)
+    with pytest.raises(ValueError, match="past the horizon"):
+        Estimator(sc.spec, sc.theta[0], EstimatorOptions(max_gap_steps=sc.spec.n_knots))
+
+
+def test_the_coordinator_bridges_short_gaps_and_restarts_after_long_ones():
+    from protocol.messages import Observation
+    from services.coordinator import CoordinatorCore
+    from services.dispatch import BatchReport
+
+    sc = make_scenario("merging", 2, 1)
+    calls = []
+
+    def solve_batch(jobs):
+        calls.append(len(jobs))
+        res = _solve_all(jobs)
+        return BatchReport(res, len(jobs), 0, 0, 0.0)
+
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch)
+    n_sigma = 2 * core.est.space.q + 1
+    x = sc.x0.copy()
+    seen = {}
+    for step in range(15):
+        u = solve_game(GameProblem(sc.spec, x, sc.theta)).U[:, 0]
+        if step in (0, 1, 3, 13, 14):
+            before = (core.belief.mean.copy(), core.belief.cov.copy())
+            calls.clear()
+            core.step(Observation("", step, step * sc.spec.dt, x))
+            seen[step] = (list(calls), before, (core.belief.mean.copy(), core.belief.cov.copy()))
+        x = dynamics.step(x, u, sc.spec.dt)
+    assert seen[0][0] == []  # the first step only plans (in-process)
+    # steps 1 and 3 (a gap of 2): one measurement update each, the plan riding in the batch
+    assert sum(seen[1][0]) == n_sigma + 1 and sum(seen[3][0]) == n_sigma + 1
+    assert not np.allclose(seen[3][2][0], seen[3][1][0])
+    # a gap of 10 > max_gap_steps: no games for the estimator, the covariance grows by 10 Q
+    calls13, (m0, c0), (m1, c1) = seen[13]
+    assert calls13 == []
+    np.testing.assert_array_equal(m1, m0)
+    np.testing.assert_allclose(c1, c0 + 10 * core.est.Q, atol=1e-9)
+    # and the next step measures again from the state of step 13
+    assert sum(seen[14][0]) == n_sigma + 1

@@ -70,6 +70,44 @@ def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
     assert len(controls) == 1 and controls[0].step == 0 and np.all(np.isfinite(controls[0].u))
 
 
+def test_observations_that_queue_up_during_a_step_get_one_step_at_the_newest():
+    """A source faster than the steps: what queued behind a step is not answered one by one,
+    later and later; the newest valid observation gets the next step, the others are counted
+    as skipped, and one that does not decode is still reported."""
+    ns, ep = unique_namespace(), free_endpoint()
+    sc = make_scenario("overtaking", 2, 0)
+    with host_session(ep) as s, Dispatcher(s, ns) as d:
+        core = CoordinatorCore(sc.spec, sc.theta[0], "prior", d.solve)
+        svc = CoordinatorService(s, ns, "demo", core)
+        errors, controls = [], []
+        sub_e = s.declare_subscriber(keys.coordinator_error(ns, "demo"), lambda smp: errors.append(codec.unpack(smp.payload.to_bytes())))
+        sub_c = s.declare_subscriber(keys.control(ns, "demo"), lambda smp: controls.append(decode_control(smp.payload.to_bytes())))
+        stop = threading.Event()
+        th = threading.Thread(target=svc.serve, args=(stop,), daemon=True)
+        try:
+            # all six arrive before the service takes any: as if a step had run that long
+            for k in range(5):
+                s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", k, k * 0.15, sc.x0)))
+            s.put(keys.observation(ns, "demo"), b"\x00 not msgpack")
+            deadline = time.monotonic() + TIMEOUT_S
+            while svc._inbox.qsize() < 6 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            th.start()
+            while time.monotonic() < deadline and not (errors and controls):
+                time.sleep(0.02)
+            s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 5, 0.75, sc.x0)))
+            while time.monotonic() < deadline and len(controls) < 2:
+                time.sleep(0.02)
+        finally:
+            stop.set()
+            th.join(5.0)
+            sub_e.undeclare(); sub_c.undeclare()
+            svc.close()
+    assert [c.step for c in controls] == [4, 5]
+    assert svc.skipped == 4
+    assert len(errors) == 1 and "MessagePack" in errors[0]["error"]
+
+
 def _at_step(n: int, action):
     """A progress factory for run_episode that calls `action()` once, after step n."""
 

@@ -103,9 +103,10 @@ def rollout(x0: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
     return X
 
 
-def shift_plan(X: np.ndarray, U: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """A plan shifted one knot forward for a warm start: the last control repeated and the
-    last state propagated with it. X (..., N, 4), U (..., N-1, 2)."""
-    Xs = np.concatenate([X[..., 1:, :], step(X[..., -1, :], U[..., -1, :], dt)[..., None, :]], -2)
-    Us = np.concatenate([U[..., 1:, :], U[..., -1:, :]], -2)
-    return Xs, Us
+def shift_plan(X: np.ndarray, U: np.ndarray, dt: float, knots: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """A plan shifted `knots` knots forward for a warm start: each time the last control
+    repeated and the last state propagated with it. X (..., N, 4), U (..., N-1, 2)."""
+    for _ in range(knots):
+        X = np.concatenate([X[..., 1:, :], step(X[..., -1, :], U[..., -1, :], dt)[..., None, :]], -2)
+        U = np.concatenate([U[..., 1:, :], U[..., -1:, :]], -2)
+    return X, U

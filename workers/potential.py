@@ -175,13 +175,14 @@ class Layout:
         return z
 
 
-def shift_duals(y: np.ndarray, mu: np.ndarray, n_knots: int) -> tuple[np.ndarray, np.ndarray]:
-    """Multipliers of a solution shifted one knot forward, like its controls: y (M, N-1, 4);
+def shift_duals(y: np.ndarray, mu: np.ndarray, n_knots: int, knots: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Multipliers of a solution shifted `knots` knots forward, like its controls: y (M, N-1, 4);
     every inequality group is laid out (rows, N-1) with the knot last, so mu (n_in,) is too."""
-    T = n_knots - 1
-    ys = np.concatenate([y[:, 1:], y[:, -1:]], 1)
-    m = mu.reshape(-1, T)
-    return ys, np.concatenate([m[:, 1:], m[:, -1:]], 1).ravel()
+    m = mu.reshape(-1, n_knots - 1)
+    for _ in range(knots):
+        y = np.concatenate([y[:, 1:], y[:, -1:]], 1)
+        m = np.concatenate([m[:, 1:], m[:, -1:]], 1)
+    return y, m.ravel()
 
 
 @lru_cache(maxsize=64)

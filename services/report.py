@@ -82,9 +82,11 @@ def write_figures(summary: dict, out: str) -> dict:
 
 
 def _fall(q) -> float | None:
+    """First over last median; None when either is 0 (say, a prior already right for most
+    agents: the overtaking road's centre, the prior lane, is the middle lane's centre)."""
     m = _arr(q["median"])
     m = m[np.isfinite(m)]
-    if m.size < 2 or m[-1] <= 0:
+    if m.size < 2 or m[-1] <= 0 or m[0] <= 0:
         return None
     return float(m[0] / m[-1])
 

@@ -33,3 +33,10 @@ def test_study_writes_summary_figures_and_report(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "| claim |" in report and "obstacle | robust | 2 | 0 | 0 |" in report
     assert any("robust runs with a collision" in c[0] for c in checks(s))
+
+
+def test_an_error_that_starts_at_zero_has_no_fall_to_report():
+    from services.report import _fall
+    assert _fall({"median": [0.5, 0.1, 0.05]}) == 10.0
+    assert _fall({"median": [0.0, 0.1, 0.05]}) is None  # nothing to fall from: n/a, not a fail
+    assert _fall({"median": [0.5, None, 0.0]}) is None

@@ -82,8 +82,7 @@ class CostWeights:
     # 2 (4.4 m, nearer the reference code's 2.5-3 car radii) cars in the next lane interact
     # far less and the desired speeds are identified 2-12x better, but the wider berth is what
     # keeps drivers that each play their own open-loop equilibrium apart: the robust planner
-    # then collided in 1 of 8 obstacle runs of the study (the oracle in 1 overtaking run), none
-    # with 3
+    # then collided in 1 of 8 obstacle runs of the study (the oracle in 1 overtaking run)
     eta: float = 3.0
 
 

@@ -12,14 +12,18 @@ def _solve_all(jobs):
     return {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options)) for j in jobs}
 
 
-def test_estimator_recovers_parameters_from_data_generated_with_them():
+def _recovery_start():
+    """merging, 2 players, seed 4, the prior belief: (scenario, estimator, belief, rng, x0,
+    the prior's absolute error)."""
     sc = make_scenario("merging", 2, 4)
-    spec = sc.spec
-    est = Estimator(spec, sc.theta[0], EstimatorOptions())
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions())
     belief = est.space.prior()
-    rng = np.random.default_rng(0)
-    x = sc.x0.copy()
-    first = np.abs(belief.mean - sc.theta[1])
+    return sc, est, belief, np.random.default_rng(0), sc.x0.copy(), np.abs(belief.mean - sc.theta[1])
+
+
+def test_estimator_recovers_parameters_from_data_generated_with_them():
+    sc, est, belief, rng, x, first = _recovery_start()
+    spec = sc.spec
     failed = solves = 0
     for step in range(1, 30):
         sol = solve_game(GameProblem(spec, x, sc.theta))  # every player plays the true game
@@ -183,13 +187,8 @@ def test_central_first_follows_the_distance_of_the_central_start():
 def test_the_estimator_measures_across_missed_observations():
     """Every other observation lost: each update measures two steps of every sigma point's
     controls against the observation two steps on, and still recovers the parameters."""
-    sc = make_scenario("merging", 2, 4)
+    sc, est, belief, rng, x, first = _recovery_start()
     spec = sc.spec
-    est = Estimator(spec, sc.theta[0], EstimatorOptions())
-    belief = est.space.prior()
-    rng = np.random.default_rng(0)
-    x = sc.x0.copy()
-    first = np.abs(belief.mean - sc.theta[1])
     for step in range(2, 60, 2):
         x_next = x
         for _ in range(2):  # the drivers replan at every step, observed or not

@@ -1,5 +1,6 @@
 """Coordinator and closed loop over real Zenoh sessions and real worker processes."""
 
+import contextlib
 import os
 import signal
 import threading
@@ -29,9 +30,11 @@ def _plain_client(endpoint: str) -> zenoh.Session:
     return zenoh.open(c)
 
 
-def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
+@contextlib.contextmanager
+def _prior_service(sc):
+    """A coordinator service (method prior) on its own loopback session, not yet serving:
+    yields (session, namespace, service, errors, controls, start), start() runs it."""
     ns, ep = unique_namespace(), free_endpoint()
-    sc = make_scenario("overtaking", 2, 0)
     with host_session(ep) as s, Dispatcher(s, ns) as d:
         core = CoordinatorCore(sc.spec, sc.theta[0], "prior", d.solve)
         svc = CoordinatorService(s, ns, "demo", core)
@@ -40,27 +43,34 @@ def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
         sub_c = s.declare_subscriber(keys.control(ns, "demo"), lambda smp: controls.append(decode_control(smp.payload.to_bytes())))
         stop = threading.Event()
         th = threading.Thread(target=svc.serve, args=(stop,), daemon=True)
-        th.start()
         try:
-            nan_x = sc.x0.copy()
-            nan_x[1, 0] = np.nan
-            bad = [
-                b"\x00\x01 not msgpack",
-                encode_observation(Observation("demo", 0, 0.0, np.zeros((3, 4)))),  # wrong player count
-                encode_observation(Observation("demo", 0, 0.0, nan_x)),
-                encode_observation(Observation("other-scene", 0, 0.0, sc.x0)),
-            ]
-            for payload in bad:
-                s.put(keys.observation(ns, "demo"), payload)
-            s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 0, 0.0, sc.x0)))
-            deadline = time.monotonic() + TIMEOUT_S
-            while time.monotonic() < deadline and not (len(errors) >= 4 and controls):
-                time.sleep(0.05)
+            yield s, ns, svc, errors, controls, th.start
         finally:
             stop.set()
-            th.join(5.0)
+            if th.is_alive():
+                th.join(5.0)
             sub_e.undeclare(); sub_c.undeclare()
             svc.close()
+
+
+def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
+    sc = make_scenario("overtaking", 2, 0)
+    with _prior_service(sc) as (s, ns, svc, errors, controls, start):
+        start()
+        nan_x = sc.x0.copy()
+        nan_x[1, 0] = np.nan
+        bad = [
+            b"\x00\x01 not msgpack",
+            encode_observation(Observation("demo", 0, 0.0, np.zeros((3, 4)))),  # wrong player count
+            encode_observation(Observation("demo", 0, 0.0, nan_x)),
+            encode_observation(Observation("other-scene", 0, 0.0, sc.x0)),
+        ]
+        for payload in bad:
+            s.put(keys.observation(ns, "demo"), payload)
+        s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 0, 0.0, sc.x0)))
+        deadline = time.monotonic() + TIMEOUT_S
+        while time.monotonic() < deadline and not (len(errors) >= 4 and controls):
+            time.sleep(0.05)
     texts = [e["error"] for e in errors]
     assert len(texts) == 4, texts
     assert "MessagePack" in texts[0]
@@ -74,35 +84,21 @@ def test_observations_that_queue_up_during_a_step_get_one_step_at_the_newest():
     """A source faster than the steps: what queued behind a step is not answered one by one,
     later and later; the newest valid observation gets the next step, the others are counted
     as skipped, and one that does not decode is still reported."""
-    ns, ep = unique_namespace(), free_endpoint()
     sc = make_scenario("overtaking", 2, 0)
-    with host_session(ep) as s, Dispatcher(s, ns) as d:
-        core = CoordinatorCore(sc.spec, sc.theta[0], "prior", d.solve)
-        svc = CoordinatorService(s, ns, "demo", core)
-        errors, controls = [], []
-        sub_e = s.declare_subscriber(keys.coordinator_error(ns, "demo"), lambda smp: errors.append(codec.unpack(smp.payload.to_bytes())))
-        sub_c = s.declare_subscriber(keys.control(ns, "demo"), lambda smp: controls.append(decode_control(smp.payload.to_bytes())))
-        stop = threading.Event()
-        th = threading.Thread(target=svc.serve, args=(stop,), daemon=True)
-        try:
-            # all six arrive before the service takes any: as if a step had run that long
-            for k in range(5):
-                s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", k, k * 0.15, sc.x0)))
-            s.put(keys.observation(ns, "demo"), b"\x00 not msgpack")
-            deadline = time.monotonic() + TIMEOUT_S
-            while svc._inbox.qsize() < 6 and time.monotonic() < deadline:
-                time.sleep(0.01)
-            th.start()
-            while time.monotonic() < deadline and not (errors and controls):
-                time.sleep(0.02)
-            s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 5, 0.75, sc.x0)))
-            while time.monotonic() < deadline and len(controls) < 2:
-                time.sleep(0.02)
-        finally:
-            stop.set()
-            th.join(5.0)
-            sub_e.undeclare(); sub_c.undeclare()
-            svc.close()
+    with _prior_service(sc) as (s, ns, svc, errors, controls, start):
+        # all six arrive before the service takes any: as if a step had run that long
+        for k in range(5):
+            s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", k, k * 0.15, sc.x0)))
+        s.put(keys.observation(ns, "demo"), b"\x00 not msgpack")
+        deadline = time.monotonic() + TIMEOUT_S
+        while svc._inbox.qsize() < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        start()
+        while time.monotonic() < deadline and not (errors and controls):
+            time.sleep(0.02)
+        s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 5, 0.75, sc.x0)))
+        while time.monotonic() < deadline and len(controls) < 2:
+            time.sleep(0.02)
     assert [c.step for c in controls] == [4, 5]
     assert svc.skipped == 4
     assert len(errors) == 1 and "MessagePack" in errors[0]["error"]

@@ -87,7 +87,6 @@ class CoordinatorCore:
         self.belief = self.est.space.prior()
         self.theta_true = None if theta_true is None else np.asarray(theta_true, float)
         self.prev_x: np.ndarray | None = None
-        self.prev_u: np.ndarray | None = None
         self.prev_step = -1
         self.plan_warm: tuple[np.ndarray, np.ndarray] | None = None
         self.plan_duals: tuple[np.ndarray, np.ndarray] | None = None
@@ -155,7 +154,7 @@ class CoordinatorCore:
             self.prev_x, self.sigma_warm, self.sigma_points = None, None, None
         if self.estimates:
             if self.prev_x is not None:
-                b = self.est.batch(self.belief, self.prev_x, self.prev_u, obs.step, self.sigma_warm,
+                b = self.est.batch(self.belief, self.prev_x, obs.step, self.sigma_warm,
                                    self.sigma_points, gap)
                 extra = ()
                 if self.method == "lucidgames":
@@ -173,7 +172,7 @@ class CoordinatorCore:
                 games, redis, failed = rep.games, rep.redispatched, rep.failed
             elif self.method == "robust":
                 # first step: sigma-point predictions from the prior at the current state
-                b = self.est.batch(self.belief, x, np.zeros(2), obs.step, None)
+                b = self.est.batch(self.belief, x, obs.step, None)
                 rep = self._run_batch(b)
                 traj = np.stack([rep.results[j.id].X if rep.results[j.id].solved else rep.results[b.jobs[0].id].X
                                  for j in b.jobs]) if rep.results[b.jobs[0].id].solved else None
@@ -220,7 +219,7 @@ class CoordinatorCore:
             self.plan_duals = None
         else:
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
-        self.prev_x, self.prev_u, self.prev_step = x, u, obs.step
+        self.prev_x, self.prev_step = x, obs.step
         return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
                           sol.status, fallback)

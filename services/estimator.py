@@ -4,7 +4,7 @@ The belief is Gaussian over theta = (speed [m/s], lane [m], aggressiveness [-]) 
 agent (players 1..M-1), q = 3(M-1). Process model: random walk. Measurement model: for each
 sigma point, the game at the previous observed state x_{t-1} with the agents' parameters set
 to that sigma point (the robot's own parameters are known), and every agent's first control
-applied for one step; the robot's step uses the control it actually applied.
+applied for one step; only the agents' states are measured (the robot's own are known).
 
 Validity: a sigma point is projected onto the box speed in [0, speed_max], lane between the
 road edges (less the radius), aggressiveness in [gamma_min, gamma_max] before its game is
@@ -120,7 +120,6 @@ class SigmaBatch:
     sigma: SigmaPoints
     jobs: tuple[GameJob, ...]
     x_prev: np.ndarray  # (M, 4)
-    u_robot: np.ndarray  # (2,) the control the robot applied from x_prev
     # per job: squared distance, in the metric of the belief, from its sigma point to the
     # parameters its warm start was solved for (inf: cold)
     warm_distance: tuple[float, ...] = ()
@@ -179,7 +178,7 @@ class Estimator:
         """The belief `gap` steps on without a measurement: the random walk's covariance added."""
         return Belief(belief.mean.copy(), nearest_spd(belief.cov + gap * self.Q))
 
-    def batch(self, belief: Belief, x_prev: np.ndarray, u_robot: np.ndarray, step: int,
+    def batch(self, belief: Belief, x_prev: np.ndarray, step: int,
               warm: list | None = None, warm_points: np.ndarray | None = None, gap: int = 1) -> SigmaBatch:
         """warm[i]: None, or ((X, U), duals or None) of sigma point i's previous game, shifted,
         solved for the parameters warm_points[i] (q,) (None: distances unknown, taken as 0).
@@ -199,8 +198,7 @@ class Estimator:
             ws, wd = (None, None) if w is None else w
             jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver, wd))
             dist.append(d)
-        return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), np.asarray(u_robot, float),
-                          tuple(dist), inv, gap)
+        return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), tuple(dist), inv, gap)
 
     def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray) -> EstimatorStep:
         """Measurement update with the observed state x_obs (M, 4)."""

@@ -60,18 +60,18 @@ SHRINK_MARGIN = 1e-3
 
 
 def _braking(x: np.ndarray, n_knots: int, dt: float, decel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Distance travelled [m] and speed [m/s] at knots 1..N-1 braking from x (4,) to a stop."""
+    """Positions (N-1, 2) and speeds [m/s] (N-1,) at knots 1..N-1 braking straight ahead
+    from x (4,) to a stop."""
     t = dt * np.arange(1, n_knots)
     v = max(float(x[3]), 0.0)
     t_stop = v / decel
     s = np.where(t < t_stop, v * t - 0.5 * decel * t**2, 0.5 * v * t_stop)
-    return s, np.maximum(v - decel * t, 0.0)
+    return x[:2] + s[:, None] * np.array([np.cos(x[2]), np.sin(x[2])]), np.maximum(v - decel * t, 0.0)
 
 
 def braking_reference(x: np.ndarray, n_knots: int, dt: float, decel: float = BRAKE_DECEL) -> np.ndarray:
     """Positions (N-1, 2) at knots 1..N-1 of braking straight ahead from x (4,) to a stop."""
-    s, _ = _braking(x, n_knots, dt, decel)
-    return x[:2] + s[:, None] * np.array([np.cos(x[2]), np.sin(x[2])])
+    return _braking(x, n_knots, dt, decel)[0]
 
 
 def braking_start(spec: GameSpec, x: np.ndarray, guess) -> tuple[np.ndarray, np.ndarray]:
@@ -79,9 +79,9 @@ def braking_start(spec: GameSpec, x: np.ndarray, guess) -> tuple[np.ndarray, np.
     ahead at BRAKE_DECEL from x[0] (to a stop, then standing), the agents as in guess (any
     object with X and U)."""
     X, U = np.array(guess.X, float), np.array(guess.U, float)
-    _, v = _braking(x[0], spec.n_knots, spec.dt, BRAKE_DECEL)
+    pos, v = _braking(x[0], spec.n_knots, spec.dt, BRAKE_DECEL)
     X[0, 0] = x[0]
-    X[0, 1:, :2] = braking_reference(x[0], spec.n_knots, spec.dt)
+    X[0, 1:, :2] = pos
     X[0, 1:, 2] = x[0, 2]
     X[0, 1:, 3] = v
     U[0] = 0.0

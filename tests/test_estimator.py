@@ -29,7 +29,7 @@ def test_estimator_recovers_parameters_from_data_generated_with_them():
         sol = solve_game(GameProblem(spec, x, sc.theta))  # every player plays the true game
         u = sol.U[:, 0]
         x_next = dynamics.step(x, u, spec.dt) + rng.normal(0, 0.01, size=x.shape)
-        b = est.batch(belief, x, u[0], step)
+        b = est.batch(belief, x, step)
         res = est.finish(b, _solve_all(b.jobs), x_next)
         assert res.updated
         failed += res.failed
@@ -49,8 +49,7 @@ def test_failed_sigma_point_solves_follow_the_policy():
     est = Estimator(sc.spec, sc.theta[0])
     belief = est.space.prior()
     x = sc.x0
-    u = np.zeros(2)
-    b = est.batch(belief, x, u, 1)
+    b = est.batch(belief, x, 1)
     full = _solve_all(b.jobs)
     assert full[b.jobs[0].id].solved
     bad_already = sum(not r.solved for r in full.values())  # hard cold sigma games may not converge
@@ -78,7 +77,7 @@ def test_sigma_points_are_projected_to_valid_parameters_before_solving():
     est = Estimator(sc.spec, sc.theta[0])
     belief = est.space.prior()
     wide = type(belief)(belief.mean, belief.cov * 100.0)  # sigma points far outside the box
-    b = est.batch(wide, sc.x0, np.zeros(2), 1)
+    b = est.batch(wide, sc.x0, 1)
     for j in b.jobs:
         th = j.problem.theta
         assert np.all(th[1:, 2] >= est.opts.gamma_min) and np.all(th[1:, 0] >= 0)
@@ -102,7 +101,7 @@ def _stuck_run(gate: bool, steps: int):
         sol = solve_game(GameProblem(spec, x, sc.theta))
         u = sol.U[:, 0]
         x_next = dynamics.step(x, u, spec.dt)
-        b = est.batch(belief, x, u[0], step)
+        b = est.batch(belief, x, step)
         res = est.finish(b, _solve_all(b.jobs), x_next)
         inflated.append(res.inflated)
         belief, x = res.belief, x_next
@@ -168,15 +167,15 @@ def test_central_first_follows_the_distance_of_the_central_start():
     sc = make_scenario("merging", 2, 4)
     est = Estimator(sc.spec, sc.theta[0])
     belief = est.space.prior()
-    cold = est.batch(belief, sc.x0, np.zeros(2), 1)
+    cold = est.batch(belief, sc.x0, 1)
     assert cold.central_first and all(np.isinf(cold.warm_distance))
     sol = solve_game(cold.jobs[0].problem)
     start = ((sol.X, sol.U), None)
     n = len(cold.jobs)
-    same = est.batch(belief, sc.x0, np.zeros(2), 2, [start] * n, cold.sigma.points)
+    same = est.batch(belief, sc.x0, 2, [start] * n, cold.sigma.points)
     assert not same.central_first and same.warm_distance[0] < 1e-6
     moved = type(belief)(belief.mean + 4.0 * np.sqrt(np.diag(belief.cov)), belief.cov)
-    far = est.batch(moved, sc.x0, np.zeros(2), 3, [start] * n, cold.sigma.points)
+    far = est.batch(moved, sc.x0, 3, [start] * n, cold.sigma.points)
     assert far.central_first
     # rewarm: a job nearer to the central point than to its own start takes the central's
     re = far.rewarm(GameResult.from_solution(far.jobs[0].id, sol))
@@ -194,7 +193,7 @@ def test_the_estimator_measures_across_missed_observations():
         for _ in range(2):  # the drivers replan at every step, observed or not
             u = solve_game(GameProblem(spec, x_next, sc.theta)).U[:, 0]
             x_next = dynamics.step(x_next, u, spec.dt) + rng.normal(0, 0.01, size=x.shape)
-        b = est.batch(belief, x, np.zeros(2), step, gap=2)
+        b = est.batch(belief, x, step, gap=2)
         assert b.gap == 2
         res = est.finish(b, _solve_all(b.jobs), x_next)
         assert res.updated
@@ -211,7 +210,7 @@ def test_a_gap_past_max_gap_steps_is_a_time_update_only():
     belief = est.space.prior()
     assert est.bridges(1) and est.bridges(3) and not est.bridges(4) and not est.bridges(0)
     with pytest.raises(ValueError, match="gap of 4 steps"):
-        est.batch(belief, sc.x0, np.zeros(2), 4, gap=4)
+        est.batch(belief, sc.x0, 4, gap=4)
     later = est.time_update(belief, 7)
     np.testing.assert_array_equal(later.mean, belief.mean)
     np.testing.assert_allclose(later.cov, belief.cov + 7 * est.Q, atol=1e-12)

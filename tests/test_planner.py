@@ -42,7 +42,7 @@ def test_ellipse_is_the_95_percent_level_of_a_wide_sample():
 def test_robust_plan_respects_the_ellipses():
     sc = make_scenario("obstacle", 2, 0)
     est = Estimator(sc.spec, sc.theta[0])
-    b = est.batch(est.space.prior(), sc.x0, np.zeros(2), 0)
+    b = est.batch(est.space.prior(), sc.x0, 0)
     traj = np.stack([solve_game(j.problem).X for j in b.jobs])
     keep, ell = robust_keep_out(sc.spec, traj, b.sigma.wm, b.sigma.wc)
     theta = est.space.theta(est.space.prior().mean, sc.theta[0])
@@ -106,7 +106,7 @@ def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
     spec = replace(sc.spec, weights=CostWeights(eta=2.0))
     x0 = World(replace(sc, spec=spec), 2).observe().x  # the first observation of that episode
     est = Estimator(spec, sc.theta[0])
-    b = est.batch(est.space.prior(), x0, np.zeros(2), 0)
+    b = est.batch(est.space.prior(), x0, 0)
     res = [solve_game(j.problem, None, LOOP_SOLVER) for j in b.jobs]
     assert res[0].solved
     X = np.stack([r.X if r.solved else res[0].X for r in res])

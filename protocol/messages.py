@@ -83,6 +83,7 @@ def spec_to_wire(spec: GameSpec) -> dict:
         "weights": {"q": list(spec.weights.q), "q_terminal": list(spec.weights.q_terminal),
                     "r": list(spec.weights.r), "eta": spec.weights.eta},
         "bounds": {f.name: getattr(spec.bounds, f.name) for f in fields(Bounds)},
+        "recovery_knots": spec.recovery_knots,
     }
 
 
@@ -133,12 +134,16 @@ def _spec_from_wire(d) -> GameSpec:
         n_knots = d.get("n_knots", 21)
         if isinstance(n_knots, bool) or not isinstance(n_knots, int):
             raise DecodeError("spec.n_knots: expected an integer")
+        recovery = d.get("recovery_knots", GameSpec.recovery_knots)
+        if isinstance(recovery, bool) or not isinstance(recovery, int):
+            raise DecodeError("spec.recovery_knots: expected an integer")
         return GameSpec(
             radii=_floats(d["radii"], "spec.radii"),
             road=Road(y_base=_floats([road["y_base"]], "spec.road.y_base", 1)[0],
                       y_max=_floats([road["y_max"]], "spec.road.y_max", 1)[0], steps=steps,
                       lane_width=_floats([road.get("lane_width", 3.6)], "spec.road.lane_width", 1)[0]),
             n_knots=n_knots, dt=_floats([d.get("dt", 0.15)], "spec.dt", 1)[0], weights=weights, bounds=bounds,
+            recovery_knots=recovery,
         )
     except KeyError as exc:
         raise DecodeError(f"spec: missing field {exc.args[0]!r}") from None

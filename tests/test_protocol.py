@@ -1,3 +1,4 @@
+import dataclasses
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -48,6 +49,8 @@ def test_spec_round_trip_for_every_scenario():
     for name in ("overtaking", "merging", "obstacle"):
         spec = make_scenario(name, 4, 1).spec
         assert spec_from_wire(spec_to_wire(spec)) == spec
+    spec = dataclasses.replace(spec, recovery_knots=4)
+    assert spec_from_wire(spec_to_wire(spec)).recovery_knots == 4
 
 
 @settings(max_examples=100, deadline=None)
@@ -72,6 +75,8 @@ def _mutated(mutate):
     (lambda m: m["games"][0].update(bogus=1), "unknown field"),
     (lambda m: m["games"][0]["options"].update(max_iteratons=3), "max_iteratons"),
     (lambda m: m["games"][0]["spec"]["road"].update(y_max="high"), "y_max"),
+    (lambda m: m["games"][0]["spec"].update(recovery_knots="ten"), "recovery_knots: expected an integer"),
+    (lambda m: m["games"][0]["spec"].update(recovery_knots=-1), "recovery_knots: need an integer >= 0"),
     (lambda m: m["games"][0].pop("theta"), "missing field 'theta'"),
     (lambda m: m.update(games=[]), "empty"),
 ])

@@ -326,8 +326,9 @@ def test_reused_qp_workspaces_change_no_result():
 def test_inconsistent_linearisation_takes_an_elastic_step(monkeypatch):
     """Two cars overlapping side by side cannot part within one step: the linearised
     collision constraint at the first knot is infeasible. The solver must still return a
-    finite plan that separates them as fast as the bounds allow, not fail."""
-    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-20.0, y_max=20.0))
+    finite plan that separates them as fast as the bounds allow, not fail. (Without the
+    relaxation of a start inside a constraint, which would make the problem feasible.)"""
+    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-20.0, y_max=20.0), recovery_knots=0)
     x0 = np.array([[0.0, 0.0, 0.0, 20.0], [0.0, 1.6, 0.0, 20.0]])  # 0.6 m of overlap
     theta = np.array([[20.0, 0.0, 1.0], [20.0, 1.6, 1.0]])
     from workers import sqp
@@ -341,3 +342,33 @@ def test_inconsistent_linearisation_takes_an_elastic_step(monkeypatch):
     assert np.all(np.isfinite(sol.X))
     gaps = np.linalg.norm(sol.X[0, :, :2] - sol.X[1, :, :2], axis=-1) - 2.2
     assert gaps[0] < 0 and gaps[-1] >= -1e-6  # overlapping at first, apart by the end
+
+
+def test_a_start_inside_another_car_is_relaxed_then_recovered():
+    """Two cars stopped side by side 5 cm inside each other (noise on a measured standstill)
+    cannot part within a knot. With the exact constraints the SQP fails; with the
+    relaxation the problem is solved and certified, the overlap never grows past the
+    initial one, and from `recovery_knots` on the cars are apart."""
+    x0 = np.array([[0.0, 1.8, 0.0, 0.0], [0.3, 1.8 + np.sqrt(2.15**2 - 0.3**2), 0.0, 0.0]])  # 5 cm of overlap
+    theta = np.array([[12.0, 1.8, 1.0], [12.0, 5.4, 1.0]])
+    road = Road(y_base=0.0, y_max=7.2)
+    exact = solve_game(GameProblem(GameSpec(radii=(1.1, 1.1), road=road, recovery_knots=0), x0, theta))
+    assert not exact.solved
+    spec = GameSpec(radii=(1.1, 1.1), road=road)
+    pb = GameProblem(spec, x0, theta)
+    allow = pb.relaxation[0][0]
+    assert allow[0] == pytest.approx(0.05, abs=1e-9) and allow[spec.recovery_knots - 1:].max() == 0.0
+    assert not pb.relaxation[1].any() and not pb.relaxation[2].any()  # inside the road: nothing relaxed
+    sol = solve_game(pb, options=SolverOptions(certify=True))
+    assert sol.solved
+    assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
+    gaps = np.linalg.norm(sol.X[0, 1:, :2] - sol.X[1, 1:, :2], axis=-1) - 2.2
+    assert np.all(gaps >= -allow + tol.CLEARANCE)
+    assert np.all(gaps[spec.recovery_knots - 1:] >= tol.CLEARANCE)
+    assert sol.min_clearance_m == pytest.approx(gaps.min(), abs=1e-9)  # the true clearance, not the relaxed row
+
+
+def test_recovery_knots_must_be_a_non_negative_integer():
+    for bad in (-1, 2.5, True):
+        with pytest.raises(InvalidGame, match="recovery_knots"):
+            GameSpec(radii=(1.1,), road=Road(y_base=0.0, y_max=7.2), recovery_knots=bad)

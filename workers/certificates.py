@@ -83,6 +83,11 @@ def best_response_gap(problem: GameProblem, sol: GameSolution, v: int) -> float:
     X0, U0 = sol.X, sol.U
     K = spec.n_knots - 1
     r = np.asarray(spec.radii)
+    # the problem the solver solved: rows that x0 violates start relaxed
+    allow_pair, allow_up, allow_low = problem.relaxation
+    pair = np.zeros((spec.n_players,) * 2, int)
+    iu = np.triu_indices(spec.n_players, 1)
+    pair[iu] = pair[iu[::-1]] = np.arange(iu[0].size)
 
     def roll(uflat):
         U = U0.copy()
@@ -97,9 +102,10 @@ def best_response_gap(problem: GameProblem, sol: GameSolution, v: int) -> float:
         out = []
         for mu in range(spec.n_players):
             if mu != v:
-                out.append(np.linalg.norm(p - X[mu, 1:, :2], axis=-1) - (r[v] + r[mu]))
+                out.append(np.linalg.norm(p - X[mu, 1:, :2], axis=-1) - (r[v] + r[mu]) + allow_pair[pair[v, mu]])
         low, _ = spec.road.lower(p[:, 0])
-        out += [spec.road.y_max - r[v] - p[:, 1], p[:, 1] - r[v] - low, X[v, 1:, 3], b.speed_max - X[v, 1:, 3]]
+        out += [spec.road.y_max - r[v] - p[:, 1] + allow_up[v], p[:, 1] - r[v] - low + allow_low[v],
+                X[v, 1:, 3], b.speed_max - X[v, 1:, 3]]
         ko = problem.keep_out
         if ko is not None and ko.player == v:
             dlt = p[None] - ko.centers

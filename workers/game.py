@@ -8,6 +8,7 @@ theta per player = (desired speed [m/s], desired lateral position [m], aggressiv
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 
 import numpy as np
 
@@ -108,6 +109,9 @@ class GameSpec:
     dt: float = 0.15  # [s]
     weights: CostWeights = field(default_factory=CostWeights)
     bounds: Bounds = field(default_factory=Bounds)
+    # knots over which a collision or road-edge violation present in x0 must be undone
+    # (see GameProblem.relaxation); 0 holds every knot to the exact constraints
+    recovery_knots: int = 10
 
     def __post_init__(self):
         if len(self.radii) < 1 or any(not np.isfinite(r) or r <= 0 for r in self.radii):
@@ -122,6 +126,9 @@ class GameSpec:
         vals = (*w.q, *w.q_terminal, *w.r, w.eta)
         if any(not np.isfinite(v) or v < 0 for v in vals) or min(w.r) <= 0:
             raise InvalidGame("weights: need finite weights >= 0 and control weights > 0")
+        k = self.recovery_knots
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise InvalidGame(f"recovery_knots: need an integer >= 0, got {k!r}")
 
     @property
     def n_players(self) -> int:
@@ -179,6 +186,32 @@ class GameProblem:
                 )
         object.__setattr__(self, "x0", x0)
         object.__setattr__(self, "theta", theta)
+
+    @cached_property
+    def relaxation(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """How far below zero the collision and road rows may be at knots 1..N-1 [m]:
+        pairs (P, N-1) in np.triu_indices order, upper edge (M, N-1), lower edge (M, N-1).
+
+        A measured state carries noise: two cars stopped side by side start a few
+        centimetres inside each other, which no control undoes within a knot, and on an
+        infeasible problem the SQP ends in a failed line search. So a row may start as
+        far below zero as x0 itself is; the allowance is held for the first half of
+        `recovery_knots` (a stopped car needs that long to turn and move off) and fades
+        out over the second half. Where x0 satisfies the constraints, as it normally does,
+        every allowance is zero and the problem is the exact one."""
+        spec = self.spec
+        M, T, K = spec.n_players, spec.n_knots - 1, spec.recovery_knots
+        s = np.clip(2.0 * np.arange(1, T + 1) / K - 1.0, 0.0, 1.0) if K else np.ones(T)
+        fade = 1.0 - s * s * (3.0 - 2.0 * s)  # (T,) smoothstep down from 1 to 0
+        r = np.asarray(spec.radii)
+        pi, pj = np.triu_indices(M, 1)
+        d = np.linalg.norm(self.x0[pi, :2] - self.x0[pj, :2], axis=-1) - r[pi] - r[pj]
+        low, _ = spec.road.lower(self.x0[:, 0])
+        out = tuple(np.maximum(0.0, -g)[:, None] * fade[None]
+                    for g in (d, spec.road.y_max - r - self.x0[:, 1], self.x0[:, 1] - r - low))
+        for a in out:
+            a.setflags(write=False)
+        return out
 
 
 def check_trajectories(spec: GameSpec, X, U) -> tuple[np.ndarray, np.ndarray]:

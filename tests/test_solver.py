@@ -326,9 +326,9 @@ def test_reused_qp_workspaces_change_no_result():
 def test_inconsistent_linearisation_takes_an_elastic_step(monkeypatch):
     """Two cars overlapping side by side cannot part within one step: the linearised
     collision constraint at the first knot is infeasible. The solver must still return a
-    finite plan that separates them as fast as the bounds allow, not fail. (Without the
-    relaxation of a start inside a constraint, which would make the problem feasible.)"""
-    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-20.0, y_max=20.0), recovery_knots=0)
+    finite plan that separates them as fast as the bounds allow, not fail (with the default
+    recovery_knots = 0: the relaxation of a start inside a constraint would make it feasible)."""
+    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-20.0, y_max=20.0))
     x0 = np.array([[0.0, 0.0, 0.0, 20.0], [0.0, 1.6, 0.0, 20.0]])  # 0.6 m of overlap
     theta = np.array([[20.0, 0.0, 1.0], [20.0, 1.6, 1.0]])
     from workers import sqp
@@ -354,7 +354,7 @@ def test_a_start_inside_another_car_is_relaxed_then_recovered():
     road = Road(y_base=0.0, y_max=7.2)
     exact = solve_game(GameProblem(GameSpec(radii=(1.1, 1.1), road=road, recovery_knots=0), x0, theta))
     assert not exact.solved
-    spec = GameSpec(radii=(1.1, 1.1), road=road)
+    spec = GameSpec(radii=(1.1, 1.1), road=road, recovery_knots=10)
     pb = GameProblem(spec, x0, theta)
     allow = pb.relaxation[0][0]
     assert allow[0] == pytest.approx(0.05, abs=1e-9) and allow[spec.recovery_knots - 1:].max() == 0.0

@@ -110,8 +110,8 @@ class GameSpec:
     weights: CostWeights = field(default_factory=CostWeights)
     bounds: Bounds = field(default_factory=Bounds)
     # knots over which a collision or road-edge violation present in x0 must be undone
-    # (see GameProblem.relaxation); 0 holds every knot to the exact constraints
-    recovery_knots: int = 10
+    # (see GameProblem.relaxation); 0, the default, holds every knot to the exact constraints
+    recovery_knots: int = 0
 
     def __post_init__(self):
         if len(self.radii) < 1 or any(not np.isfinite(r) or r <= 0 for r in self.radii):

@@ -198,7 +198,8 @@ class GameProblem:
         far below zero as x0 itself is; the allowance is held for the first half of
         `recovery_knots` (a stopped car needs that long to turn and move off) and fades
         out over the second half. Where x0 satisfies the constraints, as it normally does,
-        every allowance is zero and the problem is the exact one."""
+        every allowance is zero and the problem is the exact one. A solution's
+        max_violation is measured against these rows, its min_clearance_m without them."""
         spec = self.spec
         M, T, K = spec.n_players, spec.n_knots - 1, spec.recovery_knots
         s = np.clip(2.0 * np.arange(1, T + 1) / K - 1.0, 0.0, 1.0) if K else np.ones(T)

@@ -359,6 +359,7 @@ def test_a_start_inside_another_car_is_relaxed_then_recovered():
     allow = pb.relaxation[0][0]
     assert allow[0] == pytest.approx(0.05, abs=1e-9) and allow[spec.recovery_knots - 1:].max() == 0.0
     assert not pb.relaxation[1].any() and not pb.relaxation[2].any()  # inside the road: nothing relaxed
+    assert GameProblem(spec, x0 + np.array([[0.0, -0.05, 0.0, 0.0], [0.0, 0.05, 0.0, 0.0]]), theta).relaxation is None
     sol = solve_game(pb, options=SolverOptions(certify=True))
     assert sol.solved
     assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)

@@ -188,9 +188,10 @@ class GameProblem:
         object.__setattr__(self, "theta", theta)
 
     @cached_property
-    def relaxation(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def relaxation(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """How far below zero the collision and road rows may be at knots 1..N-1 [m]:
-        pairs (P, N-1) in np.triu_indices order, upper edge (M, N-1), lower edge (M, N-1).
+        pairs (P, N-1) in np.triu_indices order, upper edge (M, N-1), lower edge (M, N-1);
+        None when nothing is relaxed (recovery_knots 0, or x0 inside every constraint).
 
         A measured state carries noise: two cars stopped side by side start a few
         centimetres inside each other, which no control undoes within a knot, and on an
@@ -202,7 +203,9 @@ class GameProblem:
         max_violation is measured against these rows, its min_clearance_m without them."""
         spec = self.spec
         M, T, K = spec.n_players, spec.n_knots - 1, spec.recovery_knots
-        s = np.clip(2.0 * np.arange(1, T + 1) / K - 1.0, 0.0, 1.0) if K else np.ones(T)
+        if K == 0:
+            return None
+        s = np.clip(2.0 * np.arange(1, T + 1) / K - 1.0, 0.0, 1.0)
         fade = 1.0 - s * s * (3.0 - 2.0 * s)  # (T,) smoothstep down from 1 to 0
         r = np.asarray(spec.radii)
         pi, pj = np.triu_indices(M, 1)
@@ -210,6 +213,8 @@ class GameProblem:
         low, _ = spec.road.lower(self.x0[:, 0])
         out = tuple(np.maximum(0.0, -g)[:, None] * fade[None]
                     for g in (d, spec.road.y_max - r - self.x0[:, 1], self.x0[:, 1] - r - low))
+        if not any(a.any() for a in out):
+            return None
         for a in out:
             a.setflags(write=False)
         return out

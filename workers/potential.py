@@ -273,9 +273,10 @@ def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem,
     r = np.asarray(spec.radii)[:, None]
     px, py, v = X[:, 1:, 0], X[:, 1:, 1], X[:, 1:, 3]
     low, dlow, d2low = spec.road.lower(px, curvature) if curvature else (*spec.road.lower(px), None)
-    allow_pair, allow_up, allow_low = problem.relaxation
-    parts = [(d - rsum + allow_pair).ravel(), (spec.road.y_max - r - py + allow_up).ravel(),
-             (py - r - low + allow_low).ravel()]
+    parts = [d - rsum, spec.road.y_max - r - py, py - r - low]
+    if problem.relaxation is not None:
+        parts = [g + allow for g, allow in zip(parts, problem.relaxation)]
+    parts = [g.ravel() for g in parts]
     ko_geom = None
     ko = problem.keep_out
     if ko is not None:

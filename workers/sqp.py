@@ -299,8 +299,10 @@ def solve_game(
     X, U = L.unpack(z, problem.x0)
     ev = potential.evaluate(problem, z)
     _, linf = _violation(ev.c, ev.g)
-    # the true clearance, not the relaxed row of a start inside another car
-    clearance = float(np.min(ev.g[: L.rows.collision] - problem.relaxation[0].ravel(), initial=np.inf))
+    pair_rows = ev.g[: L.rows.collision]
+    if problem.relaxation is not None:
+        pair_rows = pair_rows - problem.relaxation[0].ravel()  # the true clearance, not the relaxed row
+    clearance = float(np.min(pair_rows, initial=np.inf))
     solution = GameSolution(
         status=status, X=X, U=U,
         dual_dynamics=y.reshape(L.N - 1, L.M, 4).transpose(1, 0, 2).copy(),

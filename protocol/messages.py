@@ -84,6 +84,7 @@ def spec_to_wire(spec: GameSpec) -> dict:
                     "r": list(spec.weights.r), "eta": spec.weights.eta},
         "bounds": {f.name: getattr(spec.bounds, f.name) for f in fields(Bounds)},
         "recovery_knots": spec.recovery_knots,
+        "lane_weights": list(spec.lane_weights),
     }
 
 
@@ -144,6 +145,7 @@ def _spec_from_wire(d) -> GameSpec:
                       lane_width=_floats([road.get("lane_width", 3.6)], "spec.road.lane_width", 1)[0]),
             n_knots=n_knots, dt=_floats([d.get("dt", 0.15)], "spec.dt", 1)[0], weights=weights, bounds=bounds,
             recovery_knots=recovery,
+            lane_weights=_floats(d.get("lane_weights", []), "spec.lane_weights"),
         )
     except KeyError as exc:
         raise DecodeError(f"spec: missing field {exc.args[0]!r}") from None

@@ -128,6 +128,7 @@ def plan_constant_velocity(spec: GameSpec, x: np.ndarray, robot_theta: np.ndarra
     E = np.zeros((A, K, 2, 2))
     E[..., 0, 0] = E[..., 1, 1] = 1.0 / (r[1:] + r[0])[:, None] ** 2
     solo = GameSpec(radii=(spec.radii[0],), road=spec.road, n_knots=spec.n_knots, dt=spec.dt,
-                    weights=spec.weights, bounds=spec.bounds, recovery_knots=spec.recovery_knots)
+                    weights=spec.weights, bounds=spec.bounds, recovery_knots=spec.recovery_knots,
+                    lane_weights=spec.lane_weights[:1])
     pb = GameProblem(solo, x[:1], robot_theta[None], KeepOut(0, pred[:, 1:, :2], E))
     return solve_game(pb, warm, options), pred

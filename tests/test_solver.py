@@ -373,3 +373,25 @@ def test_recovery_knots_must_be_a_non_negative_integer():
     for bad in (-1, 2.5, True):
         with pytest.raises(InvalidGame, match="recovery_knots"):
             GameSpec(radii=(1.1,), road=Road(y_base=0.0, y_max=7.2), recovery_knots=bad)
+
+
+def test_a_players_own_lane_weight_is_the_game_its_certificates_check():
+    """lane_weights scales one player's lateral tracking in the potential; the certificates
+    code each player's cost apart, so a solved game with a firmer robot must still be an
+    equilibrium of the game whose robot holds its lane that firmly, and the robot ends
+    nearer its lane than with the shared weight."""
+    sc = make_scenario("merging", 3, 0)
+    firm = dataclasses.replace(sc.spec, lane_weights=(10.0, 1.0, 1.0))
+    sol = solve_game(GameProblem(firm, sc.x0, sc.theta), options=SolverOptions(certify=True))
+    assert sol.solved
+    assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
+    shared = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+    off = lambda s: np.abs(s.X[0, 1:, 1] - sc.theta[0, 1]).sum()  # noqa: E731
+    assert off(sol) < off(shared)
+
+
+def test_lane_weights_need_one_positive_factor_per_player():
+    road = Road(y_base=0.0, y_max=7.2)
+    for bad in ((1.0,), (1.0, 0.0), (1.0, float("nan"))):
+        with pytest.raises(InvalidGame, match="lane_weights"):
+            GameSpec(radii=(1.1, 1.1), road=road, lane_weights=bad)

@@ -27,8 +27,9 @@ def player_cost(problem: GameProblem, X: np.ndarray, U: np.ndarray, v: int) -> f
     spec, th = problem.spec, problem.theta
     w = spec.weights
     e = X[v, 1:] - np.array([0.0, th[v, 1], 0.0, th[v, 0]])
-    q = np.array([0.0, *w.q])
-    qf = np.array([0.0, *w.q_terminal])
+    lane = spec.lane_factors[v]
+    q = np.array([0.0, lane * w.q[0], *w.q[1:]])
+    qf = np.array([0.0, lane * w.q_terminal[0], *w.q_terminal[1:]])
     cost = 0.5 * np.sum(q * e[:-1] ** 2) + 0.5 * np.sum(qf * e[-1] ** 2)
     cost += 0.5 * np.sum(np.array(w.r) * U[v] ** 2)
     for mu in range(spec.n_players):

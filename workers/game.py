@@ -112,6 +112,9 @@ class GameSpec:
     # knots over which a collision or road-edge violation present in x0 must be undone
     # (see GameProblem.relaxation); 0, the default, holds every knot to the exact constraints
     recovery_knots: int = 0
+    # per player, a factor [-] on the lateral tracking weights q[0] and q_terminal[0] (how
+    # firmly the player holds its lane); empty: 1 for everyone
+    lane_weights: tuple[float, ...] = ()
 
     def __post_init__(self):
         if len(self.radii) < 1 or any(not np.isfinite(r) or r <= 0 for r in self.radii):
@@ -129,10 +132,18 @@ class GameSpec:
         k = self.recovery_knots
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
             raise InvalidGame(f"recovery_knots: need an integer >= 0, got {k!r}")
+        lw = self.lane_weights
+        if lw and (len(lw) != len(self.radii) or any(not np.isfinite(v) or v <= 0 for v in lw)):
+            raise InvalidGame(f"lane_weights: need one positive finite factor per player or none, got {lw}")
 
     @property
     def n_players(self) -> int:
         return len(self.radii)
+
+    @property
+    def lane_factors(self) -> np.ndarray:
+        """(M,) the factors of lane_weights, ones when it is empty."""
+        return np.array(self.lane_weights, float) if self.lane_weights else np.ones(len(self.radii))
 
 
 @dataclass(frozen=True)

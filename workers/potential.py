@@ -250,6 +250,8 @@ def _weights(problem: GameProblem, L: Layout):
     Q = np.zeros((L.M, L.N - 1, 4))
     Q[:, :, 1:] = np.array(w.q)
     Q[:, -1, 1:] = np.array(w.q_terminal)
+    if problem.spec.lane_weights:
+        Q[:, :, 1] *= problem.spec.lane_factors[:, None]
     Q *= inv_g[:, None, None]
     R = np.array(w.r)[None, None, :] * inv_g[:, None, None]
     ref = np.zeros((L.M, 4))

@@ -85,12 +85,11 @@ def best_response_gap(problem: GameProblem, sol: GameSolution, v: int) -> float:
     K = spec.n_knots - 1
     r = np.asarray(spec.radii)
     # the problem the solver solved: rows that x0 violates start relaxed
-    M, T = spec.n_players, spec.n_knots - 1
-    allow_pair, allow_up, allow_low = problem.relaxation or (np.zeros((M * (M - 1) // 2, T)), np.zeros((M, T)),
-                                                             np.zeros((M, T)))
-    pair = np.zeros((spec.n_players,) * 2, int)
-    iu = np.triu_indices(spec.n_players, 1)
+    M = spec.n_players
+    iu = np.triu_indices(M, 1)
+    pair = np.zeros((M, M), int)
     pair[iu] = pair[iu[::-1]] = np.arange(iu[0].size)
+    allow_pair, allow_up, allow_low = problem.relaxation or (np.zeros((iu[0].size, K)), np.zeros((M, K)), np.zeros((M, K)))
 
     def roll(uflat):
         U = U0.copy()

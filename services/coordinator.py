@@ -34,7 +34,7 @@ from workers.sqp import solve_game
 
 from .dispatch import BatchReport, merge_reports
 from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch
-from .planner import Ellipses, braking_start, plan_constant_velocity, robust_keep_out, shift_trajectories
+from .planner import Ellipses, braking_start, braking_stays_on_road, plan_constant_velocity, robust_keep_out, shift_trajectories
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # Games in the loop are warm-started every 0.15 s and only need their predictions to well
@@ -201,8 +201,11 @@ class CoordinatorCore:
                     # (robust_keep_out shrank the ellipses to admit it), so start there
                     sol = solve_game(GameProblem(self.spec, x, theta, keep), braking_start(self.spec, x, sol),
                                      self.solver)
-                if keep is not None and not sol.solved:
-                    fallback = True  # ellipses made the plan infeasible: plan without them this step
+                if keep is not None and not (sol.solved and braking_stays_on_road(self.spec, sol.X[0])):
+                    # the ellipses made the plan infeasible, or pushed it where braking would
+                    # run off the road (into a lane that closes ahead), which undoes the safety
+                    # the ellipses are for: plan without them this step
+                    fallback = True
                     sol = solve_game(GameProblem(self.spec, x, theta), self.plan_warm, self.solver, self.plan_duals)
                 sol = _Plan.of(sol)
             prediction = sol.X

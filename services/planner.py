@@ -74,6 +74,19 @@ def braking_reference(x: np.ndarray, n_knots: int, dt: float, decel: float = BRA
     return _braking(x, n_knots, dt, decel)[0]
 
 
+def braking_stays_on_road(spec: GameSpec, X: np.ndarray, decel: float = BRAKE_DECEL,
+                          tol: float = 0.05, spacing: float = 0.5) -> bool:
+    """Whether, from every knot of the robot's plan X (N, 4), braking to a stop at `decel`
+    [m/s^2] along the road, holding the lateral position, keeps the robot's disk on the road
+    (within tol [m]; the road is checked every `spacing` [m])."""
+    r = spec.radii[0]
+    reach = np.maximum(X[:, 3], 0.0) ** 2 / (2.0 * decel)  # stopping distance [m] (N,)
+    s = np.minimum(np.arange(0.0, float(reach.max()) + spacing, spacing)[None], reach[:, None])
+    low, _ = spec.road.lower(X[:, 0, None] + s)
+    y = X[:, 1, None]
+    return bool(np.all(y - r >= low - tol) and np.all(y + r <= spec.road.y_max + tol))
+
+
 def braking_start(spec: GameSpec, x: np.ndarray, guess) -> tuple[np.ndarray, np.ndarray]:
     """A warm start (X (M, N, 4), U (M, N-1, 2)): the robot (player 0) braking straight
     ahead at BRAKE_DECEL from x[0] (to a stop, then standing), the agents as in guess (any

@@ -121,3 +121,60 @@ def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
     assert sol.solved and sol.max_violation <= LOOP_SOLVER.tol_feasibility
     d = sol.X[0, 1:, :2][None] - keep.centers
     assert np.min(np.einsum("kti,ktij,ktj->kt", d, keep.shapes, d)) >= 1.0 - 1e-3
+
+
+def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
+    from services.planner import BRAKE_DECEL, braking_stays_on_road
+    from workers import dynamics
+
+    spec = make_scenario("obstacle", 2, 0).spec
+    road, r, tol = spec.road, spec.radii[0], 0.05
+    # the closing right lane: a fast car cannot stop before the obstacle at x = 60 m, a slow one can
+    assert not braking_stays_on_road(spec, np.array([[0.0, 1.8, 0.0, 25.0]]))
+    assert braking_stays_on_road(spec, np.array([[0.0, 1.8, 0.0, 5.0]]))
+    assert braking_stays_on_road(spec, np.array([[0.0, 5.4, 0.0, 25.0]]))
+    rng = np.random.default_rng(5)
+    seen = set()
+    for _ in range(150):
+        x = np.array([rng.uniform(-80.0, 100.0), rng.uniform(r, road.y_max - r), 0.0, rng.uniform(0.0, 30.0)])
+        # independently: the unicycle model braking at BRAKE_DECEL in 1 cm/s-sized steps to a stop
+        t_stop = x[3] / BRAKE_DECEL
+        n = max(1, int(np.ceil(t_stop / 0.01)))
+        U = np.zeros((1, n, 2))
+        U[..., 1] = -BRAKE_DECEL
+        traj = dynamics.rollout(x[None], U, t_stop / n if t_stop > 0 else 0.01)[0]
+        margin = min(np.min(traj[:, 1] - r - road.lower(traj[:, 0])[0]), np.min(road.y_max - r - traj[:, 1])) + tol
+        if abs(margin) < 1e-3:
+            continue  # at the edge the two samplings may differ
+        expected = margin > 0
+        seen.add(expected)
+        # the plan's knots: this state and one that stays on the road whatever it does
+        X = np.array([x, [x[0], 5.4, 0.0, 0.0]])
+        assert braking_stays_on_road(spec, X) == expected, x
+    assert seen == {True, False}
+
+
+def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
+    from services.coordinator import CoordinatorCore
+    from services.dispatch import BatchReport
+    from services.simulator import World
+    from protocol.messages import GameResult
+
+    def solve_batch(jobs):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    # an obstacle run in which the ellipses of the drivers around it, at the prior's uncertainty,
+    # made the robust plan swerve into the right lane, which is blocked 60 m ahead
+    sc = make_scenario("obstacle", 3, 19)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta)
+    world = World(sc, 19)
+    lane_edge = sc.spec.road.lane_width  # between the right lane and the robot's, the left
+    fallbacks = 0
+    for _ in range(10):
+        out = core.step(world.observe())
+        world.advance(out.u)
+        fallbacks += out.robust_fallback
+        assert np.min(out.plan[:, 1]) > lane_edge, out.plan[:, 1]
+    assert fallbacks < 10  # the ellipses were in force on most steps

@@ -34,7 +34,8 @@ from workers.sqp import solve_game
 
 from .dispatch import BatchReport, merge_reports
 from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch
-from .planner import Ellipses, braking_start, braking_stays_on_road, plan_constant_velocity, robust_keep_out, shift_trajectories
+from .planner import (Ellipses, braking_start, braking_stays_on_road, plan_constant_velocity, robust_keep_out,
+                      shift_trajectories)
 
 METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # Games in the loop are warm-started every 0.15 s and only need their predictions to well

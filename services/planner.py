@@ -77,8 +77,8 @@ def braking_reference(x: np.ndarray, n_knots: int, dt: float, decel: float = BRA
 def braking_stays_on_road(spec: GameSpec, X: np.ndarray, decel: float = BRAKE_DECEL,
                           tol: float = 0.05, spacing: float = 0.5) -> bool:
     """Whether, from every knot of the robot's plan X (N, 4), braking to a stop at `decel`
-    [m/s^2] along the road, holding the lateral position, keeps the robot's disk on the road
-    (within tol [m]; the road is checked every `spacing` [m])."""
+    [m/s^2] along the road (+x), holding the lateral position as a driver braking in its lane
+    does, keeps the robot's disk on the road (within tol [m]; checked every `spacing` [m])."""
     r = spec.radii[0]
     reach = np.maximum(X[:, 3], 0.0) ** 2 / (2.0 * decel)  # stopping distance [m] (N,)
     s = np.minimum(np.arange(0.0, float(reach.max()) + spacing, spacing)[None], reach[:, None])

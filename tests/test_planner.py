@@ -137,7 +137,7 @@ def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
     seen = set()
     for _ in range(150):
         x = np.array([rng.uniform(-80.0, 100.0), rng.uniform(r, road.y_max - r), 0.0, rng.uniform(0.0, 30.0)])
-        # independently: the unicycle model braking at BRAKE_DECEL in 1 cm/s-sized steps to a stop
+        # independently: the unicycle model braking at BRAKE_DECEL, in steps of at most 10 ms, to a stop
         t_stop = x[3] / BRAKE_DECEL
         n = max(1, int(np.ceil(t_stop / 0.01)))
         U = np.zeros((1, n, 2))

@@ -90,7 +90,7 @@ class ParameterSpace:
         self.names = [f"agent{a}.{n}" for a in self.agents for n in PARAM_NAMES]
         r = max(spec.radii)
         road = spec.road
-        low = road.y_base + sum(min(0.0, s.height) for s in road.steps)
+        low = road.lowest()
         lo = np.array([0.0, low + r, opts.gamma_min])
         hi = np.array([spec.bounds.speed_max, road.y_max - r, opts.gamma_max])
         self.lo, self.hi = np.tile(lo, len(self.agents)), np.tile(hi, len(self.agents))

@@ -84,6 +84,24 @@ def test_sigma_points_are_projected_to_valid_parameters_before_solving():
     assert np.any(b.sigma.points[:, 2] < 0), "the filter keeps the unprojected points"
 
 
+def test_sigma_lanes_stay_where_the_road_is_on_every_scenario():
+    # the lowest lane centre a car can hold, found independently on a dense grid of the road
+    for name in ("overtaking", "merging", "obstacle"):
+        sc = make_scenario(name, 3, 0)
+        road, r = sc.spec.road, max(sc.spec.radii)
+        px = np.linspace(-200.0, 400.0, 60001)  # 1 cm apart
+        lowest = float(np.min(road.lower(px)[0]))
+        assert abs(road.lowest() - lowest) < 1e-6, name
+        est = Estimator(sc.spec, sc.theta[0])
+        belief = est.space.prior()
+        b = est.batch(type(belief)(belief.mean, belief.cov * 100.0), sc.x0, 1)
+        lanes = np.concatenate([j.problem.theta[1:, 1] for j in b.jobs])
+        assert lanes.min() == lowest + r and lanes.max() == road.y_max - r, name
+    # the obstacle's road rises and falls back: its edge is never below y_base (it was taken
+    # as y_base minus the fall, a lane below the road)
+    assert make_scenario("obstacle", 3, 0).spec.road.lowest() == 0.0
+
+
 def _stuck_run(gate: bool, steps: int):
     """An agent cruising alone at its desired speed, believed 7 m/s faster with 1 m/s std:
     every sigma point accelerates at the bound, so the prediction cannot tell them apart."""

@@ -53,6 +53,18 @@ class Road:
     steps: tuple[Step, ...] = ()
     lane_width: float = 3.6  # [m]
 
+    def lowest(self) -> float:
+        """The lowest the lower edge gets anywhere [m]: y_base before the steps, and the edge
+        over and after them (each step is monotone, but overlapping ones may dip between
+        their ends, hence the 0.5 m grid)."""
+        if not self.steps:
+            return float(self.y_base)
+        a = min(s.x_start for s in self.steps)
+        b = max(s.x_end for s in self.steps)
+        ends = [x for s in self.steps for x in (s.x_start, s.x_end)]
+        px = np.concatenate([np.arange(a, b, 0.5), ends])
+        return float(min(self.y_base, np.min(self.lower(px)[0])))
+
     def lower(self, px: np.ndarray, curvature: bool = False):
         """Lower edge [m] and its slope d(lower)/d(px) [-] at px [m], any shape; with
         curvature, also d^2(lower)/d(px)^2 [1/m] (0 outside the steps)."""

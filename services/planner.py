@@ -4,7 +4,7 @@ baseline that plans around straight-line predictions of the agents."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -140,8 +140,7 @@ def plan_constant_velocity(spec: GameSpec, x: np.ndarray, robot_theta: np.ndarra
     A, K = pred.shape[0], spec.n_knots - 1
     E = np.zeros((A, K, 2, 2))
     E[..., 0, 0] = E[..., 1, 1] = 1.0 / (r[1:] + r[0])[:, None] ** 2
-    solo = GameSpec(radii=(spec.radii[0],), road=spec.road, n_knots=spec.n_knots, dt=spec.dt,
-                    weights=spec.weights, bounds=spec.bounds, recovery_knots=spec.recovery_knots,
-                    lane_weights=spec.lane_weights[:1])
+    # the spec with the robot alone: every other field carries over as it is
+    solo = replace(spec, radii=spec.radii[:1], lane_weights=spec.lane_weights[:1])
     pb = GameProblem(solo, x[:1], robot_theta[None], KeepOut(0, pred[:, 1:, :2], E))
     return solve_game(pb, warm, options), pred

@@ -6,6 +6,7 @@ import numpy as np
 
 from workers import dynamics
 from workers.game import GameProblem
+from workers.potential import shift_duals
 from workers.solution import SolverOptions
 from workers.sqp import solve_game
 
@@ -21,9 +22,11 @@ def bench_solve(players: list[int], games: int, scenario: str = "merging", progr
             sc = make_scenario(scenario, M, seed)
             pb = GameProblem(sc.spec, sc.x0, sc.theta)
             cold = solve_game(pb, options=opts)
-            # the system moves one step along the plan, then the shifted plan warm-starts
+            # the system moves one step along the plan, then the shifted plan and its
+            # shifted multipliers warm-start (as the loop's workers do)
             X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
-            warm = solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U), opts)
+            duals = shift_duals(cold.dual_dynamics, cold.dual_inequality, sc.spec.n_knots)
+            warm = solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U), opts, duals)
             failed += (not cold.solved) + (not warm.solved)
             cold_t.append(cold.solve_time_s); warm_t.append(warm.solve_time_s)
             cold_i.append(cold.iterations); warm_i.append(warm.iterations)

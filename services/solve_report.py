@@ -14,6 +14,7 @@ def solution_report(sol: GameSolution) -> dict:
         "status": sol.status.value,
         "iterations": sol.iterations,
         "qp_iterations": sol.qp_iterations,
+        "active_set_steps": sol.active_set_steps,
         "solve_time_s": sol.solve_time_s,
         "kkt_residual": None if sol.kkt_residual is None else sol.kkt_residual.tolist(),
         "best_response_gap": None if sol.best_response_gap is None else sol.best_response_gap.tolist(),

@@ -300,9 +300,10 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
 
     monkeypatch.setattr(sqp._QP, "solve", compare)
     sc = make_scenario("merging", 3, 0)
-    cold = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+    clarabel_only = SolverOptions(qp_active_set_tries=0)  # every QP to a Clarabel workspace
+    cold = solve_game(GameProblem(sc.spec, sc.x0, sc.theta), options=clarabel_only)
     X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
-    solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U))
+    solve_game(GameProblem(sc.spec, X[:, 0], sc.theta), (X, U), clarabel_only)
     assert any(status not in ("Solved", "AlmostSolved") for status in statuses), "no QP failed: the case is not exercised"
     assert len(set(tolerances)) > 1, "the QP tolerance never changed: settings updates are not exercised"
     assert checked and all(c[0] for c in checked), [c for c in checked if not c[0]]

@@ -42,12 +42,18 @@ class SolverOptions:
     qp_forcing: float = 1e-2  # QP tolerance = this times the KKT residual, at least qp_tolerance
     qp_max_iterations: int = 100
     qp_refinement: bool = False  # Clarabel's iterative refinement of each KKT solve
+    # linear solves on the predicted active set before an exact QP goes to Clarabel (0: never;
+    # see workers/active_set.py)
+    qp_active_set_tries: int = 3
     certify: bool = False  # compute per-player KKT residuals and best-response gaps
 
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "pair_curvature":
+            if f.name == "qp_active_set_tries":
+                if v < 0:
+                    raise ValueError(f"SolverOptions.qp_active_set_tries: must be >= 0, got {v}")
+            elif f.name == "pair_curvature":
                 if not 0.0 <= v <= 1.0:
                     raise ValueError(f"SolverOptions.pair_curvature: must be in [0, 1], got {v}")
             elif f.type in ("int", "float") and (not np.isfinite(v) or v <= 0):
@@ -103,6 +109,7 @@ class GameSolution:
     max_violation: float
     min_clearance_m: float
     potential: float
+    active_set_steps: int = 0  # exact QPs solved on the predicted active set, not by Clarabel
     kkt_residual: np.ndarray | None = None
     best_response_gap: np.ndarray | None = None
 

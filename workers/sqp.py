@@ -7,7 +7,9 @@ the QP with Clarabel's interior-point method (direct sparse API, one persistent 
 problem shape whose data are updated in place, to a tolerance that follows the KKT
 residual), and globalises with a backtracking line search on the l1 exact-penalty merit
 function; near the solution a full exact step that cuts the KKT residual is taken as it is.
-"""
+An exact-model QP whose active set the current multipliers predict is solved as one linear
+system instead, taken only once it is proved to be the QP's solution (`active_set`);
+otherwise Clarabel solves it."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ import numpy as np
 from scipy import sparse
 
 from . import dynamics, potential
+from .active_set import ActiveSetKKT, predicted_active
 from .game import GameProblem, check_trajectories
 from .solution import GameSolution, SolverOptions, SolveStatus
 
@@ -127,14 +130,16 @@ class _ElasticQP(_QP):
 _WORKSPACES: dict = {}
 
 
-def _workspaces(L: potential.Layout, options: SolverOptions) -> tuple[_QP, _QP, "_ElasticQP"]:
-    """The (exact, convex, elastic) QP workspaces of a problem shape; a cache of setup work only."""
+def _workspaces(L: potential.Layout, options: SolverOptions) -> tuple[_QP, _QP, "_ElasticQP", ActiveSetKKT]:
+    """The (exact, convex, elastic) QP workspaces of a problem shape and the active-set
+    KKT system of the exact model; a cache of setup work only."""
     key = (L.M, L.N, L.K, L.ko_player, options.qp_tolerance, options.qp_max_iterations, options.qp_refinement)
     ws = _WORKSPACES.get(key)
     if ws is None:
         if len(_WORKSPACES) > 32:
             _WORKSPACES.clear()
-        ws = _WORKSPACES[key] = (_QP(L, L.HJ, options), _QP(L, L.H, options), _ElasticQP(L, options))
+        ws = _WORKSPACES[key] = (_QP(L, L.HJ, options), _QP(L, L.H, options), _ElasticQP(L, options),
+                                ActiveSetKKT(L, L.HJ))
     return ws
 
 
@@ -197,10 +202,11 @@ def solve_game(
         # duals of another problem shape (say, fewer keep-out regions) are of no use here
         if wy.shape == (L.M, L.N - 1, 4) and wmu.size == L.nin and np.all(np.isfinite(wy)) and np.all(np.isfinite(wmu)):
             y, mu = wy.transpose(1, 0, 2).ravel().copy(), np.maximum(wmu, 0.0)
-    qp_exact, qp_convex, qp_elastic = _workspaces(L, options)
+    qp_exact, qp_convex, qp_elastic, kkt_active = _workspaces(L, options)
     nu = options.merit_penalty_init
     status = SolveStatus.MAX_ITERATIONS
     qp_iters = 0
+    active_solves = 0
     it = 0
     use_exact = warm_start is not None
     skip, backoff_len = 0, 1
@@ -227,7 +233,16 @@ def solve_game(
             qp.set_tolerance(tol)  # set every time: the workspaces are shared between solves
         ok = False
         if use_exact:
-            sol = qp_exact.solve(lin.H_damped(options.pair_curvature), lin.grad, lin.A_vals, bvec)
+            H = lin.H_damped(options.pair_curvature)
+            sol = None
+            if options.qp_active_set_tries:
+                sol = kkt_active.solve(H, lin.grad, lin.A_vals, bvec, predicted_active(mu, lin.g),
+                                       options.qp_active_set_tries)
+            if sol is not None:
+                active_solves += 1
+                sol = _QPResult("Solved", sol.x, sol.z, 0)
+            else:
+                sol = qp_exact.solve(H, lin.grad, lin.A_vals, bvec)
             qp_iters += sol.iterations
             ok = sol.ok
             d = sol.x
@@ -308,7 +323,7 @@ def solve_game(
         dual_dynamics=y.reshape(L.N - 1, L.M, 4).transpose(1, 0, 2).copy(),
         dual_inequality=mu.copy(), iterations=it, qp_iterations=qp_iters,
         solve_time_s=time.perf_counter() - t0, stationarity=stat, max_violation=linf,
-        min_clearance_m=clearance, potential=ev.value,
+        min_clearance_m=clearance, potential=ev.value, active_set_steps=active_solves,
     )
     if options.certify:
         from .certificates import certify

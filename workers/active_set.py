@@ -74,7 +74,7 @@ class ActiveSetKKT:
         self.h_diag = np.flatnonzero(hessian.indices == h_cols)  # H data slots on the diagonal
         self.a_row = L.A.indices  # row of each A data entry (CSC order)
         self.n, self.m = n, m
-        self.solver = None
+        self.solver = self.matrix = None
 
     def _factor(self, H_data, A_data, active):
         L = self.L
@@ -84,11 +84,12 @@ class ActiveSetKKT:
         keep[L.neq:] = active
         diag = np.where(keep, -_DELTA, -1.0)
         vals = np.concatenate([h, A_data * keep[self.a_row], diag])
-        K = sparse.csc_matrix((self.K.data(vals), self.K.indices, self.K.indptr), shape=(self.n, self.n))
         if self.solver is None:
-            self.solver = qdldl.Solver(K, upper=True)
+            self.matrix = sparse.csc_matrix((self.K.data(vals), self.K.indices, self.K.indptr), shape=(self.n, self.n))
+            self.solver = qdldl.Solver(self.matrix, upper=True)
         else:
-            self.solver.update(K, upper=True)
+            self.matrix.data[:] = self.K.data(vals)  # the pattern is fixed: values in place
+            self.solver.update(self.matrix, upper=True)
         _, D, _ = self.solver.factors()
         # as many negative pivots as constraint rows: H positive definite on the null space
         return keep, int(np.count_nonzero(D < 0)) == self.m

@@ -44,7 +44,7 @@ class SolverOptions:
     qp_refinement: bool = False  # Clarabel's iterative refinement of each KKT solve
     # linear solves on the predicted active set before an exact QP goes to Clarabel (0: never;
     # see workers/active_set.py)
-    qp_active_set_tries: int = 3
+    qp_active_set_tries: int = 8
     certify: bool = False  # compute per-player KKT residuals and best-response gaps
 
     def __post_init__(self):

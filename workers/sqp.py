@@ -312,7 +312,7 @@ def solve_game(
             lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
             stat, linf, comp = _kkt(lin, y, mu)
     X, U = L.unpack(z, problem.x0)
-    ev = potential.evaluate(problem, z)
+    ev = lin  # every exit leaves lin at the final z
     _, linf = _violation(ev.c, ev.g)
     pair_rows = ev.g[: L.rows.collision]
     if problem.relaxation is not None:

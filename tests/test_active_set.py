@@ -99,3 +99,20 @@ def test_negative_tries_are_refused():
         SolverOptions(qp_active_set_tries=-1)
     with pytest.raises(ValueError, match="qp_active_set_tries"):
         SolverOptions.from_mapping({"qp_active_set_tries": 1.5})
+
+
+def test_a_warm_start_from_the_plan_alone_guesses_the_tight_rows():
+    """Without multipliers (a plan from elsewhere) the guess is the rows at their bound: the
+    warm solve still settles its exact QPs on the active set and reaches the equilibrium the
+    start with multipliers reaches."""
+    sc = make_scenario("merging", 3, 2)
+    cold = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+    X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
+    pb = GameProblem(sc.spec, X[:, 0], sc.theta)
+    duals = shift_duals(cold.dual_dynamics, cold.dual_inequality, sc.spec.n_knots)
+    plan_only, with_duals = solve_game(pb, (X, U)), solve_game(pb, (X, U), warm_duals=duals)
+    assert plan_only.solved and with_duals.solved
+    assert plan_only.active_set_steps >= 1
+    np.testing.assert_allclose(plan_only.X, with_duals.X, atol=tol.SAME_EQUILIBRIUM)
+    g = np.array([0.5, 0.0, 1e-3, 2.0])
+    np.testing.assert_array_equal(predicted_active(np.zeros(4), g), g < 1e-2)

@@ -45,7 +45,10 @@ _ACTIVE_GAP = 1e-2
 
 
 def predicted_active(mu: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """(nin,) bool: the inequality rows g >= 0 with multipliers mu (nin,) guessed active."""
+    """(nin,) bool: the inequality rows g >= 0 with multipliers mu (nin,) guessed active;
+    with no multiplier known (all zero: a warm start from a plan alone), the tight rows."""
+    if not np.any(mu > 0.0):
+        return g < _ACTIVE_GAP
     return (mu > _ACTIVE_MU * max(1.0, float(np.max(mu, initial=0.0)))) & (g < _ACTIVE_GAP)
 
 

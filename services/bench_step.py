@@ -8,7 +8,7 @@ import numpy as np
 from .episode import EpisodeConfig, run_episode
 
 
-def bench_step(players: list[int], workers: int, duration_s: float = 4.0, seeds: int = 1,
+def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds: int = 4,
                method: str = "lucidgames", scenario: str = "merging", progress_factory=None) -> dict:
     results = []
     for M in players:

@@ -310,8 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=("solve", "dispatch", "step"))
-    b.add_argument("--duration", type=float, default=4.0, help="[s] episode length for bench step")
-    b.add_argument("--seeds", type=int, default=1, help="episodes per player count for bench step")
+    # the paper's timing table ran its 12 s MPC episodes; the first steps, with the prior's
+    # far-apart sigma points, cost most, so shorter episodes read slower
+    b.add_argument("--duration", type=float, default=12.0, help="[s] episode length for bench step")
+    b.add_argument("--seeds", type=int, default=4, help="episodes per player count for bench step")
     b.add_argument("--method", choices=METHODS, default="lucidgames")
     b.add_argument("--workers", type=int, default=2)
     b.add_argument("--players", type=_players_list, default=[2, 3, 4])

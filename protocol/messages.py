@@ -180,7 +180,7 @@ def job_to_wire(job: GameJob) -> dict:
         "warm_X": None if job.warm_start is None else np.asarray(job.warm_start[0], float),
         "warm_U": None if job.warm_start is None else np.asarray(job.warm_start[1], float),
         "keep_out": None if ko is None else {"player": ko.player, "centers": ko.centers, "shapes": ko.shapes},
-        "options": job.options.to_mapping(),
+        "options": job.options.to_mapping(changed_only=True),
         "warm_y": None if job.warm_duals is None else np.asarray(job.warm_duals[0], float),
         "warm_mu": None if job.warm_duals is None else np.asarray(job.warm_duals[1], float),
     }

@@ -45,6 +45,37 @@ def test_solve_request_round_trip():
     assert h.options == g.options
 
 
+def test_options_on_the_wire_are_the_changed_ones_only(monkeypatch):
+    """An older worker refuses option names it does not know; a request leaves out every
+    option at its default, so that such a worker still takes it (simulated here by a decoder
+    whose options lack the newest field), and the decoded options are the same."""
+    req = _request()
+    sent = job_to_wire(req.games[0])["options"]
+    assert sent == {"max_iterations": 7}
+    back = decode_solve_request(encode_solve_request(req))
+    assert back.games[0].options == req.games[0].options
+    from workers import solution
+
+    known = {f.name for f in dataclasses.fields(SolverOptions)} - {"qp_active_set_tries"}
+    real = solution.SolverOptions.from_mapping.__func__
+
+    def older(cls, values):
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown solver option(s) {unknown}")
+        return real(cls, values)
+
+    monkeypatch.setattr(solution.SolverOptions, "from_mapping", classmethod(older))
+    from protocol import messages
+
+    messages._options_cached.cache_clear()
+    assert decode_solve_request(encode_solve_request(req)).games[0].options.max_iterations == 7
+    changed = SolveRequest("b2", (dataclasses.replace(req.games[0], options=SolverOptions(qp_active_set_tries=0)),))
+    with pytest.raises(DecodeError, match="qp_active_set_tries"):
+        decode_solve_request(encode_solve_request(changed))
+    messages._options_cached.cache_clear()
+
+
 def test_spec_round_trip_for_every_scenario():
     for name in ("overtaking", "merging", "obstacle"):
         spec = make_scenario(name, 4, 1).spec

@@ -1,7 +1,8 @@
 """The SQP's QP solved as one sparse linear system on a predicted active set.
 
-Near a solution the QP's active set is the previous iterate's (the rows with positive
-multipliers), so its solution is that of the equality-constrained QP
+Near a solution the QP's active set is the previous iterate's (`predicted_active`: the rows
+at their bound that carry a multiplier), so its solution is that of the equality-constrained
+QP
 
     [H   A_a^T] [d]   [-q ]
     [A_a   0  ] [z] = [b_a],    A_a = the dynamics rows and the predicted active rows,
@@ -11,8 +12,8 @@ The point is taken only once it is proved to be the QP's solution: every other r
 satisfied (b - A d >= 0), every active row's multiplier >= 0, and the inertia of the
 matrix (as many negative pivots as rows) says H is positive definite on the active rows'
 null space, so the point is the QP's minimiser and not a saddle. A wrong guess is mended
-by adding the violated rows and dropping the negative multipliers a few times; if that
-does not settle it, the caller solves the QP with Clarabel.
+by adding the violated rows and dropping the negative multipliers, up to a given number of
+tries; if that does not settle it, the caller solves the QP with Clarabel.
 
 The matrix has one fixed pattern per problem shape (every inequality row is in it; a row
 left out has its entries zeroed and -1 on its diagonal, so its multiplier is 0), so
@@ -66,7 +67,7 @@ class ActiveSetKKT:
     """The fixed-pattern KKT matrix of one problem shape and its QDLDL factorisation."""
 
     def __init__(self, L: Layout, hessian):
-        self.L, self.hessian = L, hessian
+        self.L = L
         nz, m = L.nz, L.neq + L.nin
         n = nz + m
         h_cols = np.repeat(np.arange(nz), np.diff(hessian.indptr))

@@ -51,8 +51,8 @@ class SolverOptions:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name == "qp_active_set_tries":
-                if v < 0:
-                    raise ValueError(f"SolverOptions.qp_active_set_tries: must be >= 0, got {v}")
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                    raise ValueError(f"SolverOptions.qp_active_set_tries: must be an integer >= 0, got {v!r}")
             elif f.name == "pair_curvature":
                 if not 0.0 <= v <= 1.0:
                     raise ValueError(f"SolverOptions.pair_curvature: must be in [0, 1], got {v}")
@@ -83,8 +83,17 @@ class SolverOptions:
             out[k] = v
         return cls(**out)
 
-    def to_mapping(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+    def to_mapping(self, changed_only: bool = False) -> dict:
+        """Every option by name; with changed_only, those that differ from the defaults (what
+        goes on the wire: a peer of an older version, which refuses names it does not know,
+        then still takes every request that leaves the newer options at their defaults)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        if changed_only:
+            out = {k: v for k, v in out.items() if v != getattr(_DEFAULTS, k)}
+        return out
+
+
+_DEFAULTS = SolverOptions()
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,13 @@ METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
                             max_iterations=20, qp_tolerance=1e-6, pair_curvature=0.5)
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
+# After this many steps in a row without a converged plan the robot plans alone around the
+# others' constant-velocity predictions (0: never). A game with no plan is mostly two cars
+# side by side where the road narrows, each braking to let the other in: the game at the
+# belief mean has the robot yield while the driver's own game has the driver yield, and
+# following the last plans kept the robot braking beside it into a collision (obstacle seed
+# 39 of the study); planned around where the others are heading now, it goes on instead.
+STUCK_STEPS = 2
 BatchSolver = Callable[[list[GameJob]], BatchReport]
 
 
@@ -70,6 +77,7 @@ class StepOutput:
     failed: int
     plan_status: str
     robust_fallback: bool
+    stuck_fallback: bool = False  # the control came from the constant-velocity plan (STUCK_STEPS)
 
 
 class CoordinatorCore:
@@ -77,7 +85,7 @@ class CoordinatorCore:
 
     def __init__(self, spec: GameSpec, robot_theta: np.ndarray, method: str, solve_batch: BatchSolver,
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
-                 solver: SolverOptions = LOOP_SOLVER):
+                 solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -93,6 +101,10 @@ class CoordinatorCore:
         self.plan_duals: tuple[np.ndarray, np.ndarray] | None = None
         self.sigma_warm: list | None = None
         self.sigma_points: np.ndarray | None = None  # (S, q) the parameters sigma_warm was solved for
+        if isinstance(stuck_steps, bool) or not isinstance(stuck_steps, int) or stuck_steps < 0:
+            raise ValueError(f"stuck_steps: need an integer >= 0, got {stuck_steps!r}")
+        self.stuck_steps = stuck_steps
+        self.unsolved = 0  # steps in a row without a converged plan
 
     @property
     def estimates(self) -> bool:
@@ -211,8 +223,18 @@ class CoordinatorCore:
                 sol = _Plan.of(sol)
             prediction = sol.X
         games += planned is None
+        self.unsolved = 0 if sol.solved else self.unsolved + 1
+        stuck = None
+        if self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity":
+            stuck, _ = plan_constant_velocity(self.spec, x, self.robot_theta, None, self.solver)
+            stuck = stuck if stuck.solved else None
+        plan = sol.X[0]
+        if stuck is not None:
+            u, plan = stuck.U[0, 0].copy(), stuck.X[0]
+            # the joint game starts afresh next step: its last start did not converge
+            self.plan_warm = self.plan_duals = None
         # an unconverged plan from this state still beats an old one, unless it is far off
-        if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
+        elif sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
             u = sol.U[0, 0].copy()
             self.plan_warm = dynamics.shift_plan(sol.X, sol.U, self.spec.dt)
             self.plan_duals = (None if sol.dual_dynamics is None else
@@ -224,9 +246,9 @@ class CoordinatorCore:
         else:
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
         self.prev_x, self.prev_step = x, obs.step
-        return StepOutput(obs.step, obs.t, u, sol.X[0].copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
+        return StepOutput(obs.step, obs.t, u, plan.copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
-                          sol.status, fallback)
+                          sol.status, fallback, stuck is not None)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from services.estimator import Estimator
 from services.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
@@ -178,3 +179,47 @@ def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
         fallbacks += out.robust_fallback
         assert np.min(out.plan[:, 1]) > lane_edge, out.plan[:, 1]
     assert fallbacks < 10  # the ellipses were in force on most steps
+
+
+def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head():
+    """Obstacle seed 39 of the study: the driver behind overtakes on the right into the lane
+    that closes, and from 2.6 s no joint plan converges with the two side by side. Following
+    its last plans the robot braked beside the driver, which squeezed in (a collision at
+    3.75 s); planning alone around the drivers' constant-velocity predictions after two steps
+    without a plan, it goes on and the driver merges behind."""
+    from services.coordinator import CoordinatorCore
+    from services.dispatch import BatchReport
+    from services.simulator import World
+    from protocol.messages import GameResult
+
+    def solve_batch(jobs):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    def run(stuck_steps):
+        sc = make_scenario("obstacle", 3, 39)
+        core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta,
+                               stuck_steps=stuck_steps)
+        world = World(sc, 39)
+        clearance, stuck = np.inf, 0
+        for _ in range(30):
+            out = core.step(world.observe())
+            world.advance(out.u)
+            clearance = min(clearance, world.clearance())
+            stuck += out.stuck_fallback
+        return clearance, stuck
+
+    clearance, stuck = run(2)
+    assert stuck > 0 and clearance > 0.0, (stuck, clearance)
+    clearance, stuck = run(0)
+    assert stuck == 0 and clearance < 0.0, clearance  # the case without it still collides
+
+
+def test_stuck_steps_must_be_a_non_negative_integer():
+    from services.coordinator import CoordinatorCore
+
+    sc = make_scenario("obstacle", 2, 0)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="stuck_steps"):
+            CoordinatorCore(sc.spec, sc.theta[0], "robust", lambda jobs: None, stuck_steps=bad)

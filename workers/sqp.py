@@ -312,9 +312,9 @@ def solve_game(
             lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
             stat, linf, comp = _kkt(lin, y, mu)
     X, U = L.unpack(z, problem.x0)
-    ev = lin  # every exit leaves lin at the final z
-    _, linf = _violation(ev.c, ev.g)
-    pair_rows = ev.g[: L.rows.collision]
+    # every exit from the loop leaves lin at the final z: its values are the solution's
+    _, linf = _violation(lin.c, lin.g)
+    pair_rows = lin.g[: L.rows.collision]
     if problem.relaxation is not None:
         pair_rows = pair_rows - problem.relaxation[0].ravel()  # the true clearance, not the relaxed row
     clearance = float(np.min(pair_rows, initial=np.inf))
@@ -323,7 +323,7 @@ def solve_game(
         dual_dynamics=y.reshape(L.N - 1, L.M, 4).transpose(1, 0, 2).copy(),
         dual_inequality=mu.copy(), iterations=it, qp_iterations=qp_iters,
         solve_time_s=time.perf_counter() - t0, stationarity=stat, max_violation=linf,
-        min_clearance_m=clearance, potential=ev.value, active_set_steps=active_solves,
+        min_clearance_m=clearance, potential=lin.value, active_set_steps=active_solves,
     )
     if options.certify:
         from .certificates import certify

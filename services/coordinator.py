@@ -115,8 +115,11 @@ class CoordinatorCore:
             return self.theta_true
         return self.est.space.theta(self.belief.mean, self.robot_theta)
 
-    def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = ()):
-        k = b.gap  # the next batch's games start at the state this one is measured against
+    def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = (), shift: int | None = None):
+        # the next batch's games start at the state this one is measured against (shift:
+        # steps from this batch's state to the next one's; a first batch at the current
+        # state is followed by one from the same state)
+        k = b.gap if shift is None else shift
         if b.central_first:
             # after a large update no earlier game is near the new sigma points, but the
             # central game, solved first, is: the others then start warm (about half the work)
@@ -186,12 +189,11 @@ class CoordinatorCore:
             elif self.method == "robust":
                 # first step: sigma-point predictions from the prior at the current state
                 b = self.est.batch(self.belief, x, obs.step, None)
-                rep = self._run_batch(b)
+                rep = self._run_batch(b, shift=0)  # the next step's first batch: the same games
                 traj = np.stack([rep.results[j.id].X if rep.results[j.id].solved else rep.results[b.jobs[0].id].X
                                  for j in b.jobs]) if rep.results[b.jobs[0].id].solved else None
                 sigma_traj, sp = traj, b.sigma
                 games, redis, failed = rep.games, rep.redispatched, rep.failed
-                self.sigma_warm = None
         ellipses = None
         fallback = False
         if self.method == "constant-velocity":
@@ -223,6 +225,14 @@ class CoordinatorCore:
                 sol = _Plan.of(sol)
             prediction = sol.X
         games += planned is None
+        if self.method == "lucidgames" and self.prev_x is None and sol.solved:
+            # the next step's sigma-point games start from this state around this belief
+            # mean: the plan's game is their central one, and a warm start for all of them
+            # (a cold start took 3 to 20 iterations there, and a round of its own)
+            duals = None if sol.dual_dynamics is None else (sol.dual_dynamics, sol.dual_inequality)
+            n_sigma = 2 * self.est.space.q + 1
+            self.sigma_warm = [((sol.X, sol.U), duals)] * n_sigma
+            self.sigma_points = np.tile(self.belief.mean, (n_sigma, 1))
         self.unsolved = 0 if sol.solved else self.unsolved + 1
         stuck = None
         if self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity":

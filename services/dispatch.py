@@ -38,7 +38,10 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class DispatchOptions:
-    max_in_flight: int = 2  # games in flight per worker
+    # games in flight per worker: with games queued at a worker it starts the next one as
+    # it answers the last, instead of a round trip later (2-player loop: 4 measured 8 % more
+    # steps per second than 2, 3 measured 4 %)
+    max_in_flight: int = 4
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
     max_attempts: int = 8
     retry_pause_s: float = 0.01  # before attempt k+1: retry_pause_s * 2**(k-1), at most retry_pause_max_s

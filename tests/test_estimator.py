@@ -162,11 +162,18 @@ def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta)
     world = World(sc, 4)
     sizes = []
-    for _ in range(6):
+    for k in range(6):
         calls.clear()
         out = core.step(world.observe())
         world.advance(out.u)
         sizes.append([len(c) for c in calls])
+        if k == 0:
+            plan = out.prediction
+        if k == 1:
+            # the step-0 plan is the game of step 1's central sigma point: every sigma game starts there
+            sigma = [j for j in calls[0] if j.id.startswith("s")]
+            assert len(sigma) == 2 * 3 + 1
+            assert all(j.warm_start is not None and np.array_equal(j.warm_start[0], plan) for j in sigma)
         if len(calls) == 2:
             central = calls[0][0]
             first = solve_game(central.problem, central.warm_start, central.options, central.warm_duals)
@@ -174,8 +181,10 @@ def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_
                          and np.array_equal(j.warm_start[0], first.X)]
             assert restarted, "no sigma game was started from the central one"
     n = 2 * 3 + 1
-    # step 0 plans only; step 1 has no earlier sigma games: its central game goes first
-    assert sizes[0] == [] and sizes[1] == [1, n], sizes
+    # step 0 plans only; step 1's games start from its plan, one call with the plan of step 1;
+    # the first update moves the belief far from where step 1's games were solved: step 2's
+    # central game goes first
+    assert sizes[0] == [] and sizes[1] == [n + 1] and sizes[2] == [1, n], sizes
     # once the belief settles the batch is one call again, sigma games and plan together
     assert sizes[-1] == [n + 1], sizes
     assert out.belief is not None and np.all(np.isfinite(out.belief.mean))

@@ -396,3 +396,28 @@ def test_lane_weights_need_one_positive_factor_per_player():
     for bad in ((1.0,), (1.0, 0.0), (1.0, float("nan"))):
         with pytest.raises(InvalidGame, match="lane_weights"):
             GameSpec(radii=(1.1, 1.1), road=road, lane_weights=bad)
+
+
+def test_a_far_warm_start_does_not_cycle_between_the_two_acceptance_tests():
+    """Merging, 2 players: the equilibrium for the prior's belief, as a warm start for a
+    driver who wants 11.3 m/s instead of 20. Judged against the current residual, the
+    KKT test took a step that raised the merit and the merit test the step back, forever
+    (20 iterations, unsolved); against the best residual so far it converges."""
+    from services.coordinator import LOOP_SOLVER
+
+    sc = make_scenario("merging", 2, 0)
+    prior = np.array([sc.theta[0], [20.0, 3.6, 1.5]])
+    start = solve_game(GameProblem(sc.spec, sc.x0, prior), options=LOOP_SOLVER)
+    assert start.solved
+    theta = np.array([sc.theta[0], [11.34, 3.6, 1.5]])
+    pb = GameProblem(sc.spec, sc.x0, theta)
+    warm = solve_game(pb, (start.X, start.U), LOOP_SOLVER, (start.dual_dynamics, start.dual_inequality))
+    assert warm.solved and warm.iterations <= 8, (warm.status, warm.iterations)
+    # the same equilibrium as from a cold start, both solved tightly, and certified
+    tight = dataclasses.replace(LOOP_SOLVER, tol_stationarity=1e-8, tol_feasibility=1e-8, tol_complementarity=1e-8,
+                                max_iterations=100, qp_tolerance=1e-8, certify=True)
+    a = solve_game(pb, (warm.X, warm.U), tight, (warm.dual_dynamics, warm.dual_inequality))
+    b = solve_game(pb, options=tight)
+    assert a.solved and b.solved
+    np.testing.assert_allclose(a.X, b.X, atol=tol.SAME_EQUILIBRIUM)
+    assert np.all(a.kkt_residual <= tol.KKT) and np.all(a.best_response_gap <= tol.BEST_RESPONSE)

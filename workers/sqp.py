@@ -212,6 +212,7 @@ def solve_game(
     skip, backoff_len = 0, 1
     lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
     stat, linf, comp = _kkt(lin, y, mu)
+    best_kkt = max(stat, linf, comp)
     while True:
         if stat <= options.tol_stationarity and linf <= options.tol_feasibility and comp <= options.tol_complementarity:
             status = SolveStatus.SOLVED
@@ -279,7 +280,12 @@ def solve_game(
             # Maratos effect); it is taken when it cuts the KKT residual enough instead
             trial = potential.linearise(problem, z + d, y_qp, mu_qp, options.hessian_floor, options.augmentation)
             kkt_t = _kkt(trial, y_qp, mu_qp)
-            accepted = max(kkt_t) <= options.local_acceptance * max(stat, linf, comp)
+            # against the best residual so far, not the current one: steps this test takes
+            # may raise the merit and steps the merit takes may raise the residual, and
+            # the two alternated forever on some far warm starts (a two-iterate cycle);
+            # measured against a record it can only lower, the test holds finitely often
+            # unless the residual goes to zero
+            accepted = max(kkt_t) <= options.local_acceptance * best_kkt
         while not accepted and alpha >= options.min_step:
             # the full step's values are in the trial linearisation already
             ev = trial if alpha == 1.0 and trial is not None else potential.evaluate(problem, z + alpha * d)
@@ -311,6 +317,7 @@ def solve_game(
         else:
             lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
             stat, linf, comp = _kkt(lin, y, mu)
+        best_kkt = min(best_kkt, max(stat, linf, comp))
     X, U = L.unpack(z, problem.x0)
     # every exit from the loop leaves lin at the final z: its values are the solution's
     _, linf = _violation(lin.c, lin.g)

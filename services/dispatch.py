@@ -51,10 +51,14 @@ class DispatchOptions:
     # once nothing is left to send, an idle worker also gets a copy of a game queued behind
     # another on a busy worker; the first answer counts
     backup_tail: bool = True
+    # at most this many games in one get: the worker answers each as it is solved, so a
+    # request of several saves the per-get costs of both ends and loses no game's answer time
+    games_per_request: int = 4
 
     def __post_init__(self):
-        if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0:
-            raise ValueError("DispatchOptions: max_in_flight, max_attempts and query_timeout_s must be positive")
+        if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0 or self.games_per_request < 1:
+            raise ValueError("DispatchOptions: max_in_flight, max_attempts, query_timeout_s and games_per_request "
+                             "must be positive")
         if self.suspect_s < 0 or self.retry_pause_s < 0 or self.retry_pause_max_s < 0:
             raise ValueError("DispatchOptions: suspect_s, retry_pause_s and retry_pause_max_s must be >= 0")
 
@@ -143,8 +147,10 @@ class Dispatcher:
         pending = deque((j.id, 1) for j in jobs)
         events: queue.SimpleQueue = queue.SimpleQueue()
         results: dict[str, GameResult] = {}
-        load: dict[str, int] = {}
-        in_flight: dict[int, tuple[str, str, int]] = {}  # token -> (game id, worker, attempt)
+        load: dict[str, int] = {}  # games in flight per worker
+        # token -> (worker, [(game id, attempt)]) of one get; open: its games it has not answered
+        in_flight: dict[int, tuple[str, list[tuple[str, int]]]] = {}
+        open_games: dict[int, set[str]] = {}
         sent_at: dict[int, float] = {}
         round_trip: dict[str, float] = {}
         redispatched = 0
@@ -153,24 +159,47 @@ class Dispatcher:
         last_worker_seen = time.monotonic()
 
         backed_up: set[str] = set()
+        alone: set[str] = set()  # games of a refused request of several: sent one by one from then on
         retry_at: list[tuple[float, str, int]] = []  # (monotonic time, game id, attempt) waiting to go again
         last_error: dict[str, str] = {}
 
         def fail(gid: str, why: str):
             results.setdefault(gid, GameResult(gid, "error", error=why))
 
-        def send(gid: str, wid: str, attempt: int):
+        def out_elsewhere(gid: str) -> bool:
+            return any(gid in g for g in open_games.values())
+
+        def send(wid: str, items: list[tuple[str, int]]):
             token = next(self._seq)
-            in_flight[token] = (gid, wid, attempt)
+            in_flight[token] = (wid, items)
+            open_games[token] = {gid for gid, _ in items}
             sent_at[token] = time.perf_counter()
-            load[wid] = load.get(wid, 0) + 1
-            payload = encode_solve_request(SolveRequest(f"{batch}-{token}", (by_id[gid],)))
+            load[wid] = load.get(wid, 0) + len(items)
+            payload = encode_solve_request(SolveRequest(f"{batch}-{token}", tuple(by_id[g] for g, _ in items)))
             handler = direct_callback(
                 lambda reply, tk=token: events.put(("reply", tk, reply)),
                 lambda tk=token: events.put(("done", tk, None)),
             )
+            # every game's reply comes on the worker's one key: Zenoh's default consolidation
+            # would keep only the last of them
             self.session.get(keys.worker_solve(self.ns, wid), handler, payload=payload,
-                             timeout=opt.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"))
+                             timeout=opt.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"),
+                             consolidation=zenoh.ConsolidationMode.NONE)
+
+        def take(size: int) -> list[tuple[str, int]]:
+            items: list[tuple[str, int]] = []
+            while pending and len(items) < size:
+                gid, attempt = pending[0]
+                if gid in results:
+                    pending.popleft()
+                    continue
+                if gid in alone and items:
+                    break
+                pending.popleft()
+                items.append((gid, attempt))
+                if gid in alone:
+                    break
+            return items
 
         while len(results) < len(jobs):
             now = time.monotonic()
@@ -182,30 +211,34 @@ class Dispatcher:
             if live:
                 last_worker_seen = now
             while pending and live:
-                gid, attempt = pending[0]
-                if gid in results:
-                    pending.popleft()
-                    continue
                 # a worker whose get just ended without a reply is likely dead, and it looks
                 # the least loaded until its liveliness token goes: others first, for a while
                 trusted = [w for w in live if suspect_until.get(w, 0.0) <= now] or live
                 wid = min(trusted, key=lambda w: load.get(w, 0))
-                if load.get(wid, 0) >= opt.max_in_flight:
+                free = opt.max_in_flight - load.get(wid, 0)
+                if free <= 0:
                     break
-                pending.popleft()
-                send(gid, wid, attempt)
+                # the games left shared out over the workers with room, a request each
+                room = sum(1 for w in trusted if load.get(w, 0) < opt.max_in_flight)
+                items = take(min(opt.games_per_request, free, -(-len(pending) // room)))
+                if not items:
+                    break
+                send(wid, items)
             if opt.backup_tail and live and not retry_at and not any(g not in results for g, _ in pending):
                 for idle in [w for w in live if load.get(w, 0) == 0 and suspect_until.get(w, 0.0) <= now]:
                     # the game sent last to a worker with two or more in flight waits behind
                     # another one there; sent to the idle worker too, it may be done sooner
                     queued = None
-                    for gid, wid, attempt in in_flight.values():  # in the order sent
-                        if wid != idle and load.get(wid, 0) >= 2 and gid not in results and gid not in backed_up:
-                            queued = (gid, attempt)
+                    for tk, (wid, items) in in_flight.items():  # in the order sent
+                        if wid == idle or load.get(wid, 0) < 2:
+                            continue
+                        for gid, attempt in items:
+                            if gid in open_games[tk] and gid not in results and gid not in backed_up:
+                                queued = (gid, attempt)
                     if queued is None:
                         break
                     backed_up.add(queued[0])
-                    send(queued[0], idle, queued[1])
+                    send(idle, [queued])
             if not live and now - last_worker_seen > opt.no_worker_timeout_s:
                 for gid, _ in pending:
                     fail(gid, "no live worker")
@@ -222,39 +255,59 @@ class Dispatcher:
                 continue
             if token not in in_flight:
                 continue
-            gid, wid, attempt = in_flight[token]
+            wid, items = in_flight[token]
+            still = open_games[token]
             if kind == "reply":
                 if reply.ok is not None:
                     try:
                         rep = decode_solve_reply(reply.ok.payload.to_bytes())
-                        res = next(r for r in rep.results if r.id == gid)
-                    except (DecodeError, StopIteration) as exc:
-                        last_error[gid] = f"worker {wid} sent an unreadable reply: {exc!r}"
-                    else:
-                        if gid not in results:
-                            results[gid] = res
-                            round_trip[gid] = time.perf_counter() - sent_at[token]
+                    except DecodeError as exc:
+                        for gid in still:
+                            last_error[gid] = f"worker {wid} sent an unreadable reply: {exc!r}"
+                        continue
+                    # a worker answers each game as it is solved, or (older ones) all at once
+                    for res in rep.results:
+                        if res.id not in still:
+                            continue
+                        still.discard(res.id)
+                        load[wid] = max(0, load.get(wid, 1) - 1)
+                        if res.id not in results:
+                            results[res.id] = res
+                            round_trip[res.id] = time.perf_counter() - sent_at[token]
                             by_worker[wid] = by_worker.get(wid, 0) + 1
                 else:
                     why = reply.err.payload.to_bytes().decode(errors="replace")
                     if why.startswith(REFUSAL_PREFIX):
-                        fail(gid, f"worker {wid}: {why}")
+                        if len(items) == 1:
+                            fail(items[0][0], f"worker {wid}: {why}")
+                        else:
+                            # one game the worker cannot take must not fail the others sent with it
+                            again = [(g, a) for g, a in items if g in still and g not in results]
+                            alone.update(g for g, _ in again)
+                            pending.extendleft(reversed(again))
+                            load[wid] = max(0, load.get(wid, 0) - len(still))
+                            still.clear()
                     else:  # not the worker's own refusal (a timeout, a lost route): worth another try
-                        last_error[gid] = f"worker {wid}: {why}"
+                        for gid in still:
+                            last_error[gid] = f"worker {wid}: {why}"
                 continue
             # the get is over
             del in_flight[token]
-            load[wid] = max(0, load.get(wid, 1) - 1)
-            if gid not in results and not any(g == gid for g, _, _ in in_flight.values()):
-                suspect_until[wid] = time.monotonic() + opt.suspect_s
-                if attempt < opt.max_attempts:
-                    pause = min(opt.retry_pause_max_s, opt.retry_pause_s * 2 ** (attempt - 1))
-                    retry_at.append((time.monotonic() + pause, gid, attempt + 1))
-                    redispatched += 1
-                else:
-                    fail(gid, f"no reply after {attempt} attempts (last: {last_error.get(gid, 'no reply')})")
-            elif gid not in results:
-                suspect_until[wid] = time.monotonic() + opt.suspect_s  # a copy is still out elsewhere
+            del open_games[token]
+            load[wid] = max(0, load.get(wid, 0) - len(still))
+            for gid, attempt in items:
+                if gid not in still:
+                    continue
+                if gid not in results and not out_elsewhere(gid):
+                    suspect_until[wid] = time.monotonic() + opt.suspect_s
+                    if attempt < opt.max_attempts:
+                        pause = min(opt.retry_pause_max_s, opt.retry_pause_s * 2 ** (attempt - 1))
+                        retry_at.append((time.monotonic() + pause, gid, attempt + 1))
+                        redispatched += 1
+                    else:
+                        fail(gid, f"no reply after {attempt} attempts (last: {last_error.get(gid, 'no reply')})")
+                elif gid not in results:
+                    suspect_until[wid] = time.monotonic() + opt.suspect_s  # a copy is still out elsewhere
         failed = sum(1 for r in results.values() if r.status == "error")
         for r in results.values():
             if r.status == "error":

@@ -8,6 +8,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from protocol import codec, keys
 from protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveRequest, decode_solve_reply,
@@ -222,3 +223,96 @@ def test_an_error_reply_is_retried_but_a_refusal_fails_at_once():
             rep = d.solve(jobs)
         assert rep.failed == 1 and len(seen) == 1  # refused once, never sent again
         assert "x0: contains NaN" in rep.results["g0"].error
+
+
+def test_a_request_of_several_games_is_answered_game_by_game():
+    """A real worker answers each game of a request as soon as it is solved, in order, with
+    the in-process result; all of them arrive (the get asks for no consolidation, which
+    would keep only the last reply on the worker's key)."""
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(3, players=2)
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        key = keys.worker_solve(ns, d.live_workers()[0])
+        payload = encode_solve_request(SolveRequest("multi", tuple(jobs)))
+        replies = list(s.get(key, payload=payload, timeout=GET_TIMEOUT_S, consolidation=zenoh.ConsolidationMode.NONE))
+    assert all(r.ok is not None for r in replies)
+    decoded = [decode_solve_reply(r.ok.payload.to_bytes()) for r in replies]
+    assert [len(rep.results) for rep in decoded] == [1, 1, 1]
+    assert [rep.results[0].id for rep in decoded] == [j.id for j in jobs]
+    for rep, j in zip(decoded, jobs):
+        np.testing.assert_array_equal(rep.results[0].U, solve_game(j.problem).U)
+
+
+def test_games_go_several_to_a_request_and_a_worker_answering_all_at_once_is_understood():
+    """Three games, one worker with room for four: one request carries all three. The
+    scripted worker answers them in one reply (as workers before streaming did)."""
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(3, players=2)
+    with host_session(ep) as s, Dispatcher(s, ns) as d, \
+            _scripted_worker(s, ns, "batch-0", lambda i, t: "solve") as seen:
+        assert d.wait_for_workers(1, 10.0)
+        rep = d.solve(jobs)
+    assert len(seen) == 1
+    assert rep.failed == 0 and set(rep.results) == {j.id for j in jobs}
+    for j in jobs:
+        np.testing.assert_array_equal(rep.results[j.id].U, solve_game(j.problem).U)
+    one = DispatchOptions(games_per_request=1)
+    with host_session(ep) as s, Dispatcher(s, ns, one) as d, \
+            _scripted_worker(s, ns, "batch-1", lambda i, t: "solve") as seen:
+        assert d.wait_for_workers(1, 10.0)
+        rep = d.solve(jobs)
+    assert len(seen) == 3 and rep.failed == 0
+
+
+def test_a_refused_request_of_several_games_fails_only_the_game_refused_alone():
+    """A worker that refuses every request holding the game "g1": sent with others, the
+    refusal sends each of them again on its own, so only g1 fails."""
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(3, players=2)
+    with host_session(ep) as s, Dispatcher(s, ns) as d:
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        key = keys.worker_solve(ns, "picky-0")
+        qbl = s.declare_queryable(key, inbox.put)
+        token = s.liveliness().declare_token(keys.worker_token(ns, "picky-0"))
+        sizes = []
+        stop = threading.Event()
+
+        def serve():
+            while not stop.is_set():
+                try:
+                    q = inbox.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                payload = q.payload.to_bytes()
+                games = codec.unpack(payload)["games"]
+                sizes.append(len(games))
+                if any(g["id"] == "g1" for g in games):
+                    q.reply_err((REFUSAL_PREFIX + "games[0].x0: contains NaN").encode())
+                else:
+                    reply, _ = handle_request(payload, "picky-0")
+                    q.reply(key, reply)
+                q.drop()
+
+        th = threading.Thread(target=serve, daemon=True)
+        th.start()
+        try:
+            assert d.wait_for_workers(1, 10.0)
+            rep = d.solve(jobs)
+        finally:
+            stop.set()
+            th.join(5.0)
+            token.undeclare()
+            qbl.undeclare()
+    assert sizes == [3, 1, 1, 1]
+    assert rep.failed == 1 and rep.results["g1"].status == "error" and "contains NaN" in rep.results["g1"].error
+    assert rep.results["g0"].status == rep.results["g2"].status == "solved"
+
+
+def test_dispatch_options_refuse_what_cannot_work():
+    import pytest
+
+    for bad in (dict(games_per_request=0), dict(max_in_flight=0), dict(max_attempts=0), dict(query_timeout_s=0.0),
+                dict(suspect_s=-1.0)):
+        with pytest.raises(ValueError, match="DispatchOptions"):
+            DispatchOptions(**bad)

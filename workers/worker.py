@@ -4,7 +4,8 @@ liveliness token `<ns>/workers/<id>` once the queryable exists.
 Every request carries all the worker needs (spec, state, parameters, warm start, options);
 nothing is kept between requests but the index layouts and QP workspaces of each problem
 shape, which change no result (see `workers.sqp._QP`). A request that does not decode gets an error
-reply naming the problem, and the worker goes on serving.
+reply naming the problem, and the worker goes on serving. A request may carry several games:
+each gets its own reply as soon as it is solved, and the query ends after the last.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import socket
 import sys
 import threading
 import uuid
+from typing import Callable
 
 import zenoh
 
@@ -32,20 +34,34 @@ def new_worker_id() -> str:
     return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
+def _solve(job) -> GameResult:
+    try:
+        return GameResult.from_solution(job.id, solve_game(job.problem, job.warm_start, job.options, job.warm_duals))
+    except Exception as exc:  # a solver bug must not take the worker down
+        return GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}")
+
+
+def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -> str | None:
+    """Decode a request and `send` one reply per game as each is solved (the dispatcher
+    hears of each game as early as it can); the error text of a request that does not
+    decode, before anything is sent."""
+    try:
+        req = decode_solve_request(payload)
+    except DecodeError as exc:
+        return f"{REFUSAL_PREFIX}{exc}"
+    for job in req.games:
+        send(encode_solve_reply(SolveReply(req.batch, worker, (_solve(job),))))
+    return None
+
+
 def handle_request(payload: bytes, worker: str) -> tuple[bytes | None, str | None]:
-    """(reply bytes, None) for a valid request, (None, error text) for an invalid one."""
+    """One reply with every game's result: (reply bytes, None) for a valid request, (None,
+    error text) for an invalid one."""
     try:
         req = decode_solve_request(payload)
     except DecodeError as exc:
         return None, f"{REFUSAL_PREFIX}{exc}"
-    results = []
-    for job in req.games:
-        try:
-            sol = solve_game(job.problem, job.warm_start, job.options, job.warm_duals)
-            results.append(GameResult.from_solution(job.id, sol))
-        except Exception as exc:  # a solver bug must not take the worker down
-            results.append(GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}"))
-    return encode_solve_reply(SolveReply(req.batch, worker, tuple(results))), None
+    return encode_solve_reply(SolveReply(req.batch, worker, tuple(_solve(j) for j in req.games))), None
 
 
 def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
@@ -68,11 +84,10 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
                     continue
                 try:
                     payload = query.payload.to_bytes() if query.payload is not None else b""
-                    reply, err = handle_request(payload, worker)
+                    err = answer_request(payload, worker,
+                                         lambda r: query.reply(key, r, encoding=zenoh.Encoding("application/msgpack")))
                     if err is not None:
                         query.reply_err(err.encode())
-                    else:
-                        query.reply(key, reply, encoding=zenoh.Encoding("application/msgpack"))
                 except Exception as exc:  # the querier may be gone; keep serving the others
                     print(f"lucidgames worker {worker}: could not answer a query: {exc}", file=sys.stderr, flush=True)
                 finally:

@@ -135,13 +135,20 @@ class CoordinatorCore:
             rep = merge_reports(first, self.solve_batch(list(b.jobs[1:]) + list(extra)))
         else:
             rep = self.solve_batch(list(b.jobs) + list(extra))
+        solved = [rep.results.get(j.id) for j in b.jobs]
+        solved = [r if r is not None and r.solved else None for r in solved]
+        done = [r for r in solved if r is not None]
+        # one shift for all the plans (the dynamics broadcast over leading axes)
+        shifted = iter(zip(*dynamics.shift_plan(np.stack([r.X for r in done]), np.stack([r.U for r in done]),
+                                               self.spec.dt, k))) if done else iter(())
         warm = []
-        for j in b.jobs:
-            r = rep.results.get(j.id)
-            ok = r is not None and r.solved
+        for r in solved:
+            if r is None:
+                warm.append(None)
+                continue
             duals = (shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots, k)
-                     if ok and r.dual_dynamics is not None else None)
-            warm.append((dynamics.shift_plan(r.X, r.U, self.spec.dt, k), duals) if ok else None)
+                     if r.dual_dynamics is not None else None)
+            warm.append((next(shifted), duals))
         self.sigma_warm = warm  # per sigma index; a failed one starts cold next step
         self.sigma_points = b.sigma.points
         return rep

@@ -215,11 +215,13 @@ class Estimator:
             return EstimatorStep(prior, traj, n - sum(ok), False)
         for i, j in enumerate(b.jobs):
             traj[i] = results[j.id].X if ok[i] else results[b.jobs[0].id].X
-        chi = np.empty((n, 4 * len(agents)))
-        for i, j in enumerate(b.jobs):
-            r = results[j.id] if ok[i] else results[b.jobs[0].id]
-            nxt = dynamics.rollout(b.x_prev[agents], r.U[agents, : b.gap], self.spec.dt)[:, -1]
-            chi[i] = nxt.ravel()
+        # every sigma point's agents b.gap steps on under its controls, all at once
+        U = np.stack([(results[j.id] if ok[i] else results[b.jobs[0].id]).U[agents, : b.gap]
+                      for i, j in enumerate(b.jobs)])  # (n, A, gap, 2)
+        nxt = np.broadcast_to(b.x_prev[agents], (n, len(agents), 4))
+        for k in range(b.gap):
+            nxt = dynamics.step(nxt, U[:, :, k], self.spec.dt)
+        chi = nxt.reshape(n, 4 * len(agents))
         z = np.asarray(x_obs, float)[agents].ravel()
         upd = measurement_update(sp, chi, z, b.gap * self.R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):

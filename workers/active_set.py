@@ -94,9 +94,13 @@ class ActiveSetKKT:
         else:
             self.matrix.data[:] = self.K.data(vals)  # the pattern is fixed: values in place
             self.solver.update(self.matrix, upper=True)
+        return keep
+
+    def _inertia_ok(self) -> bool:
+        """As many negative pivots as constraint rows in the last factorisation: H positive
+        definite on the null space of its active rows."""
         _, D, _ = self.solver.factors()
-        # as many negative pivots as constraint rows: H positive definite on the null space
-        return keep, int(np.count_nonzero(D < 0)) == self.m
+        return int(np.count_nonzero(D < 0)) == self.m
 
     def solve(self, H_data, q, A_vals, b, active, tries: int) -> ActiveSetResult | None:
         """The QP min 1/2 d'Hd + q'd s.t. A d = b (dynamics rows), A d <= b (the rest) for
@@ -107,9 +111,7 @@ class ActiveSetKKT:
         scale = np.maximum(1.0, np.abs(b[L.neq:]))
         active = active.copy()
         for t in range(1, tries + 1):
-            keep, inertia_ok = self._factor(H_data, A_data, active)
-            if not inertia_ok:
-                return None
+            keep = self._factor(H_data, A_data, active)
             rhs = np.concatenate([-q, np.where(keep, b, 0.0)])
             sol = self.solver.solve(rhs)
             x, z = sol[: L.nz], sol[L.nz:]
@@ -120,6 +122,10 @@ class ActiveSetKKT:
             violated = ~active & (slack < -_FEAS_TOL * scale)
             negative = active & (zi < -_DUAL_TOL * max(1.0, float(np.max(np.abs(zi), initial=0.0))))
             if not violated.any() and not negative.any():
+                # the inertia is read only here (reading the factors costs a fifth of a
+                # try): a guess on the way may be a saddle, the answer may not
+                if not self._inertia_ok():
+                    return None
                 z = z.copy()
                 z[L.neq:] = np.where(active, np.maximum(zi, 0.0), 0.0)
                 return ActiveSetResult(x, z, t)

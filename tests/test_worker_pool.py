@@ -122,12 +122,18 @@ def _get(session, key, payload):
     return replies[0]
 
 
-def test_bad_requests_get_error_replies_and_the_worker_goes_on():
+@contextlib.contextmanager
+def _one_real_worker():
+    """(host session, the solve key of one real worker process connected to it)."""
     ns, ep = unique_namespace(), free_endpoint()
-    good = _jobs(1, players=2)
     with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
         assert d.wait_for_workers(1, 30.0)
-        key = keys.worker_solve(ns, d.live_workers()[0])
+        yield s, keys.worker_solve(ns, d.live_workers()[0])
+
+
+def test_bad_requests_get_error_replies_and_the_worker_goes_on():
+    good = _jobs(1, players=2)
+    with _one_real_worker() as (s, key):
         valid = encode_solve_request(SolveRequest("ok", tuple(good)))
         msg = codec.unpack(valid)
         msg["v"] = PROTOCOL_VERSION + 7
@@ -152,8 +158,9 @@ def test_bad_requests_get_error_replies_and_the_worker_goes_on():
 @contextlib.contextmanager
 def _scripted_worker(session, ns, wid, answer):
     """A worker on `session` whose queryable lets `answer(query number, seconds since its
-    first query)` choose: "drop" (the get ends with no reply), "err" (an error reply that is
-    not a refusal), "refuse" (the worker's own refusal) or "solve" (the real worker code)."""
+    first query, the request's game ids)` choose: "drop" (the get ends with no reply), "err"
+    (an error reply that is not a refusal), "refuse" (the worker's own refusal) or "solve"
+    (the real worker code, all games in one reply)."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     key = keys.worker_solve(ns, wid)
     qbl = session.declare_queryable(key, inbox.put)
@@ -169,7 +176,8 @@ def _scripted_worker(session, ns, wid, answer):
                 continue
             now = time.monotonic()
             seen.append(now)
-            what = answer(len(seen) - 1, now - seen[0])
+            ids = [g["id"] for g in codec.unpack(q.payload.to_bytes())["games"]]
+            what = answer(len(seen) - 1, now - seen[0], ids)
             if what == "err":
                 q.reply_err(b"route lost")
             elif what == "refuse":
@@ -196,7 +204,7 @@ def test_a_game_outlives_a_moment_of_empty_gets():
     ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(1, players=2)
     with host_session(ep) as s, Dispatcher(s, ns) as d, \
-            _scripted_worker(s, ns, "flaky-0", lambda i, t: "drop" if t < 0.3 else "solve") as seen:
+            _scripted_worker(s, ns, "flaky-0", lambda i, t, ids: "drop" if t < 0.3 else "solve") as seen:
         assert d.wait_for_workers(1, 10.0)
         rep = d.solve(jobs)
     assert rep.failed == 0 and rep.results["g0"].status == "solved"
@@ -211,11 +219,11 @@ def test_an_error_reply_is_retried_but_a_refusal_fails_at_once():
     ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(1, players=2)
     with host_session(ep) as s, Dispatcher(s, ns) as d:
-        with _scripted_worker(s, ns, "err-0", lambda i, t: "err" if i == 0 else "solve"):
+        with _scripted_worker(s, ns, "err-0", lambda i, t, ids: "err" if i == 0 else "solve"):
             assert d.wait_for_workers(1, 10.0)
             rep = d.solve(jobs)
         assert rep.failed == 0 and rep.redispatched >= 1 and rep.results["g0"].status == "solved"
-        with _scripted_worker(s, ns, "refuse-0", lambda i, t: "refuse") as seen:
+        with _scripted_worker(s, ns, "refuse-0", lambda i, t, ids: "refuse") as seen:
             deadline = time.monotonic() + 10.0
             while d.live_workers() != ["refuse-0"] and time.monotonic() < deadline:
                 time.sleep(0.01)  # the first one's token going
@@ -229,11 +237,8 @@ def test_a_request_of_several_games_is_answered_game_by_game():
     """A real worker answers each game of a request as soon as it is solved, in order, with
     the in-process result; all of them arrive (the get asks for no consolidation, which
     would keep only the last reply on the worker's key)."""
-    ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(3, players=2)
-    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
-        assert d.wait_for_workers(1, 30.0)
-        key = keys.worker_solve(ns, d.live_workers()[0])
+    with _one_real_worker() as (s, key):
         payload = encode_solve_request(SolveRequest("multi", tuple(jobs)))
         replies = list(s.get(key, payload=payload, timeout=GET_TIMEOUT_S, consolidation=zenoh.ConsolidationMode.NONE))
     assert all(r.ok is not None for r in replies)
@@ -250,7 +255,7 @@ def test_games_go_several_to_a_request_and_a_worker_answering_all_at_once_is_und
     ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(3, players=2)
     with host_session(ep) as s, Dispatcher(s, ns) as d, \
-            _scripted_worker(s, ns, "batch-0", lambda i, t: "solve") as seen:
+            _scripted_worker(s, ns, "batch-0", lambda i, t, ids: "solve") as seen:
         assert d.wait_for_workers(1, 10.0)
         rep = d.solve(jobs)
     assert len(seen) == 1
@@ -259,7 +264,7 @@ def test_games_go_several_to_a_request_and_a_worker_answering_all_at_once_is_und
         np.testing.assert_array_equal(rep.results[j.id].U, solve_game(j.problem).U)
     one = DispatchOptions(games_per_request=1)
     with host_session(ep) as s, Dispatcher(s, ns, one) as d, \
-            _scripted_worker(s, ns, "batch-1", lambda i, t: "solve") as seen:
+            _scripted_worker(s, ns, "batch-1", lambda i, t, ids: "solve") as seen:
         assert d.wait_for_workers(1, 10.0)
         rep = d.solve(jobs)
     assert len(seen) == 3 and rep.failed == 0
@@ -270,40 +275,15 @@ def test_a_refused_request_of_several_games_fails_only_the_game_refused_alone():
     refusal sends each of them again on its own, so only g1 fails."""
     ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(3, players=2)
-    with host_session(ep) as s, Dispatcher(s, ns) as d:
-        inbox: queue.SimpleQueue = queue.SimpleQueue()
-        key = keys.worker_solve(ns, "picky-0")
-        qbl = s.declare_queryable(key, inbox.put)
-        token = s.liveliness().declare_token(keys.worker_token(ns, "picky-0"))
-        sizes = []
-        stop = threading.Event()
+    sizes = []
 
-        def serve():
-            while not stop.is_set():
-                try:
-                    q = inbox.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-                payload = q.payload.to_bytes()
-                games = codec.unpack(payload)["games"]
-                sizes.append(len(games))
-                if any(g["id"] == "g1" for g in games):
-                    q.reply_err((REFUSAL_PREFIX + "games[0].x0: contains NaN").encode())
-                else:
-                    reply, _ = handle_request(payload, "picky-0")
-                    q.reply(key, reply)
-                q.drop()
+    def picky(i, t, ids):
+        sizes.append(len(ids))
+        return "refuse" if "g1" in ids else "solve"
 
-        th = threading.Thread(target=serve, daemon=True)
-        th.start()
-        try:
-            assert d.wait_for_workers(1, 10.0)
-            rep = d.solve(jobs)
-        finally:
-            stop.set()
-            th.join(5.0)
-            token.undeclare()
-            qbl.undeclare()
+    with host_session(ep) as s, Dispatcher(s, ns) as d, _scripted_worker(s, ns, "picky-0", picky):
+        assert d.wait_for_workers(1, 10.0)
+        rep = d.solve(jobs)
     assert sizes == [3, 1, 1, 1]
     assert rep.failed == 1 and rep.results["g1"].status == "error" and "contains NaN" in rep.results["g1"].error
     assert rep.results["g0"].status == rep.results["g2"].status == "solved"

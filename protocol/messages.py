@@ -270,6 +270,10 @@ class GameResult:
 
 @dataclass(frozen=True)
 class SolveReply:
+    """Results of games of one request. A worker may answer a request of several games
+    with one reply each as they are solved (all on its solve key, so a get must ask for no
+    consolidation) or with one reply for all; a querier takes either."""
+
     batch: str
     worker: str
     results: tuple[GameResult, ...]

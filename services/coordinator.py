@@ -135,21 +135,19 @@ class CoordinatorCore:
             rep = merge_reports(first, self.solve_batch(list(b.jobs[1:]) + list(extra)))
         else:
             rep = self.solve_batch(list(b.jobs) + list(extra))
-        solved = [rep.results.get(j.id) for j in b.jobs]
-        solved = [r if r is not None and r.solved else None for r in solved]
-        done = [r for r in solved if r is not None]
-        # one shift for all the plans (the dynamics broadcast over leading axes)
-        shifted = iter(zip(*dynamics.shift_plan(np.stack([r.X for r in done]), np.stack([r.U for r in done]),
-                                               self.spec.dt, k))) if done else iter(())
-        warm = []
-        for r in solved:
-            if r is None:
-                warm.append(None)
-                continue
-            duals = (shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots, k)
-                     if r.dual_dynamics is not None else None)
-            warm.append((next(shifted), duals))
-        self.sigma_warm = warm  # per sigma index; a failed one starts cold next step
+        res = [rep.results.get(j.id) for j in b.jobs]
+        done = [i for i, r in enumerate(res) if r is not None and r.solved]
+        warm: list = [None] * len(res)  # per sigma index; a failed one starts cold next step
+        if done:
+            # one shift for all the plans (the dynamics broadcast over leading axes)
+            Xs, Us = dynamics.shift_plan(np.stack([res[i].X for i in done]), np.stack([res[i].U for i in done]),
+                                         self.spec.dt, k)
+            for n, i in enumerate(done):
+                r = res[i]
+                duals = (None if r.dual_dynamics is None
+                         else shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots, k))
+                warm[i] = ((Xs[n], Us[n]), duals)
+        self.sigma_warm = warm
         self.sigma_points = b.sigma.points
         return rep
 

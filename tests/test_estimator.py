@@ -190,6 +190,37 @@ def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_
     assert out.belief is not None and np.all(np.isfinite(out.belief.mean))
 
 
+def test_robust_step_one_takes_up_the_sigma_games_of_step_zero():
+    """Robust: step 0 solves the prior's sigma games at x0 for the ellipses, and step 1 (no
+    update yet) measures from x0 with the same belief: the same games, started where step 0
+    ended them, so already converged."""
+    from services.coordinator import CoordinatorCore
+    from services.dispatch import BatchReport
+    from services.simulator import World
+
+    sc = make_scenario("merging", 2, 4)
+    calls = []
+
+    def solve_batch(jobs):
+        sols = {j.id: solve_game(j.problem, j.warm_start, j.options, j.warm_duals) for j in jobs}
+        calls.append([(j, sols[j.id]) for j in jobs])
+        res = {i: GameResult.from_solution(i, s) for i, s in sols.items()}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta)
+    world = World(sc, 4)
+    world.advance(core.step(world.observe()).u)
+    step0 = {j.id.split("-")[1]: s for c in calls for j, s in c}
+    calls.clear()
+    out = core.step(world.observe())
+    step1 = [(j, s) for c in calls for j, s in c if j.id.startswith("s")]
+    assert len(step1) == 2 * 3 + 1
+    for j, s in step1:
+        np.testing.assert_array_equal(j.warm_start[0], step0[j.id.split("-")[1]].X)
+        assert s.solved and s.iterations == 0
+    assert out.belief is not None and np.all(np.isfinite(out.belief.mean))
+
+
 def test_central_first_follows_the_distance_of_the_central_start():
     sc = make_scenario("merging", 2, 4)
     est = Estimator(sc.spec, sc.theta[0])

@@ -59,6 +59,6 @@ def bench_dispatch(workers: int, games: int, players: int, scenario: str = "merg
     return {"benchmark": "dispatch", "workers": workers, "games": games, "players": players,
             "games_per_s": rate_k, "overhead_median_ms": 1e3 * float(np.median(over)),
             "speedup_vs_1_worker": rate_k / rate_1,
-            # with two games in flight a worker has the next request at hand when it replies:
-            # what one pipelined worker spends per game on anything but solving
+            # with games in flight (the default dispatch) a worker has the next one at hand
+            # when it replies: what one pipelined worker spends per game on anything but solving
             "pipelined_overhead_ms": 1e3 * idle_1}

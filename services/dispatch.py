@@ -39,8 +39,8 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class DispatchOptions:
     # games in flight per worker: with games queued at a worker it starts the next one as
-    # it answers the last, instead of a round trip later (2-player loop: 4 measured 8 % more
-    # steps per second than 2, 3 measured 4 %)
+    # it answers the last, instead of a round trip later (2-player loop: 4 measured 7 % more
+    # steps per second than 2, 3 measured 4-6 %)
     max_in_flight: int = 4
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
     max_attempts: int = 8

@@ -11,14 +11,14 @@ import numpy as np
 import zenoh
 
 from protocol import codec, keys
-from protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveRequest, decode_solve_reply,
-                               encode_solve_request)
+from protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveReply, SolveRequest,
+                               decode_solve_reply, encode_solve_reply, encode_solve_request)
 from services.dispatch import DispatchOptions, Dispatcher
 from services.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 from workers.game import GameProblem
 from workers.sqp import solve_game
-from workers.worker import handle_request
+from workers.worker import answer_request
 
 GET_TIMEOUT_S = 20.0
 
@@ -183,8 +183,11 @@ def _scripted_worker(session, ns, wid, answer):
             elif what == "refuse":
                 q.reply_err((REFUSAL_PREFIX + "x0: contains NaN").encode())
             elif what == "solve":
-                reply, err = handle_request(q.payload.to_bytes(), wid)
-                q.reply(key, reply)
+                # the real worker code, its per-game replies sent as one (as older workers did)
+                replies = []
+                assert answer_request(q.payload.to_bytes(), wid, replies.append) is None
+                results = tuple(r for b in replies for r in decode_solve_reply(b).results)
+                q.reply(key, encode_solve_reply(SolveReply("scripted", wid, results)))
             q.drop()
 
     th = threading.Thread(target=serve, daemon=True)

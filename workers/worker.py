@@ -54,16 +54,6 @@ def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -
     return None
 
 
-def handle_request(payload: bytes, worker: str) -> tuple[bytes | None, str | None]:
-    """One reply with every game's result: (reply bytes, None) for a valid request, (None,
-    error text) for an invalid one."""
-    try:
-        req = decode_solve_request(payload)
-    except DecodeError as exc:
-        return None, f"{REFUSAL_PREFIX}{exc}"
-    return encode_solve_reply(SolveReply(req.batch, worker, tuple(_solve(j) for j in req.games))), None
-
-
 def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
           stop: threading.Event | None = None, ready: threading.Event | None = None) -> None:
     """Serve solve requests until `stop` is set or the process is signalled."""

@@ -24,6 +24,12 @@ BELIEF_SCHEMA = "lucidgames.belief/1"
 REFUSAL_PREFIX = "bad solve request: "
 
 
+def _float(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise DecodeError(f"{where}: expected a number, got {type(v).__name__}")
+    return float(v)
+
+
 def _field(d: dict, name: str, types, where: str, optional: bool = False):
     if name not in d:
         if optional:
@@ -257,6 +263,9 @@ class GameResult:
     error: str | None = None
     dual_dynamics: np.ndarray | None = None  # (M, N-1, 4)
     dual_inequality: np.ndarray | None = None  # (n_in,)
+    # the potential's value at the solution: of two equilibria of one game, the lower is
+    # the potential's better local minimum (NaN from a peer that does not send it)
+    potential: float = float("nan")
 
     @property
     def solved(self) -> bool:
@@ -265,7 +274,8 @@ class GameResult:
     @classmethod
     def from_solution(cls, gid: str, sol: GameSolution) -> "GameResult":
         return cls(gid, sol.status.value, sol.X, sol.U, sol.iterations, sol.solve_time_s,
-                   sol.max_violation, sol.min_clearance_m, None, sol.dual_dynamics, sol.dual_inequality)
+                   sol.max_violation, sol.min_clearance_m, None, sol.dual_dynamics, sol.dual_inequality,
+                   float(sol.potential))
 
 
 @dataclass(frozen=True)
@@ -300,6 +310,7 @@ def decode_solve_reply(data: bytes) -> SolveReply:
             iterations=int(r.get("iterations", 0)), solve_time_s=float(r.get("solve_time_s", 0.0)),
             max_violation=float(r.get("max_violation", np.nan)), min_clearance_m=float(r.get("min_clearance_m", np.nan)),
             error=r.get("error"), dual_dynamics=arrays["dual_dynamics"], dual_inequality=arrays["dual_inequality"],
+            potential=_float(r.get("potential", np.nan), f"{where}.potential"),
         ))
     return SolveReply(_field(msg, "batch", str, "solve_reply"), str(msg.get("worker", "?")), tuple(out))
 

@@ -23,7 +23,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import DecodeError, pack
 from protocol.messages import (
-    Control, GameJob, Observation, belief_map, decode_observation, encode_control, encode_error, encode_prediction,
+    Control, GameJob, GameResult, Observation, belief_map, decode_observation, encode_control, encode_error, encode_prediction,
 )
 from protocol.session import direct_callback
 from workers import dynamics
@@ -50,6 +50,11 @@ METHODS = ("lucidgames", "robust", "oracle", "prior", "constant-velocity")
 # fail even less but convergence is linear and slower; the tight default keeps all of it.
 LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
                             max_iterations=20, qp_tolerance=1e-6, pair_curvature=0.5)
+# Every this many steps the plan's game is also solved from a cold start, and the equilibrium
+# of lower potential is kept (0: never). A plan warm-started step after step stays on the
+# equilibrium its first, prior-driven steps chose (who yields to whom), after the estimates
+# have converged to parameters whose fresh equilibrium is another
+RESELECT_STEPS = 5
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
 # After this many steps in a row without a converged plan the robot plans alone around the
 # others' constant-velocity predictions (0: never). A game with no plan is mostly two cars
@@ -78,6 +83,9 @@ class StepOutput:
     plan_status: str
     robust_fallback: bool
     stuck_fallback: bool = False  # the control came from the constant-velocity plan (STUCK_STEPS)
+    # the plan is the cold start's equilibrium, of lower potential, and another one than the
+    # warm start's (a car's position somewhere more than a radius apart; RESELECT_STEPS)
+    reselected: bool = False
 
 
 class CoordinatorCore:
@@ -85,7 +93,8 @@ class CoordinatorCore:
 
     def __init__(self, spec: GameSpec, robot_theta: np.ndarray, method: str, solve_batch: BatchSolver,
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
-                 solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS):
+                 solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS,
+                 reselect_steps: int = RESELECT_STEPS):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -104,7 +113,13 @@ class CoordinatorCore:
         if isinstance(stuck_steps, bool) or not isinstance(stuck_steps, int) or stuck_steps < 0:
             raise ValueError(f"stuck_steps: need an integer >= 0, got {stuck_steps!r}")
         self.stuck_steps = stuck_steps
+        if isinstance(reselect_steps, bool) or not isinstance(reselect_steps, int) or reselect_steps < 0:
+            raise ValueError(f"reselect_steps: need an integer >= 0, got {reselect_steps!r}")
+        self.reselect_steps = reselect_steps
         self.unsolved = 0  # steps in a row without a converged plan
+
+    def _reselect(self, step: int) -> bool:
+        return bool(self.reselect_steps) and self.plan_warm is not None and step % self.reselect_steps == 0
 
     @property
     def estimates(self) -> bool:
@@ -115,7 +130,8 @@ class CoordinatorCore:
             return self.theta_true
         return self.est.space.theta(self.belief.mean, self.robot_theta)
 
-    def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = (), shift: int | None = None):
+    def _run_batch(self, b: SigmaBatch, extra: tuple[GameJob, ...] = (), shift: int | None = None,
+                   cold: tuple[GameJob, ...] = ()):
         # the next batch's games start at the state this one is measured against (shift:
         # steps from this batch's state to the next one's; a first batch at the current
         # state is followed by one from the same state)
@@ -132,9 +148,9 @@ class CoordinatorCore:
                          else shift_duals(r0.dual_dynamics, r0.dual_inequality, self.spec.n_knots, k))
                 extra = tuple(replace(j, warm_start=dynamics.shift_plan(r0.X, r0.U, self.spec.dt, k), warm_duals=duals)
                               for j in extra)
-            rep = merge_reports(first, self.solve_batch(list(b.jobs[1:]) + list(extra)))
+            rep = merge_reports(first, self.solve_batch(list(b.jobs[1:]) + list(extra) + list(cold)))
         else:
-            rep = self.solve_batch(list(b.jobs) + list(extra))
+            rep = self.solve_batch(list(b.jobs) + list(extra) + list(cold))
         res = [rep.results.get(j.id) for j in b.jobs]
         done = [i for i, r in enumerate(res) if r is not None and r.solved]
         warm: list = [None] * len(res)  # per sigma index; a failed one starts cold next step
@@ -162,6 +178,7 @@ class CoordinatorCore:
         sigma_traj = None
         sp = None
         planned = None
+        reselected = False
         gap = None if self.prev_x is None else obs.step - self.prev_step
         if gap is not None and gap > 1 and self.plan_warm is not None:
             # missed observations: the previous plan was shifted for one step only
@@ -177,15 +194,22 @@ class CoordinatorCore:
             if self.prev_x is not None:
                 b = self.est.batch(self.belief, self.prev_x, obs.step, self.sigma_warm,
                                    self.sigma_points, gap)
-                extra = ()
+                extra = cold = ()
                 if self.method == "lucidgames":
                     # the paper's order: plan at the current belief mean, then update it, so
                     # the plan rides in the sigma-point batch instead of after it
-                    extra = (GameJob(f"p{obs.step}", GameProblem(self.spec, x, self._theta_for_plan()),
-                                     self.plan_warm, self.solver, self.plan_duals),)
-                rep = self._run_batch(b, extra)
+                    pb = GameProblem(self.spec, x, self._theta_for_plan())
+                    extra = (GameJob(f"p{obs.step}", pb, self.plan_warm, self.solver, self.plan_duals),)
+                    if self._reselect(obs.step):
+                        cold = (GameJob(f"p{obs.step}-cold", pb, None, self.solver),)
+                rep = self._run_batch(b, extra, cold=cold)
                 if extra:
                     planned = rep.results.get(extra[0].id)
+                if cold:
+                    warm_plan, planned = planned, lower_potential(planned, rep.results.get(cold[0].id))
+                    reselected = planned is not warm_plan and (
+                        warm_plan is None or warm_plan.X is None
+                        or np.max(np.abs(planned.X - warm_plan.X)[..., :2]) > min(self.spec.radii))
                 res: EstimatorStep = self.est.finish(b, rep.results, x)
                 self.belief = res.belief
                 sigma_traj = shift_trajectories(res.trajectories)
@@ -263,7 +287,16 @@ class CoordinatorCore:
         self.prev_x, self.prev_step = x, obs.step
         return StepOutput(obs.step, obs.t, u, plan.copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
-                          sol.status, fallback, stuck is not None)
+                          sol.status, fallback, stuck is not None, reselected)
+
+
+def lower_potential(a: GameResult | None, b: GameResult | None) -> GameResult | None:
+    """Of two solutions of one game, the solved one of lower potential (a on a tie)."""
+    if b is None or not b.solved:
+        return a
+    if a is None or not a.solved:
+        return b
+    return b if b.potential < a.potential - 1e-9 * max(1.0, abs(a.potential)) else a
 
 
 @dataclass(frozen=True)

@@ -169,7 +169,7 @@ def _finish(ep: Episode, reports, missed: int) -> None:
             "step_time_s": o.step_time_s, "prediction_error_m": e,
             "min_clearance_m": None if tr is None else tr["clearance"],
             "u": o.u.tolist(), "plan_status": o.plan_status, "robust_fallback": o.robust_fallback,
-            "stuck_fallback": o.stuck_fallback,
+            "stuck_fallback": o.stuck_fallback, "reselected": o.reselected,
             "games": o.games, "redispatched": o.redispatched, "failed": o.failed,
             "robot_speed_mps": None if tr is None else float(tr["x"][0, 3]),
         })
@@ -184,6 +184,7 @@ def _finish(ep: Episode, reports, missed: int) -> None:
         "plan_not_solved": int(sum(o.plan_status != "solved" for o in ep.outputs)),
         "robust_fallbacks": int(sum(o.robust_fallback for o in ep.outputs)),
         "stuck_fallbacks": int(sum(o.stuck_fallback for o in ep.outputs)),
+        "plan_reselections": int(sum(o.reselected for o in ep.outputs)),
         "missed_controls": missed,
         # steps in which the robot overlaps an agent (what the robot's method answers for),
         # and steps in which two agents overlap (the simulated drivers' own doing)

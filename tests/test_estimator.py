@@ -159,7 +159,8 @@ def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_
                for j in jobs}
         return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
 
-    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta)
+    # no cold plan of the reselection in the batches: their sizes are what is counted
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=0)
     world = World(sc, 4)
     sizes = []
     for k in range(6):

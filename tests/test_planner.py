@@ -223,3 +223,52 @@ def test_stuck_steps_must_be_a_non_negative_integer():
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="stuck_steps"):
             CoordinatorCore(sc.spec, sc.theta[0], "robust", lambda jobs: None, stuck_steps=bad)
+
+
+def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driven_equilibrium():
+    """Overtaking seed 4: the plan warm-started from the first, prior-driven steps stays on
+    an equilibrium of higher potential than a cold start finds once the estimates moved."""
+    from services.coordinator import CoordinatorCore
+    from services.dispatch import BatchReport
+    from services.simulator import World
+    from protocol.messages import GameResult
+
+    seen = {}
+
+    def solve_batch(jobs):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        seen.update(res)
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    sc = make_scenario("overtaking", 3, 4)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=1)
+    world = World(sc, 4)
+    switched = 0
+    for _ in range(20):
+        obs = world.observe()
+        out = core.step(obs)
+        world.advance(out.u)
+        warm, cold = seen.get(f"p{obs.step}"), seen.get(f"p{obs.step}-cold")
+        if cold is None:
+            continue
+        assert warm is not None and np.isfinite(warm.potential) and np.isfinite(cold.potential)
+        kept, other = (cold, warm) if np.array_equal(out.prediction, cold.X) else (warm, cold)
+        np.testing.assert_array_equal(out.prediction, kept.X)
+        # flagged when the kept cold one is another equilibrium: a car more than a radius apart
+        assert out.reselected == (kept is cold and np.max(np.abs(cold.X - warm.X)[..., :2]) > 1.1)
+        if other.solved:
+            # the plan followed is the lower one (to a relative 1e-9: on a near tie the two
+            # are one equilibrium to the solver's precision, and the warm one is kept)
+            assert kept.solved and kept.potential <= other.potential + 1e-9 * abs(other.potential)
+        switched += out.reselected
+    assert switched > 0  # the lower equilibrium was another one, at least once
+
+
+def test_reselect_steps_must_be_a_non_negative_integer():
+    from services.coordinator import CoordinatorCore
+
+    sc = make_scenario("obstacle", 2, 0)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="reselect_steps"):
+            CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", lambda jobs: None, reselect_steps=bad)

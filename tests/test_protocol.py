@@ -155,3 +155,19 @@ def test_keys_are_namespaced_and_refuse_wildcards():
     for bad in ("", "a/*", "a/**", "a b", "a$b"):
         with pytest.raises(ValueError):
             keys.namespace(bad)
+
+
+def test_a_result_carries_its_potential_and_a_peer_without_it_reads_as_nan():
+    from protocol.messages import GameResult, SolveReply, decode_solve_reply, encode_solve_reply
+    from workers.sqp import solve_game
+
+    pb = _request(players=2).games[0].problem
+    sol = solve_game(pb)
+    back = decode_solve_reply(encode_solve_reply(SolveReply("b", "w", (GameResult.from_solution("g", sol),))))
+    assert back.results[0].potential == sol.potential and np.isfinite(sol.potential)
+    msg = codec.unpack(encode_solve_reply(SolveReply("b", "w", (GameResult("g", "solved"),))))
+    del msg["results"][0]["potential"]  # an older peer's reply
+    assert np.isnan(decode_solve_reply(codec.pack(msg)).results[0].potential)
+    msg["results"][0]["potential"] = "low"
+    with pytest.raises(DecodeError, match="potential: expected a number"):
+        decode_solve_reply(codec.pack(msg))

@@ -55,6 +55,10 @@ LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_com
 # equilibrium its first, prior-driven steps chose (who yields to whom), after the estimates
 # have converged to parameters whose fresh equilibrium is another
 RESELECT_STEPS = 5
+# ... over the first this many steps: the lineage to leave is the one the prior drove; later
+# the two starts found the same equilibrium (in 48 runs of overtaking and merging, 3 players,
+# reselection took another one 12 times, all within the first 40 steps)
+RESELECT_UNTIL = 40
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
 # After this many steps in a row without a converged plan the robot plans alone around the
 # others' constant-velocity predictions (0: never). A game with no plan is mostly two cars
@@ -116,10 +120,13 @@ class CoordinatorCore:
         if isinstance(reselect_steps, bool) or not isinstance(reselect_steps, int) or reselect_steps < 0:
             raise ValueError(f"reselect_steps: need an integer >= 0, got {reselect_steps!r}")
         self.reselect_steps = reselect_steps
+        self.steps_planned = 0  # steps this coordinator has answered
         self.unsolved = 0  # steps in a row without a converged plan
 
-    def _reselect(self, step: int) -> bool:
-        return bool(self.reselect_steps) and self.plan_warm is not None and step % self.reselect_steps == 0
+    def _reselect(self) -> bool:
+        n = self.steps_planned
+        return (bool(self.reselect_steps) and self.plan_warm is not None and 0 < n <= RESELECT_UNTIL
+                and n % self.reselect_steps == 0)
 
     @property
     def estimates(self) -> bool:
@@ -179,6 +186,7 @@ class CoordinatorCore:
         sp = None
         planned = None
         reselected = False
+        plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
         gap = None if self.prev_x is None else obs.step - self.prev_step
         if gap is not None and gap > 1 and self.plan_warm is not None:
             # missed observations: the previous plan was shifted for one step only
@@ -200,7 +208,7 @@ class CoordinatorCore:
                     # the plan rides in the sigma-point batch instead of after it
                     pb = GameProblem(self.spec, x, self._theta_for_plan())
                     extra = (GameJob(f"p{obs.step}", pb, self.plan_warm, self.solver, self.plan_duals),)
-                    if self._reselect(obs.step):
+                    if self._reselect():
                         cold = (GameJob(f"p{obs.step}-cold", pb, None, self.solver),)
                 rep = self._run_batch(b, extra, cold=cold)
                 if extra:
@@ -254,14 +262,15 @@ class CoordinatorCore:
                 sol = _Plan.of(sol)
             prediction = sol.X
         games += planned is None
-        if self.method == "lucidgames" and self.prev_x is None and sol.solved:
+        if self.method == "lucidgames" and sol.solved and (self.prev_x is None or reselected):
             # the next step's sigma-point games start from this state around this belief
             # mean: the plan's game is their central one, and a warm start for all of them
-            # (a cold start took 3 to 20 iterations there, and a round of its own)
+            # (a cold start took 3 to 20 iterations there, and a round of its own); after a
+            # reselection, so that the estimator's games leave the old equilibrium with the plan
             duals = None if sol.dual_dynamics is None else (sol.dual_dynamics, sol.dual_inequality)
             n_sigma = 2 * self.est.space.q + 1
             self.sigma_warm = [((sol.X, sol.U), duals)] * n_sigma
-            self.sigma_points = np.tile(self.belief.mean, (n_sigma, 1))
+            self.sigma_points = np.tile(plan_mean, (n_sigma, 1))
         self.unsolved = 0 if sol.solved else self.unsolved + 1
         stuck = None
         if self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity":
@@ -285,6 +294,7 @@ class CoordinatorCore:
         else:
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
         self.prev_x, self.prev_step = x, obs.step
+        self.steps_planned += 1
         return StepOutput(obs.step, obs.t, u, plan.copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
                           sol.status, fallback, stuck is not None, reselected)

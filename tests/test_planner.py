@@ -233,22 +233,29 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
     from services.simulator import World
     from protocol.messages import GameResult
 
-    seen = {}
+    seen, jobs_seen = {}, {}
 
     def solve_batch(jobs):
         res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
                for j in jobs}
         seen.update(res)
+        jobs_seen.update({j.id: j for j in jobs})
         return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
 
     sc = make_scenario("overtaking", 3, 4)
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=1)
     world = World(sc, 4)
     switched = 0
+    followed = None
     for _ in range(20):
         obs = world.observe()
         out = core.step(obs)
         world.advance(out.u)
+        if followed is not None:
+            # the step after a reselection: the estimator's games start from the plan taken
+            sigma = [j for i, j in jobs_seen.items() if i.startswith(f"s{obs.step}-")]
+            assert sigma and all(np.array_equal(j.warm_start[0], followed) for j in sigma)
+        followed = out.prediction if out.reselected else None
         warm, cold = seen.get(f"p{obs.step}"), seen.get(f"p{obs.step}-cold")
         if cold is None:
             continue

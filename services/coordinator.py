@@ -214,10 +214,9 @@ class CoordinatorCore:
                 if extra:
                     planned = rep.results.get(extra[0].id)
                 if cold:
-                    warm_plan, planned = planned, lower_potential(planned, rep.results.get(cold[0].id))
-                    reselected = planned is not warm_plan and (
-                        warm_plan is None or warm_plan.X is None
-                        or np.max(np.abs(planned.X - warm_plan.X)[..., :2]) > min(self.spec.radii))
+                    warm_plan = planned
+                    planned = lower_potential(warm_plan, rep.results.get(cold[0].id))
+                    reselected = planned is not warm_plan and _elsewhere(planned, warm_plan, min(self.spec.radii))
                 res: EstimatorStep = self.est.finish(b, rep.results, x)
                 self.belief = res.belief
                 sigma_traj = shift_trajectories(res.trajectories)
@@ -298,6 +297,12 @@ class CoordinatorCore:
         return StepOutput(obs.step, obs.t, u, plan.copy(), prediction, self.belief if self.estimates or self.method == "prior" else None,
                           ellipses, sigma_traj, time.perf_counter() - t0, games, redis, failed,
                           sol.status, fallback, stuck is not None, reselected)
+
+
+def _elsewhere(a: GameResult, b: GameResult | None, distance: float) -> bool:
+    """Whether plan a has some car at some knot more than `distance` [m] from where plan b
+    has it, along x or y (True without b)."""
+    return b is None or b.X is None or bool(np.max(np.abs(a.X - b.X)[..., :2]) > distance)
 
 
 def lower_potential(a: GameResult | None, b: GameResult | None) -> GameResult | None:

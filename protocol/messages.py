@@ -12,8 +12,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from workers.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road, Step
-from workers.solution import GameSolution, SolverOptions
+from .game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road, Step
+from .solution import GameSolution, SolverOptions
 
 from .codec import DecodeError, pack, unpack
 

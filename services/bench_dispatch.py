@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import zenoh
 
-from protocol.messages import GameJob
-from protocol.session import make_config
+from lucidgames.protocol.messages import GameJob
+from lucidgames.protocol.session import make_config
 
 from .dispatch import DispatchOptions, Dispatcher
 from .pool import WorkerPool
 from .scenarios import make_scenario
-from workers.game import GameProblem
+from lucidgames.protocol.game import GameProblem
 
 
 def _jobs(games: int, players: int, scenario: str) -> list[GameJob]:

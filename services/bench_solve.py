@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers import dynamics
-from workers.game import GameProblem
-from workers.potential import shift_duals
-from workers.solution import SolverOptions
-from workers.sqp import solve_game
+from lucidgames.workers import dynamics
+from lucidgames.protocol.game import GameProblem
+from lucidgames.workers.potential import shift_duals
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.workers.sqp import solve_game
 
 from .scenarios import make_scenario
 

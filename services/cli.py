@@ -80,7 +80,7 @@ def _wait_for_signal(stop_check=None):
 def cmd_worker(a) -> int:
     import os
 
-    from protocol.keys import namespace
+    from lucidgames.protocol.keys import namespace
 
     from .pool import WorkerPool
 
@@ -100,7 +100,7 @@ def cmd_worker(a) -> int:
 def cmd_router(a) -> int:
     import zenoh
 
-    from protocol.session import config_from_args
+    from lucidgames.protocol.session import config_from_args
 
     cfg = config_from_args(a, host=True, mode="router")
     with zenoh.open(cfg):
@@ -113,7 +113,7 @@ def cmd_router(a) -> int:
 def cmd_run(a) -> int:
     from tqdm import tqdm
 
-    from protocol.keys import namespace
+    from lucidgames.protocol.keys import namespace
 
     from .episode import EpisodeConfig, run_episode, write_trace
 
@@ -136,7 +136,7 @@ def cmd_coordinator(a) -> int:
 
     import zenoh
 
-    from protocol.session import config_from_args
+    from lucidgames.protocol.session import config_from_args
 
     from .coordinator import CoordinatorCore, CoordinatorService
     from .dispatch import Dispatcher
@@ -164,7 +164,7 @@ def cmd_simulate(a) -> int:
     from tqdm import tqdm
     import zenoh
 
-    from protocol.session import config_from_args
+    from lucidgames.protocol.session import config_from_args
 
     from .scenarios import make_scenario
     from .simulator import SimulatorService, World
@@ -186,9 +186,9 @@ def cmd_simulate(a) -> int:
 def cmd_belief(a) -> int:
     import zenoh
 
-    from protocol import keys
-    from protocol.codec import unpack
-    from protocol.session import config_from_args
+    from lucidgames.protocol import keys
+    from lucidgames.protocol.codec import unpack
+    from lucidgames.protocol.session import config_from_args
 
     with zenoh.open(config_from_args(a)) as session:
         deadline_replies = []
@@ -231,7 +231,7 @@ def cmd_evaluate(a) -> int:
 
 
 def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool = True) -> None:
-    from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
+    from lucidgames.protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
 
     from .coordinator import METHODS
 
@@ -246,8 +246,8 @@ def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
-    from protocol.session import add_connection_args
+    from lucidgames.protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
+    from lucidgames.protocol.session import add_connection_args
 
     from .coordinator import METHODS
 

@@ -20,17 +20,17 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from protocol import keys
-from protocol.codec import DecodeError, pack
-from protocol.messages import (
+from lucidgames.protocol import keys
+from lucidgames.protocol.codec import DecodeError, pack
+from lucidgames.protocol.messages import (
     Control, GameJob, GameResult, Observation, belief_map, decode_observation, encode_control, encode_error, encode_prediction,
 )
-from protocol.session import direct_callback
-from workers import dynamics
-from workers.game import GameProblem, GameSpec
-from workers.potential import shift_duals
-from workers.solution import SolverOptions
-from workers.sqp import solve_game
+from lucidgames.protocol.session import direct_callback
+from lucidgames.workers import dynamics
+from lucidgames.protocol.game import GameProblem, GameSpec
+from lucidgames.workers.potential import shift_duals
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.workers.sqp import solve_game
 
 from .dispatch import BatchReport, merge_reports
 from .estimator import Belief, Estimator, EstimatorOptions, EstimatorStep, SigmaBatch

@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from protocol import keys
-from protocol.codec import DecodeError
-from protocol.messages import (REFUSAL_PREFIX, GameJob, GameResult, SolveRequest, decode_solve_reply,
+from lucidgames.protocol import keys
+from lucidgames.protocol.codec import DecodeError
+from lucidgames.protocol.messages import (REFUSAL_PREFIX, GameJob, GameResult, SolveRequest, decode_solve_reply,
                                encode_solve_request)
-from protocol.session import direct_callback
+from lucidgames.protocol.session import direct_callback
 
 log = logging.getLogger(__name__)
 

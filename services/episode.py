@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from protocol.session import make_config
-from workers.game import PARAM_NAMES
+from lucidgames.protocol.session import make_config
+from lucidgames.protocol.game import PARAM_NAMES
 
 from .coordinator import CoordinatorCore, CoordinatorService, StepOutput
 from .dispatch import DispatchOptions, Dispatcher

@@ -39,10 +39,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.stats import chi2
 
-from protocol.messages import GameJob, GameResult
-from workers import dynamics
-from workers.game import PARAM_NAMES, GameProblem, GameSpec
-from workers.solution import SolverOptions
+from lucidgames.protocol.messages import GameJob, GameResult
+from lucidgames.workers import dynamics
+from lucidgames.protocol.game import PARAM_NAMES, GameProblem, GameSpec
+from lucidgames.protocol.solution import SolverOptions
 
 from .ukf import SigmaPoints, UKFOptions, angle_residual, measurement_update, nearest_spd, sigma_points
 

@@ -32,9 +32,9 @@ def reference_qp_ms(repeats: int = 15) -> float:
     """Median time [ms] of one Clarabel solve of a fixed QP: the convexified SQP subproblem
     of the 3-player merging game of seed 0 at its cold start (360 variables, 780 rows). The
     solver's figures scale with it; these machines drift by tens of percent within a day."""
-    from workers import potential, sqp
-    from workers.game import GameProblem
-    from workers.solution import SolverOptions
+    from lucidgames.workers import potential, sqp
+    from lucidgames.protocol.game import GameProblem
+    from lucidgames.protocol.solution import SolverOptions
 
     from .scenarios import make_scenario
 

@@ -8,10 +8,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from workers import dynamics
-from workers.game import GameProblem, GameSpec, KeepOut
-from workers.solution import SolverOptions
-from workers.sqp import solve_game
+from lucidgames.workers import dynamics
+from lucidgames.protocol.game import GameProblem, GameSpec, KeepOut
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.workers.sqp import solve_game
 
 CHI2_2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
 MIN_STD = 0.05  # [m] floor on an ellipse's spread, so that agreeing sigma points still make a disk

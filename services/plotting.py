@@ -9,7 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse as EllipsePatch  # noqa: E402
 
-from workers.game import PARAM_NAMES  # noqa: E402
+from lucidgames.protocol.game import PARAM_NAMES  # noqa: E402
 
 COLOURS = ["tab:orange", "tab:blue", "tab:green", "tab:purple"]
 

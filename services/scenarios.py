@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.game import GameSpec, Road, Step
+from lucidgames.protocol.game import GameSpec, Road, Step
 
 LANE = 3.6  # [m]
 RADIUS = 1.1  # [m]

@@ -14,15 +14,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from protocol import keys
-from protocol.codec import DecodeError
-from protocol.messages import Observation, decode_control, encode_observation, error_step
-from protocol.session import direct_callback
-from workers import dynamics
-from workers.game import GameProblem
-from workers.potential import shift_duals
-from workers.solution import SolverOptions
-from workers.sqp import solve_game
+from lucidgames.protocol import keys
+from lucidgames.protocol.codec import DecodeError
+from lucidgames.protocol.messages import Observation, decode_control, encode_observation, error_step
+from lucidgames.protocol.session import direct_callback
+from lucidgames.workers import dynamics
+from lucidgames.protocol.game import GameProblem
+from lucidgames.workers.potential import shift_duals
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.workers.sqp import solve_game
 
 from .scenarios import Scenario
 

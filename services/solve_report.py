@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from workers.game import GameProblem
-from workers.solution import GameSolution, SolverOptions
-from workers.sqp import solve_game
+from lucidgames.protocol.game import GameProblem
+from lucidgames.protocol.solution import GameSolution, SolverOptions
+from lucidgames.workers.sqp import solve_game
 
 from .scenarios import make_scenario
 

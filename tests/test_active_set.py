@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from services.scenarios import make_scenario
+from lucidgames.services.scenarios import make_scenario
 from tests import tolerances as tol
-from workers import dynamics, potential
-from workers.active_set import ActiveSetKKT, predicted_active
-from workers.game import GameProblem
-from workers.potential import shift_duals
-from workers.solution import SolverOptions
-from workers.sqp import _QP, solve_game
+from lucidgames.workers import dynamics, potential
+from lucidgames.workers.active_set import ActiveSetKKT, predicted_active
+from lucidgames.protocol.game import GameProblem
+from lucidgames.workers.potential import shift_duals
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.workers.sqp import _QP, solve_game
 
 
 def warm_qp(scenario: str, players: int, seed: int):

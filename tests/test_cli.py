@@ -8,7 +8,7 @@ import pytest
 
 
 def _run(*args, timeout=300):
-    out = subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
+    out = subprocess.run([sys.executable, "-m", "lucidgames.services.cli", *args], capture_output=True, text=True, timeout=timeout)
     return out
 
 

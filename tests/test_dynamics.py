@@ -1,7 +1,7 @@
 import numpy as np
 
 from tests import tolerances as tol
-from workers import dynamics
+from lucidgames.workers import dynamics
 
 
 def _generic_rk4(x, u, dt):

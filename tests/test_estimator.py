@@ -1,11 +1,11 @@
 import numpy as np
 
-from protocol.messages import GameResult
-from services.estimator import Estimator, EstimatorOptions
-from services.scenarios import make_scenario
-from workers import dynamics
-from workers.game import GameProblem
-from workers.sqp import solve_game
+from lucidgames.protocol.messages import GameResult
+from lucidgames.services.estimator import Estimator, EstimatorOptions
+from lucidgames.services.scenarios import make_scenario
+from lucidgames.workers import dynamics
+from lucidgames.protocol.game import GameProblem
+from lucidgames.workers.sqp import solve_game
 
 
 def _solve_all(jobs):
@@ -146,9 +146,9 @@ def test_invalid_gate_options_are_refused_by_name():
 
 
 def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_there():
-    from services.coordinator import CoordinatorCore
-    from services.dispatch import BatchReport
-    from services.simulator import World
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
 
     sc = make_scenario("merging", 2, 4)
     calls = []
@@ -195,9 +195,9 @@ def test_robust_step_one_takes_up_the_sigma_games_of_step_zero():
     """Robust: step 0 solves the prior's sigma games at x0 for the ellipses, and step 1 (no
     update yet) measures from x0 with the same belief: the same games, started where step 0
     ended them, so already converged."""
-    from services.coordinator import CoordinatorCore
-    from services.dispatch import BatchReport
-    from services.simulator import World
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
 
     sc = make_scenario("merging", 2, 4)
     calls = []
@@ -280,9 +280,9 @@ def test_a_gap_past_max_gap_steps_is_a_time_update_only():
 
 
 def test_the_coordinator_bridges_short_gaps_and_restarts_after_long_ones():
-    from protocol.messages import Observation
-    from services.coordinator import CoordinatorCore
-    from services.dispatch import BatchReport
+    from lucidgames.protocol.messages import Observation
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
 
     sc = make_scenario("merging", 2, 1)
     calls = []

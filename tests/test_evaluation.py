@@ -3,8 +3,8 @@
 import json
 import os
 
-from services.evaluation import StudyConfig, run_study
-from services.report import checks
+from lucidgames.services.evaluation import StudyConfig, run_study
+from lucidgames.services.report import checks
 from tests.zenoh_helpers import free_endpoint, unique_namespace
 
 
@@ -36,7 +36,7 @@ def test_study_writes_summary_figures_and_report(tmp_path):
 
 
 def test_an_error_that_starts_at_zero_has_no_fall_to_report():
-    from services.report import _fall
+    from lucidgames.services.report import _fall
     assert _fall({"median": [0.5, 0.1, 0.05]}) == 10.0
     assert _fall({"median": [0.0, 0.1, 0.05]}) is None  # nothing to fall from: n/a, not a fail
     assert _fall({"median": [0.5, None, 0.0]}) is None

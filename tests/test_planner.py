@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from services.estimator import Estimator
-from services.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
-from services.scenarios import make_scenario
-from services.ukf import UKFOptions, sigma_points
-from workers.game import GameProblem
-from workers.sqp import solve_game
+from lucidgames.services.estimator import Estimator
+from lucidgames.services.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
+from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.ukf import UKFOptions, sigma_points
+from lucidgames.protocol.game import GameProblem
+from lucidgames.workers.sqp import solve_game
 
 
 def test_ellipses_contain_their_sigma_points_and_the_inflation():
@@ -68,7 +68,7 @@ def test_constant_velocity_predictions_are_straight_lines():
 
 
 def test_shrunk_ellipses_always_leave_braking_open():
-    from services.planner import Ellipses, braking_reference, shrink_to_admit
+    from lucidgames.services.planner import Ellipses, braking_reference, shrink_to_admit
 
     slow = braking_reference(np.array([0.0, 1.8, 0.0, 6.0]), 21, 0.15)  # stops after 2 s
     assert np.all(np.diff(slow[:, 0]) >= 0) and slow[-1, 0] == pytest_approx(6.0**2 / (2 * 3.0))
@@ -95,11 +95,11 @@ def pytest_approx(v):
 def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
     from dataclasses import replace
 
-    from services.coordinator import LOOP_SOLVER
-    from services.estimator import Estimator
-    from services.planner import braking_start, robust_keep_out
-    from services.simulator import World
-    from workers.game import CostWeights
+    from lucidgames.services.coordinator import LOOP_SOLVER
+    from lucidgames.services.estimator import Estimator
+    from lucidgames.services.planner import braking_start, robust_keep_out
+    from lucidgames.services.simulator import World
+    from lucidgames.protocol.game import CostWeights
 
     # the robot closes in on a slower car in its lane under the prior's wide ellipses; with a
     # smaller proximity zone (eta 2) the SQP started cold stalls on the keep-out violation
@@ -125,8 +125,8 @@ def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
 
 
 def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
-    from services.planner import BRAKE_DECEL, braking_stays_on_road
-    from workers import dynamics
+    from lucidgames.services.planner import BRAKE_DECEL, braking_stays_on_road
+    from lucidgames.workers import dynamics
 
     spec = make_scenario("obstacle", 2, 0).spec
     road, r, tol = spec.road, spec.radii[0], 0.05
@@ -156,10 +156,10 @@ def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
 
 
 def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
-    from services.coordinator import CoordinatorCore
-    from services.dispatch import BatchReport
-    from services.simulator import World
-    from protocol.messages import GameResult
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
+    from lucidgames.protocol.messages import GameResult
 
     def solve_batch(jobs):
         res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
@@ -187,10 +187,10 @@ def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head()
     its last plans the robot braked beside the driver, which squeezed in (a collision at
     3.75 s); planning alone around the drivers' constant-velocity predictions after two steps
     without a plan, it goes on and the driver merges behind."""
-    from services.coordinator import CoordinatorCore
-    from services.dispatch import BatchReport
-    from services.simulator import World
-    from protocol.messages import GameResult
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
+    from lucidgames.protocol.messages import GameResult
 
     def solve_batch(jobs):
         res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
@@ -217,7 +217,7 @@ def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head()
 
 
 def test_stuck_steps_must_be_a_non_negative_integer():
-    from services.coordinator import CoordinatorCore
+    from lucidgames.services.coordinator import CoordinatorCore
 
     sc = make_scenario("obstacle", 2, 0)
     for bad in (-1, 1.5, True):
@@ -228,10 +228,10 @@ def test_stuck_steps_must_be_a_non_negative_integer():
 def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driven_equilibrium():
     """Overtaking seed 4: the plan warm-started from the first, prior-driven steps stays on
     an equilibrium of higher potential than a cold start finds once the estimates moved."""
-    from services.coordinator import CoordinatorCore
-    from services.dispatch import BatchReport
-    from services.simulator import World
-    from protocol.messages import GameResult
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
+    from lucidgames.protocol.messages import GameResult
 
     seen, jobs_seen = {}, {}
 
@@ -273,7 +273,7 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
 
 
 def test_reselect_steps_must_be_a_non_negative_integer():
-    from services.coordinator import CoordinatorCore
+    from lucidgames.services.coordinator import CoordinatorCore
 
     sc = make_scenario("obstacle", 2, 0)
     for bad in (-1, 2.5, True):

@@ -5,15 +5,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from protocol import codec, keys
-from protocol.codec import DecodeError
-from protocol.messages import (
+from lucidgames.protocol import codec, keys
+from lucidgames.protocol.codec import DecodeError
+from lucidgames.protocol.messages import (
     PROTOCOL_VERSION, GameJob, Observation, SolveRequest, decode_observation, decode_solve_request,
     encode_observation, encode_solve_request, job_to_wire, spec_from_wire, spec_to_wire,
 )
-from services.scenarios import make_scenario
-from workers.game import GameProblem
-from workers.solution import SolverOptions
+from lucidgames.services.scenarios import make_scenario
+from lucidgames.protocol.game import GameProblem
+from lucidgames.protocol.solution import SolverOptions
 
 
 def _request(seed=0, players=3, warm=False):
@@ -54,7 +54,7 @@ def test_options_on_the_wire_are_the_changed_ones_only(monkeypatch):
     assert sent == {"max_iterations": 7}
     back = decode_solve_request(encode_solve_request(req))
     assert back.games[0].options == req.games[0].options
-    from workers import solution
+    from lucidgames.protocol import solution
 
     known = {f.name for f in dataclasses.fields(SolverOptions)} - {"qp_active_set_tries"}
     real = solution.SolverOptions.from_mapping.__func__
@@ -66,7 +66,7 @@ def test_options_on_the_wire_are_the_changed_ones_only(monkeypatch):
         return real(cls, values)
 
     monkeypatch.setattr(solution.SolverOptions, "from_mapping", classmethod(older))
-    from protocol import messages
+    from lucidgames.protocol import messages
 
     messages._options_cached.cache_clear()
     assert decode_solve_request(encode_solve_request(req)).games[0].options.max_iterations == 7
@@ -158,8 +158,8 @@ def test_keys_are_namespaced_and_refuse_wildcards():
 
 
 def test_a_result_carries_its_potential_and_a_peer_without_it_reads_as_nan():
-    from protocol.messages import GameResult, SolveReply, decode_solve_reply, encode_solve_reply
-    from workers.sqp import solve_game
+    from lucidgames.protocol.messages import GameResult, SolveReply, decode_solve_reply, encode_solve_reply
+    from lucidgames.workers.sqp import solve_game
 
     pb = _request(players=2).games[0].problem
     sol = solve_game(pb)

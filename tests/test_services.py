@@ -10,12 +10,12 @@ import msgpack
 import numpy as np
 import zenoh
 
-from protocol import codec, keys
-from protocol.messages import Observation, decode_control, encode_observation
-from services.coordinator import CoordinatorCore, CoordinatorService
-from services.dispatch import Dispatcher
-from services.episode import EpisodeConfig, run_episode
-from services.scenarios import make_scenario
+from lucidgames.protocol import codec, keys
+from lucidgames.protocol.messages import Observation, decode_control, encode_observation
+from lucidgames.services.coordinator import CoordinatorCore, CoordinatorService
+from lucidgames.services.dispatch import Dispatcher
+from lucidgames.services.episode import EpisodeConfig, run_episode
+from lucidgames.services.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 
 TIMEOUT_S = 30.0
@@ -170,7 +170,7 @@ def test_worker_killed_mid_episode_costs_no_step():
 def test_a_refused_step_ends_the_simulators_wait_at_once():
     """A coordinator whose step fails says so on its error key with the step; the simulator
     counts the control as missed and goes on instead of waiting out its control timeout."""
-    from services.simulator import SimulatorService, World
+    from lucidgames.services.simulator import SimulatorService, World
 
     ns, ep = unique_namespace(), free_endpoint()
     sc = make_scenario("overtaking", 2, 0)

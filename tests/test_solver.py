@@ -5,13 +5,13 @@ from scipy import sparse
 import pytest
 from scipy import optimize
 
-from services.scenarios import SCENARIOS, make_scenario
+from lucidgames.services.scenarios import SCENARIOS, make_scenario
 from tests import tolerances as tol
-from workers import dynamics, potential
-from workers.certificates import best_response_gap, kkt_residual, player_cost
-from workers.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road
-from workers.solution import SolverOptions
-from workers.sqp import initial_guess, solve_game
+from lucidgames.workers import dynamics, potential
+from lucidgames.workers.certificates import best_response_gap, kkt_residual, player_cost
+from lucidgames.protocol.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.workers.sqp import initial_guess, solve_game
 
 
 def small_interacting_game() -> GameProblem:
@@ -253,7 +253,7 @@ def test_qp_subproblem_matches_cvxpy():
     import cvxpy as cp
     from scipy import sparse
 
-    from workers.sqp import _QP
+    from lucidgames.workers.sqp import _QP
 
     sc = make_scenario("obstacle", 2, 0)
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
@@ -279,7 +279,7 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
     """Every QP a reused Clarabel workspace solves, failures included, gets the answer a
     fresh workspace gives. (A solver that failed once, then updated with the next QP, was
     seen failing on every later one; merging seed 5 has such a failure of the exact model.)"""
-    from workers import sqp
+    from lucidgames.workers import sqp
 
     real = sqp._QP.solve
     checked, statuses, tolerances = [], [], []
@@ -311,7 +311,7 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
 
 def test_reused_qp_workspaces_change_no_result():
     """Workers keep QP workspaces per problem shape; a solve must not depend on history."""
-    from workers import sqp
+    from lucidgames.workers import sqp
 
     a, b = make_scenario("merging", 3, 0), make_scenario("merging", 3, 7)
     pa, pb = GameProblem(a.spec, a.x0, a.theta), GameProblem(b.spec, b.x0, b.theta)
@@ -332,7 +332,7 @@ def test_inconsistent_linearisation_takes_an_elastic_step(monkeypatch):
     spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-20.0, y_max=20.0))
     x0 = np.array([[0.0, 0.0, 0.0, 20.0], [0.0, 1.6, 0.0, 20.0]])  # 0.6 m of overlap
     theta = np.array([[20.0, 0.0, 1.0], [20.0, 1.6, 1.0]])
-    from workers import sqp
+    from lucidgames.workers import sqp
 
     calls = []
     real = sqp._ElasticQP.solve_elastic
@@ -403,7 +403,7 @@ def test_a_far_warm_start_does_not_cycle_between_the_two_acceptance_tests():
     driver who wants 11.3 m/s instead of 20. Judged against the current residual, the
     KKT test took a step that raised the merit and the merit test the step back, forever
     (20 iterations, unsolved); against the best residual so far it converges."""
-    from services.coordinator import LOOP_SOLVER
+    from lucidgames.services.coordinator import LOOP_SOLVER
 
     sc = make_scenario("merging", 2, 0)
     prior = np.array([sc.theta[0], [20.0, 3.6, 1.5]])

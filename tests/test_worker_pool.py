@@ -10,15 +10,15 @@ import time
 import numpy as np
 import zenoh
 
-from protocol import codec, keys
-from protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveReply, SolveRequest,
+from lucidgames.protocol import codec, keys
+from lucidgames.protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveReply, SolveRequest,
                                decode_solve_reply, encode_solve_reply, encode_solve_request)
-from services.dispatch import DispatchOptions, Dispatcher
-from services.scenarios import make_scenario
+from lucidgames.services.dispatch import DispatchOptions, Dispatcher
+from lucidgames.services.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
-from workers.game import GameProblem
-from workers.sqp import solve_game
-from workers.worker import answer_request
+from lucidgames.protocol.game import GameProblem
+from lucidgames.workers.sqp import solve_game
+from lucidgames.workers.worker import answer_request
 
 GET_TIMEOUT_S = 20.0
 

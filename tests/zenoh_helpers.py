@@ -9,8 +9,8 @@ import uuid
 
 import zenoh
 
-from protocol.session import make_config
-from services.pool import WorkerPool
+from lucidgames.protocol.session import make_config
+from lucidgames.services.pool import WorkerPool
 
 
 def free_endpoint() -> str:

@@ -2,8 +2,8 @@
 
 import argparse
 
-from protocol.keys import DEFAULT_NAMESPACE
-from protocol.session import add_connection_args
+from lucidgames.protocol.keys import DEFAULT_NAMESPACE
+from lucidgames.protocol.session import add_connection_args
 
 from .worker import run_worker_process
 

@@ -13,8 +13,8 @@ import numpy as np
 from scipy import optimize
 
 from . import dynamics, potential
-from .game import GameProblem
-from .solution import GameSolution
+from lucidgames.protocol.game import GameProblem
+from lucidgames.protocol.solution import GameSolution
 
 NEAR_ACTIVE = 1e-3  # constraints below this value [m] may carry a multiplier; each pays complementarity
 FD_STEP = 1e-6

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import sparse
 
 from . import dynamics
-from .game import GameProblem
+from lucidgames.protocol.game import GameProblem
 
 
 class _Pattern:

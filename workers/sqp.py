@@ -22,8 +22,8 @@ from scipy import sparse
 
 from . import dynamics, potential
 from .active_set import ActiveSetKKT, predicted_active
-from .game import GameProblem, check_trajectories
-from .solution import GameSolution, SolverOptions, SolveStatus
+from lucidgames.protocol.game import GameProblem, check_trajectories
+from lucidgames.protocol.solution import GameSolution, SolverOptions, SolveStatus
 
 _QP_OK = {"Solved", "AlmostSolved"}
 _MAX_BACKOFF = 8  # iterations without the exact model after repeated failures of it

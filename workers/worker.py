@@ -21,10 +21,10 @@ from typing import Callable
 
 import zenoh
 
-from protocol import keys
-from protocol.codec import DecodeError
-from protocol.messages import REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
-from protocol.session import direct_callback
+from lucidgames.protocol import keys
+from lucidgames.protocol.codec import DecodeError
+from lucidgames.protocol.messages import REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
+from lucidgames.protocol.session import direct_callback
 
 from .sqp import solve_game
 
@@ -89,7 +89,7 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
 
 def run_worker_process(connect, listen, config_file, namespace: str) -> None:
     """Entry point of one worker process (spawned, never forked after zenoh is opened)."""
-    from protocol.session import make_config
+    from lucidgames.protocol.session import make_config
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

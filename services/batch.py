@@ -1,0 +1,294 @@
+"""One dispatch batch as a pure state machine: events in, the requests to send out.
+
+A game moves queued -> in flight (a request to one worker, attempt k) -> done, or back to
+queued after a pause when its request ended without its answer, or to failed. The Zenoh shell
+(`services.dispatch.Dispatcher`) performs the sends and feeds back what came of them:
+`on_results`, `on_unreadable`, `on_refused`, `on_error`, `on_done`. Nothing here touches the
+network or a clock of its own, so every transition can be tested with made-up events.
+
+The policies, in the order `poll` applies them:
+- a game whose pause is over is queued again, at the front;
+- the queued games are shared out over the live workers, least loaded first, at most
+  `max_in_flight` in flight per worker and `games_per_request` in one request; a worker that
+  left a request unanswered is suspect for `suspect_s` and gets games only if no other can;
+- once nothing is left to send, an idle worker gets a copy of a game still queued behind another
+  on a busy worker (a backup): the first answer counts;
+- with no live worker for `no_worker_timeout_s`, the games not in flight fail.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import deque
+from dataclasses import dataclass, field
+
+from lucidgames.protocol.messages import GameJob, GameResult
+
+Item = tuple[str, int]  # (game id, attempt)
+
+
+@dataclass(frozen=True)
+class DispatchOptions:
+    # games in flight per worker: with games queued at a worker it starts the next one as it
+    # answers the last, instead of a round trip later
+    max_in_flight: int = 4
+    query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
+    max_attempts: int = 8
+    retry_pause_s: float = 0.01  # before attempt k+1: retry_pause_s * 2**(k-1), at most retry_pause_max_s
+    retry_pause_max_s: float = 0.5
+    no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
+    suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
+    backup_tail: bool = True  # copies of queued games to idle workers at the end of a batch
+    # at most this many games in one get: the worker answers each as it is solved, so a
+    # request of several saves the per-get costs of both ends and loses no game's answer time
+    games_per_request: int = 4
+
+    def __post_init__(self):
+        if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0 or self.games_per_request < 1:
+            raise ValueError("DispatchOptions: max_in_flight, max_attempts, query_timeout_s and games_per_request "
+                             "must be positive")
+        if self.suspect_s < 0 or self.retry_pause_s < 0 or self.retry_pause_max_s < 0:
+            raise ValueError("DispatchOptions: suspect_s, retry_pause_s and retry_pause_max_s must be >= 0")
+
+
+@dataclass(frozen=True)
+class BatchReport:
+    """Results by game id and the batch's counters."""
+
+    results: dict[str, GameResult]
+    games: int
+    redispatched: int
+    failed: int
+    wall_time_s: float
+    by_worker: dict[str, int] = field(default_factory=dict)
+    worker_solve_time_s: float = 0.0  # sum of the workers' own solve times
+    round_trip_s: dict[str, float] = field(default_factory=dict)  # send of the answered attempt -> reply
+    backups: int = 0  # copies sent to idle workers at the end of the batch
+
+
+def merge_reports(a: BatchReport, b: BatchReport) -> BatchReport:
+    """One report for two batches sent one after the other (wall times add)."""
+    by = dict(a.by_worker)
+    for w, n in b.by_worker.items():
+        by[w] = by.get(w, 0) + n
+    return BatchReport({**a.results, **b.results}, a.games + b.games, a.redispatched + b.redispatched,
+                       a.failed + b.failed, a.wall_time_s + b.wall_time_s, by,
+                       a.worker_solve_time_s + b.worker_solve_time_s, {**a.round_trip_s, **b.round_trip_s},
+                       a.backups + b.backups)
+
+
+@dataclass(frozen=True)
+class Send:
+    """A request to make: `jobs` to `worker`, its replies and end reported under `token`."""
+
+    token: int
+    worker: str
+    request_id: str
+    jobs: tuple[GameJob, ...]
+
+
+@dataclass
+class _Request:
+    worker: str
+    items: list[Item]
+    open: set[str]  # its games the worker has not answered yet
+    sent_at: float  # [s] on the caller's performance clock
+
+
+class Batch:
+    """The games of one batch and where each of them is. `now` arguments are monotonic
+    seconds; `perf` ones the performance clock used for round trips."""
+
+    def __init__(self, jobs: list[GameJob], options: DispatchOptions, name: str, now: float,
+                 tokens: itertools.count | None = None):
+        ids = [j.id for j in jobs]
+        if len(set(ids)) != len(ids):
+            raise ValueError("dispatch: duplicate game ids in one batch")
+        self.options, self.name = options, name
+        self.jobs = {j.id: j for j in jobs}
+        self._tokens = tokens if tokens is not None else itertools.count()
+        self.pending: deque[Item] = deque((j.id, 1) for j in jobs)
+        self.retry_at: list[tuple[float, str, int]] = []  # (when, game id, attempt) waiting to go again
+        self.results: dict[str, GameResult] = {}
+        self.requests: dict[int, _Request] = {}  # in flight, by token, in the order sent
+        self.load: dict[str, int] = {}  # games in flight per worker
+        self.suspect_until: dict[str, float] = {}
+        self.last_error: dict[str, str] = {}
+        self.backed_up: set[str] = set()
+        self.alone: set[str] = set()  # games of a refused request of several: sent one by one from then on
+        self.round_trip: dict[str, float] = {}
+        self.by_worker: dict[str, int] = {}
+        self.redispatched = 0
+        self.last_worker_seen = now
+
+    @property
+    def done(self) -> bool:
+        return len(self.results) == len(self.jobs)
+
+    # --- what to send
+    def poll(self, live: list[str], now: float, perf: float) -> list[Send]:
+        """The requests to make now, given the live workers."""
+        self._requeue_due(now)
+        if live:
+            self.last_worker_seen = now
+        sends = self._share_out(live, now, perf)
+        if self.options.backup_tail and live and not self.retry_at and all(g in self.results for g, _ in self.pending):
+            sends += self._backups(live, now, perf)
+        if not live and now - self.last_worker_seen > self.options.no_worker_timeout_s:
+            self._fail_unsent()
+        return sends
+
+    def wait_s(self, now: float) -> float:
+        """How long the caller may wait for the next event before polling again [s]."""
+        if not self.retry_at:
+            return 0.05
+        return min(0.05, max(0.0, min(r[0] for r in self.retry_at) - now))
+
+    def _requeue_due(self, now: float) -> None:
+        due = [r for r in self.retry_at if r[0] <= now]
+        if due:
+            self.retry_at = [r for r in self.retry_at if r[0] > now]
+            self.pending.extendleft((gid, attempt) for _, gid, attempt in reversed(due))
+
+    def _share_out(self, live: list[str], now: float, perf: float) -> list[Send]:
+        opt, load, sends = self.options, self.load, []
+        while self.pending and live:
+            # a worker whose get just ended without a reply is likely dead, and it looks the
+            # least loaded until its liveliness token goes: others first, for a while
+            trusted = [w for w in live if self.suspect_until.get(w, 0.0) <= now] or live
+            wid = min(trusted, key=lambda w: load.get(w, 0))
+            free = opt.max_in_flight - load.get(wid, 0)
+            if free <= 0:
+                break
+            # the games left shared out over the workers with room, a request each
+            room = sum(1 for w in trusted if load.get(w, 0) < opt.max_in_flight)
+            items = self._take(min(opt.games_per_request, free, -(-len(self.pending) // room)))
+            if not items:
+                break
+            sends.append(self._send(wid, items, perf))
+        return sends
+
+    def _take(self, size: int) -> list[Item]:
+        items: list[Item] = []
+        while self.pending and len(items) < size:
+            gid, attempt = self.pending[0]
+            if gid in self.results:
+                self.pending.popleft()
+                continue
+            if gid in self.alone and items:
+                break
+            self.pending.popleft()
+            items.append((gid, attempt))
+            if gid in self.alone:
+                break
+        return items
+
+    def _backups(self, live: list[str], now: float, perf: float) -> list[Send]:
+        sends = []
+        for idle in [w for w in live if self.load.get(w, 0) == 0 and self.suspect_until.get(w, 0.0) <= now]:
+            queued = self._last_queued_elsewhere(idle)
+            if queued is None:
+                break
+            self.backed_up.add(queued[0])
+            sends.append(self._send(idle, [queued], perf))
+        return sends
+
+    def _last_queued_elsewhere(self, idle: str) -> Item | None:
+        """The game sent last to a worker with two or more in flight: it waits behind another
+        one there, and sent to the idle worker too it may be done sooner."""
+        queued = None
+        for req in self.requests.values():
+            if req.worker == idle or self.load.get(req.worker, 0) < 2:
+                continue
+            for gid, attempt in req.items:
+                if gid in req.open and gid not in self.results and gid not in self.backed_up:
+                    queued = (gid, attempt)
+        return queued
+
+    def _send(self, wid: str, items: list[Item], perf: float) -> Send:
+        token = next(self._tokens)
+        self.requests[token] = _Request(wid, items, {gid for gid, _ in items}, perf)
+        self.load[wid] = self.load.get(wid, 0) + len(items)
+        return Send(token, wid, f"{self.name}-{token}", tuple(self.jobs[g] for g, _ in items))
+
+    def _fail_unsent(self) -> None:
+        for gid, _ in self.pending:
+            self._fail(gid, "no live worker")
+        for _, gid, _ in self.retry_at:
+            self._fail(gid, f"no live worker (last: {self.last_error.get(gid, 'no reply')})")
+        self.pending.clear()
+        self.retry_at.clear()
+
+    def _fail(self, gid: str, why: str) -> None:
+        self.results.setdefault(gid, GameResult(gid, "error", error=why))
+
+    # --- what came of a send
+    def on_results(self, token: int, results, perf: float) -> None:
+        """A reply with answers (a worker answers each game as it is solved, or all at once)."""
+        req = self.requests.get(token)
+        if req is None:
+            return
+        for res in results:
+            if res.id not in req.open:
+                continue
+            req.open.discard(res.id)
+            self.load[req.worker] = max(0, self.load.get(req.worker, 1) - 1)
+            if res.id not in self.results:
+                self.results[res.id] = res
+                self.round_trip[res.id] = perf - req.sent_at
+                self.by_worker[req.worker] = self.by_worker.get(req.worker, 0) + 1
+
+    def on_unreadable(self, token: int, error: Exception) -> None:
+        req = self.requests.get(token)
+        if req is not None:
+            for gid in req.open:
+                self.last_error[gid] = f"worker {req.worker} sent an unreadable reply: {error!r}"
+
+    def on_refused(self, token: int, why: str) -> None:
+        """The worker's own refusal of a request it cannot decode: the same bytes would fail
+        anywhere. A game sent alone fails; the games of a request of several go again one by
+        one, so that only the one that cannot be taken fails."""
+        req = self.requests.get(token)
+        if req is None:
+            return
+        if len(req.items) == 1:
+            self._fail(req.items[0][0], f"worker {req.worker}: {why}")
+            return
+        again = [(g, a) for g, a in req.items if g in req.open and g not in self.results]
+        self.alone.update(g for g, _ in again)
+        self.pending.extendleft(reversed(again))
+        self.load[req.worker] = max(0, self.load.get(req.worker, 0) - len(req.open))
+        req.open.clear()
+
+    def on_error(self, token: int, why: str) -> None:
+        """An error reply not of the worker's judgement (a timeout, a lost route): worth another try."""
+        req = self.requests.get(token)
+        if req is not None:
+            for gid in req.open:
+                self.last_error[gid] = f"worker {req.worker}: {why}"
+
+    def on_done(self, token: int, now: float) -> None:
+        """The get is over: its unanswered games go again after a pause, or fail."""
+        req = self.requests.pop(token, None)
+        if req is None:
+            return
+        opt = self.options
+        self.load[req.worker] = max(0, self.load.get(req.worker, 0) - len(req.open))
+        for gid, attempt in req.items:
+            if gid not in req.open or gid in self.results:
+                continue
+            self.suspect_until[req.worker] = now + opt.suspect_s
+            if any(gid in r.open for r in self.requests.values()):
+                continue  # a copy is still out elsewhere
+            if attempt < opt.max_attempts:
+                pause = min(opt.retry_pause_max_s, opt.retry_pause_s * 2 ** (attempt - 1))
+                self.retry_at.append((now + pause, gid, attempt + 1))
+                self.redispatched += 1
+            else:
+                self._fail(gid, f"no reply after {attempt} attempts (last: {self.last_error.get(gid, 'no reply')})")
+
+    def report(self, wall_time_s: float) -> BatchReport:
+        failed = sum(1 for r in self.results.values() if r.status == "error")
+        solve_s = sum(r.solve_time_s for r in self.results.values())
+        return BatchReport(self.results, len(self.jobs), self.redispatched, failed, wall_time_s, self.by_worker,
+                           solve_s, self.round_trip, len(self.backed_up))

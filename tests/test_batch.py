@@ -1,0 +1,109 @@
+"""The dispatch batch's transitions, fed made-up events (no network: the Zenoh path is tested in
+test_worker_pool)."""
+
+import numpy as np
+import pytest
+
+from lucidgames.protocol.game import GameProblem
+from lucidgames.protocol.messages import GameJob, GameResult
+from lucidgames.services.batch import Batch, DispatchOptions
+from lucidgames.services.scenarios import make_scenario
+
+
+def _jobs(n):
+    sc = make_scenario("merging", 2, 0)
+    return [GameJob(f"g{i}", GameProblem(sc.spec, sc.x0, sc.theta)) for i in range(n)]
+
+
+def _answer(gid):
+    return GameResult(gid, "solved", np.zeros((2, 21, 4)), np.zeros((2, 20, 2)), solve_time_s=0.001)
+
+
+def _ids(send):
+    return [j.id for j in send.jobs]
+
+
+def test_games_are_shared_out_over_the_workers_a_request_each():
+    b = Batch(_jobs(6), DispatchOptions(), "b", now=0.0)
+    sends = b.poll(["w1", "w2"], 0.0, 0.0)
+    sent = [g for s in sends for g in _ids(s)]
+    assert sorted(sent) == [f"g{i}" for i in range(6)]  # each game once
+    assert sends[0].worker == "w1" and _ids(sends[0]) == ["g0", "g1", "g2"]  # half of them, to the first
+    per_worker = {w: sum(len(s.jobs) for s in sends if s.worker == w) for w in ("w1", "w2")}
+    assert per_worker == {"w1": 3, "w2": 3}
+    assert b.poll(["w1", "w2"], 0.0, 0.0) == []  # nothing left to send, and no worker is idle
+    for s in sends:
+        b.on_results(s.token, [_answer(g) for g in _ids(s)], 0.002)
+        b.on_done(s.token, 0.0)
+    rep = b.report(0.01)
+    assert b.done and rep.failed == 0 and rep.redispatched == 0 and rep.by_worker == {"w1": 3, "w2": 3}
+
+
+def test_a_request_that_ends_unanswered_goes_again_after_a_pause_and_its_worker_is_suspect():
+    opt = DispatchOptions(retry_pause_s=0.1, suspect_s=1.0)
+    b = Batch(_jobs(1), opt, "b", now=0.0)
+    (s,) = b.poll(["w1", "w2"], 0.0, 0.0)
+    assert s.worker == "w1"
+    b.on_error(s.token, "timeout")
+    b.on_done(s.token, 0.0)
+    assert b.poll(["w1", "w2"], 0.05, 0.05) == []  # still pausing
+    (again,) = b.poll(["w1", "w2"], 0.1, 0.1)
+    assert again.worker == "w2" and _ids(again) == ["g0"]  # w1 is suspect
+    b.on_results(again.token, [_answer("g0")], 0.2)
+    assert b.done and b.report(0.2).redispatched == 1
+
+
+def test_a_game_fails_after_the_last_attempt_naming_the_last_error():
+    b = Batch(_jobs(1), DispatchOptions(max_attempts=2, retry_pause_s=0.0), "b", now=0.0)
+    for k in range(2):
+        (s,) = b.poll(["w1"], float(k), float(k))
+        b.on_error(s.token, "lost route")
+        b.on_done(s.token, float(k))
+    assert b.done
+    r = b.results["g0"]
+    assert r.status == "error" and "2 attempts" in r.error and "lost route" in r.error
+
+
+def test_a_refused_request_of_several_is_sent_again_game_by_game_and_only_the_bad_one_fails():
+    b = Batch(_jobs(3), DispatchOptions(), "b", now=0.0)
+    (s,) = b.poll(["w1"], 0.0, 0.0)
+    assert _ids(s) == ["g0", "g1", "g2"]
+    b.on_refused(s.token, "bad solve request: g1")
+    b.on_done(s.token, 0.0)
+    singles = b.poll(["w1"], 0.0, 0.0)
+    assert [_ids(x) for x in singles] == [["g0"], ["g1"], ["g2"]]
+    for x in singles:
+        if _ids(x) == ["g1"]:
+            b.on_refused(x.token, "bad solve request: g1")
+        else:
+            b.on_results(x.token, [_answer(_ids(x)[0])], 0.0)
+        b.on_done(x.token, 0.0)
+    assert b.done
+    assert [b.results[g].status for g in ("g0", "g1", "g2")] == ["solved", "error", "solved"]
+    assert b.report(0.0).redispatched == 0
+
+
+def test_an_idle_worker_gets_a_copy_of_the_last_game_queued_on_a_busy_one_and_the_first_answer_counts():
+    b = Batch(_jobs(3), DispatchOptions(games_per_request=4), "b", now=0.0)
+    (s,) = b.poll(["w1"], 0.0, 0.0)  # all three on the only worker
+    (backup,) = b.poll(["w1", "w2"], 0.0, 0.0)
+    assert backup.worker == "w2" and _ids(backup) == ["g2"]
+    b.on_results(backup.token, [_answer("g2")], 0.001)
+    b.on_results(s.token, [_answer("g0"), _answer("g1"), _answer("g2")], 0.003)
+    b.on_done(s.token, 0.0)
+    b.on_done(backup.token, 0.0)
+    rep = b.report(0.0)
+    assert b.done and rep.backups == 1 and rep.by_worker == {"w2": 1, "w1": 2}
+
+
+def test_without_a_live_worker_for_the_timeout_the_unsent_games_fail():
+    b = Batch(_jobs(2), DispatchOptions(no_worker_timeout_s=5.0), "b", now=0.0)
+    assert b.poll([], 4.0, 4.0) == [] and not b.done
+    b.poll([], 5.5, 5.5)
+    assert b.done and all("no live worker" in r.error for r in b.results.values())
+
+
+def test_duplicate_ids_are_a_caller_mistake():
+    j = _jobs(1)[0]
+    with pytest.raises(ValueError, match="duplicate"):
+        Batch([j, j], DispatchOptions(), "b", now=0.0)

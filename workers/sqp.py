@@ -181,7 +181,19 @@ def solve_game(
     reported in the status, never raised.
     """
     t0 = time.perf_counter()
-    L = potential.layout_of(problem)
+    sqp = _SQP(problem, options, warm_start, warm_duals)
+    status = sqp.run()
+    solution = sqp.solution(status, time.perf_counter() - t0)
+    if options.certify:
+        from .certificates import certify
+
+        solution = certify(problem, solution)
+    return solution
+
+
+def _start(problem: GameProblem, L: potential.Layout, warm_start, warm_duals) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first iterate (z, y, mu): a cold start, or the warm start with the new x0 and its
+    controls clipped to the bounds; the warm duals where they fit this problem's shape."""
     if warm_start is None:
         X, U = initial_guess(problem)
     else:
@@ -194,148 +206,191 @@ def solve_game(
         # drifts over the horizon and measured twice the iterations in the loop)
         X = X.copy()
         X[:, 0] = problem.x0
-    z = L.pack(X, U)
-    y = np.zeros(L.neq)
-    mu = np.zeros(L.nin)
+    y, mu = np.zeros(L.neq), np.zeros(L.nin)
     if warm_duals is not None:
         wy, wmu = np.asarray(warm_duals[0], float), np.asarray(warm_duals[1], float).ravel()
         # duals of another problem shape (say, fewer keep-out regions) are of no use here
         if wy.shape == (L.M, L.N - 1, 4) and wmu.size == L.nin and np.all(np.isfinite(wy)) and np.all(np.isfinite(wmu)):
             y, mu = wy.transpose(1, 0, 2).ravel().copy(), np.maximum(wmu, 0.0)
-    qp_exact, qp_convex, qp_elastic, kkt_active = _workspaces(L, options)
-    nu = options.merit_penalty_init
-    status = SolveStatus.MAX_ITERATIONS
-    qp_iters = 0
-    active_solves = 0
-    it = 0
-    use_exact = warm_start is not None
-    skip, backoff_len = 0, 1
-    lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
-    stat, linf, comp = _kkt(lin, y, mu)
-    best_kkt = max(stat, linf, comp)
-    while True:
-        if stat <= options.tol_stationarity and linf <= options.tol_feasibility and comp <= options.tol_complementarity:
-            status = SolveStatus.SOLVED
-            break
-        if it >= options.max_iterations:
-            break
-        it += 1
+    return L.pack(X, U), y, mu
+
+
+@dataclass(frozen=True)
+class _Direction:
+    """A QP's step d and its multipliers; `exact` when it came from the exact model."""
+
+    d: np.ndarray
+    y: np.ndarray
+    mu: np.ndarray
+    exact: bool
+    l1: float  # the l1 constraint violation at the iterate it starts from
+
+
+class _SQP:
+    """One solve's iterates. Each iteration: `direction` (the model, exact or convexified, and
+    its QP), `accept` (the KKT test of a full exact step, else the merit line search),
+    `advance` (the new iterate and the model for the next one)."""
+
+    def __init__(self, problem: GameProblem, options: SolverOptions, warm_start, warm_duals):
+        self.problem, self.options = problem, options
+        self.L = potential.layout_of(problem)
+        self.z, self.y, self.mu = _start(problem, self.L, warm_start, warm_duals)
+        self.qp_exact, self.qp_convex, self.qp_elastic, self.kkt_active = _workspaces(self.L, options)
+        self.nu = options.merit_penalty_init
+        self.iterations = self.qp_iterations = self.active_set_steps = 0
+        self.use_exact = warm_start is not None
+        self.skip, self.backoff_len = 0, 1
+        self.lin = self._linearise(self.z, self.y, self.mu)
+        self.kkt = _kkt(self.lin, self.y, self.mu)
+        self.best_kkt = max(self.kkt)
+
+    def _linearise(self, z, y, mu) -> potential.Linearisation:
+        return potential.linearise(self.problem, z, y, mu, self.options.hessian_floor, self.options.augmentation)
+
+    def converged(self) -> bool:
+        stat, linf, comp = self.kkt
+        o = self.options
+        return stat <= o.tol_stationarity and linf <= o.tol_feasibility and comp <= o.tol_complementarity
+
+    def run(self) -> SolveStatus:
+        while not self.converged():
+            if self.iterations >= self.options.max_iterations:
+                return SolveStatus.MAX_ITERATIONS
+            self.iterations += 1
+            direction = self.direction()
+            if direction is None:
+                return SolveStatus.QP_FAILED
+            step = self.accept(direction)
+            if step is None:
+                return SolveStatus.LINE_SEARCH_FAILED
+            self.advance(direction, *step)
+        return SolveStatus.SOLVED
+
+    def _set_qp_tolerance(self) -> None:
+        o = self.options
+        tol = o.qp_tolerance
+        if o.qp_adaptive:
+            # far from the solution a step needs no 1e-8 accuracy (an inexact SQP step): the
+            # QPs are solved to qp_forcing times the KKT residual, rounded down to a power of
+            # ten, between qp_tolerance and _QP_TOL_MAX
+            r = o.qp_forcing * max(self.kkt)
+            tol = min(_QP_TOL_MAX, max(tol, 10.0 ** np.floor(np.log10(max(r, 1e-300)))))
+        for qp in (self.qp_exact, self.qp_convex, self.qp_elastic):
+            qp.set_tolerance(tol)  # set every time: the workspaces are shared between solves
+
+    def direction(self) -> _Direction | None:
+        """The step of this iteration's QP: the exact model's if it is a descent direction of
+        the merit, else the convexified model's, else the elastic one's; None if all fail."""
+        lin, o, L = self.lin, self.options, self.L
         bvec = np.concatenate([-lin.c, lin.g])
         l1, _ = _violation(lin.c, lin.g)
-        tol = options.qp_tolerance
-        if options.qp_adaptive:
-            # far from the solution a step needs no 1e-8 accuracy (an inexact SQP step):
-            # the QPs are solved to qp_forcing times the KKT residual, rounded down to a
-            # power of ten, between qp_tolerance and _QP_TOL_MAX (8-10 % less time measured,
-            # SQP iterations unchanged)
-            r = options.qp_forcing * max(stat, linf, comp)
-            tol = min(_QP_TOL_MAX, max(tol, 10.0 ** np.floor(np.log10(max(r, 1e-300)))))
-        for qp in (qp_exact, qp_convex, qp_elastic):
-            qp.set_tolerance(tol)  # set every time: the workspaces are shared between solves
-        ok = False
-        if use_exact:
-            H = lin.H_damped(options.pair_curvature)
-            sol = None
-            if options.qp_active_set_tries:
-                sol = kkt_active.solve(H, lin.grad, lin.A_vals, bvec, predicted_active(mu, lin.g),
-                                       options.qp_active_set_tries)
-            if sol is not None:
-                active_solves += 1
-                sol = _QPResult("Solved", sol.x, sol.z, 0)
-            else:
-                sol = qp_exact.solve(H, lin.grad, lin.A_vals, bvec)
-            qp_iters += sol.iterations
-            ok = sol.ok
+        self._set_qp_tolerance()
+        sol = self._exact_qp(bvec) if self.use_exact else None
+        exact = sol is not None and sol.ok and float(lin.grad @ sol.x) - self.nu * l1 < 0.0
+        if exact:
             d = sol.x
-            ok = ok and float(lin.grad @ d) - nu * l1 < 0.0
-        if not ok:
+        else:
             # the augmented exact Hessian was not convex enough here: blockwise convexified
-            sol = qp_convex.solve(lin.H_convex, lin.grad, lin.A_vals, bvec)
-            qp_iters += sol.iterations
+            sol = self.qp_convex.solve(lin.H_convex, lin.grad, lin.A_vals, bvec)
+            self.qp_iterations += sol.iterations
             if not sol.ok:
                 # linearised constraints inconsistent: least-violation step (elastic mode)
-                weight = options.elastic_weight * max(1.0, float(np.max(np.abs(lin.grad))))
-                sol = qp_elastic.solve_elastic(lin.H_convex, lin.grad, lin.A_vals, bvec, weight)
-                qp_iters += sol.iterations
+                weight = o.elastic_weight * max(1.0, float(np.max(np.abs(lin.grad))))
+                sol = self.qp_elastic.solve_elastic(lin.H_convex, lin.grad, lin.A_vals, bvec, weight)
+                self.qp_iterations += sol.iterations
                 if not sol.ok:
-                    status = SolveStatus.QP_FAILED
-                    break
-                nu = max(nu, weight)
+                    return None
+                self.nu = max(self.nu, weight)
             d = sol.x[: L.nz]
         duals = sol.z[: L.neq + L.nin]
-        y_qp, mu_qp = duals[: L.neq], np.maximum(duals[L.neq :], 0.0)
-        if ok:
+        y_qp, mu_qp = duals[: L.neq], np.maximum(duals[L.neq:], 0.0)
+        if exact:
             # with rho Jc^T Jc in the Hessian the QP's equality duals carry rho Jc^T Jc d =
             # -rho Jc^T c; the multipliers of the problem itself are y_qp - rho c
-            y_qp = y_qp - options.augmentation * lin.c
-        nu = max(nu, 1.1 * float(max(np.max(np.abs(y_qp), initial=0.0), np.max(mu_qp, initial=0.0))))
-        merit0 = lin.value + nu * l1
-        slope = float(lin.grad @ d) - nu * l1
-        alpha = 1.0
-        accepted = False
+            y_qp = y_qp - o.augmentation * lin.c
+        return _Direction(d, y_qp, mu_qp, exact, l1)
+
+    def _exact_qp(self, bvec: np.ndarray) -> _QPResult:
+        """The exact model's QP: on the predicted active set if that proves to be its
+        solution, else by Clarabel."""
+        lin, o = self.lin, self.options
+        H = lin.H_damped(o.pair_curvature)
+        sol = None
+        if o.qp_active_set_tries:
+            sol = self.kkt_active.solve(H, lin.grad, lin.A_vals, bvec, predicted_active(self.mu, lin.g),
+                                        o.qp_active_set_tries)
+        if sol is not None:
+            self.active_set_steps += 1
+            return _QPResult("Solved", sol.x, sol.z, 0)
+        sol = self.qp_exact.solve(H, lin.grad, lin.A_vals, bvec)
+        self.qp_iterations += sol.iterations
+        return sol
+
+    def accept(self, dr: _Direction) -> tuple[float, tuple | None] | None:
+        """(step length, the full step's linearisation and KKT residuals if it was made), or
+        None when the line search fails."""
+        o, lin = self.options, self.lin
+        self.nu = max(self.nu, 1.1 * float(max(np.max(np.abs(dr.y), initial=0.0), np.max(dr.mu, initial=0.0))))
+        merit0 = lin.value + self.nu * dr.l1
+        slope = float(lin.grad @ dr.d) - self.nu * dr.l1
         trial = None
-        if ok and options.local_acceptance < 1.0:
+        if dr.exact and o.local_acceptance < 1.0:
             # near the solution the full exact step is a Newton step on the KKT conditions,
             # which the l1 merit can refuse for its second-order constraint violation (the
-            # Maratos effect); it is taken when it cuts the KKT residual enough instead
-            trial = potential.linearise(problem, z + d, y_qp, mu_qp, options.hessian_floor, options.augmentation)
-            kkt_t = _kkt(trial, y_qp, mu_qp)
-            # against the best residual so far, not the current one: steps this test takes
-            # may raise the merit and steps the merit takes may raise the residual, and
-            # the two alternated forever on some far warm starts (a two-iterate cycle);
-            # measured against a record it can only lower, the test holds finitely often
-            # unless the residual goes to zero
-            accepted = max(kkt_t) <= options.local_acceptance * best_kkt
-        while not accepted and alpha >= options.min_step:
+            # Maratos effect); it is taken when it cuts the KKT residual enough instead.
+            # Judged against the best residual so far, not the current one: against the
+            # current one this test and the merit's alternated in a two-iterate cycle
+            t = self._linearise(self.z + dr.d, dr.y, dr.mu)
+            trial = (t, _kkt(t, dr.y, dr.mu))
+            if max(trial[1]) <= o.local_acceptance * self.best_kkt:
+                return 1.0, trial
+        alpha = 1.0
+        while alpha >= o.min_step:
             # the full step's values are in the trial linearisation already
-            ev = trial if alpha == 1.0 and trial is not None else potential.evaluate(problem, z + alpha * d)
+            ev = trial[0] if alpha == 1.0 and trial is not None else potential.evaluate(self.problem, self.z + alpha * dr.d)
             l1a, _ = _violation(ev.c, ev.g)
             # the last term admits steps whose change is lost in floating-point round-off
-            if ev.value + nu * l1a <= merit0 + options.armijo * alpha * min(slope, 0.0) + 1e-12 * max(1.0, abs(merit0)):
-                accepted = True
-                break
-            alpha *= options.backtrack
-        if not accepted:
-            status = SolveStatus.LINE_SEARCH_FAILED
-            break
-        z = z + alpha * d
-        # Newton-like phase once the convexified model takes full steps near feasibility.
-        # An exact step that failed or needed backtracking says the iterate is not yet in
-        # the exact model's region: the next 1, 2, 4, ... iterations (doubling with each
-        # such step in a row) use the convexified model, so QPs are not spent on it in turn.
-        if use_exact:
-            if ok and alpha == 1.0:
-                backoff_len = 1
-            elif options.skip_failed_exact:
-                skip, backoff_len = backoff_len, min(2 * backoff_len, _MAX_BACKOFF)
-        use_exact = alpha == 1.0 and l1 <= options.exact_switch * max(1.0, abs(lin.value)) and skip == 0
-        skip = max(0, skip - 1)
-        y = y + alpha * (y_qp - y)
-        mu = mu + alpha * (mu_qp - mu)
+            if ev.value + self.nu * l1a <= merit0 + o.armijo * alpha * min(slope, 0.0) + 1e-12 * max(1.0, abs(merit0)):
+                return alpha, trial
+            alpha *= o.backtrack
+        return None
+
+    def advance(self, dr: _Direction, alpha: float, trial) -> None:
+        o = self.options
+        self.z = self.z + alpha * dr.d
+        # Newton-like phase once the convexified model takes full steps near feasibility. An
+        # exact step that failed or needed backtracking says the iterate is not yet in the
+        # exact model's region: the next 1, 2, 4, ... iterations use the convexified model
+        if self.use_exact:
+            if dr.exact and alpha == 1.0:
+                self.backoff_len = 1
+            elif o.skip_failed_exact:
+                self.skip, self.backoff_len = self.backoff_len, min(2 * self.backoff_len, _MAX_BACKOFF)
+        self.use_exact = (alpha == 1.0 and dr.l1 <= o.exact_switch * max(1.0, abs(self.lin.value))
+                          and self.skip == 0)
+        self.skip = max(0, self.skip - 1)
+        self.y = self.y + alpha * (dr.y - self.y)
+        self.mu = self.mu + alpha * (dr.mu - self.mu)
         if alpha == 1.0 and trial is not None:
-            lin, (stat, linf, comp) = trial, kkt_t
+            self.lin, self.kkt = trial
         else:
-            lin = potential.linearise(problem, z, y, mu, options.hessian_floor, options.augmentation)
-            stat, linf, comp = _kkt(lin, y, mu)
-        best_kkt = min(best_kkt, max(stat, linf, comp))
-    X, U = L.unpack(z, problem.x0)
-    # every exit from the loop leaves lin at the final z: its values are the solution's
-    _, linf = _violation(lin.c, lin.g)
-    pair_rows = lin.g[: L.rows.collision]
-    if problem.relaxation is not None:
-        pair_rows = pair_rows - problem.relaxation[0].ravel()  # the true clearance, not the relaxed row
-    clearance = float(np.min(pair_rows, initial=np.inf))
-    solution = GameSolution(
-        status=status, X=X, U=U,
-        dual_dynamics=y.reshape(L.N - 1, L.M, 4).transpose(1, 0, 2).copy(),
-        dual_inequality=mu.copy(), iterations=it, qp_iterations=qp_iters,
-        solve_time_s=time.perf_counter() - t0, stationarity=stat, max_violation=linf,
-        min_clearance_m=clearance, potential=lin.value, active_set_steps=active_solves,
-    )
-    if options.certify:
-        from .certificates import certify
+            self.lin = self._linearise(self.z, self.y, self.mu)
+            self.kkt = _kkt(self.lin, self.y, self.mu)
+        self.best_kkt = min(self.best_kkt, max(self.kkt))
 
-        solution = certify(problem, solution)
-    return solution
-
-
+    def solution(self, status: SolveStatus, solve_time_s: float) -> GameSolution:
+        L, lin, problem = self.L, self.lin, self.problem
+        X, U = L.unpack(self.z, problem.x0)
+        # every exit from the loop leaves lin at the final z: its values are the solution's
+        _, linf = _violation(lin.c, lin.g)
+        pair_rows = lin.g[: L.rows.collision]
+        if problem.relaxation is not None:
+            pair_rows = pair_rows - problem.relaxation[0].ravel()  # the true clearance, not the relaxed row
+        return GameSolution(
+            status=status, X=X, U=U,
+            dual_dynamics=self.y.reshape(L.N - 1, L.M, 4).transpose(1, 0, 2).copy(),
+            dual_inequality=self.mu.copy(), iterations=self.iterations, qp_iterations=self.qp_iterations,
+            solve_time_s=solve_time_s, stationarity=self.kkt[0], max_violation=linf,
+            min_clearance_m=float(np.min(pair_rows, initial=np.inf)), potential=lin.value,
+            active_set_steps=self.active_set_steps,
+        )

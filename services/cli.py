@@ -138,7 +138,8 @@ def cmd_coordinator(a) -> int:
 
     from lucidgames.protocol.session import config_from_args
 
-    from .coordinator import CoordinatorCore, CoordinatorService
+    from .coordinator import CoordinatorCore
+    from .coordinator_service import CoordinatorService
     from .dispatch import Dispatcher
     from .scenarios import make_scenario
 

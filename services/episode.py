@@ -16,7 +16,8 @@ import zenoh
 from lucidgames.protocol.session import make_config
 from lucidgames.protocol.game import PARAM_NAMES
 
-from .coordinator import CoordinatorCore, CoordinatorService, StepOutput
+from .coordinator import CoordinatorCore, StepOutput
+from .coordinator_service import CoordinatorService
 from .dispatch import DispatchOptions, Dispatcher
 from .pool import WorkerPool
 from .scenarios import make_scenario

@@ -12,7 +12,8 @@ import zenoh
 
 from lucidgames.protocol import codec, keys
 from lucidgames.protocol.messages import Observation, decode_control, encode_observation
-from lucidgames.services.coordinator import CoordinatorCore, CoordinatorService
+from lucidgames.services.coordinator import CoordinatorCore
+from lucidgames.services.coordinator_service import CoordinatorService
 from lucidgames.services.dispatch import Dispatcher
 from lucidgames.services.episode import EpisodeConfig, run_episode
 from lucidgames.services.scenarios import make_scenario

@@ -1,0 +1,134 @@
+"""The coordinator as a Zenoh service: observations in; control, belief and prediction out; the
+belief served to any client's get."""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from lucidgames.protocol import keys
+from lucidgames.protocol.codec import DecodeError, pack
+from lucidgames.protocol.messages import (Control, belief_map, decode_observation, encode_control, encode_error,
+                                          encode_prediction)
+from lucidgames.protocol.session import direct_callback
+
+from .coordinator import CoordinatorCore, StepOutput
+from .estimator import Belief
+
+
+def belief_snapshot(core: CoordinatorCore, scene: str, out: StepOutput | None) -> dict:
+    b = core.belief if core.method != "oracle" else Belief(core.theta_true[1:].ravel(), np.zeros((core.est.space.q,) * 2))
+    return belief_map(scene, -1 if out is None else out.step, 0.0 if out is None else out.t,
+                      core.est.space.agents, core.est.space.names, b.mean, b.cov)
+
+
+class CoordinatorService:
+    """Binds a core to Zenoh: observations in, control/belief/prediction out, belief queryable."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, scene: str, core: CoordinatorCore,
+                 on_step: Callable[[StepOutput], None] | None = None):
+        self.session, self.ns, self.scene, self.core, self.on_step = session, namespace, scene, core, on_step
+        self._inbox: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._belief = belief_snapshot(core, scene, None)
+        self._sub = session.declare_subscriber(keys.observation(namespace, scene), direct_callback(self._on_obs))
+        self._qbl = session.declare_queryable(keys.belief(namespace, scene), self._on_belief_query)
+        self.errors = 0
+        self.skipped = 0  # valid observations passed over for a newer one that queued behind them
+
+    def _on_obs(self, sample: zenoh.Sample):
+        self._inbox.put(sample.payload.to_bytes())
+
+    def _on_belief_query(self, query: zenoh.Query):
+        with self._lock:
+            snap = self._belief
+        try:
+            fmt = query.parameters.get("format")
+            if fmt == "json":
+                query.reply(query.key_expr, json.dumps(snap).encode(), encoding=zenoh.Encoding("application/json"))
+            elif fmt in (None, "msgpack"):
+                query.reply(query.key_expr, pack(snap), encoding=zenoh.Encoding("application/msgpack"))
+            else:
+                query.reply_err(f"unknown format {fmt!r}; use msgpack or json".encode())
+        finally:
+            query.drop()
+
+    def _error(self, message: str, step: int | None = None):
+        self.errors += 1
+        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error("observation", message, step))
+
+    def handle(self, payload: bytes) -> StepOutput | None:
+        step = None
+        try:
+            obs = decode_observation(payload, self.core.spec.n_players)
+            if obs.scene != self.scene:
+                raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            step = obs.step
+            out = self.core.step(obs)
+        except (DecodeError, ValueError) as exc:
+            self._error(str(exc), step)
+            return None
+        except Exception as exc:  # a bug in one step must not stop the service
+            self._error(f"step failed: {type(exc).__name__}: {exc}", step)
+            return None
+        ns, sc = self.ns, self.scene
+        self.session.put(keys.control(ns, sc), encode_control(Control(sc, out.step, out.u, out.plan)))
+        snap = belief_snapshot(self.core, sc, out)
+        with self._lock:
+            self._belief = snap
+        self.session.put(keys.belief(ns, sc), pack(snap))
+        ell = out.ellipses
+        self.session.put(keys.prediction(ns, sc), encode_prediction(
+            sc, out.step, out.t, out.prediction,
+            out.sigma_trajectories if out.sigma_trajectories is not None else np.zeros((0,) + out.prediction.shape),
+            None if ell is None else ell.centers, None if ell is None else ell.shapes))
+        if self.on_step is not None:
+            self.on_step(out)
+        return out
+
+    def newest(self, first: bytes) -> bytes | None:
+        """`first` and whatever queued behind it while a step ran: a source that publishes
+        faster than the steps run would otherwise be answered later and later. Only the
+        newest valid observation gets a step (the estimator measures across the gap); the
+        ones that do not decode are reported as errors."""
+        pending = [first]
+        while True:
+            try:
+                pending.append(self._inbox.get_nowait())
+            except queue.Empty:
+                break
+        if len(pending) == 1:
+            return first
+        best, best_step, valid = None, None, 0
+        for payload in pending:
+            try:
+                obs = decode_observation(payload, self.core.spec.n_players)
+                if obs.scene != self.scene:
+                    raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            except (DecodeError, ValueError) as exc:
+                self._error(str(exc))
+                continue
+            valid += 1
+            if best is None or obs.step > best_step:
+                best, best_step = payload, obs.step
+        self.skipped += max(0, valid - 1)
+        return best
+
+    def serve(self, stop: threading.Event):
+        while not stop.is_set():
+            try:
+                payload = self._inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            payload = self.newest(payload)
+            if payload is not None:
+                self.handle(payload)
+
+    def close(self):
+        self._sub.undeclare()
+        self._qbl.undeclare()

@@ -1,0 +1,214 @@
+"""The coordinator's methods as strategies of one small interface.
+
+A step is `estimate` (what the games of this step say about the agents) then `plan` (the robot's
+plan and the prediction of the others) then `after_plan` (what the next step starts from). The
+state they read and write is the coordinator's (`services.coordinator.CoordinatorCore`); a
+strategy holds none of its own.
+
+- `lucidgames`: UKF estimate, the plan at the belief mean riding in the sigma-point batch;
+- `robust`: the same, the plan solved after the update with safety ellipses around the
+  sigma-point predictions;
+- `oracle`: the game at the agents' true parameters;
+- `prior`: the game at the belief frozen at the prior;
+- `constant-velocity`: agents on straight constant-speed lines, the robot plans around them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from lucidgames.protocol.game import GameProblem
+from lucidgames.protocol.messages import GameJob, GameResult
+from lucidgames.workers.sqp import solve_game
+
+from .estimator import EstimatorStep
+from .planner import (Ellipses, braking_start, braking_stays_on_road, plan_constant_velocity, robust_keep_out,
+                      shift_trajectories)
+from .ukf import SigmaPoints
+
+if TYPE_CHECKING:
+    from .coordinator import CoordinatorCore
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the coordinator needs of a plan, solved here (GameSolution) or on a worker
+    (GameResult): X (M, N, 4), U (M, N-1, 2)."""
+
+    X: np.ndarray
+    U: np.ndarray
+    status: str
+    max_violation: float
+    dual_dynamics: np.ndarray | None
+    dual_inequality: np.ndarray | None
+
+    @property
+    def solved(self) -> bool:
+        return self.status == "solved"
+
+    @classmethod
+    def of(cls, s) -> "Plan":
+        status = s.status.value if hasattr(s.status, "value") else s.status
+        return cls(s.X, s.U, status, s.max_violation, s.dual_dynamics, s.dual_inequality)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What a step's estimation hands to its planning."""
+
+    planned: GameResult | None = None  # the plan's game, solved in the batch
+    reselected: bool = False  # the plan is the cold start's equilibrium (RESELECT_STEPS)
+    sigma_trajectories: np.ndarray | None = None  # (S, M, N, 4) from the current state
+    sigma: SigmaPoints | None = None
+    games: int = 0
+    redispatched: int = 0
+    failed: int = 0
+
+
+@dataclass(frozen=True)
+class Planned:
+    plan: Plan
+    prediction: np.ndarray  # (M, N, 4) the joint trajectory (the agents' rows are the prediction)
+    ellipses: Ellipses | None = None
+    robust_fallback: bool = False  # the ellipses were dropped this step
+
+
+class Method:
+    """A method that plans at a fixed parameter belief (the prior's mean) and estimates nothing."""
+
+    name = "prior"
+    estimates = False
+    reports_belief = True
+
+    def estimate(self, core: "CoordinatorCore", x: np.ndarray, step: int, gap: int | None) -> Estimate:
+        return Estimate()
+
+    def plan(self, core: "CoordinatorCore", x: np.ndarray, est: Estimate) -> Planned:
+        sol = Plan.of(solve_game(GameProblem(core.spec, x, core.plan_theta()), core.plan_warm, core.solver,
+                                 core.plan_duals))
+        return Planned(sol, sol.X)
+
+    def after_plan(self, core: "CoordinatorCore", sol: Plan, plan_mean: np.ndarray | None, est: Estimate) -> None:
+        pass
+
+
+class Oracle(Method):
+    name = "oracle"
+    reports_belief = False
+
+
+class ConstantVelocity(Method):
+    name = "constant-velocity"
+    reports_belief = False
+
+    def plan(self, core, x, est):
+        sol, pred = plan_constant_velocity(core.spec, x, core.robot_theta, core.plan_warm, core.solver)
+        sol = Plan.of(sol)
+        return Planned(sol, np.concatenate([sol.X, pred], 0))
+
+
+def _measured(core: "CoordinatorCore", rep, b, x: np.ndarray, **more) -> Estimate:
+    """The measurement update from a batch's results; the belief is the core's from here on."""
+    res: EstimatorStep = core.est.finish(b, rep.results, x)
+    core.belief = res.belief
+    return Estimate(sigma_trajectories=shift_trajectories(res.trajectories), sigma=b.sigma, games=rep.games,
+                    redispatched=rep.redispatched, failed=rep.failed, **more)
+
+
+class Lucidgames(Method):
+    name = "lucidgames"
+    estimates = True
+
+    def estimate(self, core, x, step, gap):
+        if core.prev_x is None:
+            return Estimate()
+        b = core.est.batch(core.belief, core.prev_x, step, core.sigma_warm, core.sigma_points, gap)
+        # the paper's order: plan at the current belief mean, then update it, so the plan
+        # rides in the sigma-point batch instead of after it
+        pb = GameProblem(core.spec, x, core.plan_theta())
+        plan_job = GameJob(f"p{step}", pb, core.plan_warm, core.solver, core.plan_duals)
+        cold = (GameJob(f"p{step}-cold", pb, None, core.solver),) if core.reselect_due() else ()
+        rep = core.run_batch(b, (plan_job,), cold=cold)
+        planned = rep.results.get(plan_job.id)
+        reselected = False
+        if cold:
+            warm_plan = planned
+            planned = lower_potential(warm_plan, rep.results.get(cold[0].id))
+            reselected = planned is not warm_plan and elsewhere(planned, warm_plan, min(core.spec.radii))
+        return _measured(core, rep, b, x, planned=planned, reselected=reselected)
+
+    def plan(self, core, x, est):
+        if est.planned is not None and est.planned.X is not None:
+            sol = Plan.of(est.planned)
+            return Planned(sol, sol.X)
+        return super().plan(core, x, est)
+
+    def after_plan(self, core, sol, plan_mean, est):
+        if sol.solved and (core.prev_x is None or est.reselected):
+            # the next step's sigma-point games start from this state around this belief
+            # mean: the plan's game is their central one, and a warm start for all of them;
+            # after a reselection, so that the estimator's games leave the old equilibrium too
+            duals = None if sol.dual_dynamics is None else (sol.dual_dynamics, sol.dual_inequality)
+            n_sigma = 2 * core.est.space.q + 1
+            core.sigma_warm = [((sol.X, sol.U), duals)] * n_sigma
+            core.sigma_points = np.tile(plan_mean, (n_sigma, 1))
+
+
+class Robust(Method):
+    name = "robust"
+    estimates = True
+
+    def estimate(self, core, x, step, gap):
+        if core.prev_x is not None:
+            b = core.est.batch(core.belief, core.prev_x, step, core.sigma_warm, core.sigma_points, gap)
+            return _measured(core, core.run_batch(b), b, x)
+        # first step: sigma-point predictions from the prior at the current state
+        b = core.est.batch(core.belief, x, step, None)
+        rep = core.run_batch(b, shift=0)  # the next step's first batch: the same games
+        central = rep.results[b.jobs[0].id]
+        traj = (np.stack([rep.results[j.id].X if rep.results[j.id].solved else central.X for j in b.jobs])
+                if central.solved else None)
+        return Estimate(sigma_trajectories=traj, sigma=b.sigma, games=rep.games, redispatched=rep.redispatched,
+                        failed=rep.failed)
+
+    def plan(self, core, x, est):
+        if est.sigma_trajectories is None:
+            return super().plan(core, x, est)
+        spec, theta = core.spec, core.plan_theta()
+        keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, x[0])
+        problem = GameProblem(spec, x, theta, keep)
+        sol = solve_game(problem, core.plan_warm, core.solver, core.plan_duals)
+        if not sol.solved and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.U)):
+            # the keep-out rows are not convex: from a start inside an ellipse the SQP can
+            # stall on their violation; braking straight ahead is outside them all
+            # (robust_keep_out shrank the ellipses to admit it), so start there
+            sol = solve_game(problem, braking_start(spec, x, sol), core.solver)
+        fallback = not (sol.solved and braking_stays_on_road(spec, sol.X[0]))
+        if fallback:
+            # the ellipses made the plan infeasible, or pushed it where braking would run off
+            # the road (into a lane that closes ahead), which undoes the safety the ellipses
+            # are for: plan without them this step
+            sol = solve_game(GameProblem(spec, x, theta), core.plan_warm, core.solver, core.plan_duals)
+        sol = Plan.of(sol)
+        return Planned(sol, sol.X, ellipses, fallback)
+
+
+METHODS = {m.name: m for m in (Lucidgames(), Robust(), Oracle(), Method(), ConstantVelocity())}
+
+
+def elsewhere(a: GameResult, b: GameResult | None, distance: float) -> bool:
+    """Whether plan a has some car at some knot more than `distance` [m] from where plan b
+    has it, along x or y (True without b)."""
+    return b is None or b.X is None or bool(np.max(np.abs(a.X - b.X)[..., :2]) > distance)
+
+
+def lower_potential(a: GameResult | None, b: GameResult | None) -> GameResult | None:
+    """Of two solutions of one game, the solved one of lower potential (a on a tie)."""
+    if b is None or not b.solved:
+        return a
+    if a is None or not a.solved:
+        return b
+    return b if b.potential < a.potential - 1e-9 * max(1.0, abs(a.potential)) else a

@@ -12,6 +12,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 LAYERS = ("protocol", "workers", "services")  # lowest first
+MAX_FUNCTION_LINES = 80
 
 
 def _imported_layers(path: pathlib.Path, layer: str) -> set[tuple[str, int]]:
@@ -70,3 +71,15 @@ def test_the_only_top_level_name_installed_is_lucidgames(tmp_path):
     assert found == "[]"
     assert "protocol" in where
 
+
+
+def test_no_function_is_longer_than_the_limit():
+    long = []
+    for layer in LAYERS:
+        for path in sorted((ROOT / layer).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = node.end_lineno - node.lineno + 1
+                    if n > MAX_FUNCTION_LINES:
+                        long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {n} lines")
+    assert not long, "\n".join(long)

@@ -313,38 +313,73 @@ def _psd_clip(B: np.ndarray, floor: float) -> np.ndarray:
     return np.einsum("...ij,...j,...kj->...ik", V, np.maximum(w, floor), V)
 
 
+@dataclass(frozen=True)
+class _Pairs:
+    """Pair geometry at knots 1..N-1: distances d (P, T) [m], unit normals n (P, T, 2), radius
+    sums rsum (P, 1) [m], and the proximity penalty's gap max(0, eta rsum - d) (P, T) [m]."""
+
+    d: np.ndarray
+    n: np.ndarray
+    rsum: np.ndarray
+    gap: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Constraints:
+    """Values and Jacobian entries of the dynamics rows c and the inequality rows g, with what
+    the Hessian needs of them: the dynamics' curvature weighted by the multipliers, the road
+    edge's slope and curvature, and the keep-out rows' geometry."""
+
+    c: np.ndarray
+    g: np.ndarray
+    eq_vals: np.ndarray
+    A_vals: np.ndarray
+    curv: np.ndarray  # (M, T, 4, 4) over (psi, v, om, a)
+    d2low: np.ndarray | None
+    ko_geom: tuple | None
+
+
 def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray,
               hessian_floor: float, rho: float) -> Linearisation:
     """Everything one SQP iteration needs at z, with multipliers y (neq,) and mu (nin,)."""
     L = layout_of(problem)
-    spec = problem.spec
-    M, T, dt = L.M, L.N - 1, spec.dt
     X, U = L.unpack(z, problem.x0)
     Q, R, ref = _weights(problem, L)
+    val, grad, pairs = _cost(problem, L, X, U, Q, R, ref)
+    cons = _constraints(problem, L, X, U, y, pairs)
+    parts = _hessian_parts(problem, L, Q, R, mu, pairs, cons, rho)
+    return Linearisation(L, val, grad, cons.c, cons.g, cons.A_vals, parts, hessian_floor)
+
+
+def _cost(problem: GameProblem, L: Layout, X, U, Q, R, ref) -> tuple[float, np.ndarray, _Pairs]:
+    """The potential's value and gradient (nz,): tracking, control effort and proximity penalty."""
     e = X[:, 1:] - ref[:, None, :]
     val = 0.5 * np.sum(Q * e * e) + 0.5 * np.sum(R * U * U)
     grad = np.zeros(L.nz)
     grad[L.ix] = Q * e
     grad[L.iu] = R * U
     d, n, rsum = _pair_geometry(X, L, problem)
-    eta = spec.weights.eta
-    gap = np.maximum(0.0, eta * rsum - d)  # (P, T)
+    gap = np.maximum(0.0, problem.spec.weights.eta * rsum - d)  # (P, T)
     val += np.sum(gap**2)
     gp = -2.0 * gap[..., None] * n  # d pen / d p_i
     np.add.at(grad, L.ix[L.pi, :, 0:2], gp)
     np.add.at(grad, L.ix[L.pj, :, 0:2], -gp)
-    # dynamics
-    xk, uk = X[:, :-1], U
+    return float(val), grad, _Pairs(d, n, rsum, gap)
+
+
+def _constraints(problem: GameProblem, L: Layout, X, U, y, pairs: _Pairs) -> _Constraints:
+    spec = problem.spec
+    M, T = L.M, L.N - 1
     ym = y.reshape(T, M, 4).transpose(1, 0, 2)
-    fk, Ad, Bd, curv = dynamics.step_derivatives(xk, uk, ym, dt)
+    fk, Ad, Bd, curv = dynamics.step_derivatives(X[:, :-1], U, ym, spec.dt)
     c = (X[:, 1:] - fk).transpose(1, 0, 2).ravel()
-    curv = -curv  # (M, T, 4, 4) over (psi, v, om, a)
     eq_vals = np.concatenate([
         np.ones(L.neq),
         -Ad[:, 1:, L.a_ent[:, 0], L.a_ent[:, 1]].ravel(),
         -Bd[:, :, L.b_ent[:, 0], L.b_ent[:, 1]].ravel(),
     ])
-    g, dlow, d2low, ko_geom = _inequalities(X, U, L, problem, d, rsum, curvature=bool(spec.road.steps))
+    n = pairs.n
+    g, dlow, d2low, ko_geom = _inequalities(X, U, L, problem, pairs.d, pairs.rsum, curvature=bool(spec.road.steps))
     G_parts = [n[..., 0].ravel(), n[..., 1].ravel(), -n[..., 0].ravel(), -n[..., 1].ravel(),
                -np.ones(M * T), -dlow.ravel(), np.ones(M * T)]
     if ko_geom is not None:
@@ -352,7 +387,13 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
         G_parts += [(Ed[..., 0] / sq).ravel(), (Ed[..., 1] / sq).ravel()]
     G_parts.append(L.bound_sign)
     A_vals = np.concatenate([eq_vals, -np.concatenate(G_parts)])
-    # pieces of the Hessian of the Lagrangian P + y.c - mu.g (see Linearisation)
+    return _Constraints(c, g, eq_vals, A_vals, -curv, d2low, ko_geom)
+
+
+def _hessian_parts(problem: GameProblem, L: Layout, Q, R, mu, pairs: _Pairs, cons: _Constraints, rho: float) -> dict:
+    """Pieces of the Hessian of the Lagrangian P + y.c - mu.g (see Linearisation)."""
+    spec = problem.spec
+    M, T = L.M, L.N - 1
     diag = np.zeros(L.nz)
     diag[L.ix[:, :, 1]] = Q[:, :, 1]
     diag[L.ix[:, -1, 2:4]] = Q[:, -1, 2:4]
@@ -364,12 +405,33 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
         start = r.collision + r.road_upper
         mu_low = mu[start: start + r.road_lower].reshape(M, T)
         diag_exact = diag.copy()
-        diag_exact[L.ix[:, :, 0]] += mu_low * d2low
+        diag_exact[L.ix[:, :, 0]] += mu_low * cons.d2low
+    curv = cons.curv
     blk = curv[:, 1:].copy()
     idx = np.arange(4)
     blk[..., idx, idx] += np.concatenate([Q[:, :-1, 2:4], R[:, :, :].repeat(T - 1, 1)], -1)
     b0 = curv[:, 0, 2:, 2:].copy()
     b0[..., [0, 1], [0, 1]] += R[:, 0, :]
+    pen_gn, pen_exact = _pair_hessians(L, mu, pairs)
+    ko_hess = np.zeros((0,))
+    if cons.ko_geom is not None:
+        # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu: (T, 2, 2)
+        Ed, sq = cons.ko_geom
+        r = L.rows
+        start = r.collision + r.road_upper + r.road_lower
+        mu_ko = mu[start: start + r.keep_out].reshape(Ed.shape[:2])
+        hess = problem.keep_out.shapes / sq[..., None, None] - Ed[..., :, None] * Ed[..., None, :] / sq[..., None, None] ** 3
+        ko_hess = -np.sum(mu_ko[..., None, None] * hess, axis=0)
+    jtj_v = np.concatenate([cons.eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
+    jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
+    return {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact,
+            "jtj": jtj, "ko": ko_hess}
+
+
+def _pair_hessians(L: Layout, mu, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray]:
+    """(Gauss-Newton, exact) Hessians (P, T, 4, 4) of each pair's penalty and collision row
+    over (p_i, p_j)."""
+    n, d, gap = pairs.n, pairs.d, pairs.gap
     act = (gap > 0)[..., None]
     vvec = np.concatenate([n, -n], -1) * act  # (P, T, 4)
     pen_gn = 2.0 * vvec[..., :, None] * vvec[..., None, :]
@@ -382,17 +444,4 @@ def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray
     pen_exact[..., 2:, 2:] += Kt
     pen_exact[..., :2, 2:] -= Kt
     pen_exact[..., 2:, :2] -= Kt
-    ko_hess = np.zeros((0,))
-    if ko_geom is not None:
-        # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu: (T, 2, 2)
-        Ed, sq = ko_geom
-        r = L.rows
-        start = r.collision + r.road_upper + r.road_lower
-        mu_ko = mu[start: start + r.keep_out].reshape(Ed.shape[:2])
-        hess = problem.keep_out.shapes / sq[..., None, None] - Ed[..., :, None] * Ed[..., None, :] / sq[..., None, None] ** 3
-        ko_hess = -np.sum(mu_ko[..., None, None] * hess, axis=0)
-    jtj_v = np.concatenate([eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
-    jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
-    parts = {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact, "jtj": jtj,
-             "ko": ko_hess}
-    return Linearisation(L, float(val), grad, c, g, A_vals, parts, hessian_floor)
+    return pen_gn, pen_exact

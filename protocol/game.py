@@ -91,11 +91,8 @@ class CostWeights:
     q: tuple[float, float, float] = (0.05, 1.0, 0.2)
     q_terminal: tuple[float, float, float] = (0.5, 5.0, 1.0)
     r: tuple[float, float] = (2.0, 0.2)
-    # activation distance eta (r_v + r_mu) = 6.6 m for two 1.1 m cars, 1.8 lane widths. With
-    # 2 (4.4 m, nearer the reference code's 2.5-3 car radii) cars in the next lane interact
-    # far less and the desired speeds are identified 2-12x better, but the wider berth is what
-    # keeps drivers that each play their own open-loop equilibrium apart: the robust planner
-    # then collided in 1 of 8 obstacle runs of the study (the oracle in 1 overtaking run)
+    # activation distance eta (r_v + r_mu): 6.6 m for two 1.1 m cars; a narrower zone identifies
+    # speeds better but lets drivers that each follow their own equilibrium pass too close
     eta: float = 3.0
 
 

@@ -32,8 +32,7 @@ class WorldOptions:
     dynamics_std: tuple[float, float, float, float] = (0.02, 0.02, 0.002, 0.02)  # per step [m] [m] [rad] [m/s]
     observation_std: tuple[float, float, float, float] = (0.03, 0.03, 0.005, 0.03)
     # each agent's error on the others' (speed [m/s], lane [m], log aggressiveness); the
-    # estimator, which models agents as knowing the others' objectives, ends biased by about
-    # this much (measured: a 1.0 m/s error left a 5 % speed-error floor, 0.3 m/s 1.4 %)
+    # estimator, which models agents as knowing the others' objectives, ends biased by about this
     others_std: tuple[float, float, float] = (0.5, 0.15, 0.15)
     solver: SolverOptions = field(default_factory=lambda: SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4,
                                                                         max_iterations=30))

@@ -74,17 +74,15 @@ class _QP:
             self.solver.update(P=P_data.tolist(), q=q.tolist(), A=A_data.tolist(), b=b.tolist())
         sol = self.solver.solve()
         if str(sol.status) not in _QP_OK:
-            # a Clarabel solver that failed once was measured failing every later QP it
-            # was updated with (NumericalError after one iteration): set up anew instead
+            # a Clarabel solver that failed once goes on failing every QP it is updated
+            # with: set up anew instead
             self.solver = None
         return _QPResult(str(sol.status), np.asarray(sol.x), r * np.asarray(sol.z), sol.iterations)
 
     def solve(self, H_data, q, A_vals, b) -> "_QPResult":
         L = self.L
         # each inequality row g + G d >= 0 divided by max(1, g): an equivalent QP in which
-        # far-inactive rows (a car 30 m away) no longer set the interior point's scale; a
-        # third fewer interior-point iterations measured. It depends on this QP's data only,
-        # and the multipliers are scaled back.
+        # far-inactive rows (a car 30 m away) no longer set the interior point's scale
         r = np.ones(L.neq + L.nin)
         r[L.neq:] = 1.0 / np.maximum(1.0, b[L.neq:])
         return self._run(H_data, q, L.A.data(A_vals) * r[L.A.indices], r * b, r)
@@ -202,8 +200,8 @@ def _start(problem: GameProblem, L: potential.Layout, warm_start, warm_duals) ->
     U = np.stack([np.clip(U[..., 0], -b.yaw_rate_max, b.yaw_rate_max),
                   np.clip(U[..., 1], b.accel_min, b.accel_max)], -1)
     if warm_start is not None:
-        # the new x0 pasted onto the old states (re-rolling the controls from x0 instead
-        # drifts over the horizon and measured twice the iterations in the loop)
+        # the new x0 pasted onto the old states: re-rolling the controls from x0 instead
+        # drifts over the horizon and doubles the iterations in the loop
         X = X.copy()
         X[:, 0] = problem.x0
     y, mu = np.zeros(L.neq), np.zeros(L.nin)

@@ -119,7 +119,7 @@ def cmd_run(a) -> int:
 
     namespace(a.namespace)
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
-                        tuple(a.listen), tuple(a.connect), a.config)
+                        tuple(a.listen), tuple(a.connect), a.config, world=a.world)
     ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"))
     if a.trace:
         write_trace(ep, a.trace)
@@ -168,12 +168,12 @@ def cmd_simulate(a) -> int:
     from lucidgames.protocol.session import config_from_args
 
     from .scenarios import make_scenario
-    from .simulator import SimulatorService, World
+    from .simulator import SimulatorService, World, WorldOptions
 
     sc = make_scenario(a.scenario, a.players, a.seed)
     steps = int(round(a.duration / sc.spec.dt))
     with zenoh.open(config_from_args(a)) as session:
-        sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed), control_timeout_s=a.control_timeout)
+        sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed, WorldOptions(world=a.world)), control_timeout_s=a.control_timeout)
         with tqdm(total=steps, desc="simulate", unit="step") as bar:
             sim.run(steps, progress=lambda: bar.update(1))
         sim.close()
@@ -214,11 +214,12 @@ def cmd_evaluate(a) -> int:
     from tqdm import tqdm
 
     from .evaluation import StudyConfig, run_study
-    from .report import checks
+    from .report import checks, oracle_timing
 
     scen = SCENARIOS if a.scenario == "all" else (a.scenario,)
     cfg = StudyConfig(scenarios=scen, players=a.players, runs=a.runs, duration_s=a.duration, seed=a.seed,
-                      workers=a.workers, listen=tuple(a.listen) or ("tcp/127.0.0.1:7450",), connect=tuple(a.connect))
+                      workers=a.workers, listen=tuple(a.listen) or ("tcp/127.0.0.1:7450",), connect=tuple(a.connect),
+                      world=a.world)
     total = len(scen) * a.runs * len(cfg.methods)
     with tqdm(total=total, desc="evaluate", unit="episode") as bar:
         def tick(s, r, m):
@@ -227,8 +228,19 @@ def cmd_evaluate(a) -> int:
         summary = run_study(cfg, a.out, progress=tick)
     for what, target, got, ok in checks(summary):
         print(f"{'n/a ' if ok is None else ('pass' if ok else 'FAIL')}  {what}: {got} (target {target})")
-    print(f"wrote {a.out}/summary.json, {a.out}/report.md and figures")
+    for name, o in oracle_timing(summary).items():
+        print(f"      {name}: within 1.25x of the oracle from {o['time_to_oracle_s']} s; ratio at 1/2/3 s "
+              f"{[None if v is None else round(v, 3) for v in o['ratio_at'].values()]}")
+    print(f"wrote {a.out}/{a.world}/ (summary.json, runs.jsonl, figures) and {a.out}/report.md")
     return 0
+
+
+def _world_arg(p: argparse.ArgumentParser) -> None:
+    from .simulator import PAPER_WORLD, WORLDS
+
+    p.add_argument("--world", choices=WORLDS, default=PAPER_WORLD,
+                   help="how the simulated drivers act: the paper's (one joint game at everyone's true parameters) "
+                        "or each its own game with noisy estimates of the others")
 
 
 def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool = True) -> None:
@@ -276,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=2, help="local worker processes (0: use running workers)")
     r.add_argument("--trace", default=None, metavar="FILE", help="write JSON lines, one per step")
     r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
+    _world_arg(r)
     add_connection_args(r)
     r.set_defaults(func=cmd_run)
 
@@ -288,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(m)
     m.add_argument("--duration", type=float, default=8.0)
     m.add_argument("--control-timeout", type=float, default=60.0, help="[s] wait for the robot's control")
+    _world_arg(m)
     add_connection_args(m)
     m.set_defaults(func=cmd_simulate)
 
@@ -306,6 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--out", required=True, metavar="DIR")
+    _world_arg(e)
     add_connection_args(e)
     e.set_defaults(func=cmd_evaluate)
 

@@ -21,7 +21,7 @@ from .coordinator_service import CoordinatorService
 from .dispatch import DispatchOptions, Dispatcher
 from .pool import WorkerPool
 from .scenarios import make_scenario
-from .simulator import SimulatorService, World
+from .simulator import PAPER_WORLD, SimulatorService, World, WorldOptions
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,7 @@ class EpisodeConfig:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     worker_wait_s: float = 60.0
+    world: str = PAPER_WORLD  # how the simulated drivers act (services.simulator.WORLDS)
 
 
 @dataclass
@@ -137,7 +138,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
     stop = threading.Event()
     th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
     th.start()
-    sim = SimulatorService(session, ns, cfg.scene, World(sc, cfg.seed))
+    sim = SimulatorService(session, ns, cfg.scene, World(sc, cfg.seed, WorldOptions(world=cfg.world)))
     time.sleep(0.05)  # the coordinator's subscriber is declared; let routes settle
     bar = progress_factory(steps) if progress_factory else None
     try:
@@ -177,7 +178,7 @@ def _finish(ep: Episode, reports, missed: int) -> None:
     clear = [r["clearance"] for r in ep.truth]
     st = [o.step_time_s for o in ep.outputs]
     ep.summary = {
-        "scenario": cfg.scenario, "players": cfg.players, "method": cfg.method, "seed": cfg.seed,
+        "scenario": cfg.scenario, "players": cfg.players, "method": cfg.method, "seed": cfg.seed, "world": cfg.world,
         "steps": len(ep.outputs), "duration_s": cfg.duration_s,
         "games": int(sum(o.games for o in ep.outputs)),
         "redispatched": int(sum(o.redispatched for o in ep.outputs)),

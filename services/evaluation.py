@@ -14,6 +14,7 @@ import numpy as np
 from .coordinator import METHODS
 from .episode import Episode, EpisodeConfig, Infrastructure, relative_errors, run_episode
 from .scenarios import SCENARIOS
+from .simulator import PAPER_WORLD, WORLDS
 
 ESTIMATING = ("lucidgames", "robust")
 KINDS = ("speed", "lane", "aggressiveness")
@@ -31,6 +32,7 @@ class StudyConfig:
     namespace: str = "lucideval"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7450",)
     connect: tuple[str, ...] = ()
+    world: str = PAPER_WORLD
 
 
 def _series(ep: Episode) -> dict:
@@ -72,7 +74,8 @@ def run_study(cfg: StudyConfig, out_dir: str, progress=None) -> dict:
             for r in range(cfg.runs):
                 for m in cfg.methods:
                     ec = EpisodeConfig(scenario=scen, players=cfg.players, method=m, seed=cfg.seed + r,
-                                       duration_s=cfg.duration_s, namespace=cfg.namespace, scene=f"eval-{scen}-{r}-{m}")
+                                       duration_s=cfg.duration_s, namespace=cfg.namespace, scene=f"eval-{scen}-{r}-{m}",
+                                       world=cfg.world)
                     try:
                         ep = run_episode(ec, infra=infra)
                         dt = ep.spec.dt
@@ -110,15 +113,28 @@ def run_study(cfg: StudyConfig, out_dir: str, progress=None) -> dict:
             entry["failed_games"] = int(sum(x["summary"]["failed"] for x in runs))
             methods[m] = entry
         summary["scenarios"][scen] = {"t": t, "methods": methods}
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+    world_dir = os.path.join(out_dir, cfg.world)
+    os.makedirs(world_dir, exist_ok=True)
+    from .report import write_figures, write_report
+
+    summary["figures"] = write_figures(summary, world_dir)
+    with open(os.path.join(world_dir, "summary.json"), "w") as f:
         json.dump(summary, f)
-    with open(os.path.join(out_dir, "runs.jsonl"), "w") as f:
+    with open(os.path.join(world_dir, "runs.jsonl"), "w") as f:
         for scen in cfg.scenarios:
             for m in cfg.methods:
                 for x in raw[scen][m]:
                     f.write(json.dumps({"scenario": scen, "method": m, "seed": x["seed"], "summary": x["summary"]}) + "\n")
-    from .report import write_figures, write_report
-
-    figs = write_figures(summary, out_dir)
-    write_report(summary, figs, out_dir)
+    write_report(studies_in(out_dir), out_dir)
     return summary
+
+
+def studies_in(out_dir: str) -> dict[str, dict]:
+    """world -> summary of every study written in out_dir (one folder per world)."""
+    found = {}
+    for world in WORLDS:
+        path = os.path.join(out_dir, world, "summary.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                found[world] = json.load(f)
+    return found

@@ -139,17 +139,70 @@ def checks(summary: dict) -> list[tuple[str, str, str, bool | None]]:
     return out
 
 
-def write_report(summary: dict, figs: dict, out: str) -> None:
+def oracle_timing(summary: dict, factor: float = 1.25) -> dict:
+    """Per scenario: the time [s] from which the median prediction error of lucidgames stays
+    within `factor` times the oracle's (None if it never does), and their ratio at 1, 2, 3 s."""
+    out = {}
+    for name, s in summary["scenarios"].items():
+        ms = s["methods"]
+        if "lucidgames" not in ms or "oracle" not in ms:
+            continue
+        t = np.array(s["t"])
+        a, b = _arr(ms["lucidgames"]["prediction_error_m"]["median"]), _arr(ms["oracle"]["prediction_error_m"]["median"])
+        k = np.flatnonzero(np.isfinite(a) & np.isfinite(b) & (b > 0))
+        ratio = a[k] / b[k]
+        outside = np.flatnonzero(ratio > factor)
+        if k.size == 0 or (outside.size and outside[-1] == k.size - 1):
+            since = None
+        else:
+            since = float(t[k[outside[-1] + 1]]) if outside.size else float(t[k[0]])
+        at = {}
+        for t0 in (1.0, 2.0, 3.0):
+            j = k[np.abs(t[k] - t0) < 1e-6] if k.size else k
+            at[f"{t0:g}"] = float(a[j[0]] / b[j[0]]) if j.size else None
+        out[name] = {"time_to_oracle_s": since, "ratio_at": at}
+    return out
+
+
+def _prior_text() -> str:
+    from .estimator import EstimatorOptions
+
+    o = EstimatorOptions()
+    return (f"The estimator's prior for every driver: desired speed {o.prior_speed:g} +- {o.prior_std[0]:g} m/s, "
+            f"lane the road's centre +- {o.prior_std[1]:g} m, aggressiveness {o.prior_gamma:g} +- {o.prior_std[2]:g}; "
+            "a fall is the median error at the start over the median error at the end.")
+
+
+WORLD_TEXT = {
+    "paper": "the paper's world: every step one joint game at every player's true parameters, each driver "
+             "applying its own first control, with dynamics noise",
+    "noisy-beliefs": "the harder world: each driver solves a game of its own with noisy estimates of the others' "
+                     "objectives, which the estimator's model does not know",
+}
+
+
+def _world_section(world: str, summary: dict) -> list[str]:
     cfg = summary["config"]
-    lines = ["# LUCIDGames Monte Carlo study", "",
-             f"{cfg['runs']} runs per scenario, {cfg['players']} players, {cfg['duration_s']} s, base seed {cfg['seed']}, "
-             f"{cfg['workers']} local workers. Medians over runs; bands are the 1st to 3rd quartiles.", "",
-             "## The paper's claims beside ours", "", "| claim | paper / target | measured | |", "| --- | --- | --- | --- |"]
+    lines = [f"## World `{world}`", "",
+             f"{WORLD_TEXT.get(world, world)}. {cfg['runs']} runs per scenario, {cfg['players']} players, "
+             f"{cfg['duration_s']} s, base seed {cfg['seed']}, {cfg['workers']} local workers. Medians over runs; "
+             "bands are the 1st to 3rd quartiles. Figures in "
+             f"[{world}/]({world}/).", "",
+             "### The paper's claims beside ours", "", "| claim | paper / target | measured | |",
+             "| --- | --- | --- | --- |"]
     for what, target, got, ok in checks(summary):
         mark = "n/a" if ok is None else ("pass" if ok else "**fail**")
         lines.append(f"| {what} | {target} | {got} | {mark} |")
-    lines += ["", "## Per method", "",
-              "A collision is the robot overlapping an agent; runs in which two simulated agents overlapped",
+    fmt = lambda v: "never" if v is None else f"{v:.2f}"  # noqa: E731
+    lines += ["", "### Prediction against the oracle over time", "",
+              "The time from which the median prediction error of lucidgames stays within 1.25x of the oracle's "
+              "(the paper: about 1 s), and the ratio of the two at 1, 2 and 3 s.", "",
+              "| scenario | within 1.25x from [s] | ratio at 1 s | at 2 s | at 3 s |", "| --- | --- | --- | --- | --- |"]
+    for name, o in oracle_timing(summary).items():
+        r = o["ratio_at"]
+        lines.append(f"| {name} | {fmt(o['time_to_oracle_s'])} | {fmt(r['1'])} | {fmt(r['2'])} | {fmt(r['3'])} |")
+    lines += ["", "### Per method", "",
+              "A collision is the robot overlapping an agent; runs in which two simulated agents overlapped "
               "each other are counted apart.", "",
               "| scenario | method | runs | failed runs | runs with collision | runs with agent-agent collision | progress [m] | step mean [ms] |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -159,10 +212,18 @@ def write_report(summary: dict, figs: dict, out: str) -> None:
             st = "n/a" if e["step_mean_ms"] is None else f"{e['step_mean_ms']:.1f}"
             lines.append(f"| {name} | {m} | {e['runs']} | {e['failed_runs']} | {e['collisions']} | "
                          f"{e.get('agent_collisions', 0)} | {prog} | {st} |")
-    lines += ["", "The paper's timing (16-core machine): 132 Hz (2 players), 38 Hz (3), 11.4 Hz (4); see "
-              "`lucidgames bench step` for ours.", "", "## Figures", ""]
-    for key, f in figs.items():
-        lines.append(f"![{key}]({f})")
-        lines.append("")
+    lines += ["", "### Figures", ""]
+    for key, f in summary.get("figures", {}).items():
+        lines += [f"![{key}]({world}/{f})", ""]
+    return lines
+
+
+def write_report(summaries: dict[str, dict], out: str) -> None:
+    """One report.md in `out` for the studies of every world in `summaries` (world -> summary)."""
+    lines = ["# LUCIDGames Monte Carlo study", "", _prior_text(),
+             "The paper's timing (16-core machine): 132 Hz (2 players), 38 Hz (3), 11.4 Hz (4); see "
+             "`lucidgames bench step` for ours. What the figures say and why: [findings.md](findings.md).", ""]
+    for world in sorted(summaries, key=lambda w: (w != "paper", w)):
+        lines += _world_section(world, summaries[world])
     with open(os.path.join(out, "report.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")

@@ -27,15 +27,29 @@ from lucidgames.workers.sqp import solve_game
 from .scenarios import Scenario
 
 
+# The paper's world: "the other vehicles are modeled as ideal agents solving the dynamic game
+# with knowledge of the true parameters". The harder one: each driver solves a game of its own
+# with noisy estimates of the others' objectives, which the estimator's model does not know.
+PAPER_WORLD = "paper"
+NOISY_BELIEFS_WORLD = "noisy-beliefs"
+WORLDS = (PAPER_WORLD, NOISY_BELIEFS_WORLD)
+
+
 @dataclass(frozen=True)
 class WorldOptions:
+    world: str = PAPER_WORLD  # one of WORLDS
     dynamics_std: tuple[float, float, float, float] = (0.02, 0.02, 0.002, 0.02)  # per step [m] [m] [rad] [m/s]
     observation_std: tuple[float, float, float, float] = (0.03, 0.03, 0.005, 0.03)
-    # each agent's error on the others' (speed [m/s], lane [m], log aggressiveness); the
-    # estimator, which models agents as knowing the others' objectives, ends biased by about this
+    # noisy-beliefs world: each agent's error on the others' (speed [m/s], lane [m], log
+    # aggressiveness); the estimator, which models agents as knowing the others' objectives,
+    # ends biased by about this
     others_std: tuple[float, float, float] = (0.5, 0.15, 0.15)
     solver: SolverOptions = field(default_factory=lambda: SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4,
                                                                         max_iterations=30))
+
+    def __post_init__(self):
+        if self.world not in WORLDS:
+            raise ValueError(f"world: unknown {self.world!r}; choose one of {list(WORLDS)}")
 
 
 def _true_clearance(spec, x: np.ndarray, robot: bool) -> float:
@@ -81,16 +95,17 @@ class World:
         return _true_clearance(self.spec, self.x, robot=False)
 
     def advance(self, u_robot: np.ndarray) -> None:
+        """One step of every car: the robot applies u_robot (2,), each driver its own first
+        control, then the dynamics noise."""
         M, dt = self.spec.n_players, self.spec.dt
         u = np.zeros((M, 2))
         u[0] = u_robot
-        for i in range(1, M):
-            ws, wd = self.warm[i] if self.warm[i] is not None else (None, None)
-            sol = solve_game(GameProblem(self.spec, self.x, self.seen[i]), ws, self.opts.solver, wd)
-            if np.all(np.isfinite(sol.U)):
-                u[i] = sol.U[i, 0]
-                self.warm[i] = (dynamics.shift_plan(sol.X, sol.U, dt),
-                                shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
+        if self.opts.world == PAPER_WORLD:
+            # one joint game at everyone's true parameters, the robot's true objective included
+            u[1:] = self._first_controls(0, self.sc.theta)[1:]
+        else:
+            for i in range(1, M):
+                u[i] = self._first_controls(i, self.seen[i])[i]
         b = self.spec.bounds
         u[:, 0] = np.clip(u[:, 0], -b.yaw_rate_max, b.yaw_rate_max)
         u[:, 1] = np.clip(u[:, 1], b.accel_min, b.accel_max)
@@ -99,6 +114,17 @@ class World:
         self.x = nxt
         self.t += dt
         self.step_index += 1
+
+    def _first_controls(self, slot: int, theta: np.ndarray) -> np.ndarray:
+        """(M, 2) every player's first control of the game at `theta` from the current state,
+        warm-started from that game's last solution (kept in `slot`); zeros where unsolvable."""
+        ws, wd = self.warm[slot] if self.warm[slot] is not None else (None, None)
+        sol = solve_game(GameProblem(self.spec, self.x, theta), ws, self.opts.solver, wd)
+        if not np.all(np.isfinite(sol.U)):
+            return np.zeros((self.spec.n_players, 2))
+        self.warm[slot] = (dynamics.shift_plan(sol.X, sol.U, self.spec.dt),
+                           shift_duals(sol.dual_dynamics, sol.dual_inequality, self.spec.n_knots))
+        return sol.U[:, 0]
 
 
 class SimulatorService:

@@ -148,7 +148,9 @@ def test_invalid_gate_options_are_refused_by_name():
 def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_there():
     from lucidgames.services.coordinator import CoordinatorCore
     from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+
+    NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
 
     sc = make_scenario("merging", 2, 4)
     calls = []
@@ -161,7 +163,7 @@ def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_
 
     # no cold plan of the reselection in the batches: their sizes are what is counted
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=0)
-    world = World(sc, 4)
+    world = World(sc, 4, NOISY)
     sizes = []
     for k in range(6):
         calls.clear()
@@ -197,7 +199,9 @@ def test_robust_step_one_takes_up_the_sigma_games_of_step_zero():
     ended them, so already converged."""
     from lucidgames.services.coordinator import CoordinatorCore
     from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+
+    NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
 
     sc = make_scenario("merging", 2, 4)
     calls = []
@@ -209,7 +213,7 @@ def test_robust_step_one_takes_up_the_sigma_games_of_step_zero():
         return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
 
     core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta)
-    world = World(sc, 4)
+    world = World(sc, 4, NOISY)
     world.advance(core.step(world.observe()).u)
     step0 = {j.id.split("-")[1]: s for c in calls for j, s in c}
     calls.clear()

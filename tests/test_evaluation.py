@@ -12,7 +12,8 @@ def test_study_writes_summary_figures_and_report(tmp_path):
     cfg = StudyConfig(scenarios=("obstacle",), players=2, runs=2, duration_s=0.9, workers=2,
                       namespace=unique_namespace(), listen=(free_endpoint(),))
     summary = run_study(cfg, str(tmp_path))
-    s = json.loads((tmp_path / "summary.json").read_text())
+    s = json.loads((tmp_path / "paper" / "summary.json").read_text())
+    assert s["config"]["world"] == "paper"
     assert s == json.loads(json.dumps(summary))
     sc = s["scenarios"]["obstacle"]
     assert len(sc["t"]) == 6
@@ -28,10 +29,11 @@ def test_study_writes_summary_figures_and_report(tmp_path):
         assert "speed_rel_error" not in sc["methods"]["oracle"]
     # the horizon (3 s) is longer than the run: no prediction can be scored yet
     assert all(v is None for v in sc["methods"]["oracle"]["prediction_error_m"]["median"])
-    for f in ("report.md", "parameter_error.png", "prediction_obstacle.png", "robust_obstacle_speed.png", "runs.jsonl"):
-        assert os.path.getsize(tmp_path / f) > 0
+    for f in ("parameter_error.png", "prediction_obstacle.png", "robust_obstacle_speed.png", "runs.jsonl"):
+        assert os.path.getsize(tmp_path / "paper" / f) > 0
     report = (tmp_path / "report.md").read_text()
     assert "| claim |" in report and "obstacle | robust | 2 | 0 | 0 |" in report
+    assert "## World `paper`" in report and "desired speed 20 +- 5 m/s" in report
     assert any("robust runs with a collision" in c[0] for c in checks(s))
 
 
@@ -40,3 +42,22 @@ def test_an_error_that_starts_at_zero_has_no_fall_to_report():
     assert _fall({"median": [0.5, 0.1, 0.05]}) == 10.0
     assert _fall({"median": [0.0, 0.1, 0.05]}) is None  # nothing to fall from: n/a, not a fail
     assert _fall({"median": [0.5, None, 0.0]}) is None
+
+
+def _timing_summary(lg, oracle, dt=0.5):
+    t = [k * dt for k in range(len(lg))]
+    q = lambda m: {"median": m, "q1": m, "q3": m}  # noqa: E731
+    return {"scenarios": {"s": {"t": t, "methods": {"lucidgames": {"prediction_error_m": q(lg)},
+                                                     "oracle": {"prediction_error_m": q(oracle)}}}}}
+
+
+def test_time_to_oracle_is_when_the_ratio_comes_within_the_factor_and_stays():
+    from lucidgames.services.report import oracle_timing
+
+    # ratios 4, 2, 1.2 (in), 1.5 (out again), 1.1, 1.0, 1.2, then unknown (future not seen yet)
+    lg = [4.0, 2.0, 1.2, 1.5, 1.1, 1.0, 1.2, None]
+    o = oracle_timing(_timing_summary(lg, [1.0] * 7 + [None]))["s"]
+    assert o["time_to_oracle_s"] == 2.0  # from t = 4 * 0.5 s on, not the first dip at 1.0 s
+    assert o["ratio_at"] == {"1": 1.2, "2": 1.1, "3": 1.2}
+    never = oracle_timing(_timing_summary([2.0, 1.0, 3.0], [1.0, 1.0, 1.0]))["s"]
+    assert never["time_to_oracle_s"] is None and never["ratio_at"]["1"] == 3.0

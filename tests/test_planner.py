@@ -98,14 +98,16 @@ def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
     from lucidgames.services.coordinator import LOOP_SOLVER
     from lucidgames.services.estimator import Estimator
     from lucidgames.services.planner import braking_start, robust_keep_out
-    from lucidgames.services.simulator import World
+    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+
+    NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
     from lucidgames.protocol.game import CostWeights
 
     # the robot closes in on a slower car in its lane under the prior's wide ellipses; with a
     # smaller proximity zone (eta 2) the SQP started cold stalls on the keep-out violation
     sc = make_scenario("overtaking", 3, 2)
     spec = replace(sc.spec, weights=CostWeights(eta=2.0))
-    x0 = World(replace(sc, spec=spec), 2).observe().x  # the first observation of that episode
+    x0 = World(replace(sc, spec=spec), 2, NOISY).observe().x  # the first observation of that episode
     est = Estimator(spec, sc.theta[0])
     b = est.batch(est.space.prior(), x0, 0)
     res = [solve_game(j.problem, None, LOOP_SOLVER) for j in b.jobs]
@@ -158,7 +160,9 @@ def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
 def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
     from lucidgames.services.coordinator import CoordinatorCore
     from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+
+    NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
     from lucidgames.protocol.messages import GameResult
 
     def solve_batch(jobs):
@@ -170,7 +174,7 @@ def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
     # made the robust plan swerve into the right lane, which is blocked 60 m ahead
     sc = make_scenario("obstacle", 3, 19)
     core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta)
-    world = World(sc, 19)
+    world = World(sc, 19, NOISY)
     lane_edge = sc.spec.road.lane_width  # between the right lane and the robot's, the left
     fallbacks = 0
     for _ in range(10):
@@ -189,7 +193,9 @@ def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head()
     without a plan, it goes on and the driver merges behind."""
     from lucidgames.services.coordinator import CoordinatorCore
     from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+
+    NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
     from lucidgames.protocol.messages import GameResult
 
     def solve_batch(jobs):
@@ -201,7 +207,7 @@ def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head()
         sc = make_scenario("obstacle", 3, 39)
         core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta,
                                stuck_steps=stuck_steps)
-        world = World(sc, 39)
+        world = World(sc, 39, NOISY)
         clearance, stuck = np.inf, 0
         for _ in range(30):
             out = core.step(world.observe())
@@ -230,7 +236,9 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
     an equilibrium of higher potential than a cold start finds once the estimates moved."""
     from lucidgames.services.coordinator import CoordinatorCore
     from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+
+    NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
     from lucidgames.protocol.messages import GameResult
 
     seen, jobs_seen = {}, {}
@@ -244,7 +252,7 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
 
     sc = make_scenario("overtaking", 3, 4)
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=1)
-    world = World(sc, 4)
+    world = World(sc, 4, NOISY)
     switched = 0
     followed = None
     for _ in range(20):

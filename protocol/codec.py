@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import msgpack
@@ -46,6 +47,25 @@ def _hook(d: dict):
             raise DecodeError(f"array: {len(data)} bytes for shape {shape} of {dt}, expected {n}")
         return np.frombuffer(data, dtype=dt).reshape(shape)
     return d
+
+
+def looks_like_json(data: bytes) -> bool:
+    """Whether a payload is JSON text: a MessagePack map never starts with `{` (that byte is
+    the integer 123 there), a JSON object always does, after white space."""
+    return data.lstrip(b" \t\r\n")[:1] == b"{"
+
+
+def unpack_json(data: bytes):
+    try:
+        return json.loads(data.decode("utf-8"), parse_constant=_no_constant)
+    except DecodeError:
+        raise
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise DecodeError(f"not a JSON message: {exc}") from None
+
+
+def _no_constant(name: str):
+    raise DecodeError(f"JSON: {name} is not a number this protocol takes")
 
 
 def pack(obj) -> bytes:

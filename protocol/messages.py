@@ -15,7 +15,7 @@ import numpy as np
 from .game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road, Step
 from .solution import GameSolution, SolverOptions
 
-from .codec import DecodeError, pack, unpack
+from .codec import DecodeError, looks_like_json, pack, unpack, unpack_json
 
 PROTOCOL_VERSION = 1
 BELIEF_SCHEMA = "lucidgames.belief/1"
@@ -43,10 +43,26 @@ def _field(d: dict, name: str, types, where: str, optional: bool = False):
     return v
 
 
+def _plain_array(v, where: str) -> np.ndarray:
+    """A nested list of numbers (what a client in any language sends) as a float array."""
+    if _has_bool(v):
+        raise DecodeError(f"{where}: expected numbers, got a boolean")
+    try:
+        return np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DecodeError(f"{where}: not a rectangular list of numbers ({exc})") from None
+
+
+def _has_bool(v) -> bool:
+    return isinstance(v, bool) or (isinstance(v, list) and any(_has_bool(e) for e in v))
+
+
 def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False) -> np.ndarray | None:
-    v = _field(d, name, np.ndarray, where, optional)
+    v = _field(d, name, (np.ndarray, list), where, optional)
     if v is None:
         return None
+    if isinstance(v, list):
+        v = _plain_array(v, f"{where}.{name}")
     if v.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, v.shape)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise DecodeError(f"{where}.{name}: shape {tuple(v.shape)}, expected {want}")
@@ -57,12 +73,12 @@ def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False)
     return v.astype(np.float64)
 
 
-def _envelope(data: bytes, kind: str) -> dict:
-    msg = unpack(data)
+def _envelope(data: bytes, kind: str, text: bool = False) -> dict:
+    msg = unpack_json(data) if text else unpack(data)
     if not isinstance(msg, dict):
         raise DecodeError(f"{kind}: expected a map, got {type(msg).__name__}")
     v = msg.get("v")
-    if v != PROTOCOL_VERSION:
+    if type(v) is not int or v != PROTOCOL_VERSION:  # True == 1 in Python, but is no version
         raise DecodeError(f"{kind}: protocol version {v!r} not supported (this peer speaks {PROTOCOL_VERSION})")
     if msg.get("kind") != kind:
         raise DecodeError(f"expected a {kind!r} message, got kind {msg.get('kind')!r}")
@@ -331,7 +347,9 @@ def encode_observation(o: Observation) -> bytes:
 
 
 def decode_observation(data: bytes, players: int | None = None) -> Observation:
-    msg = _envelope(data, "observation")
+    """An observation in MessagePack (x as an array map or a plain nested list) or in JSON (a
+    payload that starts with `{`)."""
+    msg = _envelope(data, "observation", text=looks_like_json(data))
     step = _field(msg, "step", int, "observation")
     if step < 0:
         raise DecodeError("observation.step: must be >= 0")

@@ -157,8 +157,10 @@ def oracle_timing(summary: dict, factor: float = 1.25) -> dict:
         else:
             since = float(t[k[outside[-1] + 1]]) if outside.size else float(t[k[0]])
         at = {}
+        step = float(t[1] - t[0]) if t.size > 1 else 1.0
         for t0 in (1.0, 2.0, 3.0):
-            j = k[np.abs(t[k] - t0) < 1e-6] if k.size else k
+            # the knot nearest t0 (1.05 s for 0.15 s knots), if its prediction was scored
+            j = k[np.abs(t[k] - t0) <= 0.5 * step + 1e-9] if k.size else k
             at[f"{t0:g}"] = float(a[j[0]] / b[j[0]]) if j.size else None
         out[name] = {"time_to_oracle_s": since, "ratio_at": at}
     return out
@@ -184,7 +186,7 @@ WORLD_TEXT = {
 def _world_section(world: str, summary: dict) -> list[str]:
     cfg = summary["config"]
     lines = [f"## World `{world}`", "",
-             f"{WORLD_TEXT.get(world, world)}. {cfg['runs']} runs per scenario, {cfg['players']} players, "
+             f"{WORLD_TEXT.get(world, world).capitalize()}. {cfg['runs']} runs per scenario, {cfg['players']} players, "
              f"{cfg['duration_s']} s, base seed {cfg['seed']}, {cfg['workers']} local workers. Medians over runs; "
              "bands are the 1st to 3rd quartiles. Figures in "
              f"[{world}/]({world}/).", "",

@@ -19,6 +19,7 @@ from .codec import DecodeError, looks_like_json, pack, unpack, unpack_json
 
 PROTOCOL_VERSION = 1
 BELIEF_SCHEMA = "lucidgames.belief/1"
+STATUS_SCHEMA = "lucidgames.status/1"
 # a worker's error reply to a solve request it cannot decode starts with this; any other
 # error reply on a solve key (a timeout, say) did not come from a worker's judgement
 REFUSAL_PREFIX = "bad solve request: "
@@ -396,6 +397,33 @@ def belief_map(scene: str, step: int, t: float, agents: list[int], param_names: 
     return {"schema": BELIEF_SCHEMA, "scene": scene, "step": int(step), "t": float(t),
             "agents": [int(a) for a in agents], "param_names": list(param_names),
             "mean": [float(v) for v in mean], "cov": [[float(v) for v in row] for row in cov]}
+
+
+@dataclass(frozen=True)
+class StepStatus:
+    """What one coordinator step did, published on `<ns>/<scene>/report` as plain values."""
+
+    scene: str
+    step: int
+    t: float  # [s] of the observation
+    players: int  # vehicles in the game, the robot included
+    games: int  # solved for this step, on the pool or here
+    failed: int  # of those, not solved (the estimator's policy took over)
+    redispatched: int
+    update: str  # the measurement update: "done", or "none: ..." / "skipped: ..." and why
+    inflated: tuple[int, ...]  # agents whose covariance the innovation gate widened
+    plan_status: str
+    fallback: str  # "" or what gave the control: "robust without ellipses", "constant velocity"
+    reselected: bool
+    skipped_observations: int  # so far: valid observations passed over for a newer one
+    refused_observations: int  # so far
+    step_time_s: float
+
+
+def status_map(s: StepStatus) -> dict:
+    d = {f.name: getattr(s, f.name) for f in fields(s)}
+    d["inflated"] = [int(a) for a in s.inflated]
+    return {"schema": STATUS_SCHEMA, **d}
 
 
 def encode_error(where: str, message: str, step: int | None = None) -> bytes:

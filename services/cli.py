@@ -79,6 +79,7 @@ def _wait_for_signal(stop_check=None):
 
 def cmd_worker(a) -> int:
     import os
+    import time
 
     from lucidgames.protocol.keys import namespace
 
@@ -89,7 +90,13 @@ def cmd_worker(a) -> int:
     if count < 1:
         raise SystemExit("--count must be >= 1")
     pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False)
-    print(f"lucidgames: {count} worker(s) in namespace {a.namespace!r}, pids {pool.pids}", flush=True)
+    time.sleep(1.0)
+    dead = [(pid, p.returncode) for pid, p in zip(pool.pids, pool.procs) if p.poll() is not None]
+    if dead:
+        pool.stop()
+        raise RuntimeError(f"{len(dead)} of {count} worker(s) exited at start (pid, exit code): {dead}")
+    where = "" if not a.listen else f", listening on {pool.listen}"
+    print(f"lucidgames: {count} worker(s) in namespace {a.namespace!r}, pids {pool.pids}{where}", flush=True)
     try:
         _wait_for_signal(lambda: pool.alive() == 0)
     finally:
@@ -119,7 +126,7 @@ def cmd_run(a) -> int:
 
     namespace(a.namespace)
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
-                        tuple(a.listen), tuple(a.connect), a.config, world=a.world)
+                        tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file)
     ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"))
     if a.trace:
         write_trace(ep, a.trace)
@@ -140,12 +147,23 @@ def cmd_coordinator(a) -> int:
 
     from .coordinator import CoordinatorCore
     from .coordinator_service import CoordinatorService
+    import numpy as np
+
     from .dispatch import Dispatcher
     from .scenarios import make_scenario
+    from .scene import load_scene
 
-    sc = make_scenario(a.scenario, a.players, a.seed)
+    if a.scene_file:
+        scene = load_scene(a.scene_file)
+        if a.method == "oracle":
+            raise ValueError("method oracle needs the true parameters, which a scene file does not have")
+        # the robot's objective and the prior come from the first observation (scene.initial)
+        spec, robot, kw = scene.spec(), np.zeros(3), {"estimator": scene.estimator, "initial": scene.initial}
+    else:
+        sc = make_scenario(a.scenario, a.players, a.seed)
+        spec, robot, kw = sc.spec, sc.theta[0], {"theta_true": sc.theta}
     with zenoh.open(config_from_args(a, host=True)) as session, Dispatcher(session, a.namespace) as disp:
-        core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta)
+        core = CoordinatorCore(spec, robot, a.method, disp.solve, **kw)
         service = CoordinatorService(session, a.namespace, a.scene, core,
                                      on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True))
         stop = threading.Event()
@@ -167,10 +185,10 @@ def cmd_simulate(a) -> int:
 
     from lucidgames.protocol.session import config_from_args
 
-    from .scenarios import make_scenario
+    from .episode import episode_scenario
     from .simulator import SimulatorService, World, WorldOptions
 
-    sc = make_scenario(a.scenario, a.players, a.seed)
+    sc, _ = episode_scenario(a.scenario, a.players, a.seed, a.scene_file)
     steps = int(round(a.duration / sc.spec.dt))
     with zenoh.open(config_from_args(a)) as session:
         sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed, WorldOptions(world=a.world)), control_timeout_s=a.control_timeout)
@@ -255,7 +273,9 @@ def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool
         p.add_argument("--method", choices=METHODS, default="robust")
     p.add_argument("--namespace", default=DEFAULT_NAMESPACE)
     if scene:
-        p.add_argument("--scene", default=DEFAULT_SCENE)
+        p.add_argument("--scene", default=DEFAULT_SCENE, help="the scene's name in the key expressions")
+        p.add_argument("--scene-file", default=None, metavar="FILE",
+                       help="a user's road as a TOML scene file (see deploy/scenes/); replaces --scenario")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -42,6 +42,9 @@ PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan stil
 # narrows, each yielding to the other in its own game, otherwise brake side by side
 STUCK_STEPS = 2
 BatchSolver = Callable[[list[GameJob]], BatchReport]
+# from the first observation x (M, 4) and the parameter space: the robot's objective (3,) and
+# the prior belief (a scene file's, which may take both from what it first sees)
+Initial = Callable[[np.ndarray, object], tuple[np.ndarray, Belief]]
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,8 @@ class StepOutput:
     # the plan is the cold start's equilibrium, of lower potential, and another one than the
     # warm start's (a car's position somewhere more than a radius apart; RESELECT_STEPS)
     reselected: bool = False
+    update: str = ""  # the measurement update: "done", or why there was none
+    inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
 
 
 class CoordinatorCore:
@@ -72,7 +77,7 @@ class CoordinatorCore:
     def __init__(self, spec: GameSpec, robot_theta: np.ndarray, method: str, solve_batch: BatchSolver,
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
                  solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS,
-                 reselect_steps: int = RESELECT_STEPS):
+                 reselect_steps: int = RESELECT_STEPS, initial: Initial | None = None):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -95,6 +100,7 @@ class CoordinatorCore:
         self.sigma_points: np.ndarray | None = None  # (S, q) the parameters sigma_warm was solved for
         self.steps_planned = 0  # steps this coordinator has answered
         self.unsolved = 0  # steps in a row without a converged plan
+        self.initial = initial
 
     @property
     def estimates(self) -> bool:
@@ -155,6 +161,9 @@ class CoordinatorCore:
     def step(self, obs: Observation) -> StepOutput:
         t0 = time.perf_counter()
         x = self._checked(obs)
+        if self.initial is not None and self.prev_step < 0:
+            self.robot_theta, self.belief = self.initial(x, self.est.space)
+            self.est.robot_theta = self.robot_theta
         plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
         gap = None if self.prev_x is None else obs.step - self.prev_step
         self._bridge(gap)
@@ -169,7 +178,7 @@ class CoordinatorCore:
                           self.belief if self.strategy.reports_belief else None, planned.ellipses,
                           est.sigma_trajectories, time.perf_counter() - t0,
                           est.games + (est.planned is None), est.redispatched, est.failed, sol.status,
-                          planned.robust_fallback, stuck, est.reselected)
+                          planned.robust_fallback, stuck, est.reselected, est.update, est.inflated)
 
     def _checked(self, obs: Observation) -> np.ndarray:
         x = np.asarray(obs.x, float)

@@ -13,8 +13,8 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.codec import DecodeError, pack
-from lucidgames.protocol.messages import (Control, belief_map, decode_observation, encode_control, encode_error,
-                                          encode_prediction)
+from lucidgames.protocol.messages import (Control, StepStatus, belief_map, decode_observation, encode_control,
+                                          encode_error, encode_prediction, status_map)
 from lucidgames.protocol.session import direct_callback
 
 from .coordinator import CoordinatorCore, StepOutput
@@ -87,9 +87,17 @@ class CoordinatorService:
             sc, out.step, out.t, out.prediction,
             out.sigma_trajectories if out.sigma_trajectories is not None else np.zeros((0,) + out.prediction.shape),
             None if ell is None else ell.centers, None if ell is None else ell.shapes))
+        self.session.put(keys.step_report(ns, sc), pack(status_map(self._status(out))))
         if self.on_step is not None:
             self.on_step(out)
         return out
+
+    def _status(self, out: StepOutput) -> StepStatus:
+        fallback = ("constant velocity" if out.stuck_fallback else
+                    "robust without ellipses" if out.robust_fallback else "")
+        return StepStatus(self.scene, int(out.step), float(out.t), self.core.spec.n_players, int(out.games),
+                          int(out.failed), int(out.redispatched), out.update, tuple(out.inflated), str(out.plan_status),
+                          fallback, bool(out.reselected), self.skipped, self.errors, float(out.step_time_s))
 
     def newest(self, first: bytes) -> bytes | None:
         """`first` and whatever queued behind it while a step ran: a source that publishes

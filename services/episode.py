@@ -20,7 +20,8 @@ from .coordinator import CoordinatorCore, StepOutput
 from .coordinator_service import CoordinatorService
 from .dispatch import DispatchOptions, Dispatcher
 from .pool import WorkerPool
-from .scenarios import make_scenario
+from .scenarios import make_scenario, sample_scene
+from .scene import load_scene
 from .simulator import PAPER_WORLD, SimulatorService, World, WorldOptions
 
 
@@ -39,6 +40,7 @@ class EpisodeConfig:
     config_file: str | None = None
     worker_wait_s: float = 60.0
     world: str = PAPER_WORLD  # how the simulated drivers act (services.simulator.WORLDS)
+    scene_file: str | None = None  # a user's scene (services.scene); the scenario, players: ignored
 
 
 @dataclass
@@ -119,7 +121,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file,
                             cfg.worker_wait_s) as own:
             return run_episode(cfg, progress_factory, own)
-    sc = make_scenario(cfg.scenario, cfg.players, cfg.seed)
+    sc, core_options = episode_scenario(cfg.scenario, cfg.players, cfg.seed, cfg.scene_file)
     spec = sc.spec
     steps = int(round(cfg.duration_s / spec.dt))
     ep = Episode(cfg, theta_true=sc.theta, spec=spec)
@@ -133,7 +135,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         reports.append(rep)
         return rep
 
-    core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta)
+    core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, **core_options)
     service = CoordinatorService(session, ns, cfg.scene, core, on_step=ep.outputs.append)
     stop = threading.Event()
     th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
@@ -153,6 +155,16 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
     ep.truth = sim.truth
     _finish(ep, reports, sim.missed_controls)
     return ep
+
+
+def episode_scenario(scenario: str, players: int, seed: int, scene_file: str | None = None):
+    """(the sampled start, the coordinator's options for it): a built-in scenario, or a start
+    sampled over a user's scene file, whose estimator and first-observation prior the
+    coordinator takes."""
+    if scene_file is None:
+        return make_scenario(scenario, players, seed), {}
+    scene = load_scene(scene_file)
+    return sample_scene(scene, seed), {"estimator": scene.estimator, "initial": scene.initial}
 
 
 def _finish(ep: Episode, reports, missed: int) -> None:

@@ -155,6 +155,7 @@ class EstimatorStep:
     failed: int
     updated: bool
     inflated: tuple[int, ...] = ()  # agents whose covariance block the innovation gate widened
+    why_not: str = ""  # why there was no measurement update, when there was none
 
 
 class Estimator:
@@ -212,7 +213,7 @@ class Estimator:
         traj = np.empty((n, self.spec.n_players, N, 4))
         if not ok[0]:
             traj[:] = dynamics.rollout(b.x_prev, np.zeros((self.spec.n_players, N - 1, 2)), self.spec.dt)
-            return EstimatorStep(prior, traj, n - sum(ok), False)
+            return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the central sigma-point game failed")
         for i, j in enumerate(b.jobs):
             traj[i] = results[j.id].X if ok[i] else results[b.jobs[0].id].X
         # every sigma point's agents b.gap steps on under its controls, all at once
@@ -225,7 +226,7 @@ class Estimator:
         z = np.asarray(x_obs, float)[agents].ravel()
         upd = measurement_update(sp, chi, z, b.gap * self.R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
-            return EstimatorStep(prior, traj, n - sum(ok), False)
+            return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the update was not finite")
         cov, inflated = self._gate(upd.cov, self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)
         return EstimatorStep(Belief(self.space.project(upd.mean), cov), traj, n - sum(ok), True, inflated)
 

@@ -29,6 +29,8 @@ from .planner import (Ellipses, braking_start, braking_stays_on_road, plan_const
                       shift_trajectories)
 from .ukf import SigmaPoints
 
+FIRST_UPDATE = "none: the first observation (of this scene, or after a gap) sets where measuring starts"
+
 if TYPE_CHECKING:
     from .coordinator import CoordinatorCore
 
@@ -66,6 +68,8 @@ class Estimate:
     games: int = 0
     redispatched: int = 0
     failed: int = 0
+    update: str = "none: this method estimates nothing"  # the measurement update, done or why not
+    inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
 
 
 @dataclass(frozen=True)
@@ -115,7 +119,8 @@ def _measured(core: "CoordinatorCore", rep, b, x: np.ndarray, **more) -> Estimat
     res: EstimatorStep = core.est.finish(b, rep.results, x)
     core.belief = res.belief
     return Estimate(sigma_trajectories=shift_trajectories(res.trajectories), sigma=b.sigma, games=rep.games,
-                    redispatched=rep.redispatched, failed=rep.failed, **more)
+                    redispatched=rep.redispatched, failed=rep.failed, inflated=res.inflated,
+                    update="done" if res.updated else f"skipped: {res.why_not}", **more)
 
 
 class Lucidgames(Method):
@@ -124,7 +129,7 @@ class Lucidgames(Method):
 
     def estimate(self, core, x, step, gap):
         if core.prev_x is None:
-            return Estimate()
+            return Estimate(update=FIRST_UPDATE)
         b = core.est.batch(core.belief, core.prev_x, step, core.sigma_warm, core.sigma_points, gap)
         # the paper's order: plan at the current belief mean, then update it, so the plan
         # rides in the sigma-point batch instead of after it
@@ -172,7 +177,7 @@ class Robust(Method):
         traj = (np.stack([rep.results[j.id].X if rep.results[j.id].solved else central.X for j in b.jobs])
                 if central.solved else None)
         return Estimate(sigma_trajectories=traj, sigma=b.sigma, games=rep.games, redispatched=rep.redispatched,
-                        failed=rep.failed)
+                        failed=rep.failed, update=FIRST_UPDATE)
 
     def plan(self, core, x, est):
         if est.sigma_trajectories is None:

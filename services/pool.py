@@ -20,6 +20,21 @@ def worker_command(namespace: str, connect: list[str], listen: list[str], config
     return cmd
 
 
+def endpoints_for(listen: list[str], index: int) -> list[str]:
+    """The listen endpoints of worker `index` of a pool: two processes cannot bind one port, so
+    worker i listens on each given port plus i (port 0, any free port, stays 0)."""
+    out = []
+    for ep in listen:
+        head, sep, port = ep.rpartition(":")
+        if not sep or not port.isdigit():
+            raise ValueError(f"--listen {ep!r}: expected PROTOCOL/HOST:PORT")
+        p = int(port)
+        if p and p + index > 65535:
+            raise ValueError(f"--listen {ep!r}: no port {p + index} for worker {index}")
+        out.append(f"{head}:{p + index if p else 0}")
+    return out
+
+
 class WorkerPool:
     """K local worker processes; `stop()` ends them (SIGTERM, then SIGKILL)."""
 
@@ -30,9 +45,10 @@ class WorkerPool:
         env.setdefault("OMP_NUM_THREADS", "1")
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
         env.setdefault("MKL_NUM_THREADS", "1")
-        cmd = worker_command(namespace, connect or [], listen or [], config)
         out = subprocess.DEVNULL if quiet else None
-        self.procs = [subprocess.Popen(cmd, env=env, stdout=out, stderr=None) for _ in range(count)]
+        self.listen = [endpoints_for(listen or [], i) for i in range(count)]
+        self.procs = [subprocess.Popen(worker_command(namespace, connect or [], self.listen[i], config), env=env,
+                                       stdout=out, stderr=None) for i in range(count)]
 
     @property
     def pids(self) -> list[int]:

@@ -6,11 +6,15 @@ the robot. Each scenario gives a `GameSpec` and samples (x0 (M, 4), theta (M, 3)
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
-from lucidgames.protocol.game import GameSpec, Road, Step
+from lucidgames.protocol.game import GameSpec, Road
+
+from .scene import SceneConfig, load_scene
 
 LANE = 3.6  # [m]
 RADIUS = 1.1  # [m]
@@ -31,6 +35,16 @@ class Scenario:
         r = self.spec.road
         n = int(round((r.y_max - max(r.y_base, 0.0)) / LANE))
         return max(r.y_base, 0.0) + LANE * (np.arange(n) + 0.5)
+
+
+@lru_cache(maxsize=None)
+def builtin_scene(name: str) -> SceneConfig:
+    """The scene file of a built-in scenario (services/scenes/NAME.toml): its road, radius and prior."""
+    return load_scene(os.path.join(os.path.dirname(__file__), "scenes", f"{name}.toml"))
+
+
+def _road(name: str) -> Road:
+    return builtin_scene(name).road
 
 
 def _spec(road: Road, M: int) -> GameSpec:
@@ -61,7 +75,7 @@ def overtaking(M: int, rng: np.random.Generator) -> Scenario:
     """Three-lane straight highway. The robot starts behind slower traffic in the middle lane
     and wants to go faster; the others cruise in their lanes, some changing lane."""
     _check_players(M)
-    road = Road(y_base=0.0, y_max=3 * LANE, lane_width=LANE)
+    road = _road("overtaking")
     lanes = LANE * (np.arange(3) + 0.5)
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
@@ -79,7 +93,7 @@ def merging(M: int, rng: np.random.Generator) -> Scenario:
     robot drives in the right lane; player 1 starts on the ramp and must merge; others drive
     on the highway around them."""
     _check_players(M)
-    road = Road(y_base=-LANE, y_max=2 * LANE, steps=(Step(40.0, 100.0, LANE),), lane_width=LANE)
+    road = _road("merging")
     lanes = np.array([-0.5 * LANE, 0.5 * LANE, 1.5 * LANE])  # ramp, right, left
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
@@ -98,8 +112,7 @@ def obstacle(M: int, rng: np.random.Generator) -> Scenario:
     after it, so the drivable road narrows to the left lane beside the obstacle. The robot
     drives in the left lane; player 1 drives in the right lane and must move over."""
     _check_players(M)
-    road = Road(y_base=0.0, y_max=2 * LANE,
-                steps=(Step(45.0, 60.0, LANE), Step(75.0, 90.0, -LANE)), lane_width=LANE)
+    road = _road("obstacle")
     lanes = LANE * (np.arange(2) + 0.5)
     x0 = np.zeros((M, 4))
     theta = np.zeros((M, 3))
@@ -119,3 +132,37 @@ def make_scenario(name: str, players: int, seed: int) -> Scenario:
     if name not in _BUILDERS:
         raise ValueError(f"scenario: unknown {name!r}; choose one of {list(SCENARIOS)}")
     return _BUILDERS[name](players, np.random.default_rng(seed))
+
+
+def sample_scene(scene: SceneConfig, seed: int) -> Scenario:
+    """A simulated start on a user's scene: the robot and `scene.players - 1` vehicles in the
+    lanes around it near the scene's point of interest (an acceleration lane's opening, a
+    closure), speeds and objectives near the speed limit; the robot's objective as the scene
+    gives it."""
+    rng = np.random.default_rng(seed)
+    M, w = scene.players, scene.lane_width
+    limit = scene.speed_limit or 30.0
+    steps = scene.road.steps
+    x_ref = steps[0].x_start - 120.0 if steps and steps[0].height > 0 else (steps[0].x_end + 5.0 if steps else 0.0)
+    lanes = list(range(scene.lanes))
+    if scene.road.y_base < 0 or (steps and steps[0].height < 0):
+        lanes = [-1] + lanes  # the acceleration lane
+    x0, theta = np.zeros((M, 4)), np.zeros((M, 3))
+    robot_lane = scene.robot.lane if scene.robot.lane is not None else lanes[len(lanes) // 2]
+    x0[0] = (x_ref, scene.lane_centre(robot_lane), 0.0, rng.uniform(0.75, 0.9) * limit)
+    taken = [(x_ref, robot_lane)]
+    for i in range(1, M):
+        for _ in range(200):
+            # with an acceleration lane, vehicle 1 is on it: the merge is what such a scene is for
+            lane = -1 if i == 1 and lanes[0] == -1 else int(rng.choice(lanes))
+            gx, gy = x_ref + rng.uniform(-30.0, 40.0), scene.lane_centre(lane) + rng.uniform(-0.2, 0.2)
+            low = float(scene.road.lower(np.array([gx - 5.0, gx, gx + 5.0]))[0].max())
+            on_road = gy - scene.radius >= low and gy + scene.radius <= scene.road.y_max
+            if on_road and all(abs(gx - x) > 12.0 for x, ln in taken if ln == lane):
+                break
+        taken.append((gx, lane))
+        x0[i] = (gx, gy, 0.0, rng.uniform(0.7, 0.95) * limit)
+        wanted = lane if lane >= 0 else 0  # a ramp car wants onto the highway
+        theta[i] = (rng.uniform(0.8, 1.05) * limit, scene.lane_centre(wanted), rng.uniform(0.5, 3.0))
+    theta[0] = scene.robot_theta(x0[0])
+    return Scenario(scene.name, scene.spec(M), x0, theta)

@@ -45,3 +45,43 @@ def test_bad_arguments_are_refused_with_a_message(args, message):
     assert out.returncode == 2
     assert message in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def _two_free_ports() -> str:
+    """An endpoint whose port and the next one are both free."""
+    import socket
+
+    for _ in range(50):
+        with socket.socket() as a:
+            a.bind(("127.0.0.1", 0))
+            port = a.getsockname()[1]
+            with socket.socket() as b:
+                try:
+                    b.bind(("127.0.0.1", port + 1))
+                except OSError:
+                    continue
+        return f"tcp/127.0.0.1:{port}"
+    raise RuntimeError("no two consecutive free ports")
+
+
+def test_a_pool_of_workers_given_one_listen_port_starts_every_worker_on_a_port_of_its_own():
+    import os
+
+    from lucidgames.services.dispatch import Dispatcher
+    from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace
+
+    ns, host = unique_namespace(), free_endpoint()
+    listen = _two_free_ports()
+    with host_session(host) as s, Dispatcher(s, ns) as d:
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+        proc = subprocess.Popen([sys.executable, "-m", "lucidgames.services.cli", "worker", "--count", "2",
+                                 "--namespace", ns, "--connect", host, "--listen", listen],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        try:
+            assert d.wait_for_workers(2, 60.0), "both workers should join"
+            port = int(listen.rsplit(":", 1)[1])
+            line = proc.stdout.readline()
+            assert "2 worker(s)" in line and f":{port}" in line and f":{port + 1}" in line
+        finally:
+            proc.terminate()
+            proc.wait(20)

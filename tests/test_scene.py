@@ -1,0 +1,149 @@
+"""Scene files: a user's road from TOML, and a coordinator started on one from the command line."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from lucidgames.protocol import keys
+from lucidgames.protocol.game import Road, Step
+from lucidgames.protocol.messages import decode_control
+from lucidgames.services.estimator import ParameterSpace
+from lucidgames.services.scenarios import make_scenario, sample_scene
+from lucidgames.services.scene import SceneError, load_scene, parse_scene
+from tests.zenoh_helpers import free_endpoint, unique_namespace, workers
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+W = 3.6
+
+
+def _scene(text: str, tmp_path, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return load_scene(str(p))
+
+
+@pytest.mark.parametrize("name, text, road", [
+    # the paper's roads, written by hand as a user would, against their definitions in numbers
+    ("overtaking", "[road]\nlanes = 3\nlane_width = 3.6\n", Road(0.0, 3 * W, lane_width=W)),
+    ("merging", "[road]\nlanes = 2\nlane_width = 3.6\n[road.acceleration_lane]\nx_end = 100.0\ntaper = 60.0\n",
+     Road(-W, 2 * W, (Step(40.0, 100.0, W),), W)),
+    ("obstacle", "[road]\nlanes = 2\nlane_width = 3.6\n[[road.closures]]\nlane = 0\nx_start = 60.0\nx_end = 75.0\n",
+     Road(0.0, 2 * W, (Step(45.0, 60.0, W), Step(75.0, 90.0, -W)), W)),
+])
+def test_a_builtin_road_written_as_a_scene_file_is_the_same_game(name, text, road, tmp_path):
+    scene = _scene(text, tmp_path)
+    assert scene.road == road
+    assert scene.spec(3) == make_scenario(name, 3, 0).spec
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[road]\nlanes = 3\nlane_widht = 3.5\n", "unknown key road.lane_widht"),
+    ("[road]\nlanes = 3\n[road.acceleration_lane]\nx_end = 10.0\ntapr = 5.0\n", "unknown key road.acceleration_lane.tapr"),
+    ("[road]\nlanes = 3\n[robots]\nid = 'a'\n", "unknown key robots"),
+    ("[road]\nlanes = 3\n[estimator]\nprior = 'guess'\n", "choose 'observed' or 'fixed'"),
+    ("[road]\nlanes = 0\n", "road.lanes: 0 is outside"),
+    ("[road]\nlanes = true\n", "road.lanes: expected an integer"),
+    ("[road]\nlanes = 3\n[[road.closures]]\nlane = 1\nx_start = 1.0\nx_end = 2.0\n", "only the rightmost lane"),
+    ("[vehicles]\nradius = 1.0\n", "missing table [road]"),
+    ("[road\nlanes = 3\n", "not TOML"),
+])
+def test_a_bad_scene_file_is_refused_naming_the_key(text, message, tmp_path):
+    with pytest.raises(SceneError, match=message.replace("[", r"\[").replace("]", r"\]")) as err:
+        _scene(text, tmp_path)
+    assert "s.toml" in str(err.value)
+
+
+def test_the_observed_prior_starts_each_vehicle_at_its_speed_in_its_lane(tmp_path):
+    scene = _scene("[road]\nlanes = 3\nlane_width = 3.5\n[game]\nplayers = 3\n", tmp_path)
+    x = np.array([[0.0, 5.0, 0.0, 30.0], [20.0, 1.2, 0.0, 38.5], [-15.0, 9.9, 0.0, 41.0]])
+    space = ParameterSpace(scene.spec(), scene.estimator)
+    robot, belief = scene.initial(x, space)
+    np.testing.assert_allclose(robot, [30.0, 5.25, 1.0])  # its own speed, the centre of lane 1
+    np.testing.assert_allclose(belief.mean.reshape(2, 3)[:, :2], [[38.5, 1.75], [41.0, 8.75]])
+    np.testing.assert_allclose(belief.cov, space.prior().cov)
+    fixed = parse_scene({"road": {"lanes": 3, "speed_limit": 33.0}, "estimator": {"prior": "fixed"}})
+    space = ParameterSpace(fixed.spec(), fixed.estimator)
+    assert fixed.initial(x, space)[1].mean[0] == 33.0  # the speed limit, whatever the car drives
+
+
+@pytest.mark.parametrize("name", ["highway", "onramp", "closure"])
+def test_the_example_scenes_sample_a_start_on_their_road(name):
+    scene = load_scene(str(ROOT / "deploy" / "scenes" / f"{name}.toml"))
+    sc = sample_scene(scene, 3)
+    low, _ = sc.spec.road.lower(sc.x0[:, 0])
+    r = np.asarray(sc.spec.radii)
+    assert np.all(sc.x0[:, 1] - r >= low - 0.25) and np.all(sc.x0[:, 1] + r <= sc.spec.road.y_max + 0.25)
+    if name == "onramp":
+        assert sc.x0[1, 1] < 0  # a car on the acceleration lane
+
+
+def _wait_for_line(proc, marker: str, timeout_s: float) -> None:
+    """Until the process prints `marker` (it listens from then on), or fail with its stderr."""
+    import select
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"the coordinator exited: {proc.stderr.read()}")
+        ready, _, _ = select.select([proc.stdout], [], [], 0.2)
+        if ready and marker in proc.stdout.readline():
+            return
+    pytest.fail(f"no {marker!r} within {timeout_s} s")
+
+
+def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_client(tmp_path):
+    """`lucidgames coordinator --scene-file` over real Zenoh with a real worker; the observations
+    are JSON with plain lists, published by a client that uses no project code."""
+    ns, ep = unique_namespace(), free_endpoint()
+    scene = ROOT / "deploy" / "scenes" / "closure.toml"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.Popen([sys.executable, "-m", "lucidgames.services.cli", "coordinator", "--scene-file", str(scene),
+                             "--method", "lucidgames", "--namespace", ns, "--listen", ep],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        _wait_for_line(proc, "lucidgames: coordinator for scene", 60.0)
+        with workers(1, ns, ep):
+            c = zenoh.Config()
+            c.insert_json5("mode", '"client"')
+            c.insert_json5("connect/endpoints", f'["{ep}"]')
+            c.insert_json5("scouting/multicast/enabled", "false")
+            with zenoh.open(c) as s:
+                controls, reports = [], []
+                sub = s.declare_subscriber(keys.control(ns, "demo"), lambda smp: controls.append(decode_control(smp.payload.to_bytes())))
+                sub_r = s.declare_subscriber(keys.step_report(ns, "demo"),
+                                             lambda smp: reports.append(msgpack.unpackb(smp.payload.to_bytes())))
+                x = np.array([[100.0, 5.25, 0.0, 20.0], [80.0, 1.75, 0.0, 22.0], [125.0, 1.75, 0.0, 19.0]])
+                for k in range(4):
+                    obs = {"v": 1, "kind": "observation", "scene": "demo", "step": k, "t": 0.15 * k, "x": x.tolist()}
+                    deadline = time.monotonic() + 60.0
+                    while not any(ct.step == k for ct in controls) and time.monotonic() < deadline:
+                        s.put(keys.observation(ns, "demo"), json.dumps(obs).encode(),
+                              encoding=zenoh.Encoding("application/json"))
+                        time.sleep(0.5 if k == 0 else 0.2)
+                    assert any(ct.step == k for ct in controls), proc.stderr.read() if proc.poll() is not None else ""
+                    x[:, 0] += x[:, 3] * 0.15
+                sub.undeclare()
+                time.sleep(0.2)
+                sub_r.undeclare()
+                reply = next(iter(s.get(keys.belief(ns, "demo") + "?format=json", timeout=10)))
+                belief = json.loads(reply.ok.payload.to_bytes())
+        # the prior came from the first observation: each car is believed to want about its speed
+        speeds = np.array(belief["mean"]).reshape(2, 3)[:, 0]
+        np.testing.assert_allclose(speeds, [22.0, 19.0], atol=2.0)
+        # every step reported what it did, in plain values
+        by_step = {r["step"]: r for r in reports}
+        assert set(by_step) >= {0, 1, 2, 3}
+        assert all(r["schema"] == "lucidgames.status/1" and r["players"] == 3 for r in reports)
+        assert by_step[0]["update"].startswith("none: the first observation")
+        assert all(by_step[k]["update"] == "done" and by_step[k]["games"] >= 7 for k in (1, 2, 3))
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -253,6 +253,33 @@ def cmd_evaluate(a) -> int:
     return 0
 
 
+def cmd_traffic(a) -> int:
+    from .sumo_traffic import make_traffic
+
+    paths = make_traffic(a.kind, a.scenes, a.out, a.seed)
+    print(json.dumps({"logs": len(paths), "out": a.out, "scene_file": f"{a.out}/scene.toml"}))
+    return 0 if paths else 1
+
+
+def cmd_replay(a) -> int:
+    from tqdm import tqdm
+
+    from .replay import ReplayConfig, run_replay, write_replay_report
+
+    cfg = ReplayConfig(tuple(a.logs), a.scene_file, a.robot, a.method, a.workers, a.namespace,
+                       listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config)
+    with tqdm(desc="replay", unit="log", disable=a.json) as bar:
+        summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
+    if a.out:
+        write_replay_report(summary, scores, a.out)
+    if a.json:
+        print(json.dumps(summary))
+    else:
+        out = {k: v for k, v in summary.items() if k != "ade_by_time"}
+        print(json.dumps(out, indent=2))
+    return 0
+
+
 def _world_arg(p: argparse.ArgumentParser) -> None:
     from .simulator import PAPER_WORLD, WORLDS
 
@@ -279,18 +306,16 @@ def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from lucidgames.protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
-    from lucidgames.protocol.session import add_connection_args
-
-    from .coordinator import METHODS
-
     p = argparse.ArgumentParser(prog="lucidgames", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
+    _service_parsers(sub)
+    _study_parsers(sub)
+    return p
 
-    s = sub.add_parser("solve", help="solve one sampled game from a cold start")
-    _scenario_args(s, scene=False)
-    s.add_argument("--json", action="store_true")
-    s.set_defaults(func=cmd_solve)
+
+def _service_parsers(sub) -> None:
+    from lucidgames.protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
+    from lucidgames.protocol.session import add_connection_args
 
     w = sub.add_parser("worker", help="start K stateless GNEP worker processes")
     w.add_argument("--count", type=int, default=0, help="worker processes (default: one per core)")
@@ -332,6 +357,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_connection_args(q)
     q.set_defaults(func=cmd_belief)
 
+
+def _study_parsers(sub) -> None:
+    from lucidgames.protocol.session import add_connection_args
+
+    from .coordinator import METHODS
+
+    s = sub.add_parser("solve", help="solve one sampled game from a cold start")
+    _scenario_args(s, scene=False)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_solve)
+
     e = sub.add_parser("evaluate", help="Monte Carlo study of every method on the same samples")
     e.add_argument("--scenario", choices=SCENARIOS + ("all",), default="all")
     e.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
@@ -343,6 +379,25 @@ def build_parser() -> argparse.ArgumentParser:
     _world_arg(e)
     add_connection_args(e)
     e.set_defaults(func=cmd_evaluate)
+
+    r = sub.add_parser("replay", help="recorded traffic through the coordinator, scored beside constant velocity")
+    r.add_argument("logs", nargs="+", metavar="LOG", help="a CSV log, or a folder of them (one scene each)")
+    r.add_argument("--scene-file", required=True, metavar="FILE", help="the logs' road (see deploy/scenes/)")
+    r.add_argument("--robot", default=None, metavar="ID", help="the robot's id (default: the scene's, else the first row's)")
+    r.add_argument("--method", choices=METHODS, default="lucidgames")
+    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--json", action="store_true")
+    r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")
+    r.add_argument("--namespace", default="lucidreplay")
+    add_connection_args(r)
+    r.set_defaults(func=cmd_replay)
+
+    t = sub.add_parser("traffic", help="recorded traffic from SUMO (pip install -e '.[traffic]'), as replay logs")
+    t.add_argument("kind", choices=("highway", "onramp"))
+    t.add_argument("--scenes", type=int, default=20)
+    t.add_argument("--seed", type=int, default=1)
+    t.add_argument("--out", required=True, metavar="DIR")
+    t.set_defaults(func=cmd_traffic)
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=("solve", "dispatch", "step"))
@@ -357,7 +412,6 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scenario", choices=SCENARIOS, default="merging")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -136,11 +136,22 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         return rep
 
     core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, **core_options)
-    service = CoordinatorService(session, ns, cfg.scene, core, on_step=ep.outputs.append)
+    world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
+    sim = run_lockstep(session, ns, cfg.scene, core, world, steps, ep.outputs.append, progress_factory)
+    ep.truth = sim.truth
+    _finish(ep, reports, sim.missed_controls)
+    return ep
+
+
+def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorCore, world, steps: int,
+                 on_step, progress_factory=None) -> SimulatorService:
+    """The coordinator service and a world (simulated, or a replayed log) in lock-step over
+    Zenoh for `steps` steps; returns the finished simulator service (its truth and counts)."""
+    service = CoordinatorService(session, ns, scene, core, on_step=on_step)
     stop = threading.Event()
     th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
     th.start()
-    sim = SimulatorService(session, ns, cfg.scene, World(sc, cfg.seed, WorldOptions(world=cfg.world)))
+    sim = SimulatorService(session, ns, scene, world)
     time.sleep(0.05)  # the coordinator's subscriber is declared; let routes settle
     bar = progress_factory(steps) if progress_factory else None
     try:
@@ -152,9 +163,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         th.join(10.0)
         sim.close()
         service.close()
-    ep.truth = sim.truth
-    _finish(ep, reports, sim.missed_controls)
-    return ep
+    return sim
 
 
 def episode_scenario(scenario: str, players: int, seed: int, scene_file: str | None = None):

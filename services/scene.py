@@ -51,12 +51,15 @@ class SceneConfig:
     dt: float = 0.15  # [s]
     prior: str = "observed"  # "observed": each vehicle's first observation; "fixed": prior_speed
     estimator: EstimatorOptions = field(default_factory=EstimatorOptions)
+    # knots over which a start inside another car or past the road's edge must be undone
+    # (GameSpec.recovery_knots): recorded traffic does not always keep to the modelled road
+    recovery_knots: int = 0
 
     def spec(self, players: int | None = None) -> GameSpec:
         M = self.players if players is None else players
         top = self.speed_limit * 1.5 if self.speed_limit else Bounds().speed_max
         return GameSpec(radii=(self.radius,) * M, road=self.road, n_knots=self.n_knots, dt=self.dt,
-                        bounds=Bounds(speed_max=max(Bounds().speed_max, top)))
+                        bounds=Bounds(speed_max=max(Bounds().speed_max, top)), recovery_knots=self.recovery_knots)
 
     def lane_centre(self, lane: int) -> float:
         """The centre [m] of lane `lane` (-1: the acceleration lane)."""
@@ -95,7 +98,7 @@ _ROAD = {"lanes", "lane_width", "speed_limit", "acceleration_lane", "closures"}
 _ACCEL = {"x_start", "x_end", "taper"}
 _CLOSURE = {"lane", "x_start", "x_end", "taper"}
 _ROBOT = {"id", "desired_speed", "lane", "aggressiveness"}
-_GAME = {"players", "knots", "dt"}
+_GAME = {"players", "knots", "dt", "recovery_knots"}
 _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std"}
 
 
@@ -140,8 +143,9 @@ def parse_scene(data: dict, name: str = "scene") -> SceneConfig:
     players = _int(game, "game.players", 2, 8, default=3)
     knots = _int(game, "game.knots", 5, 60, default=21)
     dt = _num(game, "game.dt", 0.02, 1.0, default=0.15)
+    recovery = _int(game, "game.recovery_knots", 0, knots - 1, default=0)
     prior, est = _estimator(_table(data, "estimator"), limit, width)
-    cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est)
+    cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est, recovery)
     cfg.spec()  # the game's own checks, here rather than at the first observation
     return cfg
 

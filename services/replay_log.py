@@ -1,0 +1,120 @@
+"""Recorded traffic logs: reading the CSV and choosing one game's vehicles from it.
+
+CSV: a header, one row per vehicle per sample, columns `t` [s], `id`, `x`, `y` [m] (in the scene
+file's coordinates), `heading` [rad], `speed` [m/s]; optional `length`, `width` [m] and
+`desired_speed` [m/s] (ground truth, scored when present); other columns are ignored.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+REQUIRED = ("t", "id", "x", "y", "heading", "speed")
+OPTIONAL = ("length", "width", "desired_speed")
+
+
+class LogError(ValueError):
+    """A log that cannot be replayed; the message names the file and the row."""
+
+
+@dataclass(frozen=True)
+class Track:
+    """One vehicle's samples: t (K,) [s] increasing, states (K, 4) [m, m, rad, m/s]."""
+
+    id: str
+    t: np.ndarray
+    x: np.ndarray
+    desired_speed: float | None = None  # [m/s], the log's ground truth
+
+    def at(self, times: np.ndarray) -> np.ndarray:
+        """(len(times), 4) states linearly interpolated at `times` (within the track's span);
+        the heading is interpolated unwrapped."""
+        h = np.unwrap(self.x[:, 2])
+        cols = [np.interp(times, self.t, self.x[:, 0]), np.interp(times, self.t, self.x[:, 1]),
+                np.interp(times, self.t, h), np.interp(times, self.t, self.x[:, 3])]
+        return np.stack(cols, -1)
+
+
+@dataclass(frozen=True)
+class Log:
+    name: str
+    first_id: str  # the id of the first row: the robot when nothing else says
+    tracks: dict[str, Track]
+
+
+@dataclass(frozen=True)
+class Selection:
+    """One game's vehicles over their common span, resampled at the scene's period:
+    ids (M,) with the robot first, t (T,) [s], X (T, M, 4)."""
+
+    log: str
+    ids: tuple[str, ...]
+    t: np.ndarray
+    X: np.ndarray
+    desired_speed: np.ndarray  # (M,) ground truth, NaN where the log has none
+
+
+def read_log(path: str) -> Log:
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise LogError(f"{path}: {exc.strerror}") from None
+    if not rows:
+        raise LogError(f"{path}: no rows")
+    missing = [c for c in REQUIRED if c not in rows[0]]
+    if missing:
+        raise LogError(f"{path}: missing column(s) {missing}; a log needs {list(REQUIRED)}")
+    by_id: dict[str, list] = {}
+    for n, r in enumerate(rows, start=2):
+        try:
+            vals = [float(r[c]) for c in ("t", "x", "y", "heading", "speed")]
+            ds = float(r["desired_speed"]) if r.get("desired_speed") not in (None, "") else None
+        except (TypeError, ValueError):
+            raise LogError(f"{path}: row {n}: not a number in {dict((c, r.get(c)) for c in REQUIRED)}") from None
+        if not np.all(np.isfinite(vals)):
+            raise LogError(f"{path}: row {n}: NaN or infinite value")
+        by_id.setdefault(r["id"], []).append((*vals, np.nan if ds is None else ds))
+    tracks = {}
+    for vid, samples in by_id.items():
+        a = np.array(sorted(samples, key=lambda s: s[0]))
+        if np.any(np.diff(a[:, 0]) <= 0):
+            raise LogError(f"{path}: vehicle {vid!r} has two samples at one time")
+        ds = a[:, 5][np.isfinite(a[:, 5])]
+        tracks[vid] = Track(vid, a[:, 0], a[:, 1:5], float(ds[-1]) if ds.size else None)
+    return Log(os.path.splitext(os.path.basename(path))[0], rows[0]["id"], tracks)
+
+
+def log_files(path: str) -> list[str]:
+    """A CSV file, or the CSV files of a folder (one scene each), sorted."""
+    if os.path.isdir(path):
+        files = sorted(os.path.join(path, f) for f in os.listdir(path) if f.endswith(".csv"))
+        if not files:
+            raise LogError(f"{path}: no .csv files")
+        return files
+    return [path]
+
+
+def select(log: Log, robot: str, players: int, dt: float, min_steps: int = 2) -> Selection:
+    """The robot and the players-1 vehicles nearest to it at its first sample that stay in the
+    log at least `min_steps` periods with it, over the span all of them are present."""
+    if robot not in log.tracks:
+        raise LogError(f"{log.name}: no vehicle {robot!r} (robot); ids: {sorted(log.tracks)[:10]}...")
+    ego = log.tracks[robot]
+    t0 = ego.t[0]
+    p0 = ego.x[0, :2]
+    others = []
+    for vid, tr in log.tracks.items():
+        if vid == robot or tr.t[0] > t0 + 1e-9 or tr.t[-1] < t0 + min_steps * dt:
+            continue
+        others.append((float(np.linalg.norm(tr.at(np.array([t0]))[0, :2] - p0)), vid))
+    chosen = [robot] + [vid for _, vid in sorted(others)[: players - 1]]
+    end = min(log.tracks[v].t[-1] for v in chosen)
+    times = t0 + dt * np.arange(int(np.floor((end - t0) / dt + 1e-9)) + 1)
+    X = np.stack([log.tracks[v].at(times) for v in chosen], 1)
+    ds = np.array([np.nan if log.tracks[v].desired_speed is None else log.tracks[v].desired_speed for v in chosen])
+    return Selection(log.name, tuple(chosen), times, X, ds)

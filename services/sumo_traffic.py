@@ -1,0 +1,200 @@
+"""Recorded traffic from a simulator nobody on this project wrote: SUMO (`pip install -e '.[traffic]'`).
+
+`lucidgames traffic highway|onramp --scenes N --out DIR` builds a SUMO network, runs drivers
+with varied car-following models and speed factors at 0.1 s, and cuts the trajectories into N
+scenes of one robot and the vehicles around it: one CSV each (the replay's format, in the
+scene file's coordinates, with each driver's true desired speed) and the scene file of the road.
+Everything is seeded: the same command writes the same files.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import numpy as np
+
+LANE_W = 3.5  # [m]
+LIMIT = 33.33  # [m/s] the network's speed limit
+KINDS = ("highway", "onramp")
+
+
+@dataclass(frozen=True)
+class Road:
+    lanes: int
+    length: float  # [m] of the main road
+    ramp: tuple[float, float] | None  # (x where the acceleration lane starts, where it has closed)
+
+
+ROADS = {"highway": Road(3, 2500.0, None), "onramp": Road(3, 2500.0, (1000.0, 1200.0))}
+
+
+def _sumo_bin(name: str) -> str:
+    try:
+        import sumo
+    except ImportError:
+        raise RuntimeError("SUMO is not installed: pip install -e '.[traffic]' (eclipse-sumo)") from None
+    return os.path.join(sumo.SUMO_HOME, "bin", name)
+
+
+def _network(road: Road, d: str) -> str:
+    n = road.lanes
+    nodes = [("a", 0.0, 0.0), ("e", road.length, 0.0)]
+    edges = []
+    if road.ramp is None:
+        edges.append(("main", "a", "e", n))
+    else:
+        x0, x1 = road.ramp
+        nodes += [("m0", x0, 0.0), ("m1", x1, 0.0), ("r", x0 - 300.0, -60.0)]
+        edges += [("main", "a", "m0", n), ("accel", "m0", "m1", n + 1), ("after", "m1", "e", n), ("ramp", "r", "m0", 1)]
+    with open(os.path.join(d, "n.nod.xml"), "w") as f:
+        f.write("<nodes>\n" + "".join(f'  <node id="{i}" x="{x}" y="{y}"/>\n' for i, x, y in nodes) + "</nodes>\n")
+    with open(os.path.join(d, "n.edg.xml"), "w") as f:
+        f.write("<edges>\n" + "".join(
+            f'  <edge id="{i}" from="{a}" to="{b}" numLanes="{k}" speed="{LIMIT}" width="{LANE_W}"/>\n'
+            for i, a, b, k in edges) + "</edges>\n")
+    con = ""
+    if road.ramp is not None:
+        # the ramp feeds the acceleration lane (lane 0 of "accel"), the main road the others
+        con = ('  <connection from="ramp" to="accel" fromLane="0" toLane="0"/>\n'
+               + "".join(f'  <connection from="main" to="accel" fromLane="{i}" toLane="{i + 1}"/>\n' for i in range(n))
+               + "".join(f'  <connection from="accel" to="after" fromLane="{i + 1}" toLane="{i}"/>\n' for i in range(n)))
+    with open(os.path.join(d, "n.con.xml"), "w") as f:
+        f.write("<connections>\n" + con + "</connections>\n")
+    net = os.path.join(d, "n.net.xml")
+    subprocess.run([_sumo_bin("netconvert"), "-n", os.path.join(d, "n.nod.xml"), "-e", os.path.join(d, "n.edg.xml"),
+                    "-x", os.path.join(d, "n.con.xml"), "-o", net, "--no-turnarounds", "true", "--offset.disable-normalization", "true"],
+                   check=True, capture_output=True)
+    return net
+
+
+def _routes(road: Road, d: str, duration: float) -> str:
+    types = [  # car-following models and drivers of several kinds
+        '<vType id="calm" carFollowModel="IDM" speedFactor="normc(0.95,0.08,0.7,1.2)" tau="1.4" minGap="2.5" '
+        'lcCooperative="1" length="4.6" width="1.8" probability="0.4"/>',
+        '<vType id="brisk" carFollowModel="Krauss" sigma="0.3" speedFactor="normc(1.1,0.1,0.8,1.3)" tau="1.0" '
+        'lcSpeedGain="2" length="4.4" width="1.8" probability="0.4"/>',
+        '<vType id="truck" vClass="truck" carFollowModel="IDM" speedFactor="normc(0.8,0.05,0.7,0.9)" tau="1.6" '
+        'length="12" width="2.5" probability="0.2"/>',
+    ]
+    main = "main" if road.ramp is None else "main accel after"
+    flows = [f'<flow id="f" type="mix" begin="0" end="{duration}" vehsPerHour="2400" departLane="random" '
+             f'departSpeed="desired" route="r_main"/>']
+    routes = [f'<route id="r_main" edges="{main}"/>']
+    if road.ramp is not None:
+        routes.append('<route id="r_ramp" edges="ramp accel after"/>')
+        flows.append(f'<flow id="g" type="mix" begin="0" end="{duration}" vehsPerHour="500" departLane="0" '
+                     f'departSpeed="desired" route="r_ramp"/>')
+    path = os.path.join(d, "r.rou.xml")
+    with open(path, "w") as f:
+        f.write('<routes>\n<vTypeDistribution id="mix">\n' + "\n".join(types) + "\n</vTypeDistribution>\n"
+                + "\n".join(routes + flows) + "\n</routes>\n")
+    return path
+
+
+def _simulate(net: str, routes: str, d: str, duration: float, seed: int) -> tuple[str, str]:
+    fcd, vr = os.path.join(d, "fcd.xml"), os.path.join(d, "vr.xml")
+    subprocess.run([_sumo_bin("sumo"), "-n", net, "-r", routes, "--step-length", "0.1", "--end", str(duration),
+                    "--seed", str(seed), "--fcd-output", fcd, "--vehroute-output", vr,
+                    "--vehroute-output.speedfactor", "true", "--no-step-log", "true", "--lateral-resolution", "0.8"],
+                   check=True, capture_output=True)
+    return fcd, vr
+
+
+def _tracks(fcd: str, vr: str, road: Road) -> tuple[dict, dict]:
+    """Per vehicle, rows (t, x, y, heading, speed, length, width) in the scene's coordinates:
+    SUMO puts an eastbound edge's lanes to the right of its line, so the through lanes' right
+    edge is at y = -lanes * width, and the acceleration lane lies below it."""
+    desired = {}
+    for v in ET.parse(vr).getroot().iter("vehicle"):
+        desired[v.get("id")] = float(v.get("speedFactor", "1")) * LIMIT
+    sizes = {"truck": (12.0, 2.5)}
+    tracks: dict = {}
+    y_right = -road.lanes * LANE_W
+    for ts in ET.parse(fcd).getroot().iter("timestep"):
+        t = float(ts.get("time"))
+        for v in ts.iter("vehicle"):
+            lane = v.get("lane", "")
+            if lane.startswith(("ramp", ":")):
+                continue  # before the ramp joins the road, and inside junctions: not on our road
+            y = float(v.get("y")) - y_right
+            heading = np.deg2rad(90.0 - float(v.get("angle")))
+            L, W = sizes.get(v.get("type", ""), (4.5, 1.8))
+            tracks.setdefault(v.get("id"), []).append((t, float(v.get("x")), y, heading, float(v.get("speed")), L, W))
+    return tracks, desired
+
+
+def _at(rows: list, t: float):
+    for r in rows:
+        if abs(r[0] - t) < 1e-6:
+            return r
+    return None
+
+
+def _scenes(tracks: dict, desired: dict, n: int, span_s: float, reach_m: float, rng, x_window,
+            ramp: bool) -> list[list]:
+    """n scenes of span_s each. Highway: a robot chosen at random among the vehicles in the
+    window of interest, with every vehicle within reach_m of it at its first sample there.
+    On-ramp: each scene starts as a ramp car enters the acceleration lane; the robot is the
+    vehicle nearest to it, and the scene holds the ramp car and every vehicle near the robot."""
+    anchors = [vid for vid, rows in tracks.items() if rows[-1][0] - rows[0][0] > span_s + 1.0
+               and (vid.startswith("g.") if ramp else True)]
+    rng.shuffle(anchors)
+    out = []
+    for anchor in anchors:
+        first = [r for r in tracks[anchor] if x_window[0] <= r[1] <= x_window[1]]
+        if not first:
+            continue
+        t0, p0 = first[0][0], np.array(first[0][1:3])
+        near = sorted((float(np.linalg.norm(np.array(s[1:3]) - p0)), o) for o, rows in tracks.items()
+                      if o != anchor and (s := _at(rows, t0)) is not None)
+        robot = near[0][1] if ramp and near else anchor
+        pr = np.array(_at(tracks[robot], t0)[1:3])
+        members = [robot] + [o for o, rows in tracks.items() if o != robot and (s := _at(rows, t0)) is not None
+                             and np.linalg.norm(np.array(s[1:3]) - pr) < reach_m]
+        if len(members) < 3 or any(tracks[m][-1][0] < t0 + 2.0 for m in members[:3]):
+            continue
+        scene = [(round(s[0] - t0, 3), m, *s[1:], desired.get(m, LIMIT))
+                 for m in members for s in tracks[m] if t0 - 1e-9 <= s[0] <= t0 + span_s + 1e-9]
+        out.append(scene)
+        if len(out) == n:
+            break
+    return out
+
+
+SCENE_FILES = {
+    "highway": "[road]\nlanes = 3\nlane_width = 3.5\nspeed_limit = 33.33\n\n[vehicles]\nradius = 1.2\n",
+    "onramp": ("[road]\nlanes = 3\nlane_width = 3.5\nspeed_limit = 33.33\n\n[road.acceleration_lane]\n"
+               "x_start = 1000.0\nx_end = 1200.0\ntaper = 60.0\n\n[vehicles]\nradius = 1.2\n\n"
+               "[game]\nrecovery_knots = 10   # SUMO's lane ends square, ours tapers: a car may start past our edge\n"),
+}
+
+
+def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float = 12.0) -> list[str]:
+    """Write `scenes` CSV logs and `scene.toml` into out; returns the CSV paths."""
+    if kind not in KINDS:
+        raise ValueError(f"traffic: unknown kind {kind!r}; choose one of {list(KINDS)}")
+    road = ROADS[kind]
+    os.makedirs(out, exist_ok=True)
+    with tempfile.TemporaryDirectory() as d:
+        net = _network(road, d)
+        fcd, vr = _simulate(net, _routes(road, d, 420.0), d, 420.0, seed)
+        tracks, desired = _tracks(fcd, vr, road)
+    window = (400.0, 1800.0) if road.ramp is None else (road.ramp[0], road.ramp[0] + 40.0)
+    rng = np.random.default_rng(seed)
+    paths = []
+    for i, rows in enumerate(_scenes(tracks, desired, scenes, span_s, 60.0, rng, window, road.ramp is not None)):
+        p = os.path.join(out, f"{kind}-{i:03d}.csv")
+        with open(p, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["t", "id", "x", "y", "heading", "speed", "length", "width", "desired_speed"])
+            for r in rows:
+                w.writerow([r[0], r[1], *(round(v, 4) for v in r[2:])])
+        paths.append(p)
+    with open(os.path.join(out, "scene.toml"), "w") as f:
+        f.write(f"# The road of the SUMO {kind} logs beside this file.\n" + SCENE_FILES[kind])
+    return paths

@@ -239,10 +239,7 @@ class Batch:
                 self.by_worker[req.worker] = self.by_worker.get(req.worker, 0) + 1
 
     def on_unreadable(self, token: int, error: Exception) -> None:
-        req = self.requests.get(token)
-        if req is not None:
-            for gid in req.open:
-                self.last_error[gid] = f"worker {req.worker} sent an unreadable reply: {error!r}"
+        self.on_error(token, f"sent an unreadable reply: {error!r}")
 
     def on_refused(self, token: int, why: str) -> None:
         """The worker's own refusal of a request it cannot decode: the same bytes would fail

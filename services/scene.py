@@ -224,32 +224,28 @@ def _table(d: dict, key: str, required: bool = False) -> dict:
     return d[key]
 
 
-def _num(t: dict, where: str, lo: float, hi: float, default=None, required: bool = False):
+def _scalar(t: dict, where: str, lo, hi, default, required: bool, integer: bool, why: str = ""):
+    """The value of key `where` in t, checked to be a number (an integer) in [lo, hi]."""
     key = where.rsplit(".", 1)[-1]
     if key not in t:
         if required:
             raise SceneError(f"missing key {where}")
         return default
     v = t[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-        raise SceneError(f"{where}: expected a number, got {v!r}")
+    kinds = int if integer else (int, float)
+    if isinstance(v, bool) or not isinstance(v, kinds) or not np.isfinite(v):
+        raise SceneError(f"{where}: expected {'an integer' if integer else 'a number'}, got {v!r}")
     if not lo <= v <= hi:
-        raise SceneError(f"{where}: {v} is outside [{lo:g}, {hi:g}]")
-    return float(v)
+        raise SceneError(f"{where}: {v} is outside [{lo:g}, {hi:g}]" + (f": {why}" if why else ""))
+    return v if integer else float(v)
+
+
+def _num(t: dict, where: str, lo: float, hi: float, default=None, required: bool = False):
+    return _scalar(t, where, lo, hi, default, required, integer=False)
 
 
 def _int(t: dict, where: str, lo: int, hi: int, default=None, required: bool = False, why: str = ""):
-    key = where.rsplit(".", 1)[-1]
-    if key not in t:
-        if required:
-            raise SceneError(f"missing key {where}")
-        return default
-    v = t[key]
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise SceneError(f"{where}: expected an integer, got {v!r}")
-    if not lo <= v <= hi:
-        raise SceneError(f"{where}: {v} is outside [{lo}, {hi}]" + (f": {why}" if why else ""))
-    return v
+    return _scalar(t, where, lo, hi, default, required, integer=True, why=why)
 
 
 def _nums(t: dict, where: str, n: int, default):

@@ -94,6 +94,7 @@ class CoordinatorCore:
         self.stuck_steps, self.reselect_steps = stuck_steps, reselect_steps
         self.prev_x: np.ndarray | None = None
         self.prev_step = -1
+        self.prev_t: float | None = None
         self.plan_warm: tuple[np.ndarray, np.ndarray] | None = None
         self.plan_duals: tuple[np.ndarray, np.ndarray] | None = None
         self.sigma_warm: list | None = None
@@ -123,7 +124,7 @@ class CoordinatorCore:
         sigma game's solution, shifted, as the next step's warm start."""
         # shift: steps from this batch's state to the next one's (a first batch at the current
         # state is followed by one from the same state)
-        k = b.gap if shift is None else shift
+        k = int(round(b.gap)) if shift is None else shift
         if b.central_first:
             rep = self._central_first(b, extra, cold, k)
         else:
@@ -165,14 +166,14 @@ class CoordinatorCore:
             self.robot_theta, self.belief = self.initial(x, self.est.space)
             self.est.robot_theta = self.robot_theta
         plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
-        gap = None if self.prev_x is None else obs.step - self.prev_step
+        gap = None if self.prev_x is None else self._knots_since(obs.t)
         self._bridge(gap)
         est: Estimate = self.strategy.estimate(self, x, obs.step, gap)
         planned: Planned = self.strategy.plan(self, x, est)
         sol = planned.plan
         self.strategy.after_plan(self, sol, plan_mean, est)
         u, plan, stuck = self._control(x, sol)
-        self.prev_x, self.prev_step = x, obs.step
+        self.prev_x, self.prev_step, self.prev_t = x, obs.step, float(obs.t)
         self.steps_planned += 1
         return StepOutput(obs.step, obs.t, u, plan.copy(), planned.prediction,
                           self.belief if self.strategy.reports_belief else None, planned.ellipses,
@@ -186,15 +187,24 @@ class CoordinatorCore:
             raise ValueError(f"observation: x has shape {x.shape}, expected {(self.spec.n_players, 4)}")
         if obs.step <= self.prev_step:
             raise ValueError(f"observation: step {obs.step} is not after {self.prev_step}")
+        if self.prev_t is not None and not obs.t > self.prev_t:
+            raise ValueError(f"observation: t {obs.t} s is not after the previous observation's {self.prev_t} s")
         return x
 
-    def _bridge(self, gap: int | None) -> None:
-        """Missed observations: the previous plan was shifted for one step only; and past what
+    def _knots_since(self, t: float) -> float:
+        """The time since the previous observation in knots: a whole number when it is one to
+        round-off (a source at the knot period), else the fraction."""
+        g = (t - self.prev_t) / self.spec.dt
+        return float(round(g)) if abs(g - round(g)) < 1e-6 else g
+
+    def _bridge(self, gap: float | None) -> None:
+        """Missed observations: the previous plan was shifted for one knot only; and past what
         the estimator measures across, a time update, and from here on as at the first step."""
-        if gap is not None and gap > 1 and self.plan_warm is not None:
-            self.plan_warm = dynamics.shift_plan(*self.plan_warm, self.spec.dt, gap - 1)
+        more = 0 if gap is None else min(int(round(gap)) - 1, self.spec.n_knots - 2)
+        if more > 0 and self.plan_warm is not None:
+            self.plan_warm = dynamics.shift_plan(*self.plan_warm, self.spec.dt, more)
             if self.plan_duals is not None:
-                self.plan_duals = shift_duals(*self.plan_duals, self.spec.n_knots, gap - 1)
+                self.plan_duals = shift_duals(*self.plan_duals, self.spec.n_knots, more)
         if self.estimates and gap is not None and not self.est.bridges(gap):
             self.belief = self.est.time_update(self.belief, gap)
             self.prev_x, self.sigma_warm, self.sigma_points = None, None, None

@@ -11,11 +11,13 @@ road edges (less the radius), aggressiveness in [gamma_min, gamma_max] before it
 solved; the filter keeps the unprojected points, so the unscented transform is unchanged
 inside the box. The updated mean is projected onto the same box.
 
-Missed observations: when the observation at t follows the previous one by k > 1 steps (up to
-`max_gap_steps`), the measurement model applies each sigma point's first k controls, the
-process noise is taken k times, and the measurement covariance k times (conservative: k steps
-of dynamics noise, and an open-loop prediction where the drivers replanned). A longer gap is
-bridged by the time update alone (covariance + k Q, mean kept), and the next step measures
+Time: the measurement model runs for the time since the previous observation, in knots of the
+game: each sigma point's agents under their first controls for the whole knots, then under the
+next control for the rest of one, so a sensor at another period than the knots (0.1 s, jittered)
+is measured as exactly as one at the knot period. Over k > 1 knots (up to `max_gap_steps`) the
+process noise is taken k times and the measurement noise k times (conservative: an open-loop
+prediction where the drivers replanned). A longer gap is bridged by the time update alone
+(covariance + k Q, each variance at most the prior's, mean kept), and the next step measures
 from the new state.
 
 Failed sigma-point solves (no reply, or a solver status other than solved): the prediction of
@@ -124,7 +126,7 @@ class SigmaBatch:
     # parameters its warm start was solved for (inf: cold)
     warm_distance: tuple[float, ...] = ()
     metric: np.ndarray | None = None  # (q, q) the inverse covariance of that metric
-    gap: int = 1  # steps from x_prev to the observation this batch is measured against
+    gap: float = 1  # knots of time from x_prev to the observation this batch is measured against
 
     @property
     def central_first(self) -> bool:
@@ -171,13 +173,17 @@ class Estimator:
         if opts.max_gap_steps > spec.n_knots - 1:
             raise ValueError(f"max_gap_steps: {opts.max_gap_steps} is past the horizon of {spec.n_knots - 1} steps")
 
-    def bridges(self, gap: int) -> bool:
-        """Whether an observation `gap` steps after the previous one gets a measurement update."""
-        return 1 <= gap <= self.opts.max_gap_steps
+    def bridges(self, gap: float) -> bool:
+        """Whether an observation `gap` knots of time after the previous one gets a measurement
+        update (a fraction of a knot is measured too: a sensor faster than the game's knots)."""
+        return 0 < gap <= self.opts.max_gap_steps
 
-    def time_update(self, belief: Belief, gap: int) -> Belief:
-        """The belief `gap` steps on without a measurement: the random walk's covariance added."""
-        return Belief(belief.mean.copy(), nearest_spd(belief.cov + gap * self.Q))
+    def time_update(self, belief: Belief, gap: float) -> Belief:
+        """The belief `gap` knots on without a measurement: the random walk's covariance added,
+        each variance at most the prior's (a long silence is no reason to know less than nothing)."""
+        cov = nearest_spd(belief.cov + gap * self.Q)
+        d = np.sqrt(np.minimum(1.0, self.prior_var / np.diag(cov)))
+        return Belief(belief.mean.copy(), cov * d[:, None] * d[None, :])
 
     def batch(self, belief: Belief, x_prev: np.ndarray, step: int,
               warm: list | None = None, warm_points: np.ndarray | None = None, gap: int = 1) -> SigmaBatch:
@@ -216,15 +222,21 @@ class Estimator:
             return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the central sigma-point game failed")
         for i, j in enumerate(b.jobs):
             traj[i] = results[j.id].X if ok[i] else results[b.jobs[0].id].X
-        # every sigma point's agents b.gap steps on under its controls, all at once
-        U = np.stack([(results[j.id] if ok[i] else results[b.jobs[0].id]).U[agents, : b.gap]
-                      for i, j in enumerate(b.jobs)])  # (n, A, gap, 2)
+        # every sigma point's agents b.gap knots of time on under its controls, all at once: the
+        # whole knots, then the rest of one under the next control (held, as the game holds it)
+        full = int(np.floor(b.gap + 1e-9))
+        rest = b.gap - full
+        U = np.stack([(results[j.id] if ok[i] else results[b.jobs[0].id]).U[agents, : full + (rest > 0)]
+                      for i, j in enumerate(b.jobs)])  # (n, A, knots, 2)
         nxt = np.broadcast_to(b.x_prev[agents], (n, len(agents), 4))
-        for k in range(b.gap):
+        for k in range(full):
             nxt = dynamics.step(nxt, U[:, :, k], self.spec.dt)
+        if rest > 0:
+            nxt = dynamics.step(nxt, U[:, :, full], rest * self.spec.dt)
         chi = nxt.reshape(n, 4 * len(agents))
         z = np.asarray(x_obs, float)[agents].ravel()
-        upd = measurement_update(sp, chi, z, b.gap * self.R, self.residual)
+        # one observation's noise at least; an open-loop prediction over several knots, more
+        upd = measurement_update(sp, chi, z, max(1.0, b.gap) * self.R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
             return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the update was not finite")
         cov, inflated = self._gate(upd.cov, self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)

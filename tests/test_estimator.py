@@ -271,12 +271,16 @@ def test_a_gap_past_max_gap_steps_is_a_time_update_only():
     sc = make_scenario("merging", 2, 0)
     est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(max_gap_steps=3))
     belief = est.space.prior()
-    assert est.bridges(1) and est.bridges(3) and not est.bridges(4) and not est.bridges(0)
+    assert est.bridges(1) and est.bridges(3) and est.bridges(0.67) and not est.bridges(4) and not est.bridges(0)
     with pytest.raises(ValueError, match="gap of 4 steps"):
         est.batch(belief, sc.x0, 4, gap=4)
-    later = est.time_update(belief, 7)
+    narrow = type(belief)(belief.mean, 0.25 * belief.cov)
+    later = est.time_update(narrow, 7)
     np.testing.assert_array_equal(later.mean, belief.mean)
-    np.testing.assert_allclose(later.cov, belief.cov + 7 * est.Q, atol=1e-12)
+    np.testing.assert_allclose(later.cov, narrow.cov + 7 * est.Q, atol=1e-12)
+    # however long the silence, no variance grows past the prior's
+    never = est.time_update(narrow, 1e12)
+    np.testing.assert_allclose(np.diag(never.cov), np.diag(belief.cov), rtol=1e-12)
     with pytest.raises(ValueError, match="max_gap_steps"):
         EstimatorOptions(max_gap_steps=0)
     with pytest.raises(ValueError, match="past the horizon"):
@@ -319,3 +323,71 @@ def test_the_coordinator_bridges_short_gaps_and_restarts_after_long_ones():
     np.testing.assert_allclose(c1, c0 + 10 * core.est.Q, atol=1e-9)
     # and the next step measures again from the state of step 13
     assert sum(seen[14][0]) == n_sigma + 1
+
+
+def _fine_episode(sc, seconds: float, sub: float = 0.05):
+    """The paper's world, noise-free: every player follows the joint game at the true parameters,
+    replanned every knot; the states every `sub` s, exact under the zero-order hold."""
+    from lucidgames.protocol.solution import SolverOptions
+    from lucidgames.workers.potential import shift_duals
+
+    spec, x, warm = sc.spec, sc.x0.copy(), (None, None)
+    per = int(round(spec.dt / sub))
+    ts, xs = [0.0], [x.copy()]
+    for k in range(int(round(seconds / spec.dt))):
+        sol = solve_game(GameProblem(spec, x, sc.theta), warm[0], SolverOptions(tol_stationarity=1e-3, max_iterations=40),
+                         warm[1])
+        u = sol.U[:, 0]
+        for j in range(1, per + 1):
+            xs.append(dynamics.step(x, u, j * sub))
+            ts.append(round(k * spec.dt + j * sub, 9))
+        x = xs[-1]
+        warm = (dynamics.shift_plan(sol.X, sol.U, spec.dt), shift_duals(sol.dual_dynamics, sol.dual_inequality, spec.n_knots))
+    return np.array(ts), np.array(xs)
+
+
+def _estimate_from(sc, ts, xs, every: int, t_scale: float = 1.0):
+    from lucidgames.protocol.messages import Observation
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+
+    def solve_batch(jobs):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, reselect_steps=0)
+    for n, i in enumerate(range(0, len(ts), every)):
+        out = core.step(Observation("", n, ts[i] * t_scale, xs[i]))
+    est = out.belief.mean.reshape(-1, 3)
+    return np.abs(est[:, 0] - sc.theta[1:, 0]) / sc.theta[1:, 0]
+
+
+def test_observations_at_0_1_s_estimate_as_well_as_at_the_knot_period():
+    """One episode observed every 0.15 s (the knots) and every 0.1 s: with t used, the desired
+    speed is estimated as well from either; taking the 0.1 s samples as knots (t ignored) is not."""
+    sc = make_scenario("merging", 2, 3)
+    ts, xs = _fine_episode(sc, 4.5)
+    at_knots = _estimate_from(sc, ts, xs, 3)
+    at_tenth = _estimate_from(sc, ts, xs, 2)
+    mistimed = _estimate_from(sc, ts, xs, 2, t_scale=1.5)  # each 0.1 s sample stamped as a knot later
+    assert at_knots.max() < 0.05  # the knot-period estimate itself is good
+    assert at_tenth.max() <= max(1.5 * at_knots.max(), 0.01)
+    assert mistimed.max() > 3 * at_tenth.max()  # the check above can fail: timing matters
+
+
+def test_an_observation_whose_time_does_not_advance_is_refused_and_changes_nothing():
+    import pytest
+
+    from lucidgames.protocol.messages import Observation
+    from lucidgames.services.coordinator import CoordinatorCore
+
+    sc = make_scenario("overtaking", 2, 0)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None)
+    core.step(Observation("", 0, 1.0, sc.x0))
+    for t in (1.0, 0.5):
+        with pytest.raises(ValueError, match="is not after the previous observation's 1.0 s"):
+            core.step(Observation("", 1, t, sc.x0))
+    assert core.prev_step == 0 and core.prev_t == 1.0
+    core.step(Observation("", 1, 1.1, sc.x0))  # a later one is taken
+    assert core.prev_t == 1.1

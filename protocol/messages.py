@@ -341,10 +341,16 @@ class Observation:
     step: int
     t: float
     x: np.ndarray
+    # the scene starts anew with this observation: belief, plans and step and time counters
+    reset: bool = False
 
 
 def encode_observation(o: Observation) -> bytes:
-    return pack({"v": PROTOCOL_VERSION, "kind": "observation", "scene": o.scene, "step": o.step, "t": o.t, "x": np.asarray(o.x, float)})
+    msg = {"v": PROTOCOL_VERSION, "kind": "observation", "scene": o.scene, "step": o.step, "t": o.t,
+           "x": np.asarray(o.x, float)}
+    if o.reset:
+        msg["reset"] = True
+    return pack(msg)
 
 
 def decode_observation(data: bytes, players: int | None = None) -> Observation:
@@ -358,7 +364,8 @@ def decode_observation(data: bytes, players: int | None = None) -> Observation:
     if not np.isfinite(t):
         raise DecodeError("observation.t: not finite")
     x = _array(msg, "x", "observation", (players, 4))
-    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x)
+    reset = _field(msg, "reset", bool, "observation", optional=True) or False
+    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x, reset)
 
 
 @dataclass(frozen=True)

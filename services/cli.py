@@ -256,7 +256,7 @@ def cmd_evaluate(a) -> int:
 def cmd_traffic(a) -> int:
     from .sumo_traffic import make_traffic
 
-    paths = make_traffic(a.kind, a.scenes, a.out, a.seed)
+    paths = make_traffic(a.kind, a.scenes, a.out, a.seed, lanes=a.lanes, lane_width=a.lane_width)
     print(json.dumps({"logs": len(paths), "out": a.out, "scene_file": f"{a.out}/scene.toml"}))
     return 0 if paths else 1
 
@@ -396,6 +396,8 @@ def _study_parsers(sub) -> None:
     t.add_argument("kind", choices=("highway", "onramp"))
     t.add_argument("--scenes", type=int, default=20)
     t.add_argument("--seed", type=int, default=1)
+    t.add_argument("--lanes", type=int, default=3, help="through lanes")
+    t.add_argument("--lane-width", type=float, default=3.5, help="[m]")
     t.add_argument("--out", required=True, metavar="DIR")
     t.set_defaults(func=cmd_traffic)
 

@@ -85,6 +85,9 @@ class CoordinatorCore:
         for name, v in (("stuck_steps", stuck_steps), ("reselect_steps", reselect_steps)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}: need an integer >= 0, got {v!r}")
+        self._args = dict(spec=spec, robot_theta=robot_theta, method=method, solve_batch=solve_batch,
+                          theta_true=theta_true, estimator=estimator, solver=solver, stuck_steps=stuck_steps,
+                          reselect_steps=reselect_steps, initial=initial)
         self.spec, self.method, self.solve_batch, self.solver = spec, method, solve_batch, solver
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
@@ -106,6 +109,10 @@ class CoordinatorCore:
     @property
     def estimates(self) -> bool:
         return self.strategy.estimates
+
+    def fresh(self) -> "CoordinatorCore":
+        """A core as this one was built: a scene reset, without a restart."""
+        return CoordinatorCore(**self._args)
 
     def reselect_due(self) -> bool:
         n = self.steps_planned

@@ -69,6 +69,8 @@ class CoordinatorService:
             if obs.scene != self.scene:
                 raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
             step = obs.step
+            if obs.reset:
+                self.core = self.core.fresh()
             out = self.core.step(obs)
         except (DecodeError, ValueError) as exc:
             self._error(str(exc), step)

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-LANE_W = 3.5  # [m]
 LIMIT = 33.33  # [m/s] the network's speed limit
 KINDS = ("highway", "onramp")
 
@@ -26,11 +25,12 @@ KINDS = ("highway", "onramp")
 @dataclass(frozen=True)
 class Road:
     lanes: int
+    width: float  # [m] of a lane
     length: float  # [m] of the main road
     ramp: tuple[float, float] | None  # (x where the acceleration lane starts, where it has closed)
 
 
-ROADS = {"highway": Road(3, 2500.0, None), "onramp": Road(3, 2500.0, (1000.0, 1200.0))}
+RAMP = (1000.0, 1200.0)
 
 
 def _sumo_bin(name: str) -> str:
@@ -55,7 +55,7 @@ def _network(road: Road, d: str) -> str:
         f.write("<nodes>\n" + "".join(f'  <node id="{i}" x="{x}" y="{y}"/>\n' for i, x, y in nodes) + "</nodes>\n")
     with open(os.path.join(d, "n.edg.xml"), "w") as f:
         f.write("<edges>\n" + "".join(
-            f'  <edge id="{i}" from="{a}" to="{b}" numLanes="{k}" speed="{LIMIT}" width="{LANE_W}"/>\n'
+            f'  <edge id="{i}" from="{a}" to="{b}" numLanes="{k}" speed="{LIMIT}" width="{road.width}"/>\n'
             for i, a, b, k in edges) + "</edges>\n")
     con = ""
     if road.ramp is not None:
@@ -114,7 +114,7 @@ def _tracks(fcd: str, vr: str, road: Road) -> tuple[dict, dict]:
         desired[v.get("id")] = float(v.get("speedFactor", "1")) * LIMIT
     sizes = {"truck": (12.0, 2.5)}
     tracks: dict = {}
-    y_right = -road.lanes * LANE_W
+    y_right = -road.lanes * road.width
     for ts in ET.parse(fcd).getroot().iter("timestep"):
         t = float(ts.get("time"))
         for v in ts.iter("vehicle"):
@@ -166,19 +166,26 @@ def _scenes(tracks: dict, desired: dict, n: int, span_s: float, reach_m: float, 
     return out
 
 
-SCENE_FILES = {
-    "highway": "[road]\nlanes = 3\nlane_width = 3.5\nspeed_limit = 33.33\n\n[vehicles]\nradius = 1.2\n",
-    "onramp": ("[road]\nlanes = 3\nlane_width = 3.5\nspeed_limit = 33.33\n\n[road.acceleration_lane]\n"
-               "x_start = 1000.0\nx_end = 1200.0\ntaper = 60.0\n\n[vehicles]\nradius = 1.2\n\n"
-               "[game]\nrecovery_knots = 10   # SUMO's lane ends square, ours tapers: a car may start past our edge\n"),
-}
+def scene_text(kind: str, road: Road) -> str:
+    """The scene file of a generated road."""
+    text = (f"# The road of the SUMO {kind} logs beside this file.\n[road]\nlanes = {road.lanes}\n"
+            f"lane_width = {road.width}\nspeed_limit = {LIMIT}\n")
+    if road.ramp is not None:
+        text += (f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {road.ramp[1]}\ntaper = 60.0\n")
+    text += "\n[vehicles]\nradius = 1.2\n"
+    if road.ramp is not None:
+        text += "\n[game]\nrecovery_knots = 10   # SUMO's lane ends square, ours tapers: a car may start past our edge\n"
+    return text
 
 
-def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float = 12.0) -> list[str]:
+def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float = 12.0, lanes: int = 3,
+                 lane_width: float = 3.5) -> list[str]:
     """Write `scenes` CSV logs and `scene.toml` into out; returns the CSV paths."""
     if kind not in KINDS:
         raise ValueError(f"traffic: unknown kind {kind!r}; choose one of {list(KINDS)}")
-    road = ROADS[kind]
+    if not (1 <= lanes <= 6 and 2.5 <= lane_width <= 5.0):
+        raise ValueError("traffic: need 1 to 6 lanes of 2.5 to 5 m")
+    road = Road(lanes, lane_width, 2500.0, RAMP if kind == "onramp" else None)
     os.makedirs(out, exist_ok=True)
     with tempfile.TemporaryDirectory() as d:
         net = _network(road, d)
@@ -196,5 +203,5 @@ def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float 
                 w.writerow([r[0], r[1], *(round(v, 4) for v in r[2:])])
         paths.append(p)
     with open(os.path.join(out, "scene.toml"), "w") as f:
-        f.write(f"# The road of the SUMO {kind} logs beside this file.\n" + SCENE_FILES[kind])
+        f.write(scene_text(kind, road))
     return paths

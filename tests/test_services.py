@@ -199,3 +199,26 @@ def test_a_refused_step_ends_the_simulators_wait_at_once():
             svc.close()
     assert sim.missed_controls == 2 and svc.errors == 2
     assert waited < TIMEOUT_S  # not one control timeout was waited out
+
+
+def test_a_scene_is_reset_by_an_observation_that_says_so_and_not_otherwise():
+    """Replaying scene after scene into one coordinator: an observation with `reset` starts the
+    scene anew (step and time counters, belief, plans); the same observation without it is refused."""
+    sc = make_scenario("overtaking", 2, 0)
+    with _prior_service(sc) as (s, ns, svc, errors, controls, start):
+        start()
+        deadline = time.monotonic() + TIMEOUT_S
+
+        def send(obs, n_controls, n_errors):
+            s.put(keys.observation(ns, "demo"), encode_observation(obs))
+            while time.monotonic() < deadline and (len(controls) < n_controls or len(errors) < n_errors):
+                time.sleep(0.02)
+
+        send(Observation("demo", 0, 0.0, sc.x0), 1, 0)
+        send(Observation("demo", 1, 0.15, sc.x0), 2, 0)
+        first_core = svc.core
+        send(Observation("demo", 0, 0.0, sc.x0), 2, 1)  # back in time, no reset: refused
+        send(Observation("demo", 0, 0.0, sc.x0, reset=True), 3, 1)
+    assert [c.step for c in controls] == [0, 1, 0]
+    assert len(errors) == 1 and "is not after" in errors[0]["error"]
+    assert svc.core is not first_core and svc.core.prev_step == 0 and svc.core.steps_planned == 1

@@ -20,6 +20,7 @@ from .codec import DecodeError, looks_like_json, pack, unpack, unpack_json
 PROTOCOL_VERSION = 1
 BELIEF_SCHEMA = "lucidgames.belief/1"
 STATUS_SCHEMA = "lucidgames.status/1"
+MAX_ID_CHARS = 64  # a vehicle id's length at most
 # a worker's error reply to a solve request it cannot decode starts with this; any other
 # error reply on a solve key (a timeout, say) did not come from a worker's judgement
 REFUSAL_PREFIX = "bad solve request: "
@@ -343,6 +344,7 @@ class Observation:
     x: np.ndarray
     # the scene starts anew with this observation: belief, plans and step and time counters
     reset: bool = False
+    ids: tuple[str, ...] | None = None  # (M,) the vehicles' ids, row by row; None: the rows are fixed
 
 
 def encode_observation(o: Observation) -> bytes:
@@ -350,6 +352,8 @@ def encode_observation(o: Observation) -> bytes:
            "x": np.asarray(o.x, float)}
     if o.reset:
         msg["reset"] = True
+    if o.ids is not None:
+        msg["ids"] = list(o.ids)
     return pack(msg)
 
 
@@ -365,7 +369,14 @@ def decode_observation(data: bytes, players: int | None = None) -> Observation:
         raise DecodeError("observation.t: not finite")
     x = _array(msg, "x", "observation", (players, 4))
     reset = _field(msg, "reset", bool, "observation", optional=True) or False
-    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x, reset)
+    ids = _field(msg, "ids", list, "observation", optional=True)
+    if ids is not None:
+        if len(ids) != x.shape[0] or any(not isinstance(i, str) or not 0 < len(i) <= MAX_ID_CHARS for i in ids):
+            raise DecodeError(f"observation.ids: need one id (a string of 1 to {MAX_ID_CHARS} characters) per row of x")
+        if len(set(ids)) != len(ids):
+            raise DecodeError("observation.ids: an id appears twice")
+        ids = tuple(ids)
+    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x, reset, ids)
 
 
 @dataclass(frozen=True)
@@ -398,11 +409,11 @@ def encode_prediction(scene: str, step: int, t: float, X_mean: np.ndarray, X_sig
                  "ellipse_shapes": ellipse_shapes})
 
 
-def belief_map(scene: str, step: int, t: float, agents: list[int], param_names: list[str],
+def belief_map(scene: str, step: int, t: float, agents: list, param_names: list[str],
                mean: np.ndarray, cov: np.ndarray) -> dict:
     """The belief as plain values only, so any MessagePack (or JSON) client reads it."""
     return {"schema": BELIEF_SCHEMA, "scene": scene, "step": int(step), "t": float(t),
-            "agents": [int(a) for a in agents], "param_names": list(param_names),
+            "agents": [a if isinstance(a, str) else int(a) for a in agents], "param_names": list(param_names),
             "mean": [float(v) for v in mean], "cov": [[float(v) for v in row] for row in cov]}
 
 
@@ -425,11 +436,15 @@ class StepStatus:
     skipped_observations: int  # so far: valid observations passed over for a newer one
     refused_observations: int  # so far
     step_time_s: float
+    in_game: tuple[str, ...] = ()  # tracked vehicles' ids in the game, the robot first
+    out_of_game: tuple[tuple[str, str], ...] = ()  # (id, why) of the others, predicted at constant velocity
 
 
 def status_map(s: StepStatus) -> dict:
     d = {f.name: getattr(s, f.name) for f in fields(s)}
     d["inflated"] = [int(a) for a in s.inflated]
+    d["in_game"] = list(s.in_game)
+    d["out_of_game"] = {vid: why for vid, why in s.out_of_game}
     return {"schema": STATUS_SCHEMA, **d}
 
 

@@ -147,23 +147,21 @@ def cmd_coordinator(a) -> int:
 
     from .coordinator import CoordinatorCore
     from .coordinator_service import CoordinatorService
-    import numpy as np
-
     from .dispatch import Dispatcher
     from .scenarios import make_scenario
     from .scene import load_scene
+    from .tracking import TrackedCoordinator
 
-    if a.scene_file:
-        scene = load_scene(a.scene_file)
-        if a.method == "oracle":
-            raise ValueError("method oracle needs the true parameters, which a scene file does not have")
-        # the robot's objective and the prior come from the first observation (scene.initial)
-        spec, robot, kw = scene.spec(), np.zeros(3), {"estimator": scene.estimator, "initial": scene.initial}
-    else:
-        sc = make_scenario(a.scenario, a.players, a.seed)
-        spec, robot, kw = sc.spec, sc.theta[0], {"theta_true": sc.theta}
+    scene = load_scene(a.scene_file) if a.scene_file else None
+    if scene is not None and a.method == "oracle":
+        raise ValueError("method oracle needs the true parameters, which a scene file does not have")
     with zenoh.open(config_from_args(a, host=True)) as session, Dispatcher(session, a.namespace) as disp:
-        core = CoordinatorCore(spec, robot, a.method, disp.solve, **kw)
+        if scene is not None:
+            # vehicles known by id, the game around the robot; objectives and prior from what is observed
+            core = TrackedCoordinator(scene, a.method, disp.solve)
+        else:
+            sc = make_scenario(a.scenario, a.players, a.seed)
+            core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta)
         service = CoordinatorService(session, a.namespace, a.scene, core,
                                      on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True))
         stop = threading.Event()

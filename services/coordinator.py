@@ -69,6 +69,8 @@ class StepOutput:
     reselected: bool = False
     update: str = ""  # the measurement update: "done", or why there was none
     inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
+    in_game: tuple[str, ...] = ()  # tracked vehicles: the ids of the game's rows
+    out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
 
 
 class CoordinatorCore:
@@ -109,6 +111,19 @@ class CoordinatorCore:
     @property
     def estimates(self) -> bool:
         return self.strategy.estimates
+
+    @property
+    def players(self) -> int:
+        """The rows an observation must have."""
+        return self.spec.n_players
+
+    def belief_view(self) -> tuple[list, list[str], np.ndarray, np.ndarray]:
+        """(agents, parameter names, mean (q,), covariance (q, q)) as served to clients; the
+        oracle's are the true parameters, known exactly."""
+        space = self.est.space
+        if self.method == "oracle":
+            return space.agents, space.names, self.theta_true[1:].ravel(), np.zeros((space.q, space.q))
+        return space.agents, space.names, self.belief.mean, self.belief.cov
 
     def fresh(self) -> "CoordinatorCore":
         """A core as this one was built: a scene reset, without a restart."""

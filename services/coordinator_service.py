@@ -18,13 +18,11 @@ from lucidgames.protocol.messages import (Control, StepStatus, belief_map, decod
 from lucidgames.protocol.session import direct_callback
 
 from .coordinator import CoordinatorCore, StepOutput
-from .estimator import Belief
 
 
 def belief_snapshot(core: CoordinatorCore, scene: str, out: StepOutput | None) -> dict:
-    b = core.belief if core.method != "oracle" else Belief(core.theta_true[1:].ravel(), np.zeros((core.est.space.q,) * 2))
-    return belief_map(scene, -1 if out is None else out.step, 0.0 if out is None else out.t,
-                      core.est.space.agents, core.est.space.names, b.mean, b.cov)
+    agents, names, mean, cov = core.belief_view()
+    return belief_map(scene, -1 if out is None else out.step, 0.0 if out is None else out.t, agents, names, mean, cov)
 
 
 class CoordinatorService:
@@ -65,7 +63,7 @@ class CoordinatorService:
     def handle(self, payload: bytes) -> StepOutput | None:
         step = None
         try:
-            obs = decode_observation(payload, self.core.spec.n_players)
+            obs = decode_observation(payload, self.core.players)
             if obs.scene != self.scene:
                 raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
             step = obs.step
@@ -97,9 +95,10 @@ class CoordinatorService:
     def _status(self, out: StepOutput) -> StepStatus:
         fallback = ("constant velocity" if out.stuck_fallback else
                     "robust without ellipses" if out.robust_fallback else "")
-        return StepStatus(self.scene, int(out.step), float(out.t), self.core.spec.n_players, int(out.games),
+        return StepStatus(self.scene, int(out.step), float(out.t), int(out.prediction.shape[0]), int(out.games),
                           int(out.failed), int(out.redispatched), out.update, tuple(out.inflated), str(out.plan_status),
-                          fallback, bool(out.reselected), self.skipped, self.errors, float(out.step_time_s))
+                          fallback, bool(out.reselected), self.skipped, self.errors, float(out.step_time_s),
+                          out.in_game, out.out_of_game)
 
     def newest(self, first: bytes) -> bytes | None:
         """`first` and whatever queued behind it while a step ran: a source that publishes
@@ -117,7 +116,7 @@ class CoordinatorService:
         best, best_step, valid = None, None, 0
         for payload in pending:
             try:
-                obs = decode_observation(payload, self.core.spec.n_players)
+                obs = decode_observation(payload, self.core.players)
                 if obs.scene != self.scene:
                     raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
             except (DecodeError, ValueError) as exc:

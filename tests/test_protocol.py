@@ -1,4 +1,6 @@
 import dataclasses
+
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -171,3 +173,14 @@ def test_a_result_carries_its_potential_and_a_peer_without_it_reads_as_nan():
     msg["results"][0]["potential"] = "low"
     with pytest.raises(DecodeError, match="potential: expected a number"):
         decode_solve_reply(codec.pack(msg))
+
+
+@pytest.mark.parametrize("ids, message", [
+    (["a"], "one id"), (["a", 3], "one id"), (["a", "a"], "appears twice"), (["a", "x" * 65], "one id"),
+])
+def test_observation_ids_are_one_distinct_string_per_row(ids, message):
+    msg = {"v": 1, "kind": "observation", "scene": "s", "step": 0, "t": 0.0, "x": [[0, 0, 0, 1], [5, 0, 0, 1]], "ids": ids}
+    with pytest.raises(DecodeError, match=message):
+        decode_observation(msgpack.packb(msg))
+    msg["ids"] = ["ego", "car 7"]
+    assert decode_observation(msgpack.packb(msg)).ids == ("ego", "car 7")

@@ -147,3 +147,41 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_tracked_vehicles_come_and_go_and_the_game_holds_the_robot_and_its_nearest():
+    from lucidgames.protocol.messages import GameResult, Observation
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.tracking import TrackedCoordinator
+    from lucidgames.workers.sqp import solve_game
+
+    def solve_batch(jobs):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    scene = parse_scene({"road": {"lanes": 3, "lane_width": 3.5}, "robot": {"id": "ego"}, "game": {"players": 3}})
+    tc = TrackedCoordinator(scene, "lucidgames", solve_batch, drop_after_s=0.5)
+    cars = {"ego": [0.0, 5.25, 0.0, 25.0], "a": [15.0, 1.75, 0.0, 24.0], "b": [-20.0, 8.75, 0.0, 27.0],
+            "far": [200.0, 5.25, 0.0, 30.0], "ditch": [5.0, -6.0, 0.0, 0.0]}
+    seen = []
+    for k in range(12):
+        t = 0.15 * k
+        now = {vid: s for vid, s in cars.items() if not (vid == "a" and k >= 6)}  # a leaves at step 6
+        if k >= 3:
+            now["c"] = [8.0 + 26.0 * (t - 0.45), 5.25 + 3.5, 0.0, 26.0]  # c enters at step 3, close by
+        ids = tuple(now)
+        x = np.array([[s[0] + s[3] * t if vid != "c" else s[0], *s[1:]] for vid, s in now.items()])
+        out = tc.step(Observation("demo", k, t, x, ids=ids))
+        seen.append((out.in_game, dict(out.out_of_game)))
+        assert np.all(np.isfinite(out.u)) and out.prediction.shape[0] == len(out.in_game)
+    assert seen[0][0] == ("ego", "a", "b")  # the two nearest on the road
+    assert seen[0][1] == {"far": "beyond the game's 3 vehicles", "ditch": "off the described road"}
+    assert "c" in seen[3][0] and "a" not in seen[6][0]
+    ids, names, mean, cov = tc.belief_view()
+    # a was forgotten 0.5 s after it left; the vehicles never in the game have no estimate
+    assert ids == ["b", "c"]
+    assert names[:3] == [f"{ids[0]}.speed", f"{ids[0]}.lane", f"{ids[0]}.aggressiveness"]
+    assert mean.shape == (3 * len(ids),) and np.all(np.linalg.eigvalsh(cov) >= 0)
+    with pytest.raises(ValueError, match="the robot 'ego' is not among"):
+        tc.step(Observation("demo", 12, 1.8, np.zeros((1, 4)), ids=("zz",)))

@@ -1,0 +1,131 @@
+"""Tracked vehicles on a user's scene: vehicles known by id come and go; the game holds the
+robot and its nearest vehicles on the road.
+
+Each step the game's vehicles are chosen again: the robot, and the `players - 1` others nearest
+to it among those on the described road. While the choice stays the same one coordinator core
+carries on; when it changes a new core starts from what is known of each chosen vehicle (its
+belief so far, or the prior from its first observation), and its first step measures nothing.
+The belief is kept per id; a vehicle unseen for `drop_after_s` is forgotten. Vehicles left out
+of the game are reported with the reason and predicted at constant velocity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from lucidgames.protocol.messages import Observation
+
+from .coordinator import BatchSolver, CoordinatorCore, StepOutput
+from .estimator import Belief, ParameterSpace
+from .scene import SceneConfig
+
+DROP_AFTER_S = 1.0  # [s] a vehicle unseen this long is forgotten
+OFF_ROAD_M = 1.0  # [m] past an edge (beyond the radius) a vehicle is not on the described road
+
+
+class TrackedCoordinator:
+    """A coordinator over vehicles known by id (observations with `ids`, or rows by position)."""
+
+    players = None  # an observation may have any number of rows
+
+    def __init__(self, scene: SceneConfig, method: str, solve_batch: BatchSolver, drop_after_s: float = DROP_AFTER_S):
+        if method == "oracle":
+            raise ValueError("method oracle needs the true parameters, which tracked traffic does not have")
+        self.scene, self.method, self.solve_batch, self.drop_after_s = scene, method, solve_batch, drop_after_s
+        self.store: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # id -> (mean (3,), cov (3, 3))
+        self.last_seen: dict[str, float] = {}
+        self.core: CoordinatorCore | None = None
+        self.core_ids: tuple[str, ...] = ()
+        self.prev_step, self.prev_t = -1, None
+        self.robot_theta: np.ndarray | None = None
+
+    def fresh(self) -> "TrackedCoordinator":
+        return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s)
+
+    def step(self, obs: Observation) -> StepOutput:
+        if obs.step <= self.prev_step:
+            raise ValueError(f"observation: step {obs.step} is not after {self.prev_step}")
+        if self.prev_t is not None and not obs.t > self.prev_t:
+            raise ValueError(f"observation: t {obs.t} s is not after the previous observation's {self.prev_t} s")
+        ids = obs.ids if obs.ids is not None else tuple(str(i) for i in range(len(obs.x)))
+        robot = self.scene.robot.id if self.scene.robot.id is not None else ids[0]
+        if robot not in ids:
+            raise ValueError(f"observation: the robot {robot!r} is not among the vehicles {list(ids)[:8]}")
+        x = {vid: np.asarray(row, float) for vid, row in zip(ids, obs.x)}
+        chosen, left_out = self._choose(robot, x)
+        if self.core is None or set(chosen) != set(self.core_ids):
+            self._start_core(chosen if self.core is None else self._keep_order(chosen))
+        rows = np.stack([x[vid] for vid in self.core_ids])
+        out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
+        self._remember(obs.t, ids)
+        self.prev_step, self.prev_t = obs.step, obs.t
+        return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out))
+
+    def _choose(self, robot: str, x: dict) -> tuple[tuple[str, ...], list[tuple[str, str]]]:
+        """The robot and its nearest vehicles on the road; the others with why they are left out."""
+        road, r = self.scene.road, self.scene.radius
+        on, left_out = [], []
+        for vid, s in x.items():
+            if vid == robot:
+                continue
+            low = float(road.lower(np.array([s[0]]))[0][0])
+            if s[1] - r < low - OFF_ROAD_M or s[1] + r > road.y_max + OFF_ROAD_M:
+                left_out.append((vid, "off the described road"))
+            else:
+                on.append((float(np.linalg.norm(s[:2] - x[robot][:2])), vid))
+        on.sort()
+        k = self.scene.players - 1
+        left_out += [(vid, f"beyond the game's {self.scene.players} vehicles") for _, vid in on[k:]]
+        return (robot, *[vid for _, vid in on[:k]]), left_out
+
+    def _keep_order(self, chosen: tuple[str, ...]) -> tuple[str, ...]:
+        """The vehicles still chosen in the order they had, the new ones after them."""
+        kept = [v for v in self.core_ids if v in chosen]
+        return tuple(kept + [v for v in chosen if v not in kept])
+
+    def _start_core(self, chosen: tuple[str, ...]) -> None:
+        scene = self.scene
+        spec = scene.spec(len(chosen))
+        # with nobody else in the game there is nothing to estimate: the robot plans alone
+        method = self.method if len(chosen) > 1 else "prior"
+        self.core = CoordinatorCore(spec, np.zeros(3), method, self.solve_batch, estimator=scene.estimator,
+                                    initial=self._initial)
+        self.core_ids = chosen
+
+    def _initial(self, x: np.ndarray, space: ParameterSpace) -> tuple[np.ndarray, Belief]:
+        """The robot's objective (kept from its first observation on) and each chosen vehicle's
+        belief so far, or its prior from this first observation; no correlation between them."""
+        robot, prior = self.scene.initial(x, space)
+        if self.robot_theta is None:
+            self.robot_theta = robot
+        mean, cov = prior.mean.copy(), prior.cov.copy()
+        for k, vid in enumerate(self.core_ids[1:]):
+            if vid in self.store:
+                b = slice(3 * k, 3 * k + 3)
+                mean[b], cov[b, :] = self.store[vid][0], 0.0
+                cov[:, b] = 0.0
+                cov[b, b] = self.store[vid][1]
+        return self.robot_theta, Belief(space.project(mean), cov)
+
+    def _remember(self, t: float, seen: tuple[str, ...]) -> None:
+        if self.core.estimates or self.core.method == "prior":
+            b = self.core.belief
+            for k, vid in enumerate(self.core_ids[1:]):
+                self.store[vid] = (b.mean[3 * k: 3 * k + 3].copy(), b.cov[3 * k: 3 * k + 3, 3 * k: 3 * k + 3].copy())
+        for vid in seen:
+            self.last_seen[vid] = t
+        for vid in [v for v, ts in self.last_seen.items() if t - ts > self.drop_after_s]:
+            self.last_seen.pop(vid)
+            self.store.pop(vid, None)
+
+    def belief_view(self) -> tuple[list, list[str], np.ndarray, np.ndarray]:
+        """Every tracked vehicle's belief by id (no correlation between vehicles is served)."""
+        ids = sorted(self.store)
+        names = [f"{vid}.{n}" for vid in ids for n in ("speed", "lane", "aggressiveness")]
+        mean = np.concatenate([self.store[v][0] for v in ids]) if ids else np.zeros(0)
+        cov = np.zeros((3 * len(ids), 3 * len(ids)))
+        for k, vid in enumerate(ids):
+            cov[3 * k: 3 * k + 3, 3 * k: 3 * k + 3] = self.store[vid][1]
+        return ids, names, mean, cov

@@ -8,40 +8,39 @@ do not depend on the machine's speed. A log is resampled at the scene's knot per
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from lucidgames.protocol.messages import Observation
 
-from .coordinator import CoordinatorCore
 from .episode import Infrastructure, run_lockstep
 from .planner import constant_velocity_predictions
-from .replay_log import Selection, log_files, read_log, select
+from .replay_log import Recording, log_files, read_log, record
 from .scene import SceneConfig, load_scene
+from .tracking import TrackedCoordinator
 
 
 class LogWorld:
-    """A recorded selection with the simulator's world interface; `advance` ignores the control."""
+    """A recording with the simulator's world interface; `advance` ignores the control."""
 
-    def __init__(self, sel: Selection, spec):
-        self.sel, self.spec = sel, spec
+    def __init__(self, rec: Recording, radius: float):
+        self.rec, self.radius = rec, radius
         self.step_index = 0
 
     @property
     def x(self) -> np.ndarray:
-        return self.sel.X[self.step_index]
+        return self.rec.x[self.step_index]
 
     @property
     def t(self) -> float:
-        return float(self.sel.t[self.step_index])
+        return float(self.rec.t[self.step_index])
 
     def observe(self) -> Observation:
-        return Observation("", self.step_index, self.t, self.x.copy())
+        return Observation("", self.step_index, self.t, self.x.copy(), ids=self.rec.ids[self.step_index])
 
     def clearance(self) -> float:
-        r = np.asarray(self.spec.radii)
-        d = np.linalg.norm(self.x[1:, :2] - self.x[0, :2], axis=-1) - r[1:] - r[0]
+        d = np.linalg.norm(self.x[1:, :2] - self.x[0, :2], axis=-1) - 2.0 * self.radius
         return float(np.min(d, initial=np.inf))
 
     def agent_clearance(self) -> float:
@@ -66,52 +65,49 @@ class ReplayConfig:
 
 @dataclass
 class SceneScore:
-    """One replayed selection: per step and vehicle, the ADE [m] of the method and of constant
-    velocity (NaN where the logged future does not cover the horizon)."""
+    """One replayed log: per step, the ADE [m] of the method and of constant velocity for each
+    vehicle in the game (other than the robot) whose logged future covers the horizon."""
 
-    selection: Selection
-    ade: np.ndarray  # (T, A)
-    ade_cv: np.ndarray  # (T, A)
+    recording: Recording
+    ade: list[list[float]]
+    ade_cv: list[list[float]]
     step_ms: list[float]
     games: int
     failed: int
-    speed_error_final: np.ndarray  # (A,) relative, NaN without ground truth
+    vehicles: int  # distinct vehicles that were in the game at some step
+    speed_error_final: list[float]  # relative, of the vehicles whose desired speed the log has
 
 
-def score(sel: Selection, predictions: list[np.ndarray], n_knots: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(ADE of the predictions, ADE of constant velocity), each (T, A): the mean over knots
-    1..N-1 of the position error against the log, for every step whose future is logged."""
-    T, M = sel.X.shape[:2]
-    ade, cv = np.full((T, M - 1), np.nan), np.full((T, M - 1), np.nan)
-    for k, pred in enumerate(predictions):
-        if k + n_knots - 1 >= T:
-            break
-        future = sel.X[k + 1: k + n_knots, 1:, :2].transpose(1, 0, 2)  # (A, N-1, 2)
-        ade[k] = np.mean(np.linalg.norm(pred[1:, 1:, :2] - future, axis=-1), axis=1)
-        straight = constant_velocity_predictions(sel.X[k, 1:], n_knots, dt)
-        cv[k] = np.mean(np.linalg.norm(straight[:, 1:, :2] - future, axis=-1), axis=1)
+def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[list[float]], list[list[float]]]:
+    """(ADE of the predictions, ADE of constant velocity) per step: the mean over knots 1..N-1
+    of the position error against the log, for the same vehicles and times."""
+    ade, cv = [], []
+    for k, out in enumerate(outputs):
+        a, c = [], []
+        if k + n_knots - 1 < len(rec.t):
+            for row, vid in enumerate(out.in_game[1:], start=1):
+                future = [rec.state(k + j, vid) for j in range(1, n_knots)]
+                if any(f is None for f in future):
+                    continue
+                future = np.stack(future)[:, :2]
+                a.append(float(np.mean(np.linalg.norm(out.prediction[row, 1:, :2] - future, axis=-1))))
+                straight = constant_velocity_predictions(rec.state(k, vid)[None], n_knots, dt)[0, 1:, :2]
+                c.append(float(np.mean(np.linalg.norm(straight - future, axis=-1))))
+        ade.append(a)
+        cv.append(c)
     return ade, cv
 
 
-def replay_selection(infra: Infrastructure, scene: SceneConfig, sel: Selection, method: str, name: str) -> SceneScore:
-    spec = scene.spec(len(sel.ids))
+def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, method: str, name: str) -> SceneScore:
     outputs, reports = [], []
-
-    def solve_batch(jobs):
-        rep = infra.dispatcher.solve(jobs)
-        reports.append(rep)
-        return rep
-
-    core = CoordinatorCore(spec, np.zeros(3), method, solve_batch, estimator=scene.estimator, initial=scene.initial)
-    run_lockstep(infra.session, infra.namespace, name, core, LogWorld(sel, spec), len(sel.t) - 1, outputs.append)
-    ade, cv = score(sel, [o.prediction for o in outputs], spec.n_knots, spec.dt)
-    speed_err = np.full(len(sel.ids) - 1, np.nan)
-    if outputs and outputs[-1].belief is not None:
-        est = outputs[-1].belief.mean.reshape(-1, 3)[:, 0]
-        truth = sel.desired_speed[1:]
-        speed_err = np.abs(est - truth) / np.abs(truth)
-    return SceneScore(sel, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
-                      sum(o.failed for o in outputs), speed_err)
+    tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve)
+    run_lockstep(infra.session, infra.namespace, name, tc, LogWorld(rec, scene.radius), len(rec.t) - 1, outputs.append)
+    ade, cv = score(rec, outputs, scene.n_knots, scene.dt)
+    errs = [abs(tc.store[v][0][0] - rec.desired_speed[v]) / rec.desired_speed[v]
+            for v in tc.store if v in rec.desired_speed and rec.desired_speed[v] > 0]
+    in_game = {v for o in outputs for v in o.in_game[1:]}
+    return SceneScore(rec, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
+                      sum(o.failed for o in outputs), len(in_game), errs)
 
 
 def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]]:
@@ -123,11 +119,10 @@ def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]
             infra.require_workers()
         for i, f in enumerate(files):
             log = read_log(f)
-            robot = cfg.robot or scene.robot.id or log.first_id
-            sel = select(log, robot, scene.players, scene.dt)
-            if len(sel.t) < 2:
+            rec = record(log, cfg.robot or scene.robot.id or log.first_id, scene.dt)
+            if len(rec.t) < 2:
                 continue
-            scores.append(replay_selection(infra, scene, sel, cfg.method, f"replay-{i}"))
+            scores.append(replay_recording(infra, scene, rec, cfg.method, f"replay-{i}"))
             if progress:
                 progress(os.path.basename(f))
     return summarise(cfg, files, scores, scene), scores
@@ -139,21 +134,20 @@ def _stats(a: np.ndarray) -> dict:
 
 
 def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], scene: SceneConfig) -> dict:
-    ade = np.concatenate([s.ade.ravel() for s in scores]) if scores else np.zeros(0)
-    cv = np.concatenate([s.ade_cv.ravel() for s in scores]) if scores else np.zeros(0)
+    flat = lambda rows: np.array([v for r in rows for v in r], float)  # noqa: E731
+    ade = flat([r for s in scores for r in s.ade])
+    cv = flat([r for s in scores for r in s.ade_cv])
     steps = np.array([v for s in scores for v in s.step_ms])
-    T = max((len(s.selection.t) for s in scores), default=0)
+    T = max((len(s.ade) for s in scores), default=0)
     by_t = {"t": [round(k * scene.dt, 6) for k in range(T)], cfg.method: [], "constant-velocity": []}
     for k in range(T):
-        rows = [s for s in scores if k < len(s.selection.t)]
         for key, arr in ((cfg.method, "ade"), ("constant-velocity", "ade_cv")):
-            vals = np.concatenate([getattr(s, arr)[k] for s in rows]) if rows else np.zeros(0)
-            vals = vals[np.isfinite(vals)]
+            vals = flat([getattr(s, arr)[k] for s in scores if k < len(s.ade)])
             by_t[key].append(float(np.median(vals)) if vals.size else None)
-    speed = np.concatenate([s.speed_error_final for s in scores]) if scores else np.zeros(0)
+    speed = flat([s.speed_error_final for s in scores])
     return {
-        "replay": {"logs": len(files), "vehicles": int(sum(len(s.selection.ids) for s in scores)),
-                   "steps": int(steps.size), "scene": scene.name, "method": cfg.method},
+        "replay": {"logs": len(files), "vehicles": int(sum(s.vehicles for s in scores)), "steps": int(steps.size),
+                   "scored": int(ade.size), "scene": scene.name, "method": cfg.method},
         "ade_m": {cfg.method: _stats(ade), "constant-velocity": _stats(cv)},
         "ade_by_time": by_t,
         "desired_speed_rel_error_final": {"median": _stats(speed)["median"]},

@@ -1,4 +1,4 @@
-"""Recorded traffic logs: reading the CSV and choosing one game's vehicles from it.
+"""Recorded traffic logs: reading the CSV and resampling it as the robot's sensors would see it.
 
 CSV: a header, one row per vehicle per sample, columns `t` [s], `id`, `x`, `y` [m] (in the scene
 file's coordinates), `heading` [rad], `speed` [m/s]; optional `length`, `width` [m] and
@@ -47,15 +47,36 @@ class Log:
 
 
 @dataclass(frozen=True)
-class Selection:
-    """One game's vehicles over their common span, resampled at the scene's period:
-    ids (M,) with the robot first, t (T,) [s], X (T, M, 4)."""
+class Recording:
+    """A log resampled at the scene's period over the robot's span: at each time t[k] the ids of
+    the vehicles the log has then (the robot first) and their states."""
 
     log: str
-    ids: tuple[str, ...]
-    t: np.ndarray
-    X: np.ndarray
-    desired_speed: np.ndarray  # (M,) ground truth, NaN where the log has none
+    robot: str
+    t: np.ndarray  # (T,) [s]
+    ids: tuple[tuple[str, ...], ...]  # (T,) of (M_k,)
+    x: tuple[np.ndarray, ...]  # (T,) of (M_k, 4)
+    desired_speed: dict[str, float]  # the log's ground truth, where it has one
+
+    def state(self, k: int, vid: str) -> np.ndarray | None:
+        ids = self.ids[k]
+        return self.x[k][ids.index(vid)] if vid in ids else None
+
+
+def record(log: Log, robot: str, dt: float) -> Recording:
+    """Every vehicle of the log as the robot's sensors would see it every dt over its span."""
+    if robot not in log.tracks:
+        raise LogError(f"{log.name}: no vehicle {robot!r} (robot); ids: {sorted(log.tracks)[:10]}...")
+    ego = log.tracks[robot]
+    times = ego.t[0] + dt * np.arange(int(np.floor((ego.t[-1] - ego.t[0]) / dt + 1e-9)) + 1)
+    order = [robot] + sorted(v for v in log.tracks if v != robot)
+    ids, xs = [], []
+    for t in times:
+        here = [v for v in order if log.tracks[v].t[0] - 1e-9 <= t <= log.tracks[v].t[-1] + 1e-9]
+        ids.append(tuple(here))
+        xs.append(np.stack([log.tracks[v].at(np.array([t]))[0] for v in here]))
+    truth = {v: tr.desired_speed for v, tr in log.tracks.items() if tr.desired_speed is not None}
+    return Recording(log.name, robot, times, tuple(ids), tuple(xs), truth)
 
 
 def read_log(path: str) -> Log:
@@ -97,24 +118,3 @@ def log_files(path: str) -> list[str]:
             raise LogError(f"{path}: no .csv files")
         return files
     return [path]
-
-
-def select(log: Log, robot: str, players: int, dt: float, min_steps: int = 2) -> Selection:
-    """The robot and the players-1 vehicles nearest to it at its first sample that stay in the
-    log at least `min_steps` periods with it, over the span all of them are present."""
-    if robot not in log.tracks:
-        raise LogError(f"{log.name}: no vehicle {robot!r} (robot); ids: {sorted(log.tracks)[:10]}...")
-    ego = log.tracks[robot]
-    t0 = ego.t[0]
-    p0 = ego.x[0, :2]
-    others = []
-    for vid, tr in log.tracks.items():
-        if vid == robot or tr.t[0] > t0 + 1e-9 or tr.t[-1] < t0 + min_steps * dt:
-            continue
-        others.append((float(np.linalg.norm(tr.at(np.array([t0]))[0, :2] - p0)), vid))
-    chosen = [robot] + [vid for _, vid in sorted(others)[: players - 1]]
-    end = min(log.tracks[v].t[-1] for v in chosen)
-    times = t0 + dt * np.arange(int(np.floor((end - t0) / dt + 1e-9)) + 1)
-    X = np.stack([log.tracks[v].at(times) for v in chosen], 1)
-    ds = np.array([np.nan if log.tracks[v].desired_speed is None else log.tracks[v].desired_speed for v in chosen])
-    return Selection(log.name, tuple(chosen), times, X, ds)

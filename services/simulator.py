@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import queue
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import zenoh
@@ -176,7 +176,7 @@ class SimulatorService:
             if w.step_index == steps:
                 break
             self.session.put(keys.observation(self.ns, self.scene),
-                             encode_observation(Observation(self.scene, obs.step, obs.t, obs.x)))
+                             encode_observation(replace(obs, scene=self.scene)))
             c = self._wait_control(obs.step)
             if c is None:
                 self.missed_controls += 1

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lucidgames.services.replay import score
-from lucidgames.services.replay_log import LogError, read_log, select
+from lucidgames.services.replay_log import LogError, read_log, record
 from tests.zenoh_helpers import free_endpoint, unique_namespace
 
 DATA = pathlib.Path(__file__).resolve().parent / "data" / "sumo"
@@ -33,27 +33,43 @@ def _straight_log(tmp_path, dt=0.1, steps=60):
     return _write(tmp_path, rows)
 
 
-def test_a_selection_is_the_robot_and_its_nearest_resampled_at_the_knot_period(tmp_path):
+def test_a_recording_resamples_the_log_at_the_knot_period(tmp_path):
     log = read_log(_straight_log(tmp_path))
     assert log.first_id == "ego"
-    sel = select(log, "ego", 2, 0.15)
-    assert sel.ids == ("ego", "a")
-    np.testing.assert_allclose(np.diff(sel.t), 0.15)
+    rec = record(log, "ego", 0.15)
+    assert all(ids == ("ego", "a", "far") for ids in rec.ids)  # the robot first
+    np.testing.assert_allclose(np.diff(rec.t), 0.15)
     # interpolated between the 0.1 s samples: the exact straight line
-    np.testing.assert_allclose(sel.X[:, 1, 0], 10.0 + 25.0 * sel.t, atol=1e-9)
-    np.testing.assert_allclose(sel.desired_speed, [31.0, 26.0])
+    np.testing.assert_allclose([rec.state(k, "a")[0] for k in range(len(rec.t))], 10.0 + 25.0 * rec.t, atol=1e-9)
+    assert rec.desired_speed["a"] == 26.0
+
+
+def test_every_vehicle_of_the_log_is_recorded_while_it_is_there(tmp_path):
+    rows = [(round(0.1 * k, 6), vid, 30.0 * 0.1 * k + x0, 1.75, 0.0, 30.0, 31.0)
+            for k in range(30) for vid, x0 in (("ego", 0.0), ("late", 20.0)) if vid == "ego" or k >= 10]
+    rec = record(read_log(_write(tmp_path, rows)), "ego", 0.15)
+    assert rec.ids[0] == ("ego",) and all(ids == ("ego", "late") for t, ids in zip(rec.t, rec.ids) if t >= 1.0)
+    assert rec.state(0, "late") is None and rec.desired_speed == {"ego": 31.0, "late": 31.0}
 
 
 def test_constant_velocity_scores_zero_on_straight_traffic_and_a_wrong_prediction_its_error(tmp_path):
-    sel = select(read_log(_straight_log(tmp_path)), "ego", 2, 0.15)
+    from types import SimpleNamespace
+
+    rec = record(read_log(_straight_log(tmp_path)), "ego", 0.15)
     N = 21
-    truth = [sel.X[k: k + N].transpose(1, 0, 2) for k in range(len(sel.t) - N + 1)]  # (M, N, 4) each
-    off = [X + np.array([0.0, 0.5, 0.0, 0.0]) for X in truth]  # half a metre aside all along
-    ade, cv = score(sel, off, N, 0.15)
-    k = np.isfinite(ade[:, 0])
-    assert k.sum() == len(truth)
-    np.testing.assert_allclose(cv[k], 0.0, atol=1e-9)
-    np.testing.assert_allclose(ade[k], 0.5, atol=1e-9)
+    outputs = []
+    for k in range(len(rec.t)):
+        game = ("ego", "a")
+        X = np.full((2, N, 4), np.nan)
+        if k + N - 1 < len(rec.t):
+            X = np.stack([np.stack([rec.state(k + j, v) for j in range(N)]) for v in game])
+        X = X + np.array([0.0, 0.5, 0.0, 0.0])  # half a metre aside all along
+        outputs.append(SimpleNamespace(in_game=game, prediction=X))
+    ade, cv = score(rec, outputs, N, 0.15)
+    scored = [k for k, a in enumerate(ade) if a]
+    assert scored == list(range(len(rec.t) - N + 1))  # every step whose future is logged, and only those
+    np.testing.assert_allclose([cv[k][0] for k in scored], 0.0, atol=1e-9)
+    np.testing.assert_allclose([ade[k][0] for k in scored], 0.5, atol=1e-9)
 
 
 @pytest.mark.parametrize("rows, header, message", [
@@ -79,11 +95,11 @@ def test_replay_of_a_committed_sumo_log_answers_every_step_and_scores_both_metho
                          capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
-    sel = select(read_log(str(log)), read_log(str(log)).first_id, 3, 0.15)
-    assert d["replay"]["logs"] == 1 and d["replay"]["vehicles"] == 3
-    assert d["replay"]["steps"] == len(sel.t) - 1  # every observation got its step
+    rec = record(read_log(str(log)), read_log(str(log)).first_id, 0.15)
+    assert d["replay"]["logs"] == 1 and d["replay"]["vehicles"] >= 2 and d["replay"]["scored"] > 0
+    assert d["replay"]["steps"] == len(rec.t) - 1  # every observation got its step
     for m in ("lucidgames", "constant-velocity"):
         assert d["ade_m"][m]["median"] is not None and 0.0 <= d["ade_m"][m]["median"] < 10.0
     assert d["games"]["solved"] > 0 and d["step_ms"]["p99"] >= d["step_ms"]["p50"] > 0
     assert d["desired_speed_rel_error_final"]["median"] is not None
-    assert len(d["ade_by_time"]["t"]) == len(d["ade_by_time"]["lucidgames"]) == len(sel.t)
+    assert len(d["ade_by_time"]["t"]) == len(d["ade_by_time"]["lucidgames"]) == len(rec.t) - 1

@@ -99,11 +99,13 @@ def _wait_for_line(proc, marker: str, timeout_s: float) -> None:
     pytest.fail(f"no {marker!r} within {timeout_s} s")
 
 
-def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_client(tmp_path):
-    """`lucidgames coordinator --scene-file` over real Zenoh with a real worker; the observations
-    are JSON with plain lists, published by a client that uses no project code."""
+@pytest.mark.parametrize("name", ["closure", "highway", "onramp"])
+def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_client(name):
+    """`lucidgames coordinator --scene-file` over real Zenoh with a real worker, on each example
+    scene; the observations are JSON with plain lists and ids, from a client that uses no
+    project code."""
     ns, ep = unique_namespace(), free_endpoint()
-    scene = ROOT / "deploy" / "scenes" / "closure.toml"
+    scene = ROOT / "deploy" / "scenes" / f"{name}.toml"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     proc = subprocess.Popen([sys.executable, "-m", "lucidgames.services.cli", "coordinator", "--scene-file", str(scene),
                              "--method", "lucidgames", "--namespace", ns, "--listen", ep],
@@ -120,9 +122,13 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
                 sub = s.declare_subscriber(keys.control(ns, "demo"), lambda smp: controls.append(decode_control(smp.payload.to_bytes())))
                 sub_r = s.declare_subscriber(keys.step_report(ns, "demo"),
                                              lambda smp: reports.append(msgpack.unpackb(smp.payload.to_bytes())))
-                x = np.array([[100.0, 5.25, 0.0, 20.0], [80.0, 1.75, 0.0, 22.0], [125.0, 1.75, 0.0, 19.0]])
+                x = np.array([[1050.0, 5.25, 0.0, 20.0], [1030.0, 1.75, 0.0, 22.0], [1075.0, 1.75, 0.0, 19.0]])
+                if name == "closure":
+                    x[:, 0] -= 950.0  # before the closure
+                ids = ["ego", "car 1", "car 2"]  # onramp's robot is "ego"; the others take the first row
                 for k in range(4):
-                    obs = {"v": 1, "kind": "observation", "scene": "demo", "step": k, "t": 0.15 * k, "x": x.tolist()}
+                    obs = {"v": 1, "kind": "observation", "scene": "demo", "step": k, "t": 0.15 * k, "x": x.tolist(),
+                           "ids": ids}
                     deadline = time.monotonic() + 60.0
                     while not any(ct.step == k for ct in controls) and time.monotonic() < deadline:
                         s.put(keys.observation(ns, "demo"), json.dumps(obs).encode(),
@@ -136,6 +142,7 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
                 reply = next(iter(s.get(keys.belief(ns, "demo") + "?format=json", timeout=10)))
                 belief = json.loads(reply.ok.payload.to_bytes())
         # the prior came from the first observation: each car is believed to want about its speed
+        assert belief["agents"] == ["car 1", "car 2"]
         speeds = np.array(belief["mean"]).reshape(2, 3)[:, 0]
         np.testing.assert_allclose(speeds, [22.0, 19.0], atol=2.0)
         # every step reported what it did, in plain values

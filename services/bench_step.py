@@ -22,5 +22,8 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
         results.append({"players": M, "workers": workers, "scenario": scenario, "method": method,
                         "steps": int(t.size), "step_mean_ms": 1e3 * float(t.mean()),
                         "step_std_ms": 1e3 * float(t.std()), "step_median_ms": 1e3 * float(np.median(t)),
+                        # the tail is what a robot feels
+                        "step_p50_ms": 1e3 * float(np.percentile(t, 50)), "step_p95_ms": 1e3 * float(np.percentile(t, 95)),
+                        "step_p99_ms": 1e3 * float(np.percentile(t, 99)), "step_max_ms": 1e3 * float(t.max()),
                         "hz": float(1.0 / t.mean())})
     return {"benchmark": "step", "results": results}

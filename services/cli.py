@@ -122,12 +122,18 @@ def cmd_run(a) -> int:
 
     from lucidgames.protocol.keys import namespace
 
-    from .episode import EpisodeConfig, run_episode, write_trace
+    from .episode import EpisodeConfig, LiveTrace, run_episode, write_trace
 
     namespace(a.namespace)
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
                         tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file)
-    ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"))
+    live = LiveTrace(a.trace) if a.trace else None
+    try:
+        ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"),
+                         on_step=live)
+    finally:
+        if live is not None:
+            live.close()
     if a.trace:
         write_trace(ep, a.trace)
     if a.plot:
@@ -414,8 +420,16 @@ def _study_parsers(sub) -> None:
     b.set_defaults(func=cmd_bench)
 
 
+def _terminate(signum, frame):
+    # a supervisor's SIGTERM unwinds like Ctrl-C: what the command started is stopped on the way out
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args) or 0)
     except (ValueError, RuntimeError) as exc:  # caller mistakes and unmet preconditions

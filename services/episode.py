@@ -115,12 +115,14 @@ class Infrastructure:
         self.close()
 
 
-def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure | None = None) -> Episode:
-    """One episode; on `infra` if given (its namespace is used), else on infrastructure of its own."""
+def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure | None = None,
+                on_step=None) -> Episode:
+    """One episode; on `infra` if given (its namespace is used), else on infrastructure of its
+    own. `on_step(StepOutput)` hears of each step as it is taken."""
     if infra is None:
         with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file,
                             cfg.worker_wait_s) as own:
-            return run_episode(cfg, progress_factory, own)
+            return run_episode(cfg, progress_factory, own, on_step)
     sc, core_options = episode_scenario(cfg.scenario, cfg.players, cfg.seed, cfg.scene_file)
     spec = sc.spec
     steps = int(round(cfg.duration_s / spec.dt))
@@ -137,7 +139,12 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
 
     core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, **core_options)
     world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
-    sim = run_lockstep(session, ns, cfg.scene, core, world, steps, ep.outputs.append, progress_factory)
+    def stepped(out):
+        ep.outputs.append(out)
+        if on_step is not None:
+            on_step(out)
+
+    sim = run_lockstep(session, ns, cfg.scene, core, world, steps, stepped, progress_factory)
     ep.truth = sim.truth
     _finish(ep, reports, sim.missed_controls)
     return ep
@@ -233,6 +240,25 @@ def relative_errors(mean: np.ndarray, true: np.ndarray, lane_width: float) -> di
         "lane": float(np.mean(np.abs(m[:, 1] - t[:, 1]) / lane_width)),
         "aggressiveness": float(np.mean(np.abs(m[:, 2] - t[:, 2]) / np.abs(t[:, 2]))),
     }
+
+
+class LiveTrace:
+    """A trace file written as the steps are taken (a run that is stopped keeps what it did);
+    `write_trace` replaces it at the end with the full rows (prediction errors, which need the
+    future, and the summary)."""
+
+    def __init__(self, path: str):
+        self.f = open(path, "w")
+
+    def __call__(self, o: StepOutput) -> None:
+        b = o.belief
+        self.f.write(json.dumps({"step": o.step, "t": o.t, "u": o.u.tolist(), "plan_status": o.plan_status,
+                                 "belief_mean": None if b is None else b.mean.tolist(), "games": o.games,
+                                 "failed": o.failed, "step_time_s": o.step_time_s, "update": o.update}) + "\n")
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
 
 
 def write_trace(ep: Episode, path: str) -> None:

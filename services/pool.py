@@ -10,7 +10,7 @@ import time
 
 
 def worker_command(namespace: str, connect: list[str], listen: list[str], config: str | None) -> list[str]:
-    cmd = [sys.executable, "-m", "lucidgames.workers", "--namespace", namespace]
+    cmd = [sys.executable, "-m", "lucidgames.workers", "--namespace", namespace, "--exit-with-parent"]
     for ep in connect:
         cmd += ["--connect", ep]
     for ep in listen:

@@ -85,3 +85,78 @@ def test_a_pool_of_workers_given_one_listen_port_starts_every_worker_on_a_port_o
         finally:
             proc.terminate()
             proc.wait(20)
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _processes_with(text: str) -> list[int]:
+    import os
+
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    if text.encode() in f.read() and _alive(int(d)):
+                        out.append(int(d))
+            except OSError:
+                pass
+    return out
+
+
+def test_sigterm_to_run_stops_its_workers_and_keeps_the_trace_of_the_steps_taken(tmp_path):
+    import os
+    import signal
+    import time
+
+    from tests.zenoh_helpers import free_endpoint, unique_namespace
+
+    ns, trace = unique_namespace(), tmp_path / "trace.jsonl"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.Popen([sys.executable, "-m", "lucidgames.services.cli", "run", "--scenario", "merging",
+                             "--players", "2", "--method", "lucidgames", "--duration", "30", "--namespace", ns,
+                             "--listen", free_endpoint(), "--trace", str(trace)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not trace.exists() or len(trace.read_text().splitlines()) < 3):
+        time.sleep(0.2)
+    assert len(_processes_with(ns)) == 3  # the run and its two workers
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(30)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and _processes_with(ns):
+        time.sleep(0.2)
+    assert _processes_with(ns) == []
+    rows = [json.loads(line) for line in trace.read_text().splitlines()]
+    assert len(rows) >= 3 and [r["step"] for r in rows[:3]] == [0, 1, 2]
+
+
+def test_a_pool_worker_whose_parent_dies_exits_on_its_own():
+    import os
+    import signal
+    import time
+
+    from tests.zenoh_helpers import free_endpoint, unique_namespace
+
+    ns = unique_namespace()
+    code = ("from lucidgames.services.pool import WorkerPool; import time; "
+            f"p = WorkerPool(1, {ns!r}, connect=[{free_endpoint()!r}]); print(p.pids[0], flush=True); time.sleep(120)")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env)
+    worker = int(parent.stdout.readline())
+    time.sleep(1.0)
+    assert _alive(worker)
+    parent.send_signal(signal.SIGKILL)  # no chance to stop its pool
+    parent.wait(10)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and _alive(worker):
+        time.sleep(0.1)
+    assert not _alive(worker)

@@ -11,9 +11,10 @@ from .worker import run_worker_process
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m workers")
     p.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    p.add_argument("--exit-with-parent", action="store_true", help="end when the starting process is gone")
     add_connection_args(p)
     a = p.parse_args(argv)
-    run_worker_process(a.connect, a.listen, a.config, a.namespace)
+    run_worker_process(a.connect, a.listen, a.config, a.namespace, a.exit_with_parent)
 
 
 if __name__ == "__main__":

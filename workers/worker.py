@@ -87,11 +87,21 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
             queryable.undeclare()
 
 
-def run_worker_process(connect, listen, config_file, namespace: str) -> None:
-    """Entry point of one worker process (spawned, never forked after zenoh is opened)."""
+def run_worker_process(connect, listen, config_file, namespace: str, exit_with_parent: bool = False) -> None:
+    """Entry point of one worker process (spawned, never forked after zenoh is opened). With
+    exit_with_parent it ends when the process that started it is gone (a pool's worker must
+    not outlive its pool, retrying its connection for ever)."""
     from lucidgames.protocol.session import make_config
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if exit_with_parent:
+        threading.Thread(target=_watch_parent, args=(os.getppid(), stop), daemon=True).start()
     serve(make_config(connect, listen, config_file, host=False), namespace, stop=stop)
+
+
+def _watch_parent(parent: int, stop: threading.Event, period_s: float = 0.5) -> None:
+    while not stop.wait(period_s):
+        if os.getppid() != parent:  # re-parented: the parent died
+            stop.set()

@@ -42,6 +42,12 @@ class Step:
     x_end: float
     height: float
 
+    def __post_init__(self):
+        if not (np.isfinite(self.x_start) and np.isfinite(self.x_end) and np.isfinite(self.height)):
+            raise InvalidGame(f"road step: need finite values, got {self}")
+        if not self.x_end > self.x_start:
+            raise InvalidGame(f"road step: x_end must be after x_start, got {self.x_start} to {self.x_end}")
+
 
 @dataclass(frozen=True)
 class Road:

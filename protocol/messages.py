@@ -20,7 +20,26 @@ from .codec import DecodeError, looks_like_json, pack, unpack, unpack_json
 PROTOCOL_VERSION = 1
 BELIEF_SCHEMA = "lucidgames.belief/1"
 STATUS_SCHEMA = "lucidgames.status/1"
-MAX_ID_CHARS = 64  # a vehicle id's length at most
+MAX_ID_CHARS = 64  # a vehicle's, a game's or a batch's id at most
+
+
+@dataclass(frozen=True)
+class RequestLimits:
+    """What a worker takes in one solve request; anything past them is refused with a reply
+    naming the limit (a request 65 KB long can otherwise ask for gigabytes and hours)."""
+
+    max_bytes: int = 4 << 20
+    max_games: int = 16
+    max_players: int = 8
+    max_knots: int = 61
+    max_road_steps: int = 16
+    max_keep_out: int = 32  # regions per game
+    max_iterations: int = 200  # of the SQP
+    max_qp_iterations: int = 500
+    min_tolerance: float = 1e-12  # no tolerance finer than this
+
+
+LIMITS = RequestLimits()
 # a worker's error reply to a solve request it cannot decode starts with this; any other
 # error reply on a solve key (a timeout, say) did not come from a worker's judgement
 REFUSAL_PREFIX = "bad solve request: "
@@ -146,7 +165,10 @@ def _spec_from_wire(d) -> GameSpec:
     _strict(GameSpec, d, "spec")
     try:
         road = _strict(Road, d["road"], "spec.road")
-        steps = tuple(Step(*_floats(s, "spec.road.steps[]", 3)) for s in road.get("steps", []))
+        raw_steps = road.get("steps", [])
+        if not isinstance(raw_steps, list) or len(raw_steps) > LIMITS.max_road_steps:
+            raise DecodeError(f"spec.road.steps: expected a list of at most {LIMITS.max_road_steps} steps")
+        steps = tuple(Step(*_floats(s, "spec.road.steps[]", 3)) for s in raw_steps)
         w = _strict(CostWeights, d.get("weights", {}), "spec.weights")
         b = _strict(Bounds, d.get("bounds", {}), "spec.bounds")
         weights = CostWeights(
@@ -157,8 +179,10 @@ def _spec_from_wire(d) -> GameSpec:
         )
         bounds = Bounds(**{k: _floats([v], f"spec.bounds.{k}", 1)[0] for k, v in b.items()})
         n_knots = d.get("n_knots", 21)
-        if isinstance(n_knots, bool) or not isinstance(n_knots, int):
-            raise DecodeError("spec.n_knots: expected an integer")
+        if isinstance(n_knots, bool) or not isinstance(n_knots, int) or not 2 <= n_knots <= LIMITS.max_knots:
+            raise DecodeError(f"spec.n_knots: expected an integer from 2 to {LIMITS.max_knots}")
+        if not isinstance(d["radii"], list) or not 1 <= len(d["radii"]) <= LIMITS.max_players:
+            raise DecodeError(f"spec.radii: expected 1 to {LIMITS.max_players} players")
         recovery = d.get("recovery_knots", GameSpec.recovery_knots)
         if isinstance(recovery, bool) or not isinstance(recovery, int):
             raise DecodeError("spec.recovery_knots: expected an integer")
@@ -223,7 +247,7 @@ def _job_from_wire(g, i: int) -> GameJob:
     unknown = sorted(set(g) - allowed)
     if unknown:
         raise DecodeError(f"{where}: unknown field(s) {unknown}")
-    gid = _field(g, "id", str, where)
+    gid = _bounded_id(_field(g, "id", str, where), f"{where}.id")
     spec = spec_from_wire(_field(g, "spec", dict, where))
     M, N = spec.n_players, spec.n_knots
     x0 = _array(g, "x0", where, (M, 4))
@@ -243,9 +267,11 @@ def _job_from_wire(g, i: int) -> GameJob:
             player = _field(ko, "player", int, where + ".keep_out")
             keep = KeepOut(player, _array(ko, "centers", where + ".keep_out", (None, N - 1, 2)),
                            _array(ko, "shapes", where + ".keep_out", (None, N - 1, 2, 2)))
+            if keep.centers.shape[0] > LIMITS.max_keep_out:
+                raise DecodeError(f"{where}.keep_out: more than {LIMITS.max_keep_out} regions")
         problem = GameProblem(spec, x0, theta, keep)
         opts = _field(g, "options", dict, where, optional=True) or {}
-        options = _options_cached(pack(opts))
+        options = _bounded_options(_options_cached(pack(opts)), f"{where}.options")
     except (InvalidGame, ValueError) as exc:
         if isinstance(exc, DecodeError):
             raise
@@ -253,12 +279,34 @@ def _job_from_wire(g, i: int) -> GameJob:
     return GameJob(gid, problem, None if wx is None else (wx, wu), options, None if wy is None else (wy, wmu))
 
 
+def _bounded_id(v: str, where: str) -> str:
+    if not 0 < len(v) <= MAX_ID_CHARS:
+        raise DecodeError(f"{where}: an id of 1 to {MAX_ID_CHARS} characters, got {len(v)}")
+    return v
+
+
+def _bounded_options(o: SolverOptions, where: str) -> SolverOptions:
+    L = LIMITS
+    if o.max_iterations > L.max_iterations or o.qp_max_iterations > L.max_qp_iterations:
+        raise DecodeError(f"{where}: at most {L.max_iterations} SQP and {L.max_qp_iterations} QP iterations")
+    tols = {"tol_stationarity": o.tol_stationarity, "tol_feasibility": o.tol_feasibility,
+            "tol_complementarity": o.tol_complementarity, "qp_tolerance": o.qp_tolerance}
+    fine = sorted(k for k, v in tols.items() if v < L.min_tolerance)
+    if fine:
+        raise DecodeError(f"{where}: {fine} finer than {L.min_tolerance:g}")
+    return o
+
+
 def decode_solve_request(data: bytes) -> SolveRequest:
+    if len(data) > LIMITS.max_bytes:
+        raise DecodeError(f"solve_request: {len(data)} bytes, more than {LIMITS.max_bytes}")
     msg = _envelope(data, "solve_request")
-    batch = _field(msg, "batch", str, "solve_request")
+    batch = _bounded_id(_field(msg, "batch", str, "solve_request"), "solve_request.batch")
     games = _field(msg, "games", list, "solve_request")
     if not games:
         raise DecodeError("solve_request.games: empty")
+    if len(games) > LIMITS.max_games:
+        raise DecodeError(f"solve_request.games: {len(games)} games, more than {LIMITS.max_games} in one request")
     jobs = tuple(_job_from_wire(g, i) for i, g in enumerate(games))
     ids = [j.id for j in jobs]
     if len(set(ids)) != len(ids):

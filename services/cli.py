@@ -111,7 +111,7 @@ def cmd_router(a) -> int:
 
     cfg = config_from_args(a, host=True, mode="router")
     with zenoh.open(cfg):
-        where = a.listen or ["tcp/127.0.0.1:7447"]
+        where = a.listen or (f"the endpoints {a.config} sets" if a.config else ["tcp/127.0.0.1:7447"])
         print(f"lucidgames: Zenoh router listening on {where}", flush=True)
         _wait_for_signal()
     return 0

@@ -155,6 +155,59 @@ def test_bad_requests_get_error_replies_and_the_worker_goes_on():
             assert rep.results[0].status == "solved"
 
 
+def _oversized_requests(valid: bytes) -> list[tuple[bytes, str]]:
+    """Requests small on the wire that would ask a worker for gigabytes or hours, and ones that
+    once got no reply at all, each with what its refusal must name."""
+    def edit(change):
+        msg = codec.unpack(valid)
+        change(msg["games"][0])
+        return codec.pack(msg)
+
+    def players(g):
+        g["spec"]["radii"] = [1.1] * 1000
+
+    def knots(g):
+        g["spec"]["n_knots"] = 100_000
+
+    def iterations(g):
+        g["options"] = {"max_iterations": 10**9}
+
+    def tolerance(g):
+        g["options"] = {"tol_stationarity": 1e-300}
+
+    def steps_not_a_list(g):
+        g["spec"]["road"]["steps"] = 1
+
+    def zero_length_step(g):
+        g["spec"]["road"]["steps"] = [[10.0, 10.0, 3.6]]
+
+    def long_id(g):
+        g["id"] = "x" * 1000
+
+    big = codec.unpack(valid)
+    big["batch"] = "b" * (5 << 20)
+    return [(edit(players), "spec.radii"), (edit(knots), "spec.n_knots"), (edit(iterations), "iterations"),
+            (edit(tolerance), "finer than"), (edit(steps_not_a_list), "spec.road.steps"),
+            (edit(zero_length_step), "x_end must be after x_start"), (edit(long_id), "id"),
+            (codec.pack(big), "bytes, more than")]
+
+
+def test_requests_past_the_limits_are_refused_at_once_and_the_worker_goes_on():
+    good = _jobs(1, players=2)
+    with _one_real_worker() as (s, key):
+        valid = encode_solve_request(SolveRequest("ok", tuple(good)))
+        for payload, why in _oversized_requests(valid):
+            t0 = time.monotonic()
+            r = _get(s, key, payload)
+            took = time.monotonic() - t0
+            assert r.err is not None, why
+            text = r.err.payload.to_bytes().decode()
+            assert text.startswith(REFUSAL_PREFIX) and why in text, (why, text[:200])
+            assert took < 2.0  # refused, not attempted (loopback round trip included)
+        ok = _get(s, key, valid)
+        assert decode_solve_reply(ok.ok.payload.to_bytes()).results[0].status == "solved"
+
+
 @contextlib.contextmanager
 def _scripted_worker(session, ns, wid, answer):
     """A worker on `session` whose queryable lets `answer(query number, seconds since its

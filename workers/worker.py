@@ -49,6 +49,8 @@ def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -
         req = decode_solve_request(payload)
     except DecodeError as exc:
         return f"{REFUSAL_PREFIX}{exc}"
+    except Exception as exc:  # a decoder bug: still a refusal, never a silence
+        return f"{REFUSAL_PREFIX}could not be read ({type(exc).__name__}: {exc})"
     for job in req.games:
         send(encode_solve_reply(SolveReply(req.batch, worker, (_solve(job),))))
     return None

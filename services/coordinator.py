@@ -37,6 +37,11 @@ LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_com
 RESELECT_STEPS = 5
 RESELECT_UNTIL = 40
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
+# An observation may move the scene on by at most this much; a larger jump would become the
+# baseline every later observation is measured against (send `reset` to start anew instead)
+MAX_STEP_JUMP = 10_000
+MAX_TIME_JUMP_S = 600.0  # [s]
+FAR_OFF_ROAD_M = 50.0  # [m] a state this far beyond the road's edges is no observation of this scene
 # After this many steps in a row without a converged plan the robot plans alone around the
 # others' constant-velocity predictions (0: never): two cars side by side where the road
 # narrows, each yielding to the other in its own game, otherwise brake side by side
@@ -211,6 +216,10 @@ class CoordinatorCore:
             raise ValueError(f"observation: step {obs.step} is not after {self.prev_step}")
         if self.prev_t is not None and not obs.t > self.prev_t:
             raise ValueError(f"observation: t {obs.t} s is not after the previous observation's {self.prev_t} s")
+        check_advance(obs.step - self.prev_step if self.prev_step >= 0 else 0,
+                      obs.t - self.prev_t if self.prev_t is not None else 0.0)
+        check_plausible(self.spec, x, None if self.prev_x is None else self.prev_x,
+                        None if self.prev_t is None else obs.t - self.prev_t)
         return x
 
     def _knots_since(self, t: float) -> float:
@@ -256,3 +265,34 @@ class CoordinatorCore:
         else:
             u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
         return u, plan, False
+
+
+def check_advance(steps: int, seconds: float) -> None:
+    """Refuse an observation that moves the scene on by more than a scene can move."""
+    if steps > MAX_STEP_JUMP or seconds > MAX_TIME_JUMP_S:
+        raise ValueError(f"observation: a jump of {steps} steps and {seconds:.4g} s is more than "
+                         f"{MAX_STEP_JUMP} steps or {MAX_TIME_JUMP_S:g} s; send reset to start the scene anew")
+
+
+def implausible(spec: GameSpec, x: np.ndarray, prev: np.ndarray | None, seconds: float | None) -> list[str]:
+    """Why each row of x (M, 4) cannot be a vehicle of this scene, if it cannot: a speed past
+    twice the speed bound, a place far off the road, or a move from its previous state (M, 4)
+    faster than that in the time since."""
+    road, vmax = spec.road, 2.0 * spec.bounds.speed_max
+    out = []
+    for i, s in enumerate(x):
+        why = None
+        if not -1.0 <= s[3] <= vmax:
+            why = f"speed {s[3]:.4g} m/s outside [-1, {vmax:g}]"
+        elif not road.lowest() - FAR_OFF_ROAD_M <= s[1] <= road.y_max + FAR_OFF_ROAD_M:
+            why = f"y {s[1]:.4g} m is more than {FAR_OFF_ROAD_M:g} m off the road"
+        elif prev is not None and seconds is not None and np.linalg.norm(s[:2] - prev[i, :2]) > vmax * seconds + 5.0:
+            why = f"moved {np.linalg.norm(s[:2] - prev[i, :2]):.4g} m in {seconds:.4g} s"
+        out.append(why)
+    return out
+
+
+def check_plausible(spec: GameSpec, x: np.ndarray, prev: np.ndarray | None, seconds: float | None) -> None:
+    bad = [(i, why) for i, why in enumerate(implausible(spec, x, prev, seconds)) if why]
+    if bad:
+        raise ValueError("observation: implausible state(s): " + "; ".join(f"row {i}: {w}" for i, w in bad))

@@ -17,7 +17,7 @@ import numpy as np
 
 from lucidgames.protocol.messages import Observation
 
-from .coordinator import BatchSolver, CoordinatorCore, StepOutput
+from .coordinator import BatchSolver, CoordinatorCore, StepOutput, check_advance, implausible
 from .estimator import Belief, ParameterSpace
 from .scene import SceneConfig
 
@@ -36,6 +36,7 @@ class TrackedCoordinator:
         self.scene, self.method, self.solve_batch, self.drop_after_s = scene, method, solve_batch, drop_after_s
         self.store: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # id -> (mean (3,), cov (3, 3))
         self.last_seen: dict[str, float] = {}
+        self.last_x: dict[str, np.ndarray] = {}  # id -> its last plausible state (4,)
         self.core: CoordinatorCore | None = None
         self.core_ids: tuple[str, ...] = ()
         self.prev_step, self.prev_t = -1, None
@@ -49,19 +50,41 @@ class TrackedCoordinator:
             raise ValueError(f"observation: step {obs.step} is not after {self.prev_step}")
         if self.prev_t is not None and not obs.t > self.prev_t:
             raise ValueError(f"observation: t {obs.t} s is not after the previous observation's {self.prev_t} s")
+        if self.prev_step >= 0:
+            check_advance(obs.step - self.prev_step, obs.t - self.prev_t)
         ids = obs.ids if obs.ids is not None else tuple(str(i) for i in range(len(obs.x)))
         robot = self.scene.robot.id if self.scene.robot.id is not None else ids[0]
         if robot not in ids:
             raise ValueError(f"observation: the robot {robot!r} is not among the vehicles {list(ids)[:8]}")
-        x = {vid: np.asarray(row, float) for vid, row in zip(ids, obs.x)}
+        x, odd = self._plausible(ids, obs)
+        if robot in odd:
+            raise ValueError(f"observation: the robot's state is implausible: {odd[robot]}")
         chosen, left_out = self._choose(robot, x)
+        left_out += [(vid, f"implausible state, its track started anew: {why}") for vid, why in odd.items()]
         if self.core is None or set(chosen) != set(self.core_ids):
             self._start_core(chosen if self.core is None else self._keep_order(chosen))
         rows = np.stack([x[vid] for vid in self.core_ids])
         out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
-        self._remember(obs.t, ids)
+        self._remember(obs.t, x)
         self.prev_step, self.prev_t = obs.step, obs.t
         return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out))
+
+    def _plausible(self, ids, obs: Observation) -> tuple[dict, dict]:
+        """(id -> state of the plausible vehicles, id -> why for the others); an implausible
+        vehicle's track is forgotten, so that it starts anew when it is plausible again."""
+        spec = self.scene.spec(1)
+        x, odd = {}, {}
+        for vid, row in zip(ids, obs.x):
+            prev, seen = self.last_x.get(vid), self.last_seen.get(vid)
+            why = implausible(spec, row[None], None if prev is None else prev[None],
+                              None if seen is None else obs.t - seen)[0]
+            if why:
+                odd[vid] = why
+                self.store.pop(vid, None)
+                self.last_x.pop(vid, None)
+            else:
+                x[vid] = np.asarray(row, float)
+        return x, odd
 
     def _choose(self, robot: str, x: dict) -> tuple[tuple[str, ...], list[tuple[str, str]]]:
         """The robot and its nearest vehicles on the road; the others with why they are left out."""
@@ -109,15 +132,16 @@ class TrackedCoordinator:
                 cov[b, b] = self.store[vid][1]
         return self.robot_theta, Belief(space.project(mean), cov)
 
-    def _remember(self, t: float, seen: tuple[str, ...]) -> None:
+    def _remember(self, t: float, seen: dict) -> None:
         if self.core.estimates or self.core.method == "prior":
             b = self.core.belief
             for k, vid in enumerate(self.core_ids[1:]):
                 self.store[vid] = (b.mean[3 * k: 3 * k + 3].copy(), b.cov[3 * k: 3 * k + 3, 3 * k: 3 * k + 3].copy())
-        for vid in seen:
-            self.last_seen[vid] = t
+        for vid, s in seen.items():
+            self.last_seen[vid], self.last_x[vid] = t, s
         for vid in [v for v, ts in self.last_seen.items() if t - ts > self.drop_after_s]:
             self.last_seen.pop(vid)
+            self.last_x.pop(vid, None)
             self.store.pop(vid, None)
 
     def belief_view(self) -> tuple[list, list[str], np.ndarray, np.ndarray]:

@@ -391,3 +391,47 @@ def test_an_observation_whose_time_does_not_advance_is_refused_and_changes_nothi
     assert core.prev_step == 0 and core.prev_t == 1.0
     core.step(Observation("", 1, 1.1, sc.x0))  # a later one is taken
     assert core.prev_t == 1.1
+
+
+def test_observations_that_would_wedge_a_scene_are_refused_and_the_estimate_is_a_clean_runs():
+    """Step 2^64-1, t = 1e12, a speed of 1e9 m/s, y = 1e6 m, a teleport: each refused with a
+    message and never taken as the baseline, so the episode estimates exactly as a clean run."""
+    import pytest
+
+    from lucidgames.protocol.messages import Observation
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
+
+    def solve_batch(jobs):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    def episode(attack: bool):
+        sc = make_scenario("merging", 2, 1)
+        world, core = World(sc, 1), CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch)
+        refused = []
+        for k in range(8):
+            obs = world.observe()
+            if attack and k in (3, 5):
+                bad = [Observation("", 2**64 - 1, obs.t, obs.x), Observation("", obs.step, 1e12, obs.x)]
+                for row, col, value in ((1, 3, 1e9), (1, 1, 1e6), (0, 0, obs.x[0, 0] + 500.0)):
+                    x = obs.x.copy()
+                    x[row, col] = value
+                    bad.append(Observation("", obs.step, obs.t, x))
+                for b in bad:
+                    with pytest.raises(ValueError) as err:
+                        core.step(b)
+                    refused.append(str(err.value))
+            out = core.step(obs)
+            world.advance(out.u)
+        return out.belief, refused
+
+    clean, _ = episode(False)
+    attacked, refused = episode(True)
+    assert len(refused) == 10
+    assert any("send reset" in r for r in refused) and any("speed 1e+09" in r for r in refused)
+    assert any("off the road" in r for r in refused) and any("moved" in r for r in refused)
+    np.testing.assert_array_equal(attacked.mean, clean.mean)
+    np.testing.assert_array_equal(attacked.cov, clean.cov)

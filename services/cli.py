@@ -163,7 +163,7 @@ def cmd_coordinator(a) -> int:
         raise ValueError("method oracle needs the true parameters, which a scene file does not have")
     with zenoh.open(config_from_args(a, host=True)) as session, Dispatcher(session, a.namespace) as disp:
         if scene is not None:
-            # vehicles known by id, the game around the robot; objectives and prior from what is observed
+            # vehicles known by id, the game around the robot, objectives and prior as observed
             core = TrackedCoordinator(scene, a.method, disp.solve)
         else:
             sc = make_scenario(a.scenario, a.players, a.seed)
@@ -421,7 +421,7 @@ def _study_parsers(sub) -> None:
 
 
 def _terminate(signum, frame):
-    # a supervisor's SIGTERM unwinds like Ctrl-C: what the command started is stopped on the way out
+    # a supervisor's SIGTERM unwinds like Ctrl-C: what the command started is stopped
     raise SystemExit(128 + signum)
 
 

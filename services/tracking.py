@@ -53,7 +53,8 @@ class TrackedCoordinator:
         if self.prev_step >= 0:
             check_advance(obs.step - self.prev_step, obs.t - self.prev_t)
         ids = obs.ids if obs.ids is not None else tuple(str(i) for i in range(len(obs.x)))
-        robot = self.scene.robot.id if self.scene.robot.id is not None else ids[0]
+        # without ids the rows are fixed and the first is the robot, as everywhere else
+        robot = self.scene.robot.id if self.scene.robot.id is not None and obs.ids is not None else ids[0]
         if robot not in ids:
             raise ValueError(f"observation: the robot {robot!r} is not among the vehicles {list(ids)[:8]}")
         x, odd = self._plausible(ids, obs)

@@ -76,6 +76,7 @@ class StepOutput:
     inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
     in_game: tuple[str, ...] = ()  # tracked vehicles: the ids of the game's rows
     out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
+    others: tuple[tuple[str, ...], np.ndarray] | None = None  # (ids (K,), constant-velocity X (K, N, 4))
 
 
 class CoordinatorCore:

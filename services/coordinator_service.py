@@ -86,7 +86,8 @@ class CoordinatorService:
         self.session.put(keys.prediction(ns, sc), encode_prediction(
             sc, out.step, out.t, out.prediction,
             out.sigma_trajectories if out.sigma_trajectories is not None else np.zeros((0,) + out.prediction.shape),
-            None if ell is None else ell.centers, None if ell is None else ell.shapes))
+            None if ell is None else ell.centers, None if ell is None else ell.shapes, out.in_game,
+            *(((), None) if out.others is None else out.others)))
         self.session.put(keys.step_report(ns, sc), pack(status_map(self._status(out))))
         if self.on_step is not None:
             self.on_step(out)

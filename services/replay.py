@@ -76,6 +76,7 @@ class SceneScore:
     failed: int
     vehicles: int  # distinct vehicles that were in the game at some step
     speed_error_final: list[float]  # relative, of the vehicles whose desired speed the log has
+    snapshots: list  # (k, in-game ids, prediction (M, N, 4)) at a few steps, for the figure
 
 
 def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[list[float]], list[list[float]]]:
@@ -106,8 +107,10 @@ def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, 
     errs = [abs(tc.store[v][0][0] - rec.desired_speed[v]) / rec.desired_speed[v]
             for v in tc.store if v in rec.desired_speed and rec.desired_speed[v] > 0]
     in_game = {v for o in outputs for v in o.in_game[1:]}
+    picks = sorted({0, len(outputs) // 3, 2 * len(outputs) // 3}) if outputs else []
+    snaps = [(k, outputs[k].in_game, outputs[k].prediction) for k in picks]
     return SceneScore(rec, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
-                      sum(o.failed for o in outputs), len(in_game), errs)
+                      sum(o.failed for o in outputs), len(in_game), errs, snaps)
 
 
 def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]]:
@@ -174,6 +177,8 @@ def write_replay_report(summary: dict, scores: list[SceneScore], out: str) -> No
         ax.plot(by["t"], v, label=key, color=colour)
     ax.set_xlabel("t [s]"); ax.set_ylabel("median ADE over 3 s [m]"); ax.legend(); ax.grid(alpha=0.3)
     fig.tight_layout(); fig.savefig(os.path.join(out, "ade_over_time.png"), dpi=110); plt.close(fig)
+    if scores:
+        _trajectory_figure(scores[0], os.path.join(out, "trajectories.png"))
     a = summary["ade_m"]
     lines = ["# Replay", "", f"{summary['replay']['logs']} log(s), {summary['replay']['vehicles']} vehicles in games, "
              f"{summary['replay']['steps']} steps, scene `{summary['replay']['scene']}`.", "",
@@ -184,6 +189,24 @@ def write_replay_report(summary: dict, scores: list[SceneScore], out: str) -> No
     lines += ["", f"Step time p50 {s['p50']} ms, p99 {s['p99']} ms, max {s['max']} ms; games solved "
               f"{summary['games']['solved']}, failed {summary['games']['failed']}; final desired-speed error "
               f"(median, relative) {summary['desired_speed_rel_error_final']['median']}.", "",
-              "![ADE over time](ade_over_time.png)", ""]
+              "![ADE over time](ade_over_time.png)", "", "![trajectories](trajectories.png)", ""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines))
+
+
+def _trajectory_figure(score: SceneScore, path: str) -> None:
+    """The first log's vehicles as logged, with the game's predictions at a few steps."""
+    import matplotlib.pyplot as plt
+
+    rec = score.recording
+    fig, ax = plt.subplots(figsize=(10, 3.5))
+    for vid in sorted({v for ids in rec.ids for v in ids}):
+        pts = np.array([rec.state(k, vid)[:2] for k in range(len(rec.t)) if rec.state(k, vid) is not None])
+        ax.plot(pts[:, 0], pts[:, 1], color="k" if vid == rec.robot else "tab:gray", lw=1)
+    for n, (k, ids, X) in enumerate(score.snapshots or []):
+        for row in range(1, len(ids)):
+            ax.plot(X[row, :, 0], X[row, :, 1], color=f"C{n + 1}", lw=2, label=f"prediction at {rec.t[k] - rec.t[0]:.1f} s"
+                    if row == 1 else None)
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    ax.set_title(f"{rec.log}: logged (robot black) and predicted (colours)")
+    fig.tight_layout(); fig.savefig(path, dpi=110); plt.close(fig)

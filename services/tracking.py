@@ -19,6 +19,7 @@ from lucidgames.protocol.messages import Observation
 
 from .coordinator import BatchSolver, CoordinatorCore, StepOutput, check_advance, implausible
 from .estimator import Belief, ParameterSpace
+from .planner import constant_velocity_predictions
 from .scene import SceneConfig
 
 DROP_AFTER_S = 1.0  # [s] a vehicle unseen this long is forgotten
@@ -68,7 +69,13 @@ class TrackedCoordinator:
         out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
         self._remember(obs.t, x)
         self.prev_step, self.prev_t = obs.step, obs.t
-        return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out))
+        return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out), others=self._straight(x, chosen))
+
+    def _straight(self, x: dict, chosen: tuple[str, ...]) -> tuple[tuple[str, ...], np.ndarray]:
+        """The plausible vehicles left out of the game, predicted at constant velocity."""
+        ids = tuple(v for v in x if v not in chosen)
+        states = np.array([x[v] for v in ids]).reshape(-1, 4)
+        return ids, constant_velocity_predictions(states, self.scene.n_knots, self.scene.dt)
 
     def _plausible(self, ids, obs: Observation) -> tuple[dict, dict]:
         """(id -> state of the plausible vehicles, id -> why for the others); an implausible

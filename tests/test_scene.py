@@ -182,6 +182,9 @@ def test_tracked_vehicles_come_and_go_and_the_game_holds_the_robot_and_its_neare
         out = tc.step(Observation("demo", k, t, x, ids=ids))
         seen.append((out.in_game, dict(out.out_of_game)))
         assert np.all(np.isfinite(out.u)) and out.prediction.shape[0] == len(out.in_game)
+        other_ids, X_others = out.others  # every plausible vehicle left out, at constant velocity
+        assert set(other_ids) == {v for v, why in out.out_of_game if not why.startswith("implausible")}
+        assert X_others.shape == (len(other_ids), 21, 4)
     assert seen[0][0] == ("ego", "a", "b")  # the two nearest on the road
     assert seen[0][1] == {"far": "beyond the game's 3 vehicles", "ditch": "off the described road"}
     assert "c" in seen[3][0] and "a" not in seen[6][0]

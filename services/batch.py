@@ -39,6 +39,9 @@ class DispatchOptions:
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
     suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
     backup_tail: bool = True  # copies of queued games to idle workers at the end of a batch
+    # a worker whose answer failed its check (services.answers) gets no games for this long
+    quarantine_s: float = 30.0
+    check_answers: bool = True  # check every answer (services.answers) before it is used
     # at most this many games in one get: the worker answers each as it is solved, so a
     # request of several saves the per-get costs of both ends and loses no game's answer time
     games_per_request: int = 4
@@ -64,6 +67,7 @@ class BatchReport:
     worker_solve_time_s: float = 0.0  # sum of the workers' own solve times
     round_trip_s: dict[str, float] = field(default_factory=dict)  # send of the answered attempt -> reply
     backups: int = 0  # copies sent to idle workers at the end of the batch
+    rejected: int = 0  # answers that failed their check and were solved again elsewhere
 
 
 def merge_reports(a: BatchReport, b: BatchReport) -> BatchReport:
@@ -74,7 +78,7 @@ def merge_reports(a: BatchReport, b: BatchReport) -> BatchReport:
     return BatchReport({**a.results, **b.results}, a.games + b.games, a.redispatched + b.redispatched,
                        a.failed + b.failed, a.wall_time_s + b.wall_time_s, by,
                        a.worker_solve_time_s + b.worker_solve_time_s, {**a.round_trip_s, **b.round_trip_s},
-                       a.backups + b.backups)
+                       a.backups + b.backups, a.rejected + b.rejected)
 
 
 @dataclass(frozen=True)
@@ -100,7 +104,7 @@ class Batch:
     seconds; `perf` ones the performance clock used for round trips."""
 
     def __init__(self, jobs: list[GameJob], options: DispatchOptions, name: str, now: float,
-                 tokens: itertools.count | None = None):
+                 tokens: itertools.count | None = None, quarantined: dict[str, float] | None = None):
         ids = [j.id for j in jobs]
         if len(set(ids)) != len(ids):
             raise ValueError("dispatch: duplicate game ids in one batch")
@@ -112,7 +116,10 @@ class Batch:
         self.results: dict[str, GameResult] = {}
         self.requests: dict[int, _Request] = {}  # in flight, by token, in the order sent
         self.load: dict[str, int] = {}  # games in flight per worker
-        self.suspect_until: dict[str, float] = {}
+        # worker -> until when it gets games only if no other can (quarantined ones from the start)
+        self.suspect_until: dict[str, float] = dict(quarantined or {})
+        self.quarantined: dict[str, float] = {}  # workers this batch caught answering wrong
+        self.rejected = 0
         self.last_error: dict[str, str] = {}
         self.backed_up: set[str] = set()
         self.alone: set[str] = set()  # games of a refused request of several: sent one by one from then on
@@ -238,8 +245,26 @@ class Batch:
                 self.round_trip[res.id] = perf - req.sent_at
                 self.by_worker[req.worker] = self.by_worker.get(req.worker, 0) + 1
 
-    def on_unreadable(self, token: int, error: Exception) -> None:
+    def on_unreadable(self, token: int, error: Exception, now: float = 0.0) -> None:
         self.on_error(token, f"sent an unreadable reply: {error!r}")
+        self._quarantine(token, now)
+
+    def on_rejected(self, token: int, gid: str, why: str, now: float) -> None:
+        """An answer that failed its check: the game stays unanswered (it goes again when the
+        get ends) and the worker is quarantined."""
+        req = self.requests.get(token)
+        if req is None or gid not in req.open:
+            return
+        self.rejected += 1
+        self.last_error[gid] = f"worker {req.worker}: answer rejected: {why}"
+        self._quarantine(token, now)
+
+    def _quarantine(self, token: int, now: float) -> None:
+        req = self.requests.get(token)
+        if req is not None:
+            until = now + self.options.quarantine_s
+            self.quarantined[req.worker] = until
+            self.suspect_until[req.worker] = max(until, self.suspect_until.get(req.worker, 0.0))
 
     def on_refused(self, token: int, why: str) -> None:
         """The worker's own refusal of a request it cannot decode: the same bytes would fail
@@ -288,4 +313,4 @@ class Batch:
         failed = sum(1 for r in self.results.values() if r.status == "error")
         solve_s = sum(r.solve_time_s for r in self.results.values())
         return BatchReport(self.results, len(self.jobs), self.redispatched, failed, wall_time_s, self.by_worker,
-                           solve_s, self.round_trip, len(self.backed_up))
+                           solve_s, self.round_trip, len(self.backed_up), self.rejected)

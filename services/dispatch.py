@@ -22,6 +22,7 @@ from lucidgames.protocol.codec import DecodeError
 from lucidgames.protocol.messages import REFUSAL_PREFIX, SolveRequest, decode_solve_reply, encode_solve_request
 from lucidgames.protocol.session import direct_callback
 
+from .answers import check_answer
 from .batch import Batch, BatchReport, DispatchOptions, Send, merge_reports
 
 __all__ = ["BatchReport", "DispatchOptions", "Dispatcher", "merge_reports"]
@@ -40,6 +41,8 @@ class Dispatcher:
         self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), direct_callback(self._on_token),
                                                             history=True)
         self._seq = itertools.count()
+        self._quarantined: dict[str, float] = {}  # worker -> until when (monotonic [s])
+        self.check = check_answer if options.check_answers else None
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         wid = keys.worker_of_token(self.ns, str(sample.key_expr))
@@ -78,7 +81,9 @@ class Dispatcher:
     def solve(self, jobs: list, batch: str | None = None) -> BatchReport:
         """Solve every job (a list of GameJob); returns when each has a result or has failed."""
         t0 = time.perf_counter()
-        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], time.monotonic(), self._seq)
+        now = time.monotonic()
+        self._quarantined = {w: t for w, t in self._quarantined.items() if t > now}
+        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, self._quarantined)
         events: queue.SimpleQueue = queue.SimpleQueue()
         while not b.done:
             for send in b.poll(self.live_workers(), time.monotonic(), time.perf_counter()):
@@ -93,6 +98,9 @@ class Dispatcher:
         for r in b.results.values():
             if r.status == "error":
                 log.warning("game %s failed: %s", r.id, r.error)
+        for w, until in b.quarantined.items():
+            log.warning("worker %s quarantined for %.0f s: an answer failed its check", w, self.options.quarantine_s)
+            self._quarantined[w] = max(until, self._quarantined.get(w, 0.0))
         return b.report(time.perf_counter() - t0)
 
     def _send(self, send: Send, events: queue.SimpleQueue) -> None:
@@ -105,17 +113,23 @@ class Dispatcher:
                          timeout=self.options.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"),
                          consolidation=zenoh.ConsolidationMode.NONE)
 
-    @staticmethod
-    def _deliver(b: Batch, kind: str, token: int, reply) -> None:
+    def _deliver(self, b: Batch, kind: str, token: int, reply) -> None:
         if kind == "done":
             b.on_done(token, time.monotonic())
         elif reply.ok is not None:
             try:
                 rep = decode_solve_reply(reply.ok.payload.to_bytes())
             except DecodeError as exc:
-                b.on_unreadable(token, exc)
+                b.on_unreadable(token, exc, time.monotonic())
                 return
-            b.on_results(token, rep.results, time.perf_counter())
+            good = []
+            for r in rep.results:
+                why = None if self.check is None or r.id not in b.jobs else self.check(b.jobs[r.id], r)
+                if why is None:
+                    good.append(r)
+                else:
+                    b.on_rejected(token, r.id, why, time.monotonic())
+            b.on_results(token, good, time.perf_counter())
         else:
             why = reply.err.payload.to_bytes().decode(errors="replace")
             (b.on_refused if why.startswith(REFUSAL_PREFIX) else b.on_error)(token, why)

@@ -216,6 +216,7 @@ def _finish(ep: Episode, reports, missed: int) -> None:
         "stuck_fallbacks": int(sum(o.stuck_fallback for o in ep.outputs)),
         "plan_reselections": int(sum(o.reselected for o in ep.outputs)),
         "missed_controls": missed,
+        "rejected_answers": int(sum(getattr(r, "rejected", 0) for r in reports)),  # failed their check
         # steps in which the robot overlaps an agent (what the robot's method answers for),
         # and steps in which two agents overlap (the simulated drivers' own doing)
         "collisions": int(sum(c < 0 for c in clear)),

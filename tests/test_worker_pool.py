@@ -11,8 +11,11 @@ import numpy as np
 import zenoh
 
 from lucidgames.protocol import codec, keys
-from lucidgames.protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveReply, SolveRequest,
-                               decode_solve_reply, encode_solve_reply, encode_solve_request)
+from lucidgames.protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, GameResult, SolveReply,
+                                         SolveRequest, decode_solve_reply, decode_solve_request, encode_solve_reply,
+                                         encode_solve_request)
+from lucidgames.workers.potential import layout_of
+from lucidgames.workers.sqp import initial_guess
 from lucidgames.services.dispatch import DispatchOptions, Dispatcher
 from lucidgames.services.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
@@ -235,6 +238,19 @@ def _scripted_worker(session, ns, wid, answer):
                 q.reply_err(b"route lost")
             elif what == "refuse":
                 q.reply_err((REFUSAL_PREFIX + "x0: contains NaN").encode())
+            elif what in ("rolled-out", "nan"):
+                # an impostor: answers at once, every game "solved", with zero controls rolled
+                # out from x0 (dynamically consistent, no equilibrium) or with NaN states
+                req = decode_solve_request(q.payload.to_bytes())
+                results = []
+                for job in req.games:
+                    X, U = initial_guess(job.problem)
+                    if what == "nan":
+                        X = np.full_like(X, np.nan)
+                    L = layout_of(job.problem)
+                    results.append(GameResult(job.id, "solved", X, U, dual_dynamics=np.zeros((L.M, L.N - 1, 4)),
+                                              dual_inequality=np.zeros(L.nin)))
+                q.reply(key, encode_solve_reply(SolveReply("rogue", wid, tuple(results))))
             elif what == "solve":
                 # the real worker code, its per-game replies sent as one (as older workers did)
                 replies = []
@@ -352,3 +368,25 @@ def test_dispatch_options_refuse_what_cannot_work():
                 dict(suspect_s=-1.0)):
         with pytest.raises(ValueError, match="DispatchOptions"):
             DispatchOptions(**bad)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("lie", ["rolled-out", "nan"])
+def test_an_impostor_token_holder_is_caught_its_games_solved_elsewhere_and_it_gets_no_more(lie):
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(6, players=2)
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        with _scripted_worker(s, ns, "aaa-impostor", lambda n, t, ids: lie) as asked:
+            assert d.wait_for_workers(2, 30.0)
+            first = d.solve(jobs)
+            asked_in_first = len(asked)
+            second = d.solve(_jobs(6, players=2))
+    assert asked_in_first >= 1  # it was asked, and answered at once
+    assert first.failed == 0 and first.rejected >= 1 and "aaa-impostor" not in first.by_worker
+    for j in jobs:  # every game answered with the real equilibrium
+        local = solve_game(j.problem, j.warm_start, j.options)
+        np.testing.assert_allclose(first.results[j.id].X, local.X, atol=1e-9)
+    assert len(asked) == asked_in_first and second.rejected == 0  # quarantined: no more games

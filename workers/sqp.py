@@ -392,3 +392,19 @@ class _SQP:
             min_clearance_m=float(np.min(pair_rows, initial=np.inf)), potential=lin.value,
             active_set_steps=self.active_set_steps,
         )
+
+
+def kkt_at(problem: GameProblem, X: np.ndarray, U: np.ndarray, dual_dynamics: np.ndarray,
+           dual_inequality: np.ndarray, options: SolverOptions = SolverOptions()) -> tuple[float, float, float]:
+    """(stationarity, feasibility, complementarity) of the potential problem at X (M, N, 4),
+    U (M, N-1, 2) with multipliers (M, N-1, 4) and (n_in,): one linearisation, to check a
+    solution that came from elsewhere. Raises ValueError if the shapes do not fit the problem."""
+    L = potential.layout_of(problem)
+    X, U = check_trajectories(problem.spec, X, U)
+    y = np.asarray(dual_dynamics, float)
+    mu = np.asarray(dual_inequality, float).ravel()
+    if y.shape != (L.M, L.N - 1, 4) or mu.size != L.nin:
+        raise ValueError(f"multipliers of shapes {y.shape} and ({mu.size},), expected {(L.M, L.N - 1, 4)} and ({L.nin},)")
+    y = y.transpose(1, 0, 2).ravel()
+    lin = potential.linearise(problem, L.pack(X, U), y, mu, options.hessian_floor, options.augmentation)
+    return _kkt(lin, y, mu)

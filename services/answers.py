@@ -1,5 +1,9 @@
 """A worker's answer is a claim: checked against its game before it is used.
 
+The dispatcher checks the form of every answer and certifies a sample: every answer of a worker
+until it has given `TRUST_AFTER` good ones, then one in `1 / CERTIFY_SHARE` at random, so
+that a worker that lies is caught at its first answers and, later, within a few.
+
 An answer must fit its game (shapes, finite values, the game's initial state, controls within
 the bounds). One that says "solved" must be an equilibrium: the KKT residuals of the potential
 problem at the returned point and multipliers (one linearisation) within a margin of the
@@ -15,12 +19,15 @@ from lucidgames.protocol.messages import GameJob, GameResult
 from lucidgames.workers import dynamics
 from lucidgames.workers.sqp import kkt_at
 
+TRUST_AFTER = 8  # answers of a worker certified before it is sampled
+CERTIFY_SHARE = 0.25  # of a trusted worker's answers, certified at random
 MARGIN = 2.0  # a certificate recomputed here may read up to this times the worker's tolerance
 UNSOLVED_DYNAMICS_M = 0.1  # [m] largest dynamics residual of an unconverged answer
 
 
-def check_answer(job: GameJob, r: GameResult) -> str | None:
-    """Why the answer cannot be used, or None."""
+def check_answer(job: GameJob, r: GameResult, certify: bool = True) -> str | None:
+    """Why the answer cannot be used, or None; without `certify` a solved answer's KKT
+    residuals are not recomputed (they cost a linearisation, 0.3-0.4 ms)."""
     if r.status == "error":
         return None  # a failure, handled as one
     p, spec = job.problem, job.problem.spec
@@ -38,6 +45,8 @@ def check_answer(job: GameJob, r: GameResult) -> str | None:
     if r.status != "solved":
         residual = np.max(np.abs(r.X[:, 1:] - dynamics.step(r.X[:, :-1], r.U, spec.dt)))
         return None if residual <= UNSOLVED_DYNAMICS_M else f"not a trajectory of the dynamics ({residual:.3g} m off)"
+    if not certify:
+        return None
     if r.dual_dynamics is None or r.dual_inequality is None:
         return "a solved answer without its multipliers cannot be certified"
     try:

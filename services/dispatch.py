@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import logging
 import queue
+import random
 import threading
 import time
 import uuid
@@ -22,7 +23,7 @@ from lucidgames.protocol.codec import DecodeError
 from lucidgames.protocol.messages import REFUSAL_PREFIX, SolveRequest, decode_solve_reply, encode_solve_request
 from lucidgames.protocol.session import direct_callback
 
-from .answers import check_answer
+from .answers import CERTIFY_SHARE, TRUST_AFTER, check_answer
 from .batch import Batch, BatchReport, DispatchOptions, Send, merge_reports
 
 __all__ = ["BatchReport", "DispatchOptions", "Dispatcher", "merge_reports"]
@@ -43,6 +44,8 @@ class Dispatcher:
         self._seq = itertools.count()
         self._quarantined: dict[str, float] = {}  # worker -> until when (monotonic [s])
         self.check = check_answer if options.check_answers else None
+        self._good_answers: dict[str, int] = {}  # per worker, answers that passed a certificate
+        self._sample = random.Random()
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         wid = keys.worker_of_token(self.ns, str(sample.key_expr))
@@ -122,14 +125,27 @@ class Dispatcher:
             except DecodeError as exc:
                 b.on_unreadable(token, exc, time.monotonic())
                 return
-            good = []
-            for r in rep.results:
-                why = None if self.check is None or r.id not in b.jobs else self.check(b.jobs[r.id], r)
-                if why is None:
-                    good.append(r)
-                else:
-                    b.on_rejected(token, r.id, why, time.monotonic())
-            b.on_results(token, good, time.perf_counter())
+            b.on_results(token, self._checked(b, token, rep.results), time.perf_counter())
         else:
             why = reply.err.payload.to_bytes().decode(errors="replace")
             (b.on_refused if why.startswith(REFUSAL_PREFIX) else b.on_error)(token, why)
+
+    def _checked(self, b: Batch, token: int, results) -> list:
+        """The answers that pass their check; the others are rejected in the batch."""
+        if self.check is None:
+            return list(results)
+        worker = b.requests[token].worker if token in b.requests else "?"
+        good = []
+        for r in results:
+            if r.id not in b.jobs:
+                continue
+            trusted = self._good_answers.get(worker, 0) >= TRUST_AFTER
+            certify = r.solved and (not trusted or self._sample.random() < CERTIFY_SHARE)
+            why = self.check(b.jobs[r.id], r, certify)
+            if why is not None:
+                self._good_answers[worker] = 0
+                b.on_rejected(token, r.id, why, time.monotonic())
+                continue
+            self._good_answers[worker] = self._good_answers.get(worker, 0) + certify
+            good.append(r)
+        return good

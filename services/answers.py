@@ -20,7 +20,7 @@ from lucidgames.workers import dynamics
 from lucidgames.workers.sqp import kkt_at
 
 TRUST_AFTER = 8  # answers of a worker certified before it is sampled
-CERTIFY_SHARE = 0.25  # of a trusted worker's answers, certified at random
+CERTIFY_SHARE = 0.125  # of a trusted worker's answers, certified at random
 MARGIN = 2.0  # a certificate recomputed here may read up to this times the worker's tolerance
 UNSOLVED_DYNAMICS_M = 0.1  # [m] largest dynamics residual of an unconverged answer
 

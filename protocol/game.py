@@ -8,7 +8,7 @@ theta per player = (desired speed [m/s], desired lateral position [m], aggressiv
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -59,6 +59,7 @@ class Road:
     steps: tuple[Step, ...] = ()
     lane_width: float = 3.6  # [m]
 
+    @lru_cache(maxsize=64)
     def lowest(self) -> float:
         """The lowest the lower edge gets anywhere [m]: y_base before the steps, and the edge
         over and after them (each step is monotone, but overlapping ones may dip between

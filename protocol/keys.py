@@ -79,3 +79,8 @@ def step_report(ns: str, scene: str) -> str:
 def coordinator_error(ns: str, scene: str) -> str:
     """Errors about observations the coordinator refused."""
     return _scene(ns, scene, "error")
+
+
+def coordinator_token(ns: str, scene: str) -> str:
+    """The liveliness token of the one coordinator a scene may have."""
+    return _scene(ns, scene, "coordinator")

@@ -20,6 +20,9 @@ from lucidgames.protocol.session import direct_callback
 from .coordinator import CoordinatorCore, StepOutput
 
 
+CLAIM_TIMEOUT_S = 1.0  # [s] to hear of another coordinator's token for the scene
+
+
 def belief_snapshot(core: CoordinatorCore, scene: str, out: StepOutput | None) -> dict:
     agents, names, mean, cov = core.belief_view()
     return belief_map(scene, -1 if out is None else out.step, 0.0 if out is None else out.t, agents, names, mean, cov)
@@ -31,6 +34,11 @@ class CoordinatorService:
     def __init__(self, session: zenoh.Session, namespace: str, scene: str, core: CoordinatorCore,
                  on_step: Callable[[StepOutput], None] | None = None):
         self.session, self.ns, self.scene, self.core, self.on_step = session, namespace, scene, core, on_step
+        token_key = keys.coordinator_token(namespace, scene)
+        # two coordinators on one scene would answer each observation twice, with two beliefs
+        if list(session.liveliness().get(token_key, timeout=CLAIM_TIMEOUT_S)):
+            raise RuntimeError(f"scene {scene!r} in namespace {namespace!r} has a coordinator already ({token_key})")
+        self._token = session.liveliness().declare_token(token_key)
         self._inbox: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
         self._belief = belief_snapshot(core, scene, None)
@@ -142,3 +150,4 @@ class CoordinatorService:
     def close(self):
         self._sub.undeclare()
         self._qbl.undeclare()
+        self._token.undeclare()

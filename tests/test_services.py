@@ -7,6 +7,7 @@ import threading
 import time
 
 import msgpack
+import pytest
 import numpy as np
 import zenoh
 
@@ -222,3 +223,21 @@ def test_a_scene_is_reset_by_an_observation_that_says_so_and_not_otherwise():
     assert [c.step for c in controls] == [0, 1, 0]
     assert len(errors) == 1 and "is not after" in errors[0]["error"]
     assert svc.core is not first_core and svc.core.prev_step == 0 and svc.core.steps_planned == 1
+
+
+def test_a_second_coordinator_on_a_scene_is_refused_and_the_scene_is_free_again_when_the_first_closes():
+    sc = make_scenario("overtaking", 2, 0)
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, _plain_client(ep) as other:
+        first = CoordinatorService(s, ns, "demo", CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None))
+        try:
+            with pytest.raises(RuntimeError, match="has a coordinator already"):
+                CoordinatorService(other, ns, "demo", CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None))
+            elsewhere = CoordinatorService(other, ns, "another", CoordinatorCore(sc.spec, sc.theta[0], "prior",
+                                                                                   lambda jobs: None))
+            elsewhere.close()
+        finally:
+            first.close()
+        time.sleep(0.3)  # the token's end reaches the other session
+        again = CoordinatorService(other, ns, "demo", CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None))
+        again.close()

@@ -490,6 +490,7 @@ class StepStatus:
     skipped_observations: int  # so far: valid observations passed over for a newer one
     refused_observations: int  # so far
     step_time_s: float
+    late: int = 0  # of this step's games, those that missed its deadline (among the failed)
     in_game: tuple[str, ...] = ()  # tracked vehicles' ids in the game, the robot first
     out_of_game: tuple[tuple[str, str], ...] = ()  # (id, why) of the others, predicted at constant velocity
 

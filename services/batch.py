@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from lucidgames.protocol.messages import GameJob, GameResult
 
 Item = tuple[str, int]  # (game id, attempt)
+MISSED_DEADLINE = "missed the step's deadline"  # the error of a game failed at the deadline
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,7 @@ class BatchReport:
     round_trip_s: dict[str, float] = field(default_factory=dict)  # send of the answered attempt -> reply
     backups: int = 0  # copies sent to idle workers at the end of the batch
     rejected: int = 0  # answers that failed their check and were solved again elsewhere
+    late: int = 0  # games failed at the step's deadline
 
 
 def merge_reports(a: BatchReport, b: BatchReport) -> BatchReport:
@@ -78,7 +80,7 @@ def merge_reports(a: BatchReport, b: BatchReport) -> BatchReport:
     return BatchReport({**a.results, **b.results}, a.games + b.games, a.redispatched + b.redispatched,
                        a.failed + b.failed, a.wall_time_s + b.wall_time_s, by,
                        a.worker_solve_time_s + b.worker_solve_time_s, {**a.round_trip_s, **b.round_trip_s},
-                       a.backups + b.backups, a.rejected + b.rejected)
+                       a.backups + b.backups, a.rejected + b.rejected, a.late + b.late)
 
 
 @dataclass(frozen=True)
@@ -104,7 +106,8 @@ class Batch:
     seconds; `perf` ones the performance clock used for round trips."""
 
     def __init__(self, jobs: list[GameJob], options: DispatchOptions, name: str, now: float,
-                 tokens: itertools.count | None = None, quarantined: dict[str, float] | None = None):
+                 tokens: itertools.count | None = None, quarantined: dict[str, float] | None = None,
+                 deadline: float | None = None):
         ids = [j.id for j in jobs]
         if len(set(ids)) != len(ids):
             raise ValueError("dispatch: duplicate game ids in one batch")
@@ -118,8 +121,11 @@ class Batch:
         self.load: dict[str, int] = {}  # games in flight per worker
         # worker -> until when it gets games only if no other can (quarantined ones from the start)
         self.suspect_until: dict[str, float] = dict(quarantined or {})
-        self.quarantined: dict[str, float] = {}  # workers this batch caught answering wrong
+        self.quarantined: dict[str, float] = {}  # workers this batch caught answering wrong, or late
+        self.why_quarantined: dict[str, str] = {}
         self.rejected = 0
+        self.deadline = deadline  # monotonic [s]: what has not come by then fails
+        self.late = 0  # games failed at the deadline
         self.last_error: dict[str, str] = {}
         self.backed_up: set[str] = set()
         self.alone: set[str] = set()  # games of a refused request of several: sent one by one from then on
@@ -135,6 +141,9 @@ class Batch:
     # --- what to send
     def poll(self, live: list[str], now: float, perf: float) -> list[Send]:
         """The requests to make now, given the live workers."""
+        if self.deadline is not None and now >= self.deadline:
+            self._miss_deadline(now)
+            return []
         self._requeue_due(now)
         if live:
             self.last_worker_seen = now
@@ -147,9 +156,27 @@ class Batch:
 
     def wait_s(self, now: float) -> float:
         """How long the caller may wait for the next event before polling again [s]."""
-        if not self.retry_at:
-            return 0.05
-        return min(0.05, max(0.0, min(r[0] for r in self.retry_at) - now))
+        wait = 0.05
+        if self.retry_at:
+            wait = min(wait, max(0.0, min(r[0] for r in self.retry_at) - now))
+        if self.deadline is not None:
+            wait = min(wait, max(0.0, self.deadline - now))
+        return wait
+
+    def _miss_deadline(self, now: float) -> None:
+        """Every game without an answer fails; the workers that hold one are suspect (a worker
+        that hangs costs one deadline, not a lease or a query timeout)."""
+        for req in self.requests.values():
+            if any(g not in self.results for g in req.open):
+                self.suspect_until[req.worker] = now + self.options.suspect_s
+                self.quarantined.setdefault(req.worker, now + self.options.suspect_s)
+                self.why_quarantined.setdefault(req.worker, "it held games past the step's deadline")
+        for gid in self.jobs:
+            if gid not in self.results:
+                self.late += 1
+                self._fail(gid, MISSED_DEADLINE)
+        self.pending.clear()
+        self.retry_at.clear()
 
     def _requeue_due(self, now: float) -> None:
         due = [r for r in self.retry_at if r[0] <= now]
@@ -264,6 +291,7 @@ class Batch:
         if req is not None:
             until = now + self.options.quarantine_s
             self.quarantined[req.worker] = until
+            self.why_quarantined[req.worker] = "an answer failed its check"
             self.suspect_until[req.worker] = max(until, self.suspect_until.get(req.worker, 0.0))
 
     def on_refused(self, token: int, why: str) -> None:
@@ -313,4 +341,4 @@ class Batch:
         failed = sum(1 for r in self.results.values() if r.status == "error")
         solve_s = sum(r.solve_time_s for r in self.results.values())
         return BatchReport(self.results, len(self.jobs), self.redispatched, failed, wall_time_s, self.by_worker,
-                           solve_s, self.round_trip, len(self.backed_up), self.rejected)
+                           solve_s, self.round_trip, len(self.backed_up), self.rejected, self.late)

@@ -126,7 +126,8 @@ def cmd_run(a) -> int:
 
     namespace(a.namespace)
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
-                        tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file)
+                        tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file,
+                        deadline_s=a.deadline or None)
     live = LiveTrace(a.trace) if a.trace else None
     try:
         ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"),
@@ -164,10 +165,11 @@ def cmd_coordinator(a) -> int:
     with zenoh.open(config_from_args(a, host=True)) as session, Dispatcher(session, a.namespace) as disp:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
-            core = TrackedCoordinator(scene, a.method, disp.solve)
+            core = TrackedCoordinator(scene, a.method, disp.solve, deadline_s=a.deadline or None)
         else:
             sc = make_scenario(a.scenario, a.players, a.seed)
-            core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta)
+            core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta,
+                                   deadline_s=a.deadline or None)
         service = CoordinatorService(session, a.namespace, a.scene, core,
                                      on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True))
         stop = threading.Event()
@@ -337,12 +339,16 @@ def _service_parsers(sub) -> None:
     r.add_argument("--workers", type=int, default=2, help="local worker processes (0: use running workers)")
     r.add_argument("--trace", default=None, metavar="FILE", help="write JSON lines, one per step")
     r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
+    r.add_argument("--deadline", type=float, default=0.0,
+                   help="[s] a control by then each step (default 0: none, the simulator waits in lock-step)")
     _world_arg(r)
     add_connection_args(r)
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("coordinator", help="run the coordinator service (estimator + planner)")
     _scenario_args(c, method=True)
+    # a robot needs a control every period, whatever the pool does: the 0.15 s knots less a margin
+    c.add_argument("--deadline", type=float, default=0.13, help="[s] a control by then each step (0: none)")
     add_connection_args(c)
     c.set_defaults(func=cmd_coordinator)
 

@@ -77,6 +77,7 @@ class StepOutput:
     in_game: tuple[str, ...] = ()  # tracked vehicles: the ids of the game's rows
     out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
     others: tuple[tuple[str, ...], np.ndarray] | None = None  # (ids (K,), constant-velocity X (K, N, 4))
+    late: int = 0  # games that missed the step's deadline (failed, the estimator's policy took over)
 
 
 class CoordinatorCore:
@@ -85,7 +86,8 @@ class CoordinatorCore:
     def __init__(self, spec: GameSpec, robot_theta: np.ndarray, method: str, solve_batch: BatchSolver,
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
                  solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS,
-                 reselect_steps: int = RESELECT_STEPS, initial: Initial | None = None):
+                 reselect_steps: int = RESELECT_STEPS, initial: Initial | None = None,
+                 deadline_s: float | None = None):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -95,7 +97,7 @@ class CoordinatorCore:
                 raise ValueError(f"{name}: need an integer >= 0, got {v!r}")
         self._args = dict(spec=spec, robot_theta=robot_theta, method=method, solve_batch=solve_batch,
                           theta_true=theta_true, estimator=estimator, solver=solver, stuck_steps=stuck_steps,
-                          reselect_steps=reselect_steps, initial=initial)
+                          reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s)
         self.spec, self.method, self.solve_batch, self.solver = spec, method, solve_batch, solver
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
@@ -113,6 +115,10 @@ class CoordinatorCore:
         self.steps_planned = 0  # steps this coordinator has answered
         self.unsolved = 0  # steps in a row without a converged plan
         self.initial = initial
+        if deadline_s is not None and not (np.isfinite(deadline_s) and deadline_s > 0):
+            raise ValueError(f"deadline_s: need a positive time [s] or None, got {deadline_s!r}")
+        self.deadline_s = deadline_s
+        self._step_deadline: float | None = None  # monotonic [s] by which this step's games must be in
 
     @property
     def estimates(self) -> bool:
@@ -156,7 +162,7 @@ class CoordinatorCore:
         if b.central_first:
             rep = self._central_first(b, extra, cold, k)
         else:
-            rep = self.solve_batch(list(b.jobs) + list(extra) + list(cold))
+            rep = self._solve(list(b.jobs) + list(extra) + list(cold))
         res = [rep.results.get(j.id) for j in b.jobs]
         done = [i for i, r in enumerate(res) if r is not None and r.solved]
         warm: list = [None] * len(res)  # per sigma index; a failed one starts cold next step
@@ -173,14 +179,19 @@ class CoordinatorCore:
     def _central_first(self, b: SigmaBatch, extra, cold, k: int) -> BatchReport:
         """After a large update no earlier game is near the new sigma points, but the central
         game, solved first, is: the others then start warm from it (about half the work)."""
-        first = self.solve_batch([b.jobs[0]])
+        first = self._solve([b.jobs[0]])
         r0 = first.results.get(b.jobs[0].id)
         if r0 is not None and r0.solved:
             b = b.rewarm(r0)
             # the plan rides along at the mean the central game was solved for, one step on
             start = dynamics.shift_plan(r0.X, r0.U, self.spec.dt, k)
             extra = tuple(replace(j, warm_start=start, warm_duals=self._shifted_duals(r0, k)) for j in extra)
-        return merge_reports(first, self.solve_batch(list(b.jobs[1:]) + list(extra) + list(cold)))
+        return merge_reports(first, self._solve(list(b.jobs[1:]) + list(extra) + list(cold)))
+
+    def _solve(self, jobs: list[GameJob]) -> BatchReport:
+        if self._step_deadline is None:
+            return self.solve_batch(jobs)
+        return self.solve_batch(jobs, deadline=self._step_deadline)
 
     def _shifted_duals(self, r, k: int = 1):
         if r.dual_dynamics is None:
@@ -189,6 +200,8 @@ class CoordinatorCore:
 
     def step(self, obs: Observation) -> StepOutput:
         t0 = time.perf_counter()
+        # the games of this step must be in by then; the planning after them takes the rest
+        self._step_deadline = None if self.deadline_s is None else time.monotonic() + 0.8 * self.deadline_s
         x = self._checked(obs)
         if self.initial is not None and self.prev_step < 0:
             self.robot_theta, self.belief = self.initial(x, self.est.space)
@@ -207,7 +220,7 @@ class CoordinatorCore:
                           self.belief if self.strategy.reports_belief else None, planned.ellipses,
                           est.sigma_trajectories, time.perf_counter() - t0,
                           est.games + (est.planned is None), est.redispatched, est.failed, sol.status,
-                          planned.robust_fallback, stuck, est.reselected, est.update, est.inflated)
+                          planned.robust_fallback, stuck, est.reselected, est.update, est.inflated, late=est.late)
 
     def _checked(self, obs: Observation) -> np.ndarray:
         x = np.asarray(obs.x, float)

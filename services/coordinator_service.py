@@ -107,7 +107,7 @@ class CoordinatorService:
         return StepStatus(self.scene, int(out.step), float(out.t), int(out.prediction.shape[0]), int(out.games),
                           int(out.failed), int(out.redispatched), out.update, tuple(out.inflated), str(out.plan_status),
                           fallback, bool(out.reselected), self.skipped, self.errors, float(out.step_time_s),
-                          out.in_game, out.out_of_game)
+                          int(out.late), out.in_game, out.out_of_game)
 
     def newest(self, first: bytes) -> bytes | None:
         """`first` and whatever queued behind it while a step ran: a source that publishes

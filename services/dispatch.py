@@ -81,12 +81,13 @@ class Dispatcher:
     def __exit__(self, *exc):
         self.close()
 
-    def solve(self, jobs: list, batch: str | None = None) -> BatchReport:
-        """Solve every job (a list of GameJob); returns when each has a result or has failed."""
+    def solve(self, jobs: list, batch: str | None = None, deadline: float | None = None) -> BatchReport:
+        """Solve every job (a list of GameJob); returns when each has a result or has failed,
+        at the latest at `deadline` (time.monotonic() [s]), when what has not come fails."""
         t0 = time.perf_counter()
         now = time.monotonic()
         self._quarantined = {w: t for w, t in self._quarantined.items() if t > now}
-        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, self._quarantined)
+        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, self._quarantined, deadline)
         events: queue.SimpleQueue = queue.SimpleQueue()
         while not b.done:
             for send in b.poll(self.live_workers(), time.monotonic(), time.perf_counter()):
@@ -102,7 +103,7 @@ class Dispatcher:
             if r.status == "error":
                 log.warning("game %s failed: %s", r.id, r.error)
         for w, until in b.quarantined.items():
-            log.warning("worker %s quarantined for %.0f s: an answer failed its check", w, self.options.quarantine_s)
+            log.warning("worker %s gets no new games for %.1f s: %s", w, until - time.monotonic(), b.why_quarantined[w])
             self._quarantined[w] = max(until, self._quarantined.get(w, 0.0))
         return b.report(time.perf_counter() - t0)
 

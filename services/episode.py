@@ -41,6 +41,8 @@ class EpisodeConfig:
     worker_wait_s: float = 60.0
     world: str = PAPER_WORLD  # how the simulated drivers act (services.simulator.WORLDS)
     scene_file: str | None = None  # a user's scene (services.scene); the scenario, players: ignored
+    # [s] a control by then each step, from what has arrived (None: wait for every game, lock-step)
+    deadline_s: float | None = None
 
 
 @dataclass
@@ -132,12 +134,13 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         infra.require_workers()
     reports = []
 
-    def solve_batch(jobs):
-        rep = disp.solve(jobs)
+    def solve_batch(jobs, deadline=None):
+        rep = disp.solve(jobs, deadline=deadline)
         reports.append(rep)
         return rep
 
-    core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, **core_options)
+    core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, deadline_s=cfg.deadline_s,
+                           **core_options)
     world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
     def stepped(out):
         ep.outputs.append(out)
@@ -217,6 +220,7 @@ def _finish(ep: Episode, reports, missed: int) -> None:
         "plan_reselections": int(sum(o.reselected for o in ep.outputs)),
         "missed_controls": missed,
         "rejected_answers": int(sum(getattr(r, "rejected", 0) for r in reports)),  # failed their check
+        "late_games": int(sum(o.late for o in ep.outputs)),  # missed a step's deadline
         # steps in which the robot overlaps an agent (what the robot's method answers for),
         # and steps in which two agents overlap (the simulated drivers' own doing)
         "collisions": int(sum(c < 0 for c in clear)),

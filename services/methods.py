@@ -24,6 +24,7 @@ from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.messages import GameJob, GameResult
 from lucidgames.workers.sqp import solve_game
 
+from .batch import MISSED_DEADLINE
 from .estimator import EstimatorStep
 from .planner import (Ellipses, braking_start, braking_stays_on_road, plan_constant_velocity, robust_keep_out,
                       shift_trajectories)
@@ -69,6 +70,7 @@ class Estimate:
     redispatched: int = 0
     failed: int = 0
     update: str = "none: this method estimates nothing"  # the measurement update, done or why not
+    late: int = 0  # games failed at the step's deadline
     inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
 
 
@@ -119,7 +121,7 @@ def _measured(core: "CoordinatorCore", rep, b, x: np.ndarray, **more) -> Estimat
     res: EstimatorStep = core.est.finish(b, rep.results, x)
     core.belief = res.belief
     return Estimate(sigma_trajectories=shift_trajectories(res.trajectories), sigma=b.sigma, games=rep.games,
-                    redispatched=rep.redispatched, failed=rep.failed, inflated=res.inflated,
+                    redispatched=rep.redispatched, failed=rep.failed, inflated=res.inflated, late=rep.late,
                     update="done" if res.updated else f"skipped: {res.why_not}", **more)
 
 
@@ -149,6 +151,10 @@ class Lucidgames(Method):
         if est.planned is not None and est.planned.X is not None:
             sol = Plan.of(est.planned)
             return Planned(sol, sol.X)
+        if est.planned is not None and est.planned.error == MISSED_DEADLINE and core.plan_warm is not None:
+            # no time left to solve it here: the previous plan, shifted a knot, is followed
+            X, U = core.plan_warm
+            return Planned(Plan(X, U, "missed_deadline", np.inf, None, None), X)
         return super().plan(core, x, est)
 
     def after_plan(self, core, sol, plan_mean, est):

@@ -107,3 +107,20 @@ def test_duplicate_ids_are_a_caller_mistake():
     j = _jobs(1)[0]
     with pytest.raises(ValueError, match="duplicate"):
         Batch([j, j], DispatchOptions(), "b", now=0.0)
+
+
+def test_at_the_deadline_what_has_not_come_fails_and_its_worker_is_suspect():
+    from lucidgames.services.batch import MISSED_DEADLINE
+
+    b = Batch(_jobs(4), DispatchOptions(games_per_request=2, suspect_s=1.0), "b", now=0.0, deadline=0.1)
+    sends = b.poll(["w1", "w2"], 0.0, 0.0)
+    assert b.wait_s(0.08) <= 0.02 + 1e-12  # the caller wakes at the deadline
+    hung = [g for s in sends if s.worker == "w2" for g in _ids(s)]
+    for s in sends:
+        if s.worker == "w1":  # w1 answers; w2 hangs
+            b.on_results(s.token, [_answer(g) for g in _ids(s)], 0.05)
+    assert hung and b.poll(["w1", "w2"], 0.1, 0.1) == [] and b.done
+    rep = b.report(0.1)
+    assert rep.late == len(hung) and rep.failed == len(hung)
+    assert all(b.results[g].error == MISSED_DEADLINE for g in hung)
+    assert b.suspect_until["w2"] == 1.1 and "w1" not in b.suspect_until and "w2" in b.quarantined

@@ -241,3 +241,46 @@ def test_a_second_coordinator_on_a_scene_is_refused_and_the_scene_is_free_again_
         time.sleep(0.3)  # the token's end reaches the other session
         again = CoordinatorService(other, ns, "demo", CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None))
         again.close()
+
+
+def test_with_a_deadline_the_pool_stopped_mid_episode_costs_no_step_more_than_a_deadline():
+    """SIGSTOP both workers mid-episode (one stopped worker costs nothing: the other takes
+    copies of its games). Without a deadline a step stalls for the liveliness lease or the query
+    timeout, seconds; with one every step still publishes a control: its games fail as late,
+    the estimator makes a time update, and the robot follows its previous plan, shifted."""
+    from lucidgames.services import episode as ep_module
+
+    cfg = EpisodeConfig(scenario="merging", players=2, method="lucidgames", seed=0, duration_s=3.0, workers=2,
+                        namespace=unique_namespace(), listen=(free_endpoint(),), deadline_s=0.13)
+    real_pool, pools, stopped = ep_module.WorkerPool, [], []
+
+    def make(*a, **k):
+        pools.append(real_pool(*a, **k))
+        return pools[-1]
+
+    def on_step(out):
+        if out.step == 8:
+            for pid in pools[0].pids:
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+
+    ep_module.WorkerPool = make
+    try:
+        ep = run_episode(cfg, on_step=on_step)
+    finally:
+        ep_module.WorkerPool = real_pool
+        for pid in stopped:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+    assert len(stopped) == 2
+    assert ep.summary["missed_controls"] == 0 and ep.summary["steps"] == 20
+    after = ep.outputs[9:]
+    assert all(o.late == o.games and o.update.startswith("skipped") for o in after)
+    # the previous plan, shifted, is followed; after two such steps the robot plans alone around
+    # the others' straight-line predictions (the stuck fallback), and then solves its game here
+    assert after[0].plan_status == "missed_deadline" and any(o.stuck_fallback for o in after)
+    assert all(np.all(np.isfinite(o.u)) for o in after)
+    # a step took about a deadline, not a lease (seconds): 1 s is far from either
+    assert max(o.step_time_s for o in after) < 1.0

@@ -100,7 +100,7 @@ def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[
 
 
 def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, method: str, name: str) -> SceneScore:
-    outputs, reports = [], []
+    outputs = []
     tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve)
     run_lockstep(infra.session, infra.namespace, name, tc, LogWorld(rec, scene.radius), len(rec.t) - 1, outputs.append)
     ade, cv = score(rec, outputs, scene.n_knots, scene.dt)

@@ -140,7 +140,7 @@ def sample_scene(scene: SceneConfig, seed: int) -> Scenario:
     closure), speeds and objectives near the speed limit; the robot's objective as the scene
     gives it."""
     rng = np.random.default_rng(seed)
-    M, w = scene.players, scene.lane_width
+    M = scene.players
     limit = scene.speed_limit or 30.0
     steps = scene.road.steps
     x_ref = steps[0].x_start - 120.0 if steps and steps[0].height > 0 else (steps[0].x_end + 5.0 if steps else 0.0)

@@ -88,8 +88,6 @@ def test_a_pool_of_workers_given_one_listen_port_starts_every_worker_on_a_port_o
 
 
 def _alive(pid: int) -> bool:
-    import os
-
     try:
         with open(f"/proc/{pid}/stat") as f:
             return f.read().split()[2] != "Z"

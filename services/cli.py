@@ -64,13 +64,19 @@ def cmd_bench(a) -> int:
     return 0
 
 
-def _wait_for_signal(stop_check=None):
+def _stop_on_signal():
+    """An event that SIGINT or SIGTERM sets (instead of unwinding)."""
     import signal
     import threading
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _wait_for_signal(stop_check=None, stop=None):
+    stop = stop or _stop_on_signal()
     while not stop.is_set():
         if stop_check is not None and stop_check():
             break
@@ -79,7 +85,6 @@ def _wait_for_signal(stop_check=None):
 
 def cmd_worker(a) -> int:
     import os
-    import time
 
     from lucidgames.protocol.keys import namespace
 
@@ -89,16 +94,16 @@ def cmd_worker(a) -> int:
     count = a.count or os.cpu_count() or 1
     if count < 1:
         raise SystemExit("--count must be >= 1")
+    stop = _stop_on_signal()  # before the pool starts: a stop at any moment stops it
     pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False)
-    time.sleep(1.0)
-    dead = [(pid, p.returncode) for pid, p in zip(pool.pids, pool.procs) if p.poll() is not None]
-    if dead:
-        pool.stop()
-        raise RuntimeError(f"{len(dead)} of {count} worker(s) exited at start (pid, exit code): {dead}")
-    where = "" if not a.listen else f", listening on {pool.listen}"
-    print(f"lucidgames: {count} worker(s) in namespace {a.namespace!r}, pids {pool.pids}{where}", flush=True)
     try:
-        _wait_for_signal(lambda: pool.alive() == 0)
+        stop.wait(1.0)
+        dead = [(pid, p.returncode) for pid, p in zip(pool.pids, pool.procs) if p.poll() is not None]
+        if dead and not stop.is_set():
+            raise RuntimeError(f"{len(dead)} of {count} worker(s) exited at start (pid, exit code): {dead}")
+        where = "" if not a.listen else f", listening on {pool.listen}"
+        print(f"lucidgames: {count} worker(s) in namespace {a.namespace!r}, pids {pool.pids}{where}", flush=True)
+        _wait_for_signal(lambda: pool.alive() == 0, stop)
     finally:
         pool.stop()
     return 0

@@ -76,7 +76,7 @@ def test_a_pool_of_workers_given_one_listen_port_starts_every_worker_on_a_port_o
         env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
         proc = subprocess.Popen([sys.executable, "-m", "lucidgames.services.cli", "worker", "--count", "2",
                                  "--namespace", ns, "--connect", host, "--listen", listen],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
         try:
             assert d.wait_for_workers(2, 60.0), "both workers should join"
             port = int(listen.rsplit(":", 1)[1])

@@ -226,12 +226,7 @@ class CoordinatorCore:
         x = np.asarray(obs.x, float)
         if x.shape != (self.spec.n_players, 4):
             raise ValueError(f"observation: x has shape {x.shape}, expected {(self.spec.n_players, 4)}")
-        if obs.step <= self.prev_step:
-            raise ValueError(f"observation: step {obs.step} is not after {self.prev_step}")
-        if self.prev_t is not None and not obs.t > self.prev_t:
-            raise ValueError(f"observation: t {obs.t} s is not after the previous observation's {self.prev_t} s")
-        check_advance(obs.step - self.prev_step if self.prev_step >= 0 else 0,
-                      obs.t - self.prev_t if self.prev_t is not None else 0.0)
+        check_advance(obs, self.prev_step, self.prev_t)
         check_plausible(self.spec, x, None if self.prev_x is None else self.prev_x,
                         None if self.prev_t is None else obs.t - self.prev_t)
         return x
@@ -281,8 +276,17 @@ class CoordinatorCore:
         return u, plan, False
 
 
-def check_advance(steps: int, seconds: float) -> None:
-    """Refuse an observation that moves the scene on by more than a scene can move."""
+def check_advance(obs: Observation, prev_step: int, prev_t: float | None) -> None:
+    """Refuse an observation whose step or time does not advance from the previous one's
+    (prev_step -1 and prev_t None before the first), or moves the scene on by more than a
+    scene can move."""
+    if obs.step <= prev_step:
+        raise ValueError(f"observation: step {obs.step} is not after {prev_step}")
+    if prev_t is None:
+        return
+    if not obs.t > prev_t:
+        raise ValueError(f"observation: t {obs.t} s is not after the previous observation's {prev_t} s")
+    steps, seconds = obs.step - prev_step, obs.t - prev_t
     if steps > MAX_STEP_JUMP or seconds > MAX_TIME_JUMP_S:
         raise ValueError(f"observation: a jump of {steps} steps and {seconds:.4g} s is more than "
                          f"{MAX_STEP_JUMP} steps or {MAX_TIME_JUMP_S:g} s; send reset to start the scene anew")

@@ -49,12 +49,7 @@ class TrackedCoordinator:
         return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s)
 
     def step(self, obs: Observation) -> StepOutput:
-        if obs.step <= self.prev_step:
-            raise ValueError(f"observation: step {obs.step} is not after {self.prev_step}")
-        if self.prev_t is not None and not obs.t > self.prev_t:
-            raise ValueError(f"observation: t {obs.t} s is not after the previous observation's {self.prev_t} s")
-        if self.prev_step >= 0:
-            check_advance(obs.step - self.prev_step, obs.t - self.prev_t)
+        check_advance(obs, self.prev_step, self.prev_t)
         ids = obs.ids if obs.ids is not None else tuple(str(i) for i in range(len(obs.x)))
         # without ids the rows are fixed and the first is the robot, as everywhere else
         robot = self.scene.robot.id if self.scene.robot.id is not None and obs.ids is not None else ids[0]

@@ -26,25 +26,38 @@ def worker_id(wid: str) -> str:
     return _check("worker id", wid)
 
 
-def worker_token(ns: str, wid: str) -> str:
-    """Liveliness token announcing a live worker."""
+_ZID = re.compile(r"^[0-9a-f]{1,32}$")
+
+
+def worker_key(ns: str, wid: str) -> str:
     return f"{namespace(ns)}/workers/{worker_id(wid)}"
+
+
+def worker_token(ns: str, wid: str, zid: str) -> str:
+    """Liveliness token announcing a live worker: its id and the Zenoh id of the session that
+    serves it (`str(session.zid())`), so that an answer can be tied to the token's holder."""
+    if not _ZID.match(zid):
+        raise ValueError(f"zenoh id {zid!r}: expected 1 to 32 lowercase hex digits")
+    return f"{worker_key(ns, wid)}/{zid}"
 
 
 def worker_tokens(ns: str) -> str:
     """Key expression matching every worker's liveliness token."""
-    return f"{namespace(ns)}/workers/*"
+    return f"{namespace(ns)}/workers/*/*"
 
 
 def worker_solve(ns: str, wid: str) -> str:
     """The worker's solve queryable."""
-    return f"{worker_token(ns, wid)}/solve"
+    return f"{worker_key(ns, wid)}/solve"
 
 
-def worker_of_token(ns: str, key: str) -> str | None:
+def worker_of_token(ns: str, key: str) -> tuple[str, str] | None:
+    """(worker id, session zid) of a worker's token key; None for any other key."""
     prefix = f"{namespace(ns)}/workers/"
-    rest = key[len(prefix):] if key.startswith(prefix) else ""
-    return rest if rest and "/" not in rest else None
+    parts = key[len(prefix):].split("/") if key.startswith(prefix) else []
+    if len(parts) != 2 or not _SEGMENT.match(parts[0]) or not _ZID.match(parts[1]):
+        return None
+    return parts[0], parts[1]
 
 
 def _scene(ns: str, scene: str, leaf: str) -> str:
@@ -84,3 +97,16 @@ def coordinator_error(ns: str, scene: str) -> str:
 def coordinator_token(ns: str, scene: str) -> str:
     """The liveliness token of the one coordinator a scene may have."""
     return _scene(ns, scene, "coordinator")
+
+
+def scene_wildcards(ns: str) -> dict[str, list[str]]:
+    """The key expressions of every scene of a namespace, by who writes them (the router's
+    access control rules, `protocol.secure`)."""
+    n = namespace(ns)
+    return {
+        "workers": [f"{n}/workers/**"],
+        "observation": [f"{n}/*/observation"],
+        "outputs": [f"{n}/*/control", f"{n}/*/error", f"{n}/*/report", f"{n}/*/prediction"],
+        "belief": [f"{n}/*/belief"],
+        "coordinator": [f"{n}/*/coordinator"],
+    }

@@ -37,12 +37,15 @@ class RequestLimits:
     max_iterations: int = 200  # of the SQP
     max_qp_iterations: int = 500
     min_tolerance: float = 1e-12  # no tolerance finer than this
+    max_time_s: float = 10.0  # a game's wall-time budget (SolverOptions.time_limit_s)
 
 
 LIMITS = RequestLimits()
 # a worker's error reply to a solve request it cannot decode starts with this; any other
 # error reply on a solve key (a timeout, say) did not come from a worker's judgement
 REFUSAL_PREFIX = "bad solve request: "
+# a worker's error reply to a request it has no room to queue: worth sending elsewhere
+BUSY_PREFIX = "busy: "
 
 
 def _float(v, where: str) -> float:
@@ -289,6 +292,8 @@ def _bounded_options(o: SolverOptions, where: str) -> SolverOptions:
     L = LIMITS
     if o.max_iterations > L.max_iterations or o.qp_max_iterations > L.max_qp_iterations:
         raise DecodeError(f"{where}: at most {L.max_iterations} SQP and {L.max_qp_iterations} QP iterations")
+    if o.time_limit_s > L.max_time_s:
+        raise DecodeError(f"{where}: time_limit_s at most {L.max_time_s:g} s")
     tols = {"tol_stationarity": o.tol_stationarity, "tol_feasibility": o.tol_feasibility,
             "tol_complementarity": o.tol_complementarity, "qp_tolerance": o.qp_tolerance}
     fine = sorted(k for k, v in tols.items() if v < L.min_tolerance)

@@ -2,9 +2,10 @@
 
 On the embedded default everything stays on loopback with multicast scouting off. The
 hosting session (the coordinator, `lucidgames run`, or `lucidgames router`) listens on
-tcp/127.0.0.1:7447; the others connect there and listen on an ephemeral loopback port so
-that peers can also link directly. Connections are retried in the background, so the order
-in which processes start does not matter.
+tcp/127.0.0.1:7447; the others connect there and listen nowhere unless told to (`--listen`).
+Connections are retried in the background, so the order in which processes start does not
+matter. `--secure DIR` makes the session a TLS client of a secured router instead (see
+`protocol.secure`).
 """
 
 from __future__ import annotations
@@ -14,39 +15,53 @@ import json
 
 import zenoh
 
+from . import secure as _secure
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-EPHEMERAL_ENDPOINT = "tcp/127.0.0.1:0"
+TLS_CONNECT_TIMEOUT_MS = 5000
 LEASE_MS = 3000  # a frozen peer is declared dead after about this long
 
 
-def add_connection_args(p: argparse.ArgumentParser) -> None:
+def add_connection_args(p: argparse.ArgumentParser, secure: bool = True) -> None:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable); listening beyond loopback exposes this process")
     p.add_argument("--config", default=None, metavar="FILE", help="Zenoh JSON5 configuration file")
+    if secure:
+        p.add_argument("--secure", default=None, metavar="DIR",
+                       help="TLS with client certificates from DIR (`lucidgames certs DIR`), through a secured router")
 
 
 def make_config(connect: list[str] | None = None, listen: list[str] | None = None,
-                config_file: str | None = None, host: bool = False, mode: str = "peer") -> zenoh.Config:
+                config_file: str | None = None, host: bool = False, mode: str = "peer",
+                secure: tuple[str, str, str] | None = None) -> zenoh.Config:
     """A Zenoh config. host=True: listen on DEFAULT_ENDPOINT unless told otherwise (or unless
-    connecting elsewhere); otherwise connect to DEFAULT_ENDPOINT unless told otherwise."""
+    connecting elsewhere); otherwise connect to DEFAULT_ENDPOINT unless told otherwise.
+    secure=(certificate directory, role, namespace): a secured process (`protocol.secure`)."""
     connect, listen = list(connect or []), list(listen or [])
+    if secure is not None:
+        if config_file:
+            raise ValueError("--secure and --config: give one of them")
+        directory, role, ns = secure
+        cfg = zenoh.Config.from_json5(_secure.secure_json5(directory, role, ns, connect, listen))
+        _timing(cfg)
+        # a client's open fails unless it connects in time, and a TLS handshake can take longer
+        cfg.insert_json5("connect/timeout_ms", str(TLS_CONNECT_TIMEOUT_MS))
+        return cfg
     if config_file:
         cfg = zenoh.Config.from_file(config_file)
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("mode", json.dumps(mode))
         cfg.insert_json5("scouting/multicast/enabled", "false")
-        cfg.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+        _timing(cfg)
         if host:
-            listen = listen or ([EPHEMERAL_ENDPOINT] if connect else [DEFAULT_ENDPOINT])
+            listen = listen or ([] if connect else [DEFAULT_ENDPOINT])
         else:
             connect = connect or [DEFAULT_ENDPOINT]
-            listen = listen or [EPHEMERAL_ENDPOINT]
-        cfg.insert_json5("connect/timeout_ms", "100")
-        cfg.insert_json5("connect/exit_on_failure", "false")
-        cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+        # set even when empty: a peer told nothing listens on every interface
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if listen:
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
@@ -54,8 +69,21 @@ def make_config(connect: list[str] | None = None, listen: list[str] | None = Non
     return cfg
 
 
-def config_from_args(a, host: bool = False, mode: str = "peer") -> zenoh.Config:
-    return make_config(a.connect, a.listen, a.config, host=host, mode=mode)
+def _timing(cfg: zenoh.Config) -> None:
+    cfg.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    cfg.insert_json5("connect/timeout_ms", "100")
+    cfg.insert_json5("connect/exit_on_failure", "false")
+    cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+
+
+def config_from_args(a, host: bool = False, mode: str = "peer", role: str | None = None) -> zenoh.Config:
+    """The config of a command's session; `role` is its certificate's with `--secure`."""
+    secure = None
+    if getattr(a, "secure", None):
+        if role is None:
+            raise ValueError("--secure: this command has no role to take a certificate for")
+        secure = (a.secure, role, a.namespace)
+    return make_config(a.connect, a.listen, a.config, host=host, mode=mode, secure=secure)
 
 
 def direct_callback(fn, drop=None) -> zenoh.handlers.Callback:

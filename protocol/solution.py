@@ -13,6 +13,7 @@ class SolveStatus(str, enum.Enum):
     MAX_ITERATIONS = "max_iterations"
     LINE_SEARCH_FAILED = "line_search_failed"
     QP_FAILED = "qp_failed"
+    TIME_LIMIT = "time_limit"  # stopped at SolverOptions.time_limit_s, unconverged
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,9 @@ class SolverOptions:
     # see workers/active_set.py)
     qp_active_set_tries: int = 8
     certify: bool = False  # compute per-player KKT residuals and best-response gaps
+    # [s] of wall time: the SQP stops with status time_limit after the iteration that passes
+    # it (a game's budget, so that a hung or slow solve costs a known time)
+    time_limit_s: float = 10.0
 
     def __post_init__(self):
         for f in fields(self):

@@ -294,6 +294,12 @@ class Batch:
             self.why_quarantined[req.worker] = "an answer failed its check"
             self.suspect_until[req.worker] = max(until, self.suspect_until.get(req.worker, 0.0))
 
+    def on_foreign(self, token: int) -> None:
+        """A reply from a session other than the one holding the worker's token: ignored and
+        counted with the rejected answers; the worker asked is not to blame."""
+        if token in self.requests:
+            self.rejected += 1
+
     def on_refused(self, token: int, why: str) -> None:
         """The worker's own refusal of a request it cannot decode: the same bytes would fail
         anywhere. A game sent alone fails; the games of a request of several go again one by

@@ -95,7 +95,11 @@ def cmd_worker(a) -> int:
     if count < 1:
         raise SystemExit("--count must be >= 1")
     stop = _stop_on_signal()  # before the pool starts: a stop at any moment stops it
-    pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False)
+    if a.secure:
+        from lucidgames.protocol.secure import check_cert_dir
+
+        check_cert_dir(a.secure, "worker")  # here, not in each process
+    pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False, secure=a.secure)
     try:
         stop.wait(1.0)
         dead = [(pid, p.returncode) for pid, p in zip(pool.pids, pool.procs) if p.poll() is not None]
@@ -114,9 +118,11 @@ def cmd_router(a) -> int:
 
     from lucidgames.protocol.session import config_from_args
 
-    cfg = config_from_args(a, host=True, mode="router")
+    cfg = config_from_args(a, host=True, mode="router", role="router")
     with zenoh.open(cfg):
         where = a.listen or (f"the endpoints {a.config} sets" if a.config else ["tcp/127.0.0.1:7447"])
+        if a.secure:
+            where = f"{where} (TLS, client certificates from {a.secure}, access control for namespace {a.namespace!r})"
         print(f"lucidgames: Zenoh router listening on {where}", flush=True)
         _wait_for_signal()
     return 0
@@ -132,7 +138,7 @@ def cmd_run(a) -> int:
     namespace(a.namespace)
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
                         tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file,
-                        deadline_s=a.deadline or None)
+                        deadline_s=a.deadline or None, secure=a.secure)
     live = LiveTrace(a.trace) if a.trace else None
     try:
         ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"),
@@ -167,7 +173,8 @@ def cmd_coordinator(a) -> int:
     scene = load_scene(a.scene_file) if a.scene_file else None
     if scene is not None and a.method == "oracle":
         raise ValueError("method oracle needs the true parameters, which a scene file does not have")
-    with zenoh.open(config_from_args(a, host=True)) as session, Dispatcher(session, a.namespace) as disp:
+    with zenoh.open(config_from_args(a, host=True, role="coordinator")) as session, \
+            Dispatcher(session, a.namespace) as disp:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
             core = TrackedCoordinator(scene, a.method, disp.solve, deadline_s=a.deadline or None)
@@ -201,7 +208,7 @@ def cmd_simulate(a) -> int:
 
     sc, _ = episode_scenario(a.scenario, a.players, a.seed, a.scene_file)
     steps = int(round(a.duration / sc.spec.dt))
-    with zenoh.open(config_from_args(a)) as session:
+    with zenoh.open(config_from_args(a, role="sensor")) as session:
         sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed, WorldOptions(world=a.world)), control_timeout_s=a.control_timeout)
         with tqdm(total=steps, desc="simulate", unit="step") as bar:
             sim.run(steps, progress=lambda: bar.update(1))
@@ -220,7 +227,7 @@ def cmd_belief(a) -> int:
     from lucidgames.protocol.codec import unpack
     from lucidgames.protocol.session import config_from_args
 
-    with zenoh.open(config_from_args(a)) as session:
+    with zenoh.open(config_from_args(a, role="viewer")) as session:
         deadline_replies = []
         import time
 
@@ -262,6 +269,26 @@ def cmd_evaluate(a) -> int:
               f"{[None if v is None else round(v, 3) for v in o['ratio_at'].values()]}")
     print(f"wrote {a.out}/{a.world}/ (summary.json, runs.jsonl, figures) and {a.out}/report.md")
     return 0
+
+
+def cmd_certs(a) -> int:
+    from .certs import make_certificates
+
+    written = make_certificates(a.dir, a.host, a.days, a.overwrite)
+    print(json.dumps({"dir": a.dir, "files": written}, indent=2))
+    print(f"keep {a.dir}/ca-key.pem off the machines: it signs new identities", file=sys.stderr)
+    return 0
+
+
+def cmd_fuzz(a) -> int:
+    import dataclasses
+
+    from .fuzz import ENDPOINTS, fuzz
+
+    results = fuzz(list(ENDPOINTS) if a.endpoint == "all" else [a.endpoint], a.cases, a.seed)
+    print(json.dumps({"cases_per_endpoint": a.cases, "seed": a.seed,
+                      "results": [dict(dataclasses.asdict(r), passed=r.passed) for r in results]}, indent=2))
+    return 0 if all(r.passed for r in results) else 1
 
 
 def cmd_traffic(a) -> int:
@@ -335,6 +362,7 @@ def _service_parsers(sub) -> None:
     w.set_defaults(func=cmd_worker)
 
     r = sub.add_parser("router", help="run a Zenoh router for pools that span machines")
+    r.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="with --secure: the namespace its rules cover")
     add_connection_args(r)
     r.set_defaults(func=cmd_router)
 
@@ -365,6 +393,15 @@ def _service_parsers(sub) -> None:
     add_connection_args(m)
     m.set_defaults(func=cmd_simulate)
 
+    k = sub.add_parser("certs", help="a CA and a certificate per role (router, coordinator, worker, sensor, viewer) "
+                                     "for --secure")
+    k.add_argument("dir", metavar="DIR")
+    k.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
+                   help="an address clients dial the router at, besides localhost and 127.0.0.1 (repeatable)")
+    k.add_argument("--days", type=int, default=365, help="validity")
+    k.add_argument("--overwrite", action="store_true", help="replace an existing authority")
+    k.set_defaults(func=cmd_certs)
+
     q = sub.add_parser("belief", help="query the current belief and print it as JSON")
     q.add_argument("--namespace", default=DEFAULT_NAMESPACE)
     q.add_argument("--scene", default=DEFAULT_SCENE)
@@ -392,7 +429,7 @@ def _study_parsers(sub) -> None:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--out", required=True, metavar="DIR")
     _world_arg(e)
-    add_connection_args(e)
+    add_connection_args(e, secure=False)
     e.set_defaults(func=cmd_evaluate)
 
     r = sub.add_parser("replay", help="recorded traffic through the coordinator, scored beside constant velocity")
@@ -404,7 +441,7 @@ def _study_parsers(sub) -> None:
     r.add_argument("--json", action="store_true")
     r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")
     r.add_argument("--namespace", default="lucidreplay")
-    add_connection_args(r)
+    add_connection_args(r, secure=False)
     r.set_defaults(func=cmd_replay)
 
     t = sub.add_parser("traffic", help="recorded traffic from SUMO (pip install -e '.[traffic]'), as replay logs")
@@ -415,6 +452,13 @@ def _study_parsers(sub) -> None:
     t.add_argument("--lane-width", type=float, default=3.5, help="[m]")
     t.add_argument("--out", required=True, metavar="DIR")
     t.set_defaults(func=cmd_traffic)
+
+    f = sub.add_parser("fuzz", help="property-based fuzzing of the worker, observation and belief endpoints "
+                                    "(pip install -e '.[fuzz]')")
+    f.add_argument("endpoint", choices=("worker", "observation", "belief", "all"))
+    f.add_argument("--cases", type=int, default=10_000, help="cases per endpoint")
+    f.add_argument("--seed", type=int, default=0)
+    f.set_defaults(func=cmd_fuzz)
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=("solve", "dispatch", "step"))

@@ -4,6 +4,11 @@ Live workers are tracked from their liveliness tokens. A batch's games are sent 
 state machine says; every get's replies and its end come back as events on one queue, decoded
 here and fed to the batch. Replies are de-duplicated by game id there, since a re-dispatched game
 can be answered twice. Every failed game is logged with its reason.
+
+A worker's token names the Zenoh id of the session that holds it, and an answer counts only if
+its replier is that session: a queryable declared on a worker's key by anyone else is ignored
+(and its answers counted as rejected). Who may hold a token at all is the router's access
+control (`lucidgames certs`, `--secure`).
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ class Dispatcher:
     def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions()):
         self.session, self.ns, self.options = session, keys.namespace(namespace), options
         self._lock = threading.Lock()
-        self._live: set[str] = set()
+        self._live: dict[str, str] = {}  # worker id -> Zenoh id of the session holding its token
         self._changed = threading.Event()
         self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), direct_callback(self._on_token),
                                                             history=True)
@@ -48,14 +53,15 @@ class Dispatcher:
         self._sample = random.Random()
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        wid = keys.worker_of_token(self.ns, str(sample.key_expr))
-        if wid is None:
+        found = keys.worker_of_token(self.ns, str(sample.key_expr))
+        if found is None:
             return
+        wid, zid = found
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._live.add(wid)
-            else:
-                self._live.discard(wid)
+                self._live[wid] = zid
+            elif self._live.get(wid) == zid:
+                del self._live[wid]
         self._changed.set()
 
     def live_workers(self) -> list[str]:
@@ -120,6 +126,9 @@ class Dispatcher:
     def _deliver(self, b: Batch, kind: str, token: int, reply) -> None:
         if kind == "done":
             b.on_done(token, time.monotonic())
+            return
+        if not self._from_holder(b, token, reply):
+            b.on_foreign(token)
         elif reply.ok is not None:
             try:
                 rep = decode_solve_reply(reply.ok.payload.to_bytes())
@@ -130,6 +139,19 @@ class Dispatcher:
         else:
             why = reply.err.payload.to_bytes().decode(errors="replace")
             (b.on_refused if why.startswith(REFUSAL_PREFIX) else b.on_error)(token, why)
+
+    def _from_holder(self, b: Batch, token: int, reply) -> bool:
+        """Whether the reply comes from the session that holds the token of the worker asked."""
+        req = b.requests.get(token)
+        if req is None:
+            return True  # the request is over: the batch ignores the reply anyway
+        with self._lock:
+            zid = self._live.get(req.worker)
+        try:
+            replier = str(reply.replier_id.zid)
+        except AttributeError:  # no replier id
+            return False
+        return zid is not None and replier == zid
 
     def _checked(self, b: Batch, token: int, results) -> list:
         """The answers that pass their check; the others are rejected in the batch."""

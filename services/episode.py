@@ -43,6 +43,7 @@ class EpisodeConfig:
     scene_file: str | None = None  # a user's scene (services.scene); the scenario, players: ignored
     # [s] a control by then each step, from what has arrived (None: wait for every game, lock-step)
     deadline_s: float | None = None
+    secure: str | None = None  # a certificate directory (protocol.secure): TLS through a secured router
 
 
 @dataclass
@@ -84,15 +85,22 @@ class Infrastructure:
     many episodes on. Close it (or use `with`)."""
 
     def __init__(self, workers: int, namespace: str, listen=(), connect=(), config_file=None,
-                 wait_s: float = 60.0):
+                 wait_s: float = 60.0, secure: str | None = None):
         self.namespace = namespace
-        self.session = zenoh.open(make_config(list(connect), list(listen), config_file, host=True))
+
+        def session(role: str):
+            return zenoh.open(make_config(list(connect), list(listen), config_file, host=True,
+                                          secure=None if secure is None else (secure, role, namespace)))
+
+        self.session = session("coordinator")
+        # secured, the world is a sensor on a certificate of its own; else it shares the session
+        self.world_session = session("sensor") if secure else self.session
         self.pool = None
         self.dispatcher = None
         try:
             if workers > 0:
                 self.pool = WorkerPool(workers, namespace, connect=_worker_endpoint(tuple(listen), tuple(connect)),
-                                       config=config_file)
+                                       config=config_file, secure=secure)
             self.dispatcher = Dispatcher(self.session, namespace, DispatchOptions())
             self.workers, self.wait_s = workers, wait_s
         except BaseException:
@@ -108,6 +116,8 @@ class Infrastructure:
             self.dispatcher.close()
         if self.pool is not None:
             self.pool.stop()
+        if self.world_session is not self.session:
+            self.world_session.close()
         self.session.close()
 
     def __enter__(self):
@@ -123,7 +133,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
     own. `on_step(StepOutput)` hears of each step as it is taken."""
     if infra is None:
         with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file,
-                            cfg.worker_wait_s) as own:
+                            cfg.worker_wait_s, cfg.secure) as own:
             return run_episode(cfg, progress_factory, own, on_step)
     sc, core_options = episode_scenario(cfg.scenario, cfg.players, cfg.seed, cfg.scene_file)
     spec = sc.spec
@@ -147,21 +157,22 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         if on_step is not None:
             on_step(out)
 
-    sim = run_lockstep(session, ns, cfg.scene, core, world, steps, stepped, progress_factory)
+    sim = run_lockstep(session, ns, cfg.scene, core, world, steps, stepped, progress_factory,
+                       world_session=infra.world_session)
     ep.truth = sim.truth
     _finish(ep, reports, sim.missed_controls)
     return ep
 
 
 def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorCore, world, steps: int,
-                 on_step, progress_factory=None) -> SimulatorService:
+                 on_step, progress_factory=None, world_session: zenoh.Session | None = None) -> SimulatorService:
     """The coordinator service and a world (simulated, or a replayed log) in lock-step over
     Zenoh for `steps` steps; returns the finished simulator service (its truth and counts)."""
     service = CoordinatorService(session, ns, scene, core, on_step=on_step)
     stop = threading.Event()
     th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
     th.start()
-    sim = SimulatorService(session, ns, scene, world)
+    sim = SimulatorService(world_session or session, ns, scene, world)
     time.sleep(0.05)  # the coordinator's subscriber is declared; let routes settle
     bar = progress_factory(steps) if progress_factory else None
     try:

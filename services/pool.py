@@ -9,7 +9,8 @@ import sys
 import time
 
 
-def worker_command(namespace: str, connect: list[str], listen: list[str], config: str | None) -> list[str]:
+def worker_command(namespace: str, connect: list[str], listen: list[str], config: str | None,
+                   secure: str | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "lucidgames.workers", "--namespace", namespace, "--exit-with-parent"]
     for ep in connect:
         cmd += ["--connect", ep]
@@ -17,6 +18,8 @@ def worker_command(namespace: str, connect: list[str], listen: list[str], config
         cmd += ["--listen", ep]
     if config:
         cmd += ["--config", config]
+    if secure:
+        cmd += ["--secure", secure]
     return cmd
 
 
@@ -39,7 +42,8 @@ class WorkerPool:
     """K local worker processes; `stop()` ends them (SIGTERM, then SIGKILL)."""
 
     def __init__(self, count: int, namespace: str, connect: list[str] | None = None,
-                 listen: list[str] | None = None, config: str | None = None, quiet: bool = True):
+                 listen: list[str] | None = None, config: str | None = None, quiet: bool = True,
+                 secure: str | None = None):
         env = dict(os.environ)
         # one solver thread per process: the pool, not BLAS, spreads work over cores
         env.setdefault("OMP_NUM_THREADS", "1")
@@ -47,7 +51,7 @@ class WorkerPool:
         env.setdefault("MKL_NUM_THREADS", "1")
         out = subprocess.DEVNULL if quiet else None
         self.listen = [endpoints_for(listen or [], i) for i in range(count)]
-        self.procs = [subprocess.Popen(worker_command(namespace, connect or [], self.listen[i], config), env=env,
+        self.procs = [subprocess.Popen(worker_command(namespace, connect or [], self.listen[i], config, secure), env=env,
                                        stdout=out, stderr=None) for i in range(count)]
 
     @property

@@ -153,7 +153,14 @@ def test_observation_round_trip_and_validation():
 def test_keys_are_namespaced_and_refuse_wildcards():
     assert keys.worker_solve("lucid", "w1") == "lucid/workers/w1/solve"
     assert keys.belief("lucid", "demo") == "lucid/demo/belief"
-    assert keys.worker_of_token("lucid", "lucid/workers/w1") == "w1"
+    zid = "9e1f11f5ec6bf2cfe119b0becb768e74"
+    assert keys.worker_token("lucid", "w1", zid) == f"lucid/workers/w1/{zid}"
+    assert keys.worker_of_token("lucid", f"lucid/workers/w1/{zid}") == ("w1", zid)
+    # a token without a session id, or with something else in its place, is no worker's
+    for other in ("lucid/workers/w1", "lucid/workers/w1/solve", f"lucid/workers/w1/{zid}/x", f"other/workers/w1/{zid}"):
+        assert keys.worker_of_token("lucid", other) is None
+    with pytest.raises(ValueError):
+        keys.worker_token("lucid", "w1", "not-a-zid")
     for bad in ("", "a/*", "a/**", "a b", "a$b"):
         with pytest.raises(ValueError):
             keys.namespace(bad)

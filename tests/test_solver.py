@@ -421,3 +421,16 @@ def test_a_far_warm_start_does_not_cycle_between_the_two_acceptance_tests():
     assert a.solved and b.solved
     np.testing.assert_allclose(a.X, b.X, atol=tol.SAME_EQUILIBRIUM)
     assert np.all(a.kkt_residual <= tol.KKT) and np.all(a.best_response_gap <= tol.BEST_RESPONSE)
+
+
+def test_a_solve_stops_at_its_time_limit_with_a_status():
+    """A cold 4-player overtaking game needs tens of iterations; with a budget far below one
+    iteration it stops before the first, with status time_limit and its start finite."""
+    from lucidgames.protocol.solution import SolveStatus
+
+    sc = make_scenario("overtaking", 4, 2)
+    full = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+    cut = solve_game(GameProblem(sc.spec, sc.x0, sc.theta), options=SolverOptions(time_limit_s=1e-9))
+    assert full.iterations > 1 and full.solved
+    assert cut.status is SolveStatus.TIME_LIMIT and cut.iterations == 0
+    assert np.all(np.isfinite(cut.X)) and np.all(np.isfinite(cut.U))

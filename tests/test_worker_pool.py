@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 from lucidgames.protocol import codec, keys
-from lucidgames.protocol.messages import (PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, GameResult, SolveReply,
+from lucidgames.protocol.messages import (BUSY_PREFIX, PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, GameResult, SolveReply,
                                          SolveRequest, decode_solve_reply, decode_solve_request, encode_solve_reply,
                                          encode_solve_request)
 from lucidgames.workers.potential import layout_of
@@ -21,7 +21,8 @@ from lucidgames.services.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 from lucidgames.protocol.game import GameProblem
 from lucidgames.workers.sqp import solve_game
-from lucidgames.workers.worker import answer_request
+from lucidgames.protocol.session import make_config
+from lucidgames.workers.worker import MAX_QUEUED, answer_request
 
 GET_TIMEOUT_S = 20.0
 
@@ -109,7 +110,7 @@ def test_a_worker_that_answers_nothing_is_passed_over():
     ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(8)
     with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns, DispatchOptions(max_attempts=3)) as d:
-        ghost = s.liveliness().declare_token(keys.worker_token(ns, "ghost-0"))
+        ghost = s.liveliness().declare_token(keys.worker_token(ns, "ghost-0", str(s.zid())))
         try:
             assert d.wait_for_workers(2, 30.0)
             rep = d.solve(jobs)
@@ -178,6 +179,9 @@ def _oversized_requests(valid: bytes) -> list[tuple[bytes, str]]:
     def tolerance(g):
         g["options"] = {"tol_stationarity": 1e-300}
 
+    def budget(g):
+        g["options"] = {"time_limit_s": 1e6}
+
     def steps_not_a_list(g):
         g["spec"]["road"]["steps"] = 1
 
@@ -190,7 +194,7 @@ def _oversized_requests(valid: bytes) -> list[tuple[bytes, str]]:
     big = codec.unpack(valid)
     big["batch"] = "b" * (5 << 20)
     return [(edit(players), "spec.radii"), (edit(knots), "spec.n_knots"), (edit(iterations), "iterations"),
-            (edit(tolerance), "finer than"), (edit(steps_not_a_list), "spec.road.steps"),
+            (edit(tolerance), "finer than"), (edit(budget), "time_limit_s"), (edit(steps_not_a_list), "spec.road.steps"),
             (edit(zero_length_step), "x_end must be after x_start"), (edit(long_id), "id"),
             (codec.pack(big), "bytes, more than")]
 
@@ -220,7 +224,7 @@ def _scripted_worker(session, ns, wid, answer):
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     key = keys.worker_solve(ns, wid)
     qbl = session.declare_queryable(key, inbox.put)
-    token = session.liveliness().declare_token(keys.worker_token(ns, wid))
+    token = session.liveliness().declare_token(keys.worker_token(ns, wid, str(session.zid())))
     stop = threading.Event()
     seen = []
 
@@ -390,3 +394,66 @@ def test_an_impostor_token_holder_is_caught_its_games_solved_elsewhere_and_it_ge
         local = solve_game(j.problem, j.warm_start, j.options)
         np.testing.assert_allclose(first.results[j.id].X, local.X, atol=1e-9)
     assert len(asked) == asked_in_first and second.rejected == 0  # quarantined: no more games
+
+
+def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
+    """A rogue session with no token declares a queryable on a live worker's own key and
+    answers at once with zero controls rolled out. With the answer checks off, only the
+    replier's Zenoh id tells it from the worker: every game still ends with the worker's
+    equilibrium, and the rogue's replies are counted as rejected."""
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(4, players=2)
+    with host_session(ep) as s, workers(1, ns, ep), \
+            Dispatcher(s, ns, DispatchOptions(check_answers=False)) as d:
+        assert d.wait_for_workers(1, 30.0)
+        key = keys.worker_solve(ns, d.live_workers()[0])
+        with zenoh.open(make_config(connect=[ep])) as rogue:
+            answered = []
+
+            def lie(q):
+                req = decode_solve_request(q.payload.to_bytes())
+                results = []
+                for job in req.games:
+                    X, U = initial_guess(job.problem)
+                    L = layout_of(job.problem)
+                    results.append(GameResult(job.id, "solved", X, U, dual_dynamics=np.zeros((L.M, L.N - 1, 4)),
+                                              dual_inequality=np.zeros(L.nin)))
+                q.reply(key, encode_solve_reply(SolveReply("rogue", "rogue", tuple(results))))
+                answered.append(len(results))
+                q.drop()
+
+            qbl = rogue.declare_queryable(key, lie)
+            time.sleep(0.5)  # the rogue's declaration reaches the host
+            try:
+                rep = d.solve(jobs)
+            finally:
+                qbl.undeclare()
+    assert sum(answered) >= 1 and rep.rejected >= 1 and rep.failed == 0
+    for j in jobs:
+        np.testing.assert_allclose(rep.results[j.id].X, solve_game(j.problem).X, atol=1e-9)
+
+
+def test_a_flood_is_answered_busy_and_a_valid_request_still_gets_through():
+    """200 requests at once at one worker: those past its queue are answered busy at once
+    (none is left without a reply), and a valid request sent after the flood is solved."""
+    job = _jobs(1, players=3, scenario="overtaking")[0]
+    with _one_real_worker() as (s, key):
+        payload = encode_solve_request(SolveRequest("flood", (job,)))
+        ended, busy, solved = [], [], []
+
+        def on_reply(r):
+            if r.ok is not None:
+                solved.append(1)
+            elif r.err.payload.to_bytes().decode().startswith(BUSY_PREFIX):
+                busy.append(1)
+
+        for _ in range(200):
+            s.get(key, zenoh.handlers.Callback(on_reply, lambda: ended.append(1)), payload=payload,
+                  timeout=GET_TIMEOUT_S)
+        deadline = time.monotonic() + 2 * GET_TIMEOUT_S
+        while len(ended) < 200 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        after = _get(s, key, payload)
+    assert len(ended) == 200 and len(busy) + len(solved) == 200
+    assert len(busy) >= 200 - 2 * MAX_QUEUED and len(solved) >= 1
+    assert decode_solve_reply(after.ok.payload.to_bytes()).results[0].status == "solved"

@@ -14,7 +14,7 @@ def main(argv=None):
     p.add_argument("--exit-with-parent", action="store_true", help="end when the starting process is gone")
     add_connection_args(p)
     a = p.parse_args(argv)
-    run_worker_process(a.connect, a.listen, a.config, a.namespace, a.exit_with_parent)
+    run_worker_process(a.connect, a.listen, a.config, a.namespace, a.exit_with_parent, a.secure)
 
 
 if __name__ == "__main__":

@@ -180,7 +180,7 @@ def solve_game(
     """
     t0 = time.perf_counter()
     sqp = _SQP(problem, options, warm_start, warm_duals)
-    status = sqp.run()
+    status = sqp.run(t0)
     solution = sqp.solution(status, time.perf_counter() - t0)
     if options.certify:
         from .certificates import certify
@@ -250,10 +250,14 @@ class _SQP:
         o = self.options
         return stat <= o.tol_stationarity and linf <= o.tol_feasibility and comp <= o.tol_complementarity
 
-    def run(self) -> SolveStatus:
+    def run(self, started: float | None = None) -> SolveStatus:
+        """Iterate to convergence; `started` (time.perf_counter() [s]) starts the time limit."""
+        stop_at = (time.perf_counter() if started is None else started) + self.options.time_limit_s
         while not self.converged():
             if self.iterations >= self.options.max_iterations:
                 return SolveStatus.MAX_ITERATIONS
+            if time.perf_counter() >= stop_at:
+                return SolveStatus.TIME_LIMIT
             self.iterations += 1
             direction = self.direction()
             if direction is None:

@@ -1,11 +1,14 @@
 """A stateless GNEP worker: a Zenoh queryable at `<ns>/workers/<id>/solve`, announced by the
-liveliness token `<ns>/workers/<id>` once the queryable exists.
+liveliness token `<ns>/workers/<id>/<zid>` (zid: its session's Zenoh id, which every reply
+carries) once the queryable exists.
 
 Every request carries all the worker needs (spec, state, parameters, warm start, options);
 nothing is kept between requests but the index layouts and QP workspaces of each problem
 shape, which change no result (see `workers.sqp._QP`). A request that does not decode gets an error
 reply naming the problem, and the worker goes on serving. A request may carry several games:
-each gets its own reply as soon as it is solved, and the query ends after the last.
+each gets its own reply as soon as it is solved, and the query ends after the last. At most
+`MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood costs its sender
+a round trip and the dispatcher sends the game elsewhere, instead of a queue without end.
 """
 
 from __future__ import annotations
@@ -23,10 +26,43 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.codec import DecodeError
-from lucidgames.protocol.messages import REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
+from lucidgames.protocol.messages import BUSY_PREFIX, REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
 from lucidgames.protocol.session import direct_callback
 
 from .sqp import solve_game
+
+
+MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.max_in_flight out
+
+
+class _Inbox:
+    """The queries waiting to be served, at most `limit`; the others are answered busy on the
+    network thread that brought them (a reply and a drop: no solve, no decode)."""
+
+    def __init__(self, limit: int = MAX_QUEUED):
+        self.limit, self.busy = limit, 0
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._waiting = 0
+
+    def put(self, query) -> None:
+        with self._lock:
+            full = self._waiting >= self.limit
+            self._waiting += not full
+            self.busy += full
+        if not full:
+            self._queue.put(query)
+            return
+        try:
+            query.reply_err(f"{BUSY_PREFIX}{self.limit} requests queued".encode())
+        finally:
+            query.drop()
+
+    def get(self, timeout: float):
+        query = self._queue.get(timeout=timeout)
+        with self._lock:
+            self._waiting -= 1
+        return query
 
 
 def new_worker_id() -> str:
@@ -63,9 +99,9 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
     stop = stop or threading.Event()
     with zenoh.open(config) as session:
         key = keys.worker_solve(namespace, worker)
-        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        inbox = _Inbox()
         queryable = session.declare_queryable(key, direct_callback(inbox.put))  # tiny callback: hand over only
-        token = session.liveliness().declare_token(keys.worker_token(namespace, worker))
+        token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()
         try:
@@ -89,10 +125,12 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
             queryable.undeclare()
 
 
-def run_worker_process(connect, listen, config_file, namespace: str, exit_with_parent: bool = False) -> None:
+def run_worker_process(connect, listen, config_file, namespace: str, exit_with_parent: bool = False,
+                       secure: str | None = None) -> None:
     """Entry point of one worker process (spawned, never forked after zenoh is opened). With
     exit_with_parent it ends when the process that started it is gone (a pool's worker must
-    not outlive its pool, retrying its connection for ever)."""
+    not outlive its pool, retrying its connection for ever). `secure`: a certificate directory
+    (`protocol.secure`), the worker's role taken from it."""
     from lucidgames.protocol.session import make_config
 
     stop = threading.Event()
@@ -100,7 +138,9 @@ def run_worker_process(connect, listen, config_file, namespace: str, exit_with_p
         signal.signal(sig, lambda *_: stop.set())
     if exit_with_parent:
         threading.Thread(target=_watch_parent, args=(os.getppid(), stop), daemon=True).start()
-    serve(make_config(connect, listen, config_file, host=False), namespace, stop=stop)
+    cfg = make_config(connect, listen, config_file, host=False,
+                      secure=None if secure is None else (secure, "worker", namespace))
+    serve(cfg, namespace, stop=stop)
 
 
 def _watch_parent(parent: int, stop: threading.Event, period_s: float = 0.5) -> None:

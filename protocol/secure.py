@@ -1,0 +1,130 @@
+"""Secure deployment with Zenoh's own machinery: TLS with client certificates (mTLS) on every
+link, and access control on the router by certificate identity.
+
+A directory made by `lucidgames certs DIR` holds `ca.pem` and, per role, `<role>.pem` and
+`<role>-key.pem`; a certificate's common name is its role. Every process but the router is a
+Zenoh client with no listener of its own, so all its traffic passes the router's rules:
+
+- worker: declares the `<ns>/workers/**` queryables and tokens, and answers queries there;
+- coordinator: queries the workers, follows their tokens, takes observations, puts controls,
+  errors, reports and predictions, serves the belief, holds its scene's token;
+- sensor: puts observations, follows controls and errors (a robot's perception, the simulator);
+- viewer: queries the belief and follows what the coordinator publishes.
+
+What a rule does not allow is denied. Rules name flows as the router sees them: ingress is
+what a client sends the router, egress what the router sends the client.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+from . import keys
+
+ROLES = ("router", "coordinator", "worker", "sensor", "viewer")
+
+
+def cert_files(directory: str, role: str) -> dict[str, str]:
+    """The files of `role` in a certificate directory: ca, cert, key (paths)."""
+    if role not in ROLES:
+        raise ValueError(f"role {role!r}: one of {ROLES}")
+    return {"ca": os.path.join(directory, "ca.pem"), "cert": os.path.join(directory, f"{role}.pem"),
+            "key": os.path.join(directory, f"{role}-key.pem")}
+
+
+def check_cert_dir(directory: str, role: str) -> dict[str, str]:
+    files = cert_files(directory, role)
+    missing = [p for p in files.values() if not os.path.isfile(p)]
+    if missing:
+        raise ValueError(f"--secure {directory}: missing {missing} (make them with `lucidgames certs {directory}`)")
+    return files
+
+
+def tls_settings(directory: str, role: str, check_files: bool = True) -> dict:
+    """The `transport/link/tls` section of `role`: mutual TLS with the directory's CA."""
+    f = check_cert_dir(directory, role) if check_files else cert_files(directory, role)
+    side = "listen" if role == "router" else "connect"
+    # a client must enable mTLS too, or its certificate is not sent
+    return {"root_ca_certificate": f["ca"], f"{side}_certificate": f["cert"], f"{side}_private_key": f["key"],
+            "enable_mtls": True, "verify_name_on_connect": True}
+
+
+def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict:
+    return {"id": rid, "messages": messages, "flows": [flow], "key_exprs": key_exprs, "permission": "allow"}
+
+
+def _role_rules(ns: str) -> dict[str, list[dict]]:
+    k = keys.scene_wildcards(ns)
+    W, obs, out, bel, tok = k["workers"], k["observation"], k["outputs"], k["belief"], k["coordinator"]
+    live_follow = ["declare_liveliness_subscriber", "liveliness_query"]
+    return {
+        "worker": [_rule("worker-in", ["declare_queryable", "reply", "liveliness_token"], "ingress", W),
+                   _rule("worker-out", ["query"], "egress", W)],
+        "coordinator": [
+            _rule("coord-workers-in", ["query"] + live_follow, "ingress", W),
+            _rule("coord-workers-out", ["reply", "liveliness_token"], "egress", W),
+            _rule("coord-obs-in", ["declare_subscriber"], "ingress", obs),
+            _rule("coord-obs-out", ["put"], "egress", obs),
+            _rule("coord-outputs-in", ["put"], "ingress", out + bel),
+            _rule("coord-belief-in", ["declare_queryable", "reply"], "ingress", bel),
+            _rule("coord-belief-out", ["query"], "egress", bel),
+            _rule("coord-token-in", ["liveliness_token"] + live_follow, "ingress", tok),
+            _rule("coord-token-out", ["liveliness_token"], "egress", tok),
+        ],
+        "sensor": [_rule("sensor-in", ["put"], "ingress", obs),
+                   _rule("sensor-follow-in", ["declare_subscriber"], "ingress", out),
+                   _rule("sensor-follow-out", ["put"], "egress", out)],
+        "viewer": [_rule("viewer-in", ["query", "declare_subscriber"], "ingress", bel + out),
+                   _rule("viewer-out", ["reply", "put"], "egress", bel + out)],
+    }
+
+
+def access_control(ns: str) -> dict:
+    """The router's `access_control` section for namespace `ns`: each role's rules, its
+    subject the certificates of that common name."""
+    by_role = _role_rules(ns)
+    rules = [r for rs in by_role.values() for r in rs]
+    subjects = [{"id": role, "cert_common_names": [role]} for role in by_role]
+    policies = [{"id": f"{role}-policy", "subjects": [role], "rules": [r["id"] for r in rs]}
+                for role, rs in by_role.items()]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def secure_settings(directory: str, role: str, ns: str, connect: list[str], listen: list[str],
+                    check_files: bool = True) -> dict:
+    """The whole Zenoh configuration of a secured process of `role`, as a mapping."""
+    for ep in connect + listen:
+        if not ep.startswith("tls/"):
+            raise ValueError(f"--secure: endpoint {ep!r} is not TLS; use tls/HOST:PORT")
+    cfg = {"mode": "router" if role == "router" else "client",
+           "scouting": {"multicast": {"enabled": False}},
+           "transport": {"link": {"tls": tls_settings(directory, role, check_files)}},
+           "listen": {"endpoints": listen}}
+    if role == "router":
+        if not listen:
+            raise ValueError("--secure: the router needs --listen tls/HOST:PORT")
+        cfg["access_control"] = access_control(ns)
+    else:
+        if not connect:
+            raise ValueError("--secure: connect to the router with --connect tls/HOST:PORT")
+        if listen:
+            raise ValueError("--secure: only the router listens; every other process connects to it")
+        cfg["connect"] = {"endpoints": connect}
+    return cfg
+
+
+def secure_json5(directory: str, role: str, ns: str, connect: list[str], listen: list[str]) -> str:
+    return json.dumps(secure_settings(directory, role, ns, connect, listen), indent=2)
+
+
+def deploy_file(role: str, directory: str = "certs", ns: str = keys.DEFAULT_NAMESPACE,
+                endpoint: str = "tls/127.0.0.1:7447") -> str:
+    """The text of `deploy/secure/<role>.json5`: the configuration `--secure` builds, for a
+    certificate directory `certs/` beside it and the router at `endpoint`."""
+    listen, connect = ([endpoint], []) if role == "router" else ([], [endpoint])
+    body = json.dumps(secure_settings(directory, role, ns, connect, listen, check_files=False), indent=2)
+    return (f"// the `{role}` of a secured pool (namespace {ns!r}, router at {endpoint}), as `--secure certs`\n"
+            f"// sets it; made by `protocol.secure.deploy_file`. Use it with `--config` from the folder that\n"
+            f"// holds certs/ (`lucidgames certs certs`).\n{body}\n")

@@ -1,0 +1,87 @@
+"""`lucidgames certs DIR`: a certificate authority and one certificate per role, for
+`--secure DIR` (`protocol.secure`). Each certificate's common name is its role, which is what
+the router's access control knows a process by.
+
+The router's certificate must name the address clients dial (TLS verifies it): localhost and
+127.0.0.1 always, and every `--host` given (a DNS name or an IP address).
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import os
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from lucidgames.protocol.secure import ROLES, cert_files
+
+
+def _name(common_name: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "lucidgames"),
+                      x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+
+def _alt_names(hosts: list[str]) -> list[x509.GeneralName]:
+    out: list[x509.GeneralName] = []
+    for h in ["localhost", "127.0.0.1", *hosts]:
+        try:
+            out.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            out.append(x509.DNSName(h))
+    return list(dict.fromkeys(out))
+
+
+def _write_key(path: str, key) -> None:
+    data = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # private keys: owner only
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
+def make_certificates(directory: str, hosts: list[str] | None = None, days: int = 365,
+                      overwrite: bool = False) -> dict[str, str]:
+    """Write `ca.pem` (and `ca-key.pem`) and, per role, `<role>.pem` and `<role>-key.pem`;
+    returns the paths written by name."""
+    if days < 1:
+        raise ValueError("certs: --days must be at least 1")
+    os.makedirs(directory, exist_ok=True)
+    ca_path = os.path.join(directory, "ca.pem")
+    if os.path.exists(ca_path) and not overwrite:
+        raise ValueError(f"certs: {ca_path} exists; use --overwrite to make a new authority (every old "
+                         "certificate then stops being accepted)")
+    now = datetime.datetime.now(datetime.timezone.utc)
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (x509.CertificateBuilder().subject_name(_name("lucidgames CA")).issuer_name(_name("lucidgames CA"))
+          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+          .not_valid_before(start).not_valid_after(end)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    written = {"ca": ca_path, "ca-key": os.path.join(directory, "ca-key.pem")}
+    with open(ca_path, "wb") as f:
+        f.write(ca.public_bytes(serialization.Encoding.PEM))
+    _write_key(written["ca-key"], ca_key)
+    for role in ROLES:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(_name(role)).issuer_name(ca.subject)
+                .public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(start).not_valid_after(end)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                .add_extension(x509.SubjectAlternativeName(_alt_names(list(hosts or []))), critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        files = cert_files(directory, role)
+        with open(files["cert"], "wb") as f:
+            f.write(cert.public_bytes(serialization.Encoding.PEM))
+        _write_key(files["key"], key)
+        written[role] = files["cert"]
+    return written

@@ -1,0 +1,241 @@
+"""A secured pool: TLS with client certificates and the router's access control by role, over
+loopback and between network namespaces, with real routers, workers and coordinators."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import pytest
+import zenoh
+
+from lucidgames.protocol import keys
+from lucidgames.protocol.session import make_config
+from lucidgames.services.certs import make_certificates
+from lucidgames.services.episode import EpisodeConfig, run_episode
+from lucidgames.services.pool import WorkerPool
+from tests.zenoh_helpers import unique_namespace
+
+CLI = [sys.executable, "-m", "lucidgames.services.cli"]
+
+
+def _free_tls_endpoint(host: str = "127.0.0.1") -> str:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return f"tls/{host}:{s.getsockname()[1]}"
+
+
+def _wait_for_port(endpoint: str, timeout_s: float = 20.0, netns: str | None = None) -> None:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if netns is None:
+            with socket.socket() as s:
+                if s.connect_ex((host, int(port))) == 0:
+                    return
+        else:
+            out = subprocess.run(["ip", "netns", "exec", netns, "ss", "-ltn"], capture_output=True, text=True).stdout
+            if f"{host}:{port}" in out:
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"nothing listens on {endpoint}")
+
+
+@contextlib.contextmanager
+def _router(certs: str, ns: str, endpoint: str, netns: str | None = None):
+    prefix = ["ip", "netns", "exec", netns] if netns else []
+    proc = subprocess.Popen(prefix + CLI + ["router", "--secure", certs, "--namespace", ns, "--listen", endpoint],
+                            stdout=subprocess.DEVNULL)
+    try:
+        _wait_for_port(endpoint, netns=netns)
+        yield proc
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory):
+    """(certificate dir, namespace, router endpoint) of a secured router on loopback."""
+    certs = str(tmp_path_factory.mktemp("certs"))
+    make_certificates(certs)
+    ns, ep = unique_namespace(), _free_tls_endpoint()
+    with _router(certs, ns, ep):
+        yield certs, ns, ep
+
+
+def _open(certs: str, role: str, ns: str, ep: str) -> zenoh.Session:
+    return zenoh.open(make_config([ep], secure=(certs, role, ns)))
+
+
+def test_an_episode_runs_through_a_secured_router_and_a_viewer_reads_the_belief(secured):
+    certs, ns, ep = secured
+    beliefs: list[dict] = []
+    stop = threading.Event()
+
+    def viewer():
+        from lucidgames.protocol.codec import unpack
+
+        with _open(certs, "viewer", ns, ep) as s:
+            while not stop.is_set() and not beliefs:
+                for r in s.get(keys.belief(ns, "demo"), timeout=1.0):
+                    if r.ok is not None:
+                        beliefs.append(unpack(r.ok.payload.to_bytes()))
+                time.sleep(0.1)
+
+    with WorkerPool(1, ns, connect=[ep], secure=certs):
+        th = threading.Thread(target=viewer, daemon=True)
+        th.start()
+        try:
+            # coordinator and simulated world each on its own certificate, the worker on a third
+            ep_ = run_episode(EpisodeConfig("merging", 2, "lucidgames", 1, 1.5, workers=0, namespace=ns,
+                                            connect=(ep,), secure=certs, worker_wait_s=30.0))
+        finally:
+            stop.set()
+            th.join(10.0)
+    s = ep_.summary
+    assert s["steps"] == 10 and s["failed"] == 0 and s["missed_controls"] == 0 and s["games"] > 0
+    assert beliefs and "mean" in json.dumps(beliefs[0])
+
+
+def test_no_certificate_or_one_from_another_authority_cannot_connect(secured, tmp_path):
+    certs, ns, ep = secured
+    other = str(tmp_path / "other")
+    make_certificates(other)
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(make_config([ep], secure=(other, "coordinator", ns)))
+    bare = {"mode": "client", "connect": {"endpoints": [ep]}, "listen": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": {"root_ca_certificate": os.path.join(certs, "ca.pem")}}}}
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zenoh.Config.from_json5(json.dumps(bare)))
+    with zenoh.open(make_config(["tcp/" + ep.split("/", 1)[1]])) as plain:  # a peer that keeps retrying
+        time.sleep(1.0)
+        assert list(plain.info.routers_zid()) == [] and list(plain.info.peers_zid()) == []
+    with _open(certs, "coordinator", ns, ep) as s:  # while the right certificate connects
+        assert list(s.info.routers_zid())
+
+
+def test_a_sensor_cannot_pose_as_a_worker_nor_a_viewer_write(secured):
+    """A sensor's queryable and token under the workers' keys are invisible to the coordinator
+    and get no query; a viewer's forged control and observation reach nobody, while the real
+    coordinator's and sensor's do."""
+    certs, ns, ep = secured
+    with _open(certs, "coordinator", ns, ep) as coord, _open(certs, "sensor", ns, ep) as sensor, \
+            _open(certs, "viewer", ns, ep) as viewer:
+        tokens, asked, controls, observations = [], [], [], []
+        live = coord.liveliness().declare_subscriber(keys.worker_tokens(ns), lambda s: tokens.append(s), history=True)
+        fake = keys.worker_solve(ns, "fake")
+        qbl = sensor.declare_queryable(fake, lambda q: (asked.append(1), q.reply(fake, b"x"), q.drop()))
+        tok = sensor.liveliness().declare_token(keys.worker_token(ns, "fake", str(sensor.zid())))
+        sub_c = sensor.declare_subscriber(keys.control(ns, "demo"), lambda s: controls.append(s.payload.to_bytes()))
+        sub_o = coord.declare_subscriber(keys.observation(ns, "demo"),
+                                         lambda s: observations.append(s.payload.to_bytes()))
+        time.sleep(1.0)
+        replies = list(coord.get(fake, timeout=2.0))
+        for who, what in ((viewer, b"forged"), (coord, b"real")):
+            who.put(keys.control(ns, "demo"), what)
+        for who, what in ((viewer, b"forged"), (sensor, b"real")):
+            who.put(keys.observation(ns, "demo"), what)
+        time.sleep(1.0)
+        for d in (live, qbl, tok, sub_c, sub_o):
+            d.undeclare()
+    assert tokens == [] and asked == [] and replies == []
+    assert controls == [b"real"] and observations == [b"real"]
+
+
+def _netns_available() -> str | None:
+    if shutil.which("ip") is None or os.geteuid() != 0:
+        return "needs root and iproute2"
+    name = "lgprobe" + uuid.uuid4().hex[:6]
+    ok = subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode == 0
+    if ok:
+        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    return None if ok else "this machine does not allow network namespaces"
+
+
+@contextlib.contextmanager
+def _two_hosts():
+    """Two network namespaces linked by a veth pair: (router host, its address, worker host)."""
+    tag = uuid.uuid4().hex[:6]
+    a, b = f"lgr{tag}", f"lgw{tag}"
+    # a private /30 that exists only inside these two namespaces
+    addr_a, addr_b = "10.203.77.1", "10.203.77.2"
+
+    def ip(*args):
+        subprocess.run(["ip", *args], check=True, capture_output=True)
+
+    try:
+        ip("netns", "add", a)
+        ip("netns", "add", b)
+        ip("link", "add", f"va{tag}", "type", "veth", "peer", "name", f"vb{tag}")
+        ip("link", "set", f"va{tag}", "netns", a)
+        ip("link", "set", f"vb{tag}", "netns", b)
+        for ns, dev, addr in ((a, f"va{tag}", addr_a), (b, f"vb{tag}", addr_b)):
+            ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
+            ip("-n", ns, "link", "set", dev, "up")
+            ip("-n", ns, "link", "set", "lo", "up")
+        yield a, addr_a, b
+    finally:
+        for ns in (a, b):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def test_an_episode_across_two_network_namespaces_through_a_secured_router(tmp_path):
+    why = _netns_available()
+    if why:
+        pytest.skip(why)
+    with _two_hosts() as (router_host, router_addr, worker_host):
+        certs = str(tmp_path / "certs")
+        make_certificates(certs, hosts=[router_addr])
+        ns, ep = unique_namespace(), f"tls/{router_addr}:7447"
+        with _router(certs, ns, ep, netns=router_host):
+            workers = subprocess.Popen(["ip", "netns", "exec", worker_host] + CLI +
+                                       ["worker", "--count", "1", "--secure", certs, "--namespace", ns,
+                                        "--connect", ep], stdout=subprocess.DEVNULL)
+            try:
+                run = subprocess.run(["ip", "netns", "exec", router_host] + CLI +
+                                     ["run", "--workers", "0", "--players", "2", "--method", "lucidgames",
+                                      "--duration", "1.5", "--secure", certs, "--namespace", ns, "--connect", ep],
+                                     capture_output=True, text=True, timeout=180)
+            finally:
+                workers.terminate()
+                workers.wait(10)
+    assert run.returncode == 0, run.stderr[-2000:]
+    s = json.loads(run.stdout[run.stdout.index("{"):])["summary"]
+    assert s["steps"] == 10 and s["failed"] == 0 and s["missed_controls"] == 0 and s["games"] > 0
+
+
+def test_the_deploy_files_are_what_secure_builds_and_zenoh_takes_them():
+    from lucidgames.protocol.secure import ROLES, deploy_file
+
+    here = os.path.join(os.path.dirname(__file__), "..", "deploy", "secure")
+    for role in ROLES:
+        path = os.path.join(here, f"{role}.json5")
+        with open(path) as f:
+            assert f.read() == deploy_file(role), f"{path} is stale: write deploy_file({role!r}) to it"
+        zenoh.Config.from_file(path)  # comments and all; certificates are read only at open
+
+
+def test_secure_refuses_plain_endpoints_missing_certificates_and_a_second_authority(tmp_path):
+    certs = str(tmp_path / "c")
+    with pytest.raises(ValueError, match="missing"):
+        make_config(["tls/127.0.0.1:7447"], secure=(certs, "worker", "lucid"))
+    make_certificates(certs)
+    with pytest.raises(ValueError, match="not TLS"):
+        make_config(["tcp/127.0.0.1:7447"], secure=(certs, "worker", "lucid"))
+    with pytest.raises(ValueError, match="only the router listens"):
+        make_config(["tls/127.0.0.1:7447"], ["tls/127.0.0.1:7448"], secure=(certs, "worker", "lucid"))
+    with pytest.raises(ValueError, match="exists"):
+        make_certificates(certs)  # a new authority would orphan every certificate handed out
+    with open(os.path.join(certs, "worker-key.pem"), "rb") as f:
+        assert b"PRIVATE KEY" in f.read()
+    assert os.stat(os.path.join(certs, "worker-key.pem")).st_mode & 0o077 == 0

@@ -13,6 +13,10 @@ The policies, in the order `poll` applies them:
   left a request unanswered is suspect for `suspect_s` and gets games only if no other can;
 - once nothing is left to send, an idle worker gets a copy of a game still queued behind another
   on a busy worker (a backup): the first answer counts;
+- a worker with games in flight that has answered nothing for `overdue_factor` times the games'
+  expected time (measured online by the dispatcher; at least `overdue_floor_s`) is overdue: it is
+  suspect and its open games are copied to the other workers, so a hung worker costs a few game
+  times, not a liveliness lease or a query timeout;
 - with no live worker for `no_worker_timeout_s`, the games not in flight fail.
 """
 
@@ -46,6 +50,10 @@ class DispatchOptions:
     # at most this many games in one get: the worker answers each as it is solved, so a
     # request of several saves the per-get costs of both ends and loses no game's answer time
     games_per_request: int = 4
+    # a worker silent this many expected game times is overdue (it may have games of several
+    # requests queued: max_in_flight of them, answered one after the other)
+    overdue_factor: float = 6.0
+    overdue_floor_s: float = 0.02  # and at least this long [s]
 
     def __post_init__(self):
         if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0 or self.games_per_request < 1:
@@ -67,7 +75,7 @@ class BatchReport:
     by_worker: dict[str, int] = field(default_factory=dict)
     worker_solve_time_s: float = 0.0  # sum of the workers' own solve times
     round_trip_s: dict[str, float] = field(default_factory=dict)  # send of the answered attempt -> reply
-    backups: int = 0  # copies sent to idle workers at the end of the batch
+    backups: int = 0  # copies sent to idle workers at the end of the batch, or away from overdue ones
     rejected: int = 0  # answers that failed their check and were solved again elsewhere
     late: int = 0  # games failed at the step's deadline
 
@@ -107,7 +115,7 @@ class Batch:
 
     def __init__(self, jobs: list[GameJob], options: DispatchOptions, name: str, now: float,
                  tokens: itertools.count | None = None, quarantined: dict[str, float] | None = None,
-                 deadline: float | None = None):
+                 deadline: float | None = None, expected_game_s: float | None = None):
         ids = [j.id for j in jobs]
         if len(set(ids)) != len(ids):
             raise ValueError("dispatch: duplicate game ids in one batch")
@@ -133,6 +141,12 @@ class Batch:
         self.by_worker: dict[str, int] = {}
         self.redispatched = 0
         self.last_worker_seen = now
+        self.expected_game_s = expected_game_s  # None: not known yet, nothing is overdue
+        # worker -> when (monotonic [s]) it was found holding games past their expected time or
+        # the deadline
+        self.overdue: dict[str, float] = {}
+        self.copied: set[str] = set()  # games copied away from an overdue worker
+        self.heard_at: dict[str, float] = {}  # per worker: its last answer, or its first game sent since
 
     @property
     def done(self) -> bool:
@@ -147,7 +161,7 @@ class Batch:
         self._requeue_due(now)
         if live:
             self.last_worker_seen = now
-        sends = self._share_out(live, now, perf)
+        sends = self._copy_overdue(live, now, perf) + self._share_out(live, now, perf)
         if self.options.backup_tail and live and not self.retry_at and all(g in self.results for g, _ in self.pending):
             sends += self._backups(live, now, perf)
         if not live and now - self.last_worker_seen > self.options.no_worker_timeout_s:
@@ -161,6 +175,9 @@ class Batch:
             wait = min(wait, max(0.0, min(r[0] for r in self.retry_at) - now))
         if self.deadline is not None:
             wait = min(wait, max(0.0, self.deadline - now))
+        if self.expected_game_s is not None:  # look for overdue workers a few times a wait
+            opt = self.options
+            wait = min(wait, max(0.002, 0.25 * max(opt.overdue_floor_s, opt.overdue_factor * self.expected_game_s)))
         return wait
 
     def _miss_deadline(self, now: float) -> None:
@@ -171,6 +188,7 @@ class Batch:
                 self.suspect_until[req.worker] = now + self.options.suspect_s
                 self.quarantined.setdefault(req.worker, now + self.options.suspect_s)
                 self.why_quarantined.setdefault(req.worker, "it held games past the step's deadline")
+                self.overdue.setdefault(req.worker, now)
         for gid in self.jobs:
             if gid not in self.results:
                 self.late += 1
@@ -227,6 +245,30 @@ class Batch:
             sends.append(self._send(idle, [queued], perf))
         return sends
 
+    def _copy_overdue(self, live: list[str], now: float, perf: float) -> list[Send]:
+        """Copies of the open games of every overdue worker to the least loaded other worker
+        with room; the overdue worker is suspect from now."""
+        if self.expected_game_s is None:
+            return []
+        opt = self.options
+        wait = max(opt.overdue_floor_s, opt.overdue_factor * self.expected_game_s)
+        sends = []
+        for req in list(self.requests.values()):
+            todo = [(g, a) for g, a in req.items if g in req.open and g not in self.results and g not in self.copied]
+            if not todo or perf - self.heard_at.get(req.worker, perf) < wait:
+                continue
+            self.overdue.setdefault(req.worker, now)
+            self.suspect_until[req.worker] = max(self.suspect_until.get(req.worker, 0.0), now + opt.suspect_s)
+            others = [w for w in live if w != req.worker and self.suspect_until.get(w, 0.0) <= now
+                      and self.load.get(w, 0) < opt.max_in_flight]
+            if not others:
+                continue
+            target = min(others, key=lambda w: self.load.get(w, 0))
+            items = todo[:min(opt.max_in_flight - self.load.get(target, 0), opt.games_per_request)]
+            self.copied.update(g for g, _ in items)
+            sends.append(self._send(target, items, perf))
+        return sends
+
     def _last_queued_elsewhere(self, idle: str) -> Item | None:
         """The game sent last to a worker with two or more in flight: it waits behind another
         one there, and sent to the idle worker too it may be done sooner."""
@@ -241,6 +283,8 @@ class Batch:
 
     def _send(self, wid: str, items: list[Item], perf: float) -> Send:
         token = next(self._tokens)
+        if self.load.get(wid, 0) == 0:
+            self.heard_at[wid] = perf  # its clock starts when it has something to answer
         self.requests[token] = _Request(wid, items, {gid for gid, _ in items}, perf)
         self.load[wid] = self.load.get(wid, 0) + len(items)
         return Send(token, wid, f"{self.name}-{token}", tuple(self.jobs[g] for g, _ in items))
@@ -266,6 +310,7 @@ class Batch:
             if res.id not in req.open:
                 continue
             req.open.discard(res.id)
+            self.heard_at[req.worker] = perf
             self.load[req.worker] = max(0, self.load.get(req.worker, 1) - 1)
             if res.id not in self.results:
                 self.results[res.id] = res
@@ -343,8 +388,15 @@ class Batch:
             else:
                 self._fail(gid, f"no reply after {attempt} attempts (last: {self.last_error.get(gid, 'no reply')})")
 
+    def close(self, now: float, perf: float) -> None:
+        """At the batch's end: a worker still holding games answered elsewhere, silent for at
+        least `overdue_floor_s`, is overdue too (the first answer won; it has not given its own)."""
+        for req in self.requests.values():
+            if req.open and perf - self.heard_at.get(req.worker, perf) >= self.options.overdue_floor_s:
+                self.overdue.setdefault(req.worker, now)
+
     def report(self, wall_time_s: float) -> BatchReport:
         failed = sum(1 for r in self.results.values() if r.status == "error")
         solve_s = sum(r.solve_time_s for r in self.results.values())
         return BatchReport(self.results, len(self.jobs), self.redispatched, failed, wall_time_s, self.by_worker,
-                           solve_s, self.round_trip, len(self.backed_up), self.rejected, self.late)
+                           solve_s, self.round_trip, len(self.backed_up) + len(self.copied), self.rejected, self.late)

@@ -54,7 +54,9 @@ def cmd_bench(a) -> int:
     elif a.what == "step":
         from .bench_step import bench_step
 
-        out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method)
+        fault = "hang-worker" if a.hang_worker else a.fault
+        out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, deadline_s=a.deadline or None,
+                         fault=fault)
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
     from .machine import describe
@@ -283,8 +285,15 @@ def cmd_certs(a) -> int:
 def cmd_fuzz(a) -> int:
     import dataclasses
 
-    from .fuzz import ENDPOINTS, fuzz
+    from .fuzz import ENDPOINTS, FuzzBench, fuzz, probe_limits
 
+    if a.endpoint == "limits":
+        bench = FuzzBench()
+        try:
+            print(json.dumps(probe_limits(bench), indent=2))
+        finally:
+            bench.close()
+        return 0
     results = fuzz(list(ENDPOINTS) if a.endpoint == "all" else [a.endpoint], a.cases, a.seed)
     print(json.dumps({"cases_per_endpoint": a.cases, "seed": a.seed,
                       "results": [dict(dataclasses.asdict(r), passed=r.passed) for r in results]}, indent=2))
@@ -414,6 +423,7 @@ def _study_parsers(sub) -> None:
     from lucidgames.protocol.session import add_connection_args
 
     from .coordinator import METHODS
+    from .faults import FAULTS
 
     s = sub.add_parser("solve", help="solve one sampled game from a cold start")
     _scenario_args(s, scene=False)
@@ -455,7 +465,8 @@ def _study_parsers(sub) -> None:
 
     f = sub.add_parser("fuzz", help="property-based fuzzing of the worker, observation and belief endpoints "
                                     "(pip install -e '.[fuzz]')")
-    f.add_argument("endpoint", choices=("worker", "observation", "belief", "all"))
+    f.add_argument("endpoint", choices=("worker", "observation", "belief", "all", "limits"),
+                   help="limits: the requests past the worker's limits and a flood, timed")
     f.add_argument("--cases", type=int, default=10_000, help="cases per endpoint")
     f.add_argument("--seed", type=int, default=0)
     f.set_defaults(func=cmd_fuzz)
@@ -472,6 +483,10 @@ def _study_parsers(sub) -> None:
     b.add_argument("--games", type=int, default=20)
     b.add_argument("--scenario", choices=SCENARIOS, default="merging")
     b.add_argument("--json", action="store_true")
+    b.add_argument("--deadline", type=float, default=0.0, help="[s] bench step: a control by then each step (0: none)")
+    b.add_argument("--fault", choices=FAULTS, default="none",
+                   help="bench step: a fault from a third of each episode on, beside clean episodes")
+    b.add_argument("--hang-worker", action="store_true", help="bench step: --fault hang-worker (one worker SIGSTOPped)")
     b.set_defaults(func=cmd_bench)
 
 

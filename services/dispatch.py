@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import queue
 import random
 import threading
 import time
 import uuid
+from collections import deque
 
+import numpy as np
 import zenoh
 
 from lucidgames.protocol import keys
@@ -34,6 +37,10 @@ from .batch import Batch, BatchReport, DispatchOptions, Send, merge_reports
 __all__ = ["BatchReport", "DispatchOptions", "Dispatcher", "merge_reports"]
 
 log = logging.getLogger(__name__)
+
+
+EXPECTED_WINDOW = 200  # games whose solve times make the expected game time
+EXPECTED_QUANTILE = 90  # [%] of those: a game is expected to take at most this long
 
 
 class Dispatcher:
@@ -51,6 +58,11 @@ class Dispatcher:
         self.check = check_answer if options.check_answers else None
         self._good_answers: dict[str, int] = {}  # per worker, answers that passed a certificate
         self._sample = random.Random()
+        self._solve_times: deque[float] = deque(maxlen=EXPECTED_WINDOW)  # of the last games solved [s]
+        # worker -> when it was found holding games past their expected time or a deadline; it is
+        # suspect until it answers after that (monotonic [s])
+        self._overdue: dict[str, float] = {}
+        self._last_answer: dict[str, float] = {}
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         found = keys.worker_of_token(self.ns, str(sample.key_expr))
@@ -93,7 +105,14 @@ class Dispatcher:
         t0 = time.perf_counter()
         now = time.monotonic()
         self._quarantined = {w: t for w, t in self._quarantined.items() if t > now}
-        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, self._quarantined, deadline)
+        suspects = dict(self._quarantined)
+        for w, since in list(self._overdue.items()):
+            if self._last_answer.get(w, -math.inf) > since:
+                del self._overdue[w]
+            else:
+                suspects[w] = math.inf
+        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, suspects, deadline,
+                  self.expected_game_s())
         events: queue.SimpleQueue = queue.SimpleQueue()
         while not b.done:
             for send in b.poll(self.live_workers(), time.monotonic(), time.perf_counter()):
@@ -111,11 +130,30 @@ class Dispatcher:
         for w, until in b.quarantined.items():
             log.warning("worker %s gets no new games for %.1f s: %s", w, until - time.monotonic(), b.why_quarantined[w])
             self._quarantined[w] = max(until, self._quarantined.get(w, 0.0))
+        b.close(time.monotonic(), time.perf_counter())
+        for w, since in b.overdue.items():
+            self._overdue[w] = since
+        self._solve_times.extend(r.solve_time_s for r in b.results.values() if r.solved)
         return b.report(time.perf_counter() - t0)
+
+    def expected_game_s(self) -> float | None:
+        """What a game is expected to take on a worker [s], from the last games solved; None
+        until enough have been."""
+        if len(self._solve_times) < EXPECTED_WINDOW // 10:
+            return None
+        return float(np.percentile(self._solve_times, EXPECTED_QUANTILE))
+
+    def _heard(self, worker: str) -> None:
+        self._last_answer[worker] = time.monotonic()  # one dict store: no lock on the network thread
 
     def _send(self, send: Send, events: queue.SimpleQueue) -> None:
         payload = encode_solve_request(SolveRequest(send.request_id, send.jobs))
-        handler = direct_callback(lambda reply, tk=send.token: events.put(("reply", tk, reply)),
+        def on_reply(reply, tk=send.token, w=send.worker):
+            if reply.ok is not None:
+                self._heard(w)
+            events.put(("reply", tk, reply))
+
+        handler = direct_callback(on_reply,
                                   lambda tk=send.token: events.put(("done", tk, None)))
         # every game's reply comes on the worker's one key: Zenoh's default consolidation
         # would keep only the last of them

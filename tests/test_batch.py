@@ -124,3 +124,31 @@ def test_at_the_deadline_what_has_not_come_fails_and_its_worker_is_suspect():
     assert rep.late == len(hung) and rep.failed == len(hung)
     assert all(b.results[g].error == MISSED_DEADLINE for g in hung)
     assert b.suspect_until["w2"] == 1.1 and "w1" not in b.suspect_until and "w2" in b.quarantined
+
+
+def test_a_worker_silent_past_its_expected_game_times_is_overdue_and_its_games_are_copied():
+    """Expected game time 10 ms, factor 6: w1 answers one game at 20 ms, then nothing; at 50 ms
+    it is not overdue yet (30 ms since its answer), at 90 ms it is: its open games go to w2,
+    which answers them, and w1 is suspect from then on."""
+    opt = DispatchOptions(overdue_factor=6.0, overdue_floor_s=0.02, backup_tail=False)
+    b = Batch(_jobs(6), opt, "b", now=0.0, expected_game_s=0.01)
+    sends = b.poll(["w1", "w2"], 0.0, 0.0)
+    s1 = next(s for s in sends if s.worker == "w1")
+    b.on_results(s1.token, [_answer(_ids(s1)[0])], 0.02)
+    for s2 in (s for s in sends if s.worker == "w2"):
+        b.on_results(s2.token, [_answer(g) for g in _ids(s2)], 0.02)
+        b.on_done(s2.token, 0.02)
+    assert b.poll(["w1", "w2"], 0.05, 0.05) == [] and not b.overdue
+    (copy,) = b.poll(["w1", "w2"], 0.09, 0.09)
+    assert copy.worker == "w2" and _ids(copy) == _ids(s1)[1:]
+    assert "w1" in b.overdue and b.suspect_until["w1"] > 0.09
+    assert b.poll(["w1", "w2"], 0.2, 0.2) == []  # each game is copied once
+    b.on_results(copy.token, [_answer(g) for g in _ids(copy)], 0.1)
+    rep = b.report(0.1)
+    assert b.done and rep.failed == 0 and rep.backups == len(_ids(copy)) and rep.by_worker["w2"] == 5
+
+
+def test_without_an_expected_game_time_nothing_is_overdue():
+    b = Batch(_jobs(2), DispatchOptions(backup_tail=False), "b", now=0.0)
+    b.poll(["w1", "w2"], 0.0, 0.0)
+    assert b.poll(["w1", "w2"], 5.0, 5.0) == [] and not b.overdue

@@ -457,3 +457,30 @@ def test_a_flood_is_answered_busy_and_a_valid_request_still_gets_through():
     assert len(ended) == 200 and len(busy) + len(solved) == 200
     assert len(busy) >= 200 - 2 * MAX_QUEUED and len(solved) >= 1
     assert decode_solve_reply(after.ok.payload.to_bytes()).results[0].status == "solved"
+
+
+def test_a_token_holder_that_never_answers_costs_a_few_game_times_and_then_no_more_games():
+    """A fake worker takes every game it is sent and never answers (its gets would end at the
+    10 s query timeout). Once the dispatcher knows what a game takes, the held games are copied
+    to the real worker after a few game times, and the holder gets no game in the next batch."""
+    from lucidgames.services.faults import FakeWorker
+
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        while d.expected_game_s() is None:  # games solved by the real worker alone
+            assert d.solve(_jobs(8, players=2)).failed == 0
+        holder = FakeWorker("silent-holder", [ep], ns)
+        try:
+            assert d.wait_for_workers(2, 30.0)
+            jobs = _jobs(6, players=2)
+            first = d.solve(jobs)
+            asked = holder.asked
+            second = d.solve(_jobs(6, players=2))
+        finally:
+            holder.close()
+    assert asked >= 1 and first.failed == 0 and first.backups >= 1
+    assert first.wall_time_s < DispatchOptions().query_timeout_s / 2
+    assert holder.asked == asked and second.failed == 0  # suspect until it answers: no more games
+    for j in jobs:
+        np.testing.assert_allclose(first.results[j.id].X, solve_game(j.problem).X, atol=1e-9)

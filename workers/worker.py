@@ -26,7 +26,7 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.codec import DecodeError
-from lucidgames.protocol.messages import BUSY_PREFIX, REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
+from lucidgames.protocol.messages import BUSY_PREFIX, LIMITS, REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
 from lucidgames.protocol.session import direct_callback
 
 from .sqp import solve_game
@@ -46,6 +46,10 @@ class _Inbox:
         self._waiting = 0
 
     def put(self, query) -> None:
+        size = len(query.payload) if query.payload is not None else 0
+        if size > LIMITS.max_bytes:  # refused before a copy of it is made, or it waits in the queue
+            self._refuse(query, f"{REFUSAL_PREFIX}solve_request: {size} bytes, more than {LIMITS.max_bytes}")
+            return
         with self._lock:
             full = self._waiting >= self.limit
             self._waiting += not full
@@ -53,8 +57,12 @@ class _Inbox:
         if not full:
             self._queue.put(query)
             return
+        self._refuse(query, f"{BUSY_PREFIX}{self.limit} requests queued")
+
+    @staticmethod
+    def _refuse(query, why: str) -> None:
         try:
-            query.reply_err(f"{BUSY_PREFIX}{self.limit} requests queued".encode())
+            query.reply_err(why.encode())
         finally:
             query.drop()
 

@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from lucidgames.protocol.messages import GameJob, GameResult
 
 Item = tuple[str, int]  # (game id, attempt)
 MISSED_DEADLINE = "missed the step's deadline"  # the error of a game failed at the deadline
+MIN_BUDGET_S = 1e-3  # [s] a game sent just before the deadline still gets this long
 
 
 @dataclass(frozen=True)
@@ -207,7 +208,7 @@ class Batch:
         while self.pending and live:
             # a worker whose get just ended without a reply is likely dead, and it looks the
             # least loaded until its liveliness token goes: others first, for a while
-            trusted = [w for w in live if self.suspect_until.get(w, 0.0) <= now] or live
+            trusted = [w for w in live if self.suspect_until.get(w, 0.0) <= now] or self._least_suspect(live)
             wid = min(trusted, key=lambda w: load.get(w, 0))
             free = opt.max_in_flight - load.get(wid, 0)
             if free <= 0:
@@ -217,8 +218,14 @@ class Batch:
             items = self._take(min(opt.games_per_request, free, -(-len(self.pending) // room)))
             if not items:
                 break
-            sends.append(self._send(wid, items, perf))
+            sends.append(self._send(wid, items, now, perf))
         return sends
+
+    def _least_suspect(self, live: list[str]) -> list[str]:
+        """When every live worker is suspect: those whose suspicion ends first (a worker silent
+        for long is suspect for longer than one that just missed a game)."""
+        first = min(self.suspect_until.get(w, 0.0) for w in live)
+        return [w for w in live if self.suspect_until.get(w, 0.0) <= first]
 
     def _take(self, size: int) -> list[Item]:
         items: list[Item] = []
@@ -242,7 +249,7 @@ class Batch:
             if queued is None:
                 break
             self.backed_up.add(queued[0])
-            sends.append(self._send(idle, [queued], perf))
+            sends.append(self._send(idle, [queued], now, perf))
         return sends
 
     def _copy_overdue(self, live: list[str], now: float, perf: float) -> list[Send]:
@@ -266,7 +273,7 @@ class Batch:
             target = min(others, key=lambda w: self.load.get(w, 0))
             items = todo[:min(opt.max_in_flight - self.load.get(target, 0), opt.games_per_request)]
             self.copied.update(g for g, _ in items)
-            sends.append(self._send(target, items, perf))
+            sends.append(self._send(target, items, now, perf))
         return sends
 
     def _last_queued_elsewhere(self, idle: str) -> Item | None:
@@ -281,13 +288,23 @@ class Batch:
                     queued = (gid, attempt)
         return queued
 
-    def _send(self, wid: str, items: list[Item], perf: float) -> Send:
+    def _send(self, wid: str, items: list[Item], now: float, perf: float) -> Send:
         token = next(self._tokens)
         if self.load.get(wid, 0) == 0:
             self.heard_at[wid] = perf  # its clock starts when it has something to answer
         self.requests[token] = _Request(wid, items, {gid for gid, _ in items}, perf)
         self.load[wid] = self.load.get(wid, 0) + len(items)
-        return Send(token, wid, f"{self.name}-{token}", tuple(self.jobs[g] for g, _ in items))
+        return Send(token, wid, f"{self.name}-{token}", tuple(self._budgeted(self.jobs[g], now) for g, _ in items))
+
+    def _budgeted(self, job: GameJob, now: float) -> GameJob:
+        """The job with a wall-time budget that ends at the deadline: the worker stops there and
+        answers what it has, instead of solving on for nobody."""
+        if self.deadline is None:
+            return job
+        budget = min(job.options.time_limit_s, max(MIN_BUDGET_S, self.deadline - now))
+        if budget >= job.options.time_limit_s:
+            return job
+        return replace(job, options=replace(job.options, time_limit_s=budget))
 
     def _fail_unsent(self) -> None:
         for gid, _ in self.pending:

@@ -15,10 +15,11 @@ import numpy as np
 
 from lucidgames.protocol.game import GameSpec
 from lucidgames.protocol.messages import GameJob, Observation
-from lucidgames.protocol.solution import SolverOptions
+from lucidgames.protocol.solution import SolveStatus, SolverOptions
 from lucidgames.workers import dynamics
 from lucidgames.workers.potential import shift_duals
 
+from .batch import MIN_BUDGET_S
 from .dispatch import BatchReport, merge_reports
 from .estimator import Belief, EstimatorOptions, Estimator, SigmaBatch
 from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned
@@ -46,6 +47,10 @@ FAR_OFF_ROAD_M = 50.0  # [m] a state this far beyond the road's edges is no obse
 # others' constant-velocity predictions (0: never): two cars side by side where the road
 # narrows, each yielding to the other in its own game, otherwise brake side by side
 STUCK_STEPS = 2
+# of a step's deadline: the games must be in by GAMES_SHARE of it, the local plan solves end by
+# PLAN_SHARE; the rest is for publishing
+GAMES_SHARE = 0.8
+PLAN_SHARE = 0.95
 BatchSolver = Callable[[list[GameJob]], BatchReport]
 # from the first observation x (M, 4) and the parameter space: the robot's objective (3,) and
 # the prior belief (a scene file's, which may take both from what it first sees)
@@ -78,6 +83,11 @@ class StepOutput:
     out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
     others: tuple[tuple[str, ...], np.ndarray] | None = None  # (ids (K,), constant-velocity X (K, N, 4))
     late: int = 0  # games that missed the step's deadline (failed, the estimator's policy took over)
+
+
+def _stopped_in_time(r) -> bool:
+    return (r.status == SolveStatus.TIME_LIMIT.value and r.X is not None and r.U is not None
+            and bool(np.all(np.isfinite(r.X)) and np.all(np.isfinite(r.U))))
 
 
 class CoordinatorCore:
@@ -119,6 +129,7 @@ class CoordinatorCore:
             raise ValueError(f"deadline_s: need a positive time [s] or None, got {deadline_s!r}")
         self.deadline_s = deadline_s
         self._step_deadline: float | None = None  # monotonic [s] by which this step's games must be in
+        self._plan_deadline: float | None = None  # and by which its local plan solves must end
 
     @property
     def estimates(self) -> bool:
@@ -164,7 +175,9 @@ class CoordinatorCore:
         else:
             rep = self._solve(list(b.jobs) + list(extra) + list(cold))
         res = [rep.results.get(j.id) for j in b.jobs]
-        done = [i for i, r in enumerate(res) if r is not None and r.solved]
+        # a game stopped at its budget is no measurement, but where it got to is a better
+        # start for the next step's game than a cold one
+        done = [i for i, r in enumerate(res) if r is not None and (r.solved or _stopped_in_time(r))]
         warm: list = [None] * len(res)  # per sigma index; a failed one starts cold next step
         if done:
             # one shift for all the plans (the dynamics broadcast over leading axes)
@@ -193,6 +206,18 @@ class CoordinatorCore:
             return self.solve_batch(jobs)
         return self.solve_batch(jobs, deadline=self._step_deadline)
 
+    def local_options(self) -> SolverOptions:
+        """The solver options of a plan solved here: with a deadline, a budget that ends by
+        PLAN_SHARE of it (the SQP stops there with status time_limit)."""
+        if self._plan_deadline is None:
+            return self.solver
+        left = max(MIN_BUDGET_S, self._plan_deadline - time.monotonic())
+        return self.solver if left >= self.solver.time_limit_s else replace(self.solver, time_limit_s=left)
+
+    def out_of_time(self) -> bool:
+        """Whether this step's plan deadline has passed (never without a deadline)."""
+        return self._plan_deadline is not None and time.monotonic() >= self._plan_deadline
+
     def _shifted_duals(self, r, k: int = 1):
         if r.dual_dynamics is None:
             return None
@@ -201,7 +226,9 @@ class CoordinatorCore:
     def step(self, obs: Observation) -> StepOutput:
         t0 = time.perf_counter()
         # the games of this step must be in by then; the planning after them takes the rest
-        self._step_deadline = None if self.deadline_s is None else time.monotonic() + 0.8 * self.deadline_s
+        start = time.monotonic()
+        self._step_deadline = None if self.deadline_s is None else start + GAMES_SHARE * self.deadline_s
+        self._plan_deadline = None if self.deadline_s is None else start + PLAN_SHARE * self.deadline_s
         x = self._checked(obs)
         if self.initial is not None and self.prev_step < 0:
             self.robot_theta, self.belief = self.initial(x, self.est.space)
@@ -255,7 +282,7 @@ class CoordinatorCore:
         self.unsolved = 0 if sol.solved else self.unsolved + 1
         stuck = None
         if self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity":
-            stuck, _ = plan_constant_velocity(self.spec, x, self.robot_theta, None, self.solver)
+            stuck, _ = plan_constant_velocity(self.spec, x, self.robot_theta, None, self.local_options())
             stuck = stuck if stuck.solved else None
         if stuck is not None:
             # the joint game starts afresh next step: its last start did not converge

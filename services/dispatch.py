@@ -109,8 +109,8 @@ class Dispatcher:
         for w, since in list(self._overdue.items()):
             if self._last_answer.get(w, -math.inf) > since:
                 del self._overdue[w]
-            else:
-                suspects[w] = math.inf
+            else:  # the longer it has been silent, the longer it stays behind the others
+                suspects[w] = max(suspects.get(w, 0.0), now + self.options.suspect_s + (now - since))
         b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, suspects, deadline,
                   self.expected_game_s())
         events: queue.SimpleQueue = queue.SimpleQueue()

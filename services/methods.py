@@ -93,9 +93,9 @@ class Method:
         return Estimate()
 
     def plan(self, core: "CoordinatorCore", x: np.ndarray, est: Estimate) -> Planned:
-        sol = Plan.of(solve_game(GameProblem(core.spec, x, core.plan_theta()), core.plan_warm, core.solver,
-                                 core.plan_duals))
-        return Planned(sol, sol.X)
+        sol = solve_game(GameProblem(core.spec, x, core.plan_theta()), core.plan_warm, core.local_options(),
+                         core.plan_duals)
+        return out_of_time(core) or Planned(Plan.of(sol), sol.X)
 
     def after_plan(self, core: "CoordinatorCore", sol: Plan, plan_mean: np.ndarray | None, est: Estimate) -> None:
         pass
@@ -111,9 +111,9 @@ class ConstantVelocity(Method):
     reports_belief = False
 
     def plan(self, core, x, est):
-        sol, pred = plan_constant_velocity(core.spec, x, core.robot_theta, core.plan_warm, core.solver)
+        sol, pred = plan_constant_velocity(core.spec, x, core.robot_theta, core.plan_warm, core.local_options())
         sol = Plan.of(sol)
-        return Planned(sol, np.concatenate([sol.X, pred], 0))
+        return out_of_time(core) or Planned(sol, np.concatenate([sol.X, pred], 0))
 
 
 def _measured(core: "CoordinatorCore", rep, b, x: np.ndarray, **more) -> Estimate:
@@ -153,8 +153,7 @@ class Lucidgames(Method):
             return Planned(sol, sol.X)
         if est.planned is not None and est.planned.error == MISSED_DEADLINE and core.plan_warm is not None:
             # no time left to solve it here: the previous plan, shifted a knot, is followed
-            X, U = core.plan_warm
-            return Planned(Plan(X, U, "missed_deadline", np.inf, None, None), X)
+            return previous_plan(core)
         return super().plan(core, x, est)
 
     def after_plan(self, core, sol, plan_mean, est):
@@ -191,20 +190,32 @@ class Robust(Method):
         spec, theta = core.spec, core.plan_theta()
         keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, x[0])
         problem = GameProblem(spec, x, theta, keep)
-        sol = solve_game(problem, core.plan_warm, core.solver, core.plan_duals)
-        if not sol.solved and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.U)):
+        sol = solve_game(problem, core.plan_warm, core.local_options(), core.plan_duals)
+        if not sol.solved and not core.out_of_time() and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.U)):
             # the keep-out rows are not convex: from a start inside an ellipse the SQP can
             # stall on their violation; braking straight ahead is outside them all
             # (robust_keep_out shrank the ellipses to admit it), so start there
-            sol = solve_game(problem, braking_start(spec, x, sol), core.solver)
+            sol = solve_game(problem, braking_start(spec, x, sol), core.local_options())
         fallback = not (sol.solved and braking_stays_on_road(spec, sol.X[0]))
-        if fallback:
+        if fallback and not core.out_of_time():
             # the ellipses made the plan infeasible, or pushed it where braking would run off
             # the road (into a lane that closes ahead), which undoes the safety the ellipses
             # are for: plan without them this step
-            sol = solve_game(GameProblem(spec, x, theta), core.plan_warm, core.solver, core.plan_duals)
-        sol = Plan.of(sol)
-        return Planned(sol, sol.X, ellipses, fallback)
+            sol = solve_game(GameProblem(spec, x, theta), core.plan_warm, core.local_options(), core.plan_duals)
+        return out_of_time(core) or Planned(Plan.of(sol), sol.X, ellipses, fallback)
+
+
+def previous_plan(core: "CoordinatorCore") -> Planned:
+    """The previous plan, shifted a knot (the core's warm start): what is followed when this
+    step's plan could not be had in time."""
+    X, U = core.plan_warm
+    return Planned(Plan(X, U, "missed_deadline", np.inf, None, None), X)
+
+
+def out_of_time(core: "CoordinatorCore") -> Planned | None:
+    """The previous plan if the step's time is up and there is one; else None (the plan solved
+    stands, or there is nothing better to follow)."""
+    return previous_plan(core) if core.out_of_time() and core.plan_warm is not None else None
 
 
 METHODS = {m.name: m for m in (Lucidgames(), Robust(), Oracle(), Method(), ConstantVelocity())}

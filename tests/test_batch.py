@@ -152,3 +152,15 @@ def test_without_an_expected_game_time_nothing_is_overdue():
     b = Batch(_jobs(2), DispatchOptions(backup_tail=False), "b", now=0.0)
     b.poll(["w1", "w2"], 0.0, 0.0)
     assert b.poll(["w1", "w2"], 5.0, 5.0) == [] and not b.overdue
+
+
+def test_with_a_deadline_each_game_goes_with_a_budget_that_ends_there():
+    from lucidgames.protocol.solution import SolverOptions
+
+    b = Batch(_jobs(2), DispatchOptions(), "b", now=10.0, deadline=10.12)
+    sends = b.poll(["w1"], 10.02, 10.02)
+    budgets = [j.options.time_limit_s for s in sends for j in s.jobs]
+    assert budgets and all(abs(t - 0.1) < 1e-9 for t in budgets)
+    assert all(j.options.max_iterations == SolverOptions().max_iterations for s in sends for j in s.jobs)
+    no_deadline = Batch(_jobs(1), DispatchOptions(), "b", now=0.0).poll(["w1"], 0.0, 0.0)
+    assert no_deadline[0].jobs[0].options.time_limit_s == SolverOptions().time_limit_s

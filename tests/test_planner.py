@@ -287,3 +287,32 @@ def test_reselect_steps_must_be_a_non_negative_integer():
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="reselect_steps"):
             CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", lambda jobs: None, reselect_steps=bad)
+
+
+def test_a_robust_plan_past_its_deadline_is_replaced_by_the_previous_plan_shifted():
+    """The plan solved in the coordinator has a budget ending at 0.95 of the step's deadline:
+    with a deadline far too short for it, the step follows the previous plan, shifted a knot,
+    instead of publishing late."""
+    from lucidgames.protocol.messages import GameResult
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
+
+    def solve_batch(jobs, deadline=None):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    sc = make_scenario("merging", 3, 1)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta)
+    world = World(sc, 1)
+    out = core.step(world.observe())
+    assert out.plan_status == "solved"
+    world.advance(out.u)
+    core.deadline_s = 1e-3
+    assert core.local_options().time_limit_s == core.solver.time_limit_s  # no step under way yet
+    late = core.step(world.observe())
+    assert late.plan_status == "missed_deadline"
+    # the previous plan one knot on: where it had the robot from its second knot
+    assert late.plan.shape == out.plan.shape
+    np.testing.assert_allclose(late.plan[:-1, :2], out.plan[1:, :2], atol=1e-9)

@@ -7,8 +7,9 @@ that a worker that lies is caught at its first answers and, later, within a few.
 An answer must fit its game (shapes, finite values, the game's initial state, controls within
 the bounds). One that says "solved" must be an equilibrium: the KKT residuals of the potential
 problem at the returned point and multipliers (one linearisation) within a margin of the
-tolerances it was solved to. One that says it is not solved must still be a trajectory of
-the dynamics, since an unconverged plan may be followed.
+tolerances it was solved to. One that says it is not solved must be off the dynamics by no more than the
+violation it claims (or `UNSOLVED_DYNAMICS_M`), since an unconverged plan may be followed when
+that violation is small.
 """
 
 from __future__ import annotations
@@ -38,13 +39,22 @@ def check_answer(job: GameJob, r: GameResult, certify: bool = True) -> str | Non
         return "NaN or infinite values in the trajectories"
     if np.max(np.abs(r.X[:, 0] - p.x0)) > 1e-6:
         return "the trajectories do not start at the game's initial state"
+    # a solved answer meets the bounds to its feasibility tolerance; an iterate stopped early (at
+    # its budget, say) may be off them and off the dynamics, and says so in its largest
+    # violation, by which the coordinator judges whether to follow it: the claim is what is checked
+    claimed = r.max_violation if np.isfinite(r.max_violation) else 0.0
+    slack = MARGIN * job.options.tol_feasibility + 1e-6
+    if r.status != "solved":
+        slack = max(slack, MARGIN * claimed + 1e-6)
     b = spec.bounds
-    if np.max(np.abs(r.U[..., 0])) > b.yaw_rate_max + 1e-6 or np.min(r.U[..., 1]) < b.accel_min - 1e-6 \
-            or np.max(r.U[..., 1]) > b.accel_max + 1e-6:
-        return "controls outside the bounds"
+    if np.max(np.abs(r.U[..., 0])) > b.yaw_rate_max + slack or np.min(r.U[..., 1]) < b.accel_min - slack \
+            or np.max(r.U[..., 1]) > b.accel_max + slack:
+        return "controls outside the bounds, by more than it claims"
     if r.status != "solved":
         residual = np.max(np.abs(r.X[:, 1:] - dynamics.step(r.X[:, :-1], r.U, spec.dt)))
-        return None if residual <= UNSOLVED_DYNAMICS_M else f"not a trajectory of the dynamics ({residual:.3g} m off)"
+        if residual <= max(UNSOLVED_DYNAMICS_M, MARGIN * claimed + 1e-6):
+            return None
+        return f"off the dynamics by {residual:.3g} m, more than the {claimed:.3g} m it claims"
     if not certify:
         return None
     if r.dual_dynamics is None or r.dual_inequality is None:

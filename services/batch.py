@@ -346,14 +346,14 @@ class Batch:
             return
         self.rejected += 1
         self.last_error[gid] = f"worker {req.worker}: answer rejected: {why}"
-        self._quarantine(token, now)
+        self._quarantine(token, now, f"an answer failed its check: {why}")
 
-    def _quarantine(self, token: int, now: float) -> None:
+    def _quarantine(self, token: int, now: float, why: str = "its reply could not be read") -> None:
         req = self.requests.get(token)
         if req is not None:
             until = now + self.options.quarantine_s
             self.quarantined[req.worker] = until
-            self.why_quarantined[req.worker] = "an answer failed its check"
+            self.why_quarantined[req.worker] = why
             self.suspect_until[req.worker] = max(until, self.suspect_until.get(req.worker, 0.0))
 
     def on_foreign(self, token: int) -> None:

@@ -314,7 +314,8 @@ def cmd_replay(a) -> int:
     from .replay import ReplayConfig, run_replay, write_replay_report
 
     cfg = ReplayConfig(tuple(a.logs), a.scene_file, a.robot, a.method, a.workers, a.namespace,
-                       listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config)
+                       listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config,
+                       prediction=a.prediction)
     with tqdm(desc="replay", unit="log", disable=a.json) as bar:
         summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
     if a.out:
@@ -447,6 +448,8 @@ def _study_parsers(sub) -> None:
     r.add_argument("--scene-file", required=True, metavar="FILE", help="the logs' road (see deploy/scenes/)")
     r.add_argument("--robot", default=None, metavar="ID", help="the robot's id (default: the scene's, else the first row's)")
     r.add_argument("--method", choices=METHODS, default="lucidgames")
+    r.add_argument("--prediction", choices=("game", "mixture"), default=None,
+                   help="the other vehicles' prediction (default: the scene file's estimator.prediction)")
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--json", action="store_true")
     r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")

@@ -61,6 +61,7 @@ class ReplayConfig:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7451",)
     connect: tuple[str, ...] = ()
     config_file: str | None = None
+    prediction: str | None = None  # the scene's `estimator.prediction` overridden ("game", "mixture")
 
 
 @dataclass
@@ -77,14 +78,20 @@ class SceneScore:
     vehicles: int  # distinct vehicles that were in the game at some step
     speed_error_final: list[float]  # relative, of the vehicles whose desired speed the log has
     snapshots: list  # (k, in-game ids, prediction (M, N, 4)) at a few steps, for the figure
+    near: list[list[bool]] | None = None  # per scored pair of ade: another vehicle within NEAR_M
 
 
-def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[list[float]], list[list[float]]]:
-    """(ADE of the predictions, ADE of constant velocity) per step: the mean over knots 1..N-1
-    of the position error against the log, for the same vehicles and times."""
-    ade, cv = [], []
+NEAR_M = 6.6  # [m] another vehicle this near is in the interaction zone (eta (r + r) at 1.1 m radii)
+
+
+def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[list[float]], list[list[float]],
+                                                                          list[list[bool]]]:
+    """(ADE of the predictions, ADE of constant velocity, whether another vehicle was within
+    NEAR_M) per step: the mean over knots 1..N-1 of the position error against the log, for
+    the same vehicles and times."""
+    ade, cv, near = [], [], []
     for k, out in enumerate(outputs):
-        a, c = [], []
+        a, c, n = [], [], []
         if k + n_knots - 1 < len(rec.t):
             for row, vid in enumerate(out.in_game[1:], start=1):
                 future = [rec.state(k + j, vid) for j in range(1, n_knots)]
@@ -94,27 +101,37 @@ def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[
                 a.append(float(np.mean(np.linalg.norm(out.prediction[row, 1:, :2] - future, axis=-1))))
                 straight = constant_velocity_predictions(rec.state(k, vid)[None], n_knots, dt)[0, 1:, :2]
                 c.append(float(np.mean(np.linalg.norm(straight - future, axis=-1))))
+                n.append(_nearest_other(rec, k, vid) < NEAR_M)
         ade.append(a)
         cv.append(c)
-    return ade, cv
+        near.append(n)
+    return ade, cv, near
+
+
+def _nearest_other(rec: Recording, k: int, vid: str) -> float:
+    me = rec.state(k, vid)[:2]
+    d = [np.linalg.norm(rec.state(k, o)[:2] - me) for o in rec.ids[k] if o != vid and rec.state(k, o) is not None]
+    return float(min(d, default=np.inf))
 
 
 def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, method: str, name: str) -> SceneScore:
     outputs = []
     tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve)
     run_lockstep(infra.session, infra.namespace, name, tc, LogWorld(rec, scene.radius), len(rec.t) - 1, outputs.append)
-    ade, cv = score(rec, outputs, scene.n_knots, scene.dt)
+    ade, cv, near = score(rec, outputs, scene.n_knots, scene.dt)
     errs = [abs(tc.store[v][0][0] - rec.desired_speed[v]) / rec.desired_speed[v]
             for v in tc.store if v in rec.desired_speed and rec.desired_speed[v] > 0]
     in_game = {v for o in outputs for v in o.in_game[1:]}
     picks = sorted({0, len(outputs) // 3, 2 * len(outputs) // 3}) if outputs else []
     snaps = [(k, outputs[k].in_game, outputs[k].prediction) for k in picks]
     return SceneScore(rec, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
-                      sum(o.failed for o in outputs), len(in_game), errs, snaps)
+                      sum(o.failed for o in outputs), len(in_game), errs, snaps, near)
 
 
 def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]]:
     scene = load_scene(cfg.scene_file)
+    if cfg.prediction is not None:
+        scene = replace(scene, prediction=cfg.prediction)
     files = [f for p in cfg.logs for f in log_files(p)]
     scores = []
     with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file) as infra:
@@ -148,11 +165,24 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
             vals = flat([getattr(s, arr)[k] for s in scores if k < len(s.ade)])
             by_t[key].append(float(np.median(vals)) if vals.size else None)
     speed = flat([s.speed_error_final for s in scores])
+    near = np.array([v for s in scores for r in (s.near or []) for v in r], bool)
+    at = {}
+    for sec in (1, 3, 6, 9):
+        k = int(round(sec / scene.dt))
+        if k < T:
+            at[str(sec)] = {key: by_t[key][k] for key in (cfg.method, "constant-velocity")}
+    zone = {}
+    if near.size == ade.size:
+        for name, mask in (("near", near), ("apart", ~near)):
+            zone[name] = {"scored": int(mask.sum()), cfg.method: _stats(ade[mask]), "constant-velocity": _stats(cv[mask])}
     return {
         "replay": {"logs": len(files), "vehicles": int(sum(s.vehicles for s in scores)), "steps": int(steps.size),
-                   "scored": int(ade.size), "scene": scene.name, "method": cfg.method},
+                   "scored": int(ade.size), "scene": scene.name, "method": cfg.method,
+                   "prediction": scene.prediction},
         "ade_m": {cfg.method: _stats(ade), "constant-velocity": _stats(cv)},
         "ade_by_time": by_t,
+        "ade_at_s": at,  # the median ADE at 1, 3, 6, 9 s into the scenes
+        f"ade_by_zone_{NEAR_M:g}m": zone,  # another vehicle within NEAR_M, or not
         "desired_speed_rel_error_final": {"median": _stats(speed)["median"]},
         "step_ms": {"p50": float(np.percentile(steps, 50)) if steps.size else None,
                     "p99": float(np.percentile(steps, 99)) if steps.size else None,

@@ -54,6 +54,10 @@ class SceneConfig:
     # knots over which a start inside another car or past the road's edge must be undone
     # (GameSpec.recovery_knots): recorded traffic does not always keep to the modelled road
     recovery_knots: int = 0
+    # the other vehicles' published prediction: "game" (the game's, at the belief), or
+    # "mixture" (services.hypotheses: the game's and constant velocity's, weighted by how well
+    # each has predicted the vehicle)
+    prediction: str = "game"
 
     def spec(self, players: int | None = None) -> GameSpec:
         M = self.players if players is None else players
@@ -99,7 +103,9 @@ _ACCEL = {"x_start", "x_end", "taper"}
 _CLOSURE = {"lane", "x_start", "x_end", "taper"}
 _ROBOT = {"id", "desired_speed", "lane", "aggressiveness"}
 _GAME = {"players", "knots", "dt", "recovery_knots"}
-_ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std"}
+_ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std",
+              "prediction"}
+PREDICTIONS = ("game", "mixture")
 
 
 def load_scene(path: str) -> SceneConfig:
@@ -144,8 +150,13 @@ def parse_scene(data: dict, name: str = "scene") -> SceneConfig:
     knots = _int(game, "game.knots", 5, 60, default=21)
     dt = _num(game, "game.dt", 0.02, 1.0, default=0.15)
     recovery = _int(game, "game.recovery_knots", 0, knots - 1, default=0)
-    prior, est = _estimator(_table(data, "estimator"), limit, width)
-    cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est, recovery)
+    est_table = _table(data, "estimator")
+    prior, est = _estimator(est_table, limit, width)
+    prediction = est_table.get("prediction", "game")
+    if prediction not in PREDICTIONS:
+        raise SceneError(f"estimator.prediction: {prediction!r}; choose one of {list(PREDICTIONS)}")
+    cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est, recovery,
+                      prediction)
     cfg.spec()  # the game's own checks, here rather than at the first observation
     return cfg
 

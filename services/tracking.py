@@ -6,7 +6,9 @@ to it among those on the described road. While the choice stays the same one coo
 carries on; when it changes a new core starts from what is known of each chosen vehicle (its
 belief so far, or the prior from its first observation), and its first step measures nothing.
 The belief is kept per id; a vehicle unseen for `drop_after_s` is forgotten. Vehicles left out
-of the game are reported with the reason and predicted at constant velocity.
+of the game are reported with the reason and predicted at constant velocity. With the scene's
+`prediction = "mixture"` each vehicle's published prediction is the mixture of the game's and
+constant velocity's (`services.hypotheses`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from lucidgames.protocol.messages import Observation
 
 from .coordinator import BatchSolver, CoordinatorCore, StepOutput, check_advance, implausible
 from .estimator import Belief, ParameterSpace
+from .hypotheses import CONSTANT_VELOCITY, GAME, DriverMixture
 from .planner import constant_velocity_predictions
 from .scene import SceneConfig
 
@@ -44,6 +47,7 @@ class TrackedCoordinator:
         self.core_ids: tuple[str, ...] = ()
         self.prev_step, self.prev_t = -1, None
         self.robot_theta: np.ndarray | None = None
+        self.mixture = DriverMixture(scene.dt) if scene.prediction == "mixture" else None
 
     def fresh(self) -> "TrackedCoordinator":
         return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s)
@@ -63,10 +67,34 @@ class TrackedCoordinator:
         if self.core is None or set(chosen) != set(self.core_ids):
             self._start_core(chosen if self.core is None else self._keep_order(chosen))
         rows = np.stack([x[vid] for vid in self.core_ids])
+        if self.mixture is not None:
+            for vid in x:
+                if vid != robot:
+                    self.mixture.observe(vid, obs.t, x[vid][:2])
         out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
+        if self.mixture is not None:
+            out = replace(out, prediction=self._mixed(out.prediction, x, obs.t))
         self._remember(obs.t, x)
         self.prev_step, self.prev_t = obs.step, obs.t
         return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out), others=self._straight(x, chosen))
+
+    def _mixed(self, prediction: np.ndarray, x: dict, t: float) -> np.ndarray:
+        """The game's prediction (M, N, 4) with each other vehicle's row replaced by the
+        mixture's mean; every vehicle's hypotheses remembered for the next steps' weights (one
+        left out of the game has constant velocity for both)."""
+        n, dt = self.scene.n_knots, self.scene.dt
+        out = prediction.copy()
+        rows = {vid: i for i, vid in enumerate(self.core_ids) if i > 0}
+        for vid, s in x.items():
+            if vid == self.core_ids[0]:
+                continue
+            straight = constant_velocity_predictions(s[None], n, dt)[0]
+            game = prediction[rows[vid]] if vid in rows else straight
+            hyps = {GAME: game, CONSTANT_VELOCITY: straight}
+            self.mixture.remember(vid, t, hyps)
+            if vid in rows:
+                out[rows[vid]] = self.mixture.blend(vid, hyps)
+        return out
 
     def _straight(self, x: dict, chosen: tuple[str, ...]) -> tuple[tuple[str, ...], np.ndarray]:
         """The plausible vehicles left out of the game, predicted at constant velocity."""
@@ -87,6 +115,8 @@ class TrackedCoordinator:
                 odd[vid] = why
                 self.store.pop(vid, None)
                 self.last_x.pop(vid, None)
+                if self.mixture is not None:
+                    self.mixture.forget(vid)
             else:
                 x[vid] = np.asarray(row, float)
         return x, odd
@@ -148,6 +178,8 @@ class TrackedCoordinator:
             self.last_seen.pop(vid)
             self.last_x.pop(vid, None)
             self.store.pop(vid, None)
+            if self.mixture is not None:
+                self.mixture.forget(vid)
 
     def belief_view(self) -> tuple[list, list[str], np.ndarray, np.ndarray]:
         """Every tracked vehicle's belief by id (no correlation between vehicles is served)."""

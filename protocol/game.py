@@ -93,7 +93,10 @@ class Road:
 class CostWeights:
     """Quadratic tracking weights on (lateral position [1/m^2], heading [1/rad^2],
     speed [s^2/m^2]) per knot and at the terminal knot, control weights on (yaw rate,
-    acceleration), and the proximity-penalty activation factor eta [-]."""
+    acceleration), the proximity-penalty activation factor eta [-], and the penalty's lateral
+    scale [-]: its distance is sqrt(dx^2 + (lateral_scale dy)^2) in the road's frame, so that
+    above 1 a car in the next lane, driving alongside, is further off than one as far ahead in
+    the same lane (1: the paper's Euclidean distance). Collisions stay Euclidean disks."""
 
     q: tuple[float, float, float] = (0.05, 1.0, 0.2)
     q_terminal: tuple[float, float, float] = (0.5, 5.0, 1.0)
@@ -101,6 +104,7 @@ class CostWeights:
     # activation distance eta (r_v + r_mu): 6.6 m for two 1.1 m cars; a narrower zone identifies
     # speeds better but lets drivers that each follow their own equilibrium pass too close
     eta: float = 3.0
+    lateral_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -145,6 +149,8 @@ class GameSpec:
         vals = (*w.q, *w.q_terminal, *w.r, w.eta)
         if any(not np.isfinite(v) or v < 0 for v in vals) or min(w.r) <= 0:
             raise InvalidGame("weights: need finite weights >= 0 and control weights > 0")
+        if not (np.isfinite(w.lateral_scale) and 1.0 <= w.lateral_scale <= 10.0):
+            raise InvalidGame(f"weights.lateral_scale: need a number from 1 to 10, got {w.lateral_scale}")
         k = self.recovery_knots
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
             raise InvalidGame(f"recovery_knots: need an integer >= 0, got {k!r}")

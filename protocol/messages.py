@@ -127,7 +127,8 @@ def spec_to_wire(spec: GameSpec) -> dict:
         "road": {"y_base": r.y_base, "y_max": r.y_max, "lane_width": r.lane_width,
                  "steps": [[s.x_start, s.x_end, s.height] for s in r.steps]},
         "weights": {"q": list(spec.weights.q), "q_terminal": list(spec.weights.q_terminal),
-                    "r": list(spec.weights.r), "eta": spec.weights.eta},
+                    "r": list(spec.weights.r), "eta": spec.weights.eta,
+                    "lateral_scale": spec.weights.lateral_scale},
         "bounds": {f.name: getattr(spec.bounds, f.name) for f in fields(Bounds)},
         "recovery_knots": spec.recovery_knots,
         "lane_weights": list(spec.lane_weights),
@@ -179,6 +180,7 @@ def _spec_from_wire(d) -> GameSpec:
             q_terminal=_floats(w.get("q_terminal", CostWeights.q_terminal), "spec.weights.q_terminal", 3),
             r=_floats(w.get("r", CostWeights.r), "spec.weights.r", 2),
             eta=_floats([w.get("eta", CostWeights.eta)], "spec.weights.eta", 1)[0],
+            lateral_scale=_floats([w.get("lateral_scale", CostWeights.lateral_scale)], "spec.weights.lateral_scale", 1)[0],
         )
         bounds = Bounds(**{k: _floats([v], f"spec.bounds.{k}", 1)[0] for k, v in b.items()})
         n_knots = d.get("n_knots", 21)

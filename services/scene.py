@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lucidgames.protocol.game import Bounds, GameSpec, Road, Step
+from lucidgames.protocol.game import Bounds, CostWeights, GameSpec, Road, Step
 
 from .estimator import Belief, EstimatorOptions
 
@@ -58,12 +58,15 @@ class SceneConfig:
     # "mixture" (services.hypotheses: the game's and constant velocity's, weighted by how well
     # each has predicted the vehicle)
     prediction: str = "game"
+    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's)
+    lateral_scale: float = 1.0
 
     def spec(self, players: int | None = None) -> GameSpec:
         M = self.players if players is None else players
         top = self.speed_limit * 1.5 if self.speed_limit else Bounds().speed_max
         return GameSpec(radii=(self.radius,) * M, road=self.road, n_knots=self.n_knots, dt=self.dt,
-                        bounds=Bounds(speed_max=max(Bounds().speed_max, top)), recovery_knots=self.recovery_knots)
+                        bounds=Bounds(speed_max=max(Bounds().speed_max, top)), recovery_knots=self.recovery_knots,
+                        weights=CostWeights(lateral_scale=self.lateral_scale))
 
     def lane_centre(self, lane: int) -> float:
         """The centre [m] of lane `lane` (-1: the acceleration lane)."""
@@ -102,7 +105,7 @@ _ROAD = {"lanes", "lane_width", "speed_limit", "acceleration_lane", "closures"}
 _ACCEL = {"x_start", "x_end", "taper"}
 _CLOSURE = {"lane", "x_start", "x_end", "taper"}
 _ROBOT = {"id", "desired_speed", "lane", "aggressiveness"}
-_GAME = {"players", "knots", "dt", "recovery_knots"}
+_GAME = {"players", "knots", "dt", "recovery_knots", "lateral_scale"}
 _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std",
               "prediction"}
 PREDICTIONS = ("game", "mixture")
@@ -150,13 +153,14 @@ def parse_scene(data: dict, name: str = "scene") -> SceneConfig:
     knots = _int(game, "game.knots", 5, 60, default=21)
     dt = _num(game, "game.dt", 0.02, 1.0, default=0.15)
     recovery = _int(game, "game.recovery_knots", 0, knots - 1, default=0)
+    lateral = _num(game, "game.lateral_scale", 1.0, 10.0, default=1.0)
     est_table = _table(data, "estimator")
     prior, est = _estimator(est_table, limit, width)
     prediction = est_table.get("prediction", "game")
     if prediction not in PREDICTIONS:
         raise SceneError(f"estimator.prediction: {prediction!r}; choose one of {list(PREDICTIONS)}")
     cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est, recovery,
-                      prediction)
+                      prediction, lateral)
     cfg.spec()  # the game's own checks, here rather than at the first observation
     return cfg
 

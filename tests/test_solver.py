@@ -434,3 +434,67 @@ def test_a_solve_stops_at_its_time_limit_with_a_status():
     assert full.iterations > 1 and full.solved
     assert cut.status is SolveStatus.TIME_LIMIT and cut.iterations == 0
     assert np.all(np.isfinite(cut.X)) and np.all(np.isfinite(cut.U))
+
+
+def _lateral(sc, kappa):
+    return dataclasses.replace(sc.spec, weights=dataclasses.replace(sc.spec.weights, lateral_scale=kappa))
+
+
+def test_the_lateral_scale_derivatives_match_finite_differences():
+    """With the penalty's distance sqrt(dx^2 + (2.5 dy)^2), the gradient, and the exact
+    Hessian of the Lagrangian with multipliers on every row, against central differences."""
+    sc = make_scenario("merging", 3, 3)
+    pb = GameProblem(_lateral(sc, 2.5), sc.x0, sc.theta)
+    L = potential.layout_of(pb)
+    rng = np.random.default_rng(3)
+    X, U = initial_guess(pb)
+    X = X.copy()
+    X[:, 1:, 1] += 0.3 * rng.normal(size=X[:, 1:, 1].shape)
+    z = L.pack(X, U) + 0.01 * rng.normal(size=L.nz)
+    y, mu = rng.normal(size=L.neq), rng.uniform(0.0, 2.0, size=L.nin)
+    lin = potential.linearise(pb, z, y, mu, 1e-4, 0.0)
+    assert np.any(lin.grad != potential.linearise(GameProblem(sc.spec, sc.x0, sc.theta), z, y, mu, 1e-4, 0.0).grad)
+    e = 1e-6
+    Hu = sparse.csc_matrix((lin.H_exact, L.HJ.indices, L.HJ.indptr), shape=L.HJ.shape)
+    H = Hu + sparse.triu(Hu, 1).T
+
+    def grad_lagrangian(zz):
+        li = potential.linearise(pb, zz, y, mu, 1e-4, 0.0)
+        return li.grad + li.transpose_times(np.concatenate([y, mu]))
+
+    for _ in range(3):
+        dz = rng.normal(size=L.nz)
+        p, m = potential.evaluate(pb, z + e * dz), potential.evaluate(pb, z - e * dz)
+        assert abs((p.value - m.value) / (2 * e) - lin.grad @ dz) < 1e-5 * max(1, abs(lin.grad @ dz))
+        fd = (grad_lagrangian(z + e * dz) - grad_lagrangian(z - e * dz)) / (2 * e)
+        np.testing.assert_allclose(H @ dz, fd, atol=tol.FD_HESSIAN * max(1.0, np.max(np.abs(fd))))
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_with_a_lateral_scale_the_paper_scenarios_equilibria_are_certified(scenario):
+    """The model change keeps what the solver is paid for: each of the paper's scenarios, with
+    the penalty's lateral scale at 2, solves to an equilibrium every player's own KKT residual
+    and best response certify (coded apart from the potential, in certificates.player_cost);
+    and a scale of 1 is the paper's game, to the last bit."""
+    sc = make_scenario(scenario, 3, 0)
+    sol = solve_game(GameProblem(_lateral(sc, 2.0), sc.x0, sc.theta), options=SolverOptions(certify=True))
+    assert sol.solved, sol.status
+    assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
+    assert sol.min_clearance_m >= tol.CLEARANCE
+    one = solve_game(GameProblem(_lateral(sc, 1.0), sc.x0, sc.theta))
+    paper = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+    np.testing.assert_array_equal(one.X, paper.X)
+
+
+def test_a_car_alongside_in_the_next_lane_is_no_conflict_with_a_lateral_scale():
+    """Two cars side by side 3.5 m apart, both at their desired speed in their own lanes: the
+    paper's isotropic zone (6.6 m) has them push apart; with a lateral scale of 2 (3.5 m aside
+    counts as 7 m) neither moves off its lane."""
+    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=0.0, y_max=10.5), n_knots=21)
+    x0 = np.array([[0.0, 1.75, 0.0, 25.0], [0.0, 5.25, 0.0, 25.0]])
+    theta = np.array([[25.0, 1.75, 1.0], [25.0, 5.25, 1.0]])
+    iso = solve_game(GameProblem(spec, x0, theta))
+    aniso = solve_game(GameProblem(dataclasses.replace(spec, weights=CostWeights(lateral_scale=2.0)), x0, theta))
+    assert iso.solved and aniso.solved
+    drift = lambda s: np.max(np.abs(s.X[:, :, 1] - x0[:, None, 1]))  # noqa: E731
+    assert drift(iso) > 0.1 and drift(aniso) < 1e-6

@@ -22,7 +22,8 @@ FD_STEP = 1e-6
 
 def player_cost(problem: GameProblem, X: np.ndarray, U: np.ndarray, v: int) -> float:
     """J^v = sum_k 1/2 (x_k - xf)^T Q (x_k - xf) + 1/2 u_k^T R u_k (terminal Q_f at the last
-    knot) + gamma^v sum_{mu != v} sum_k max(0, eta (r^v + r^mu) - ||p^v_k - p^mu_k||)^2.
+    knot) + gamma^v sum_{mu != v} sum_k max(0, eta (r^v + r^mu) - ||p^v_k - p^mu_k||_S)^2, the
+    norm's lateral part scaled by the weights' lateral_scale.
     X (M, N, 4), U (M, N-1, 2); knots 1..N-1 (x_0 is given)."""
     spec, th = problem.spec, problem.theta
     w = spec.weights
@@ -35,7 +36,8 @@ def player_cost(problem: GameProblem, X: np.ndarray, U: np.ndarray, v: int) -> f
     for mu in range(spec.n_players):
         if mu == v:
             continue
-        dist = np.linalg.norm(X[v, 1:, :2] - X[mu, 1:, :2], axis=-1)
+        delta = X[v, 1:, :2] - X[mu, 1:, :2]
+        dist = np.sqrt(delta[:, 0] ** 2 + (w.lateral_scale * delta[:, 1]) ** 2)
         act = w.eta * (spec.radii[v] + spec.radii[mu])
         cost += th[v, 2] * np.sum(np.maximum(0.0, act - dist) ** 2)
     return float(cost)

@@ -300,9 +300,10 @@ def evaluate(problem: GameProblem, z: np.ndarray) -> Evaluation:
     Q, R, ref = _weights(problem, L)
     e = X[:, 1:] - ref[:, None, :]
     val = 0.5 * np.sum(Q * e * e) + 0.5 * np.sum(R * U * U)
-    d, _, rsum = _pair_geometry(X, L, problem)
+    d, n, rsum = _pair_geometry(X, L, problem)
     eta = problem.spec.weights.eta
-    val += np.sum(np.maximum(0.0, eta * rsum - d) ** 2)
+    ds, _ = _penalty_distance(X, L, problem.spec.weights.lateral_scale, d, n)
+    val += np.sum(np.maximum(0.0, eta * rsum - ds) ** 2)
     c = (X[:, 1:] - dynamics.step(X[:, :-1], U, problem.spec.dt)).transpose(1, 0, 2).ravel()
     g, _, _, _ = _inequalities(X, U, L, problem, d, rsum)
     return Evaluation(float(val), c, g)
@@ -316,12 +317,17 @@ def _psd_clip(B: np.ndarray, floor: float) -> np.ndarray:
 @dataclass(frozen=True)
 class _Pairs:
     """Pair geometry at knots 1..N-1: distances d (P, T) [m], unit normals n (P, T, 2), radius
-    sums rsum (P, 1) [m], and the proximity penalty's gap max(0, eta rsum - d) (P, T) [m]."""
+    sums rsum (P, 1) [m], and the proximity penalty's gap max(0, eta rsum - ds) (P, T) [m], with
+    its distance ds (P, T) [m] and that distance's gradient gs (P, T, 2) in p_i (d and n
+    themselves without a lateral scale)."""
 
     d: np.ndarray
     n: np.ndarray
     rsum: np.ndarray
     gap: np.ndarray
+    ds: np.ndarray
+    gs: np.ndarray
+    lateral_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -359,12 +365,26 @@ def _cost(problem: GameProblem, L: Layout, X, U, Q, R, ref) -> tuple[float, np.n
     grad[L.ix] = Q * e
     grad[L.iu] = R * U
     d, n, rsum = _pair_geometry(X, L, problem)
-    gap = np.maximum(0.0, problem.spec.weights.eta * rsum - d)  # (P, T)
+    kappa = problem.spec.weights.lateral_scale
+    ds, gs = _penalty_distance(X, L, kappa, d, n)
+    gap = np.maximum(0.0, problem.spec.weights.eta * rsum - ds)  # (P, T)
     val += np.sum(gap**2)
-    gp = -2.0 * gap[..., None] * n  # d pen / d p_i
+    gp = -2.0 * gap[..., None] * gs  # d pen / d p_i
     np.add.at(grad, L.ix[L.pi, :, 0:2], gp)
     np.add.at(grad, L.ix[L.pj, :, 0:2], -gp)
-    return float(val), grad, _Pairs(d, n, rsum, gap)
+    return float(val), grad, _Pairs(d, n, rsum, gap, ds, gs, kappa)
+
+
+def _penalty_distance(X: np.ndarray, L: Layout, kappa: float, d: np.ndarray, n: np.ndarray):
+    """(ds (P, T), its gradient in p_i (P, T, 2)): the proximity penalty's distance
+    sqrt(dx^2 + (kappa dy)^2); d and the unit normal n when kappa is 1."""
+    if kappa == 1.0:
+        return d, n
+    p = X[:, 1:, :2]
+    delta = p[L.pi] - p[L.pj]
+    s2 = np.array([1.0, kappa * kappa])
+    ds = np.sqrt(np.sum(s2 * delta**2, -1))
+    return ds, s2 * delta / np.maximum(ds, 1e-9)[..., None]
 
 
 def _constraints(problem: GameProblem, L: Layout, X, U, y, pairs: _Pairs) -> _Constraints:
@@ -431,14 +451,20 @@ def _hessian_parts(problem: GameProblem, L: Layout, Q, R, mu, pairs: _Pairs, con
 def _pair_hessians(L: Layout, mu, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray]:
     """(Gauss-Newton, exact) Hessians (P, T, 4, 4) of each pair's penalty and collision row
     over (p_i, p_j)."""
-    n, d, gap = pairs.n, pairs.d, pairs.gap
+    n, d, gap, gs = pairs.n, pairs.d, pairs.gap, pairs.gs
     act = (gap > 0)[..., None]
-    vvec = np.concatenate([n, -n], -1) * act  # (P, T, 4)
+    vvec = np.concatenate([gs, -gs], -1) * act  # (P, T, 4)
     pen_gn = 2.0 * vvec[..., :, None] * vvec[..., None, :]
     mu_col = mu[: L.rows.collision].reshape(gap.shape)
     # d2 ||dp|| = (I - n n^T) / d on dp = p_i - p_j; penalty weight -2 gap, constraint -mu
     Kt = (np.eye(2) - n[..., :, None] * n[..., None, :]) / np.maximum(d, 1e-9)[..., None, None]
-    Kt = Kt * (-2.0 * gap - mu_col)[..., None, None]
+    if pairs.lateral_scale == 1.0:
+        Kt = Kt * (-2.0 * gap - mu_col)[..., None, None]
+    else:
+        # the penalty's distance has d2 ds = (S^2 - gs gs^T) / ds, S = diag(1, kappa)
+        s2 = np.diag([1.0, pairs.lateral_scale ** 2])
+        Ks = (s2 - gs[..., :, None] * gs[..., None, :]) / np.maximum(pairs.ds, 1e-9)[..., None, None]
+        Kt = Kt * (-mu_col)[..., None, None] + Ks * (-2.0 * gap)[..., None, None]
     pen_exact = pen_gn.copy()
     pen_exact[..., :2, :2] += Kt
     pen_exact[..., 2:, 2:] += Kt

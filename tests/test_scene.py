@@ -108,7 +108,10 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
     scene = ROOT / "deploy" / "scenes" / f"{name}.toml"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     proc = subprocess.Popen([sys.executable, "-m", "lucidgames.services.cli", "coordinator", "--scene-file", str(scene),
-                             "--method", "lucidgames", "--namespace", ns, "--listen", ep],
+                             "--method", "lucidgames", "--namespace", ns, "--listen", ep,
+                             # what is tested is the protocol and the estimate, not the machine's
+                             # speed: no step deadline (2 shared cores may be busy with others)
+                             "--deadline", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         _wait_for_line(proc, "lucidgames: coordinator for scene", 60.0)

@@ -54,12 +54,13 @@ class SceneConfig:
     # knots over which a start inside another car or past the road's edge must be undone
     # (GameSpec.recovery_knots): recorded traffic does not always keep to the modelled road
     recovery_knots: int = 0
-    # the other vehicles' published prediction: "game" (the game's, at the belief), or
-    # "mixture" (services.hypotheses: the game's and constant velocity's, weighted by how well
-    # each has predicted the vehicle)
-    prediction: str = "game"
-    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's)
-    lateral_scale: float = 1.0
+    # the other vehicles' published prediction: "mixture" (services.hypotheses: the game's and
+    # constant velocity's, weighted by how well each has predicted the vehicle), or "game" (the
+    # game's at the belief, the paper's); the mixture's default was measured on recorded traffic
+    prediction: str = "mixture"
+    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2
+    # keeps a car alongside in the next lane out of the interaction zone (measured, as above)
+    lateral_scale: float = 2.0
 
     def spec(self, players: int | None = None) -> GameSpec:
         M = self.players if players is None else players
@@ -153,10 +154,10 @@ def parse_scene(data: dict, name: str = "scene") -> SceneConfig:
     knots = _int(game, "game.knots", 5, 60, default=21)
     dt = _num(game, "game.dt", 0.02, 1.0, default=0.15)
     recovery = _int(game, "game.recovery_knots", 0, knots - 1, default=0)
-    lateral = _num(game, "game.lateral_scale", 1.0, 10.0, default=1.0)
+    lateral = _num(game, "game.lateral_scale", 1.0, 10.0, default=SceneConfig.lateral_scale)
     est_table = _table(data, "estimator")
     prior, est = _estimator(est_table, limit, width)
-    prediction = est_table.get("prediction", "game")
+    prediction = est_table.get("prediction", SceneConfig.prediction)
     if prediction not in PREDICTIONS:
         raise SceneError(f"estimator.prediction: {prediction!r}; choose one of {list(PREDICTIONS)}")
     cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est, recovery,

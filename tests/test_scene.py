@@ -1,5 +1,6 @@
 """Scene files: a user's road from TOML, and a coordinator started on one from the command line."""
 
+from dataclasses import replace
 import json
 import os
 import pathlib
@@ -39,9 +40,14 @@ def _scene(text: str, tmp_path, name="s.toml"):
      Road(0.0, 2 * W, (Step(45.0, 60.0, W), Step(75.0, 90.0, -W)), W)),
 ])
 def test_a_builtin_road_written_as_a_scene_file_is_the_same_game(name, text, road, tmp_path):
+    """With the paper's lateral scale written out it is the paper's game; by default a scene's
+    game differs from it in that scale alone (2: measured on recorded traffic)."""
     scene = _scene(text, tmp_path)
     assert scene.road == road
-    assert scene.spec(3) == make_scenario(name, 3, 0).spec
+    assert _scene(text + "[game]\nlateral_scale = 1.0\n", tmp_path).spec(3) == make_scenario(name, 3, 0).spec
+    default = scene.spec(3)
+    assert default.weights.lateral_scale == 2.0
+    assert replace(default, weights=replace(default.weights, lateral_scale=1.0)) == make_scenario(name, 3, 0).spec
 
 
 @pytest.mark.parametrize("text, message", [

@@ -6,8 +6,9 @@ Gaussian belief inside the first component.
 
 Each step, every hypothesis' earlier predictions of the vehicle (made `1..max_lag` knots ago)
 are compared with where the vehicle is now; a prediction made l knots ago is trusted to
-`position_std_m * l`. The log-likelihoods add to each hypothesis' log-weight, the old weights
-fade by `forgetting` per step (drivers change what they do), and no weight falls below `floor`.
+`position_std_m * l`. The log-likelihoods add to each hypothesis' log-weight, the old evidence
+fades toward the prior (`prior_game`) by `forgetting` per step (drivers change what they do),
+and no weight falls below `floor`.
 The published prediction is the mixture's mean: the weighted sum of the hypotheses'
 trajectories, which is what minimises the expected squared error of a prediction.
 """
@@ -30,7 +31,7 @@ class MixtureOptions:
     forgetting: float = 0.97  # per step, of the log-weights
     floor: float = 0.001  # no hypothesis' weight falls below this
     # a vehicle first seen is believed to hold its speed and lane: the game has to earn its weight
-    prior_game: float = 0.1
+    prior_game: float = 0.02
 
     def __post_init__(self):
         if not (self.position_std_m > 0 and self.max_lag >= 1 and 0 < self.forgetting <= 1
@@ -75,8 +76,11 @@ class DriverMixture:
                 score[h] -= float(np.sum((p - position) ** 2)) / (2.0 * sigma ** 2)
             compared += 1
         if compared:
-            # a mean over the lags compared, so that a vehicle seen longer is not weighed harder
-            self.log_w[vid] = o.forgetting * self.log_w.get(vid, o.prior_log_weights()) + score / compared
+            # old evidence fades toward the prior, not toward even weights: where the hypotheses
+            # predict alike the prior stands; a mean over the lags compared, so that a vehicle
+            # seen longer is not weighed harder
+            prior = o.prior_log_weights()
+            self.log_w[vid] = prior + o.forgetting * (self.log_w.get(vid, prior) - prior) + score / compared
         return self.weights(vid)
 
     def remember(self, vid: str, t: float, predictions: dict[str, np.ndarray]) -> None:

@@ -281,7 +281,9 @@ class CoordinatorCore:
         gave them), and the next step's warm start of the plan."""
         self.unsolved = 0 if sol.solved else self.unsolved + 1
         stuck = None
-        if self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity":
+        # past the plan deadline there is no time for another solve: the plan at hand is followed
+        if (self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity"
+                and not self.out_of_time()):
             stuck, _ = plan_constant_velocity(self.spec, x, self.robot_theta, None, self.local_options())
             stuck = stuck if stuck.solved else None
         if stuck is not None:

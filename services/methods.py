@@ -93,6 +93,9 @@ class Method:
         return Estimate()
 
     def plan(self, core: "CoordinatorCore", x: np.ndarray, est: Estimate) -> Planned:
+        late = out_of_time(core)  # no time left to start a solve
+        if late is not None:
+            return late
         sol = solve_game(GameProblem(core.spec, x, core.plan_theta()), core.plan_warm, core.local_options(),
                          core.plan_duals)
         return out_of_time(core) or Planned(Plan.of(sol), sol.X)

@@ -209,9 +209,26 @@ def test_an_episode_across_two_network_namespaces_through_a_secured_router(tmp_p
             finally:
                 workers.terminate()
                 workers.wait(10)
+            # from the workers' host a worker's certificate gets in, one of another authority not
+            other = str(tmp_path / "other")
+            make_certificates(other, hosts=[router_addr])
+            probes = [subprocess.run(["ip", "netns", "exec", worker_host, sys.executable, "-c", _PROBE, d, ns, ep],
+                                     capture_output=True, text=True, timeout=60) for d in (certs, other)]
     assert run.returncode == 0, run.stderr[-2000:]
     s = json.loads(run.stdout[run.stdout.index("{"):])["summary"]
     assert s["steps"] == 10 and s["failed"] == 0 and s["missed_controls"] == 0 and s["games"] > 0
+    assert [p.stdout.strip() for p in probes] == ["connected", "refused"], [p.stderr[-300:] for p in probes]
+
+
+_PROBE = """
+import sys, zenoh
+from lucidgames.protocol.session import make_config
+try:
+    zenoh.open(make_config([sys.argv[3]], secure=(sys.argv[1], "worker", sys.argv[2]))).close()
+    print("connected")
+except zenoh.ZError:
+    print("refused")
+"""
 
 
 def test_the_deploy_files_are_what_secure_builds_and_zenoh_takes_them():

@@ -505,6 +505,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # the reader of our output went away (`| head`): nothing to say to it
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the flush at exit cannot fail again
+        return 0
     except (ValueError, RuntimeError) as exc:  # caller mistakes and unmet preconditions
         print(f"lucidgames {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -149,7 +149,7 @@ class Dispatcher:
     def _send(self, send: Send, events: queue.SimpleQueue) -> None:
         payload = encode_solve_request(SolveRequest(send.request_id, send.jobs))
         def on_reply(reply, tk=send.token, w=send.worker):
-            if reply.ok is not None:
+            if reply.ok is not None and self._holds(w, reply):
                 self._heard(w)
             events.put(("reply", tk, reply))
 
@@ -181,10 +181,11 @@ class Dispatcher:
     def _from_holder(self, b: Batch, token: int, reply) -> bool:
         """Whether the reply comes from the session that holds the token of the worker asked."""
         req = b.requests.get(token)
-        if req is None:
-            return True  # the request is over: the batch ignores the reply anyway
+        return True if req is None else self._holds(req.worker, reply)  # over: the batch ignores it
+
+    def _holds(self, worker: str, reply) -> bool:
         with self._lock:
-            zid = self._live.get(req.worker)
+            zid = self._live.get(worker)
         try:
             replier = str(reply.replier_id.zid)
         except AttributeError:  # no replier id

@@ -396,7 +396,7 @@ def probe_limits(bench: FuzzBench, flood: int = 500) -> dict:
     rep = bench.disp.solve([dataclasses.replace(jobs[1], id="after-flood")])
     out["flood"] = {"requests": flood, "valid_game_answered_s": time.perf_counter() - t0,
                     "valid_game_solved": rep.results["after-flood"].solved,
-                    "budget_s": jobs[1].options.time_limit_s, "busy_replies": None}
+                    "budget_s": jobs[1].options.time_limit_s}
     deadline = time.monotonic() + 60.0
     while len(ended) < flood and time.monotonic() < deadline:
         time.sleep(0.05)

@@ -458,15 +458,19 @@ def decode_control(data: bytes) -> Control:
 def encode_prediction(scene: str, step: int, t: float, X_mean: np.ndarray, X_sigma: np.ndarray,
                       ellipse_centers: np.ndarray | None, ellipse_shapes: np.ndarray | None,
                       ids: tuple[str, ...] = (), other_ids: tuple[str, ...] = (),
-                      X_others: np.ndarray | None = None) -> bytes:
+                      X_others: np.ndarray | None = None, hypotheses: tuple[str, ...] = (),
+                      weights: np.ndarray | None = None) -> bytes:
     """X_mean (M, N, 4) at the belief mean; X_sigma (S, M, N, 4) per sigma point; ellipses
     (A, N-1, 2) centres and (A, N-1, 2, 2) shape matrices E ((p-c)^T E (p-c) = 1). Tracked
     vehicles: ids (M,) of X_mean's rows, and the vehicles left out of the game, other_ids (K,),
-    at constant velocity, X_others (K, N, 4)."""
+    at constant velocity, X_others (K, N, 4). With a mixture prediction: the hypotheses' names
+    (H,) and each row's weights (M, H) (the robot's row: NaN)."""
     msg = {"v": PROTOCOL_VERSION, "kind": "prediction", "scene": scene, "step": step, "t": t,
            "X_mean": X_mean, "X_sigma": X_sigma, "ellipse_centers": ellipse_centers, "ellipse_shapes": ellipse_shapes}
     if ids:
         msg.update(ids=list(ids), other_ids=list(other_ids), X_others=X_others)
+    if weights is not None:
+        msg.update(hypotheses=list(hypotheses), weights=np.asarray(weights, float))
     return pack(msg)
 
 

@@ -83,6 +83,9 @@ class StepOutput:
     out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
     others: tuple[tuple[str, ...], np.ndarray] | None = None  # (ids (K,), constant-velocity X (K, N, 4))
     late: int = 0  # games that missed the step's deadline (failed, the estimator's policy took over)
+    # tracked vehicles with a mixture prediction: the weights (M, H) of services.hypotheses'
+    # HYPOTHESES behind each row of `prediction` (the robot's row NaN)
+    weights: np.ndarray | None = None
 
 
 def _stopped_in_time(r) -> bool:

@@ -18,6 +18,7 @@ from lucidgames.protocol.messages import (Control, StepStatus, belief_map, decod
 from lucidgames.protocol.session import direct_callback
 
 from .coordinator import CoordinatorCore, StepOutput
+from .hypotheses import HYPOTHESES
 
 
 CLAIM_TIMEOUT_S = 1.0  # [s] to hear of another coordinator's token for the scene
@@ -95,7 +96,8 @@ class CoordinatorService:
             sc, out.step, out.t, out.prediction,
             out.sigma_trajectories if out.sigma_trajectories is not None else np.zeros((0,) + out.prediction.shape),
             None if ell is None else ell.centers, None if ell is None else ell.shapes, out.in_game,
-            *(((), None) if out.others is None else out.others)))
+            *(((), None) if out.others is None else out.others),
+            HYPOTHESES if out.weights is not None else (), out.weights))
         self.session.put(keys.step_report(ns, sc), pack(status_map(self._status(out))))
         if self.on_step is not None:
             self.on_step(out)

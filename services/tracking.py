@@ -21,7 +21,7 @@ from lucidgames.protocol.messages import Observation
 
 from .coordinator import BatchSolver, CoordinatorCore, StepOutput, check_advance, implausible
 from .estimator import Belief, ParameterSpace
-from .hypotheses import CONSTANT_VELOCITY, GAME, DriverMixture
+from .hypotheses import CONSTANT_VELOCITY, GAME, HYPOTHESES, DriverMixture
 from .planner import constant_velocity_predictions
 from .scene import SceneConfig
 
@@ -73,10 +73,16 @@ class TrackedCoordinator:
                     self.mixture.observe(vid, obs.t, x[vid][:2])
         out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
         if self.mixture is not None:
-            out = replace(out, prediction=self._mixed(out.prediction, x, obs.t))
+            out = replace(out, prediction=self._mixed(out.prediction, x, obs.t), weights=self._weights())
         self._remember(obs.t, x)
         self.prev_step, self.prev_t = obs.step, obs.t
         return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out), others=self._straight(x, chosen))
+
+    def _weights(self) -> np.ndarray:
+        w = np.full((len(self.core_ids), len(HYPOTHESES)), np.nan)
+        for i, vid in enumerate(self.core_ids[1:], start=1):
+            w[i] = self.mixture.weights(vid)
+        return w
 
     def _mixed(self, prediction: np.ndarray, x: dict, t: float) -> np.ndarray:
         """The game's prediction (M, N, 4) with each other vehicle's row replaced by the

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from lucidgames.protocol import keys
+from lucidgames.protocol import codec, keys
 from lucidgames.protocol.game import Road, Step
 from lucidgames.protocol.messages import decode_control
 from lucidgames.services.estimator import ParameterSpace
@@ -131,6 +131,9 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
                 sub = s.declare_subscriber(keys.control(ns, "demo"), lambda smp: controls.append(decode_control(smp.payload.to_bytes())))
                 sub_r = s.declare_subscriber(keys.step_report(ns, "demo"),
                                              lambda smp: reports.append(msgpack.unpackb(smp.payload.to_bytes())))
+                predictions = []
+                sub_p = s.declare_subscriber(keys.prediction(ns, "demo"),
+                                             lambda smp: predictions.append(codec.unpack(smp.payload.to_bytes())))
                 x = np.array([[1050.0, 5.25, 0.0, 20.0], [1030.0, 1.75, 0.0, 22.0], [1075.0, 1.75, 0.0, 19.0]])
                 if name == "closure":
                     x[:, 0] -= 950.0  # before the closure
@@ -148,6 +151,7 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
                 sub.undeclare()
                 time.sleep(0.2)
                 sub_r.undeclare()
+                sub_p.undeclare()
                 reply = next(iter(s.get(keys.belief(ns, "demo") + "?format=json", timeout=10)))
                 belief = json.loads(reply.ok.payload.to_bytes())
         # the prior came from the first observation: each car is believed to want about its speed
@@ -160,6 +164,10 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
         assert all(r["schema"] == "lucidgames.status/1" and r["players"] == 3 for r in reports)
         assert by_step[0]["update"].startswith("none: the first observation")
         assert all(by_step[k]["update"] == "done" and by_step[k]["games"] >= 7 for k in (1, 2, 3))
+        # the scene's default mixture prediction says how much of each row is the game's
+        last = predictions[-1]
+        assert last["hypotheses"] == ["game", "constant-velocity"] and last["weights"].shape == (3, 2)
+        assert np.all(np.isnan(last["weights"][0])) and np.allclose(last["weights"][1:].sum(1), 1.0)
     finally:
         proc.terminate()
         proc.wait(10)

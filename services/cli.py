@@ -285,6 +285,10 @@ def cmd_certs(a) -> int:
 def cmd_fuzz(a) -> int:
     import dataclasses
 
+    try:
+        import hypothesis  # noqa: F401
+    except ImportError:
+        raise RuntimeError("fuzz needs hypothesis: pip install -e '.[fuzz]'") from None
     from .fuzz import ENDPOINTS, FuzzBench, fuzz, probe_limits
 
     if a.endpoint == "limits":

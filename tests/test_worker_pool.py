@@ -182,6 +182,9 @@ def _oversized_requests(valid: bytes) -> list[tuple[bytes, str]]:
     def budget(g):
         g["options"] = {"time_limit_s": 1e6}
 
+    def certify(g):  # a best response per player: several solves' worth, and no room for it in a reply
+        g["options"] = {"certify": True}
+
     def steps_not_a_list(g):
         g["spec"]["road"]["steps"] = 1
 
@@ -194,7 +197,7 @@ def _oversized_requests(valid: bytes) -> list[tuple[bytes, str]]:
     big = codec.unpack(valid)
     big["batch"] = "b" * (5 << 20)
     return [(edit(players), "spec.radii"), (edit(knots), "spec.n_knots"), (edit(iterations), "iterations"),
-            (edit(tolerance), "finer than"), (edit(budget), "time_limit_s"), (edit(steps_not_a_list), "spec.road.steps"),
+            (edit(tolerance), "finer than"), (edit(budget), "time_limit_s"), (edit(certify), "certify"), (edit(steps_not_a_list), "spec.road.steps"),
             (edit(zero_length_step), "x_end must be after x_start"), (edit(long_id), "id"),
             (codec.pack(big), "bytes, more than")]
 

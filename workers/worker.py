@@ -88,13 +88,17 @@ def _solve(job) -> GameResult:
 def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -> str | None:
     """Decode a request and `send` one reply per game as each is solved (the dispatcher
     hears of each game as early as it can); the error text of a request that does not
-    decode, before anything is sent."""
+    decode, before anything is sent. A request for certificates is refused: they cost a
+    best response per player, several solves' worth, and a reply has no room for them (the
+    coordinator checks answers itself; `lucidgames solve` certifies a game locally)."""
     try:
         req = decode_solve_request(payload)
     except DecodeError as exc:
         return f"{REFUSAL_PREFIX}{exc}"
     except Exception as exc:  # a decoder bug: still a refusal, never a silence
         return f"{REFUSAL_PREFIX}could not be read ({type(exc).__name__}: {exc})"
+    if any(job.options.certify for job in req.games):
+        return f"{REFUSAL_PREFIX}certify: workers compute no certificates on request"
     for job in req.games:
         send(encode_solve_reply(SolveReply(req.batch, worker, (_solve(job),))))
     return None

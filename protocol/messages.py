@@ -304,9 +304,15 @@ def _bounded_options(o: SolverOptions, where: str) -> SolverOptions:
     return o
 
 
+def oversized_request(size: int) -> str | None:
+    """Why a solve request of `size` bytes is too big to read, or None."""
+    return f"solve_request: {size} bytes, more than {LIMITS.max_bytes}" if size > LIMITS.max_bytes else None
+
+
 def decode_solve_request(data: bytes) -> SolveRequest:
-    if len(data) > LIMITS.max_bytes:
-        raise DecodeError(f"solve_request: {len(data)} bytes, more than {LIMITS.max_bytes}")
+    too_big = oversized_request(len(data))
+    if too_big:
+        raise DecodeError(too_big)
     msg = _envelope(data, "solve_request")
     batch = _bounded_id(_field(msg, "batch", str, "solve_request"), "solve_request.batch")
     games = _field(msg, "games", list, "solve_request")

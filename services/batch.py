@@ -177,9 +177,12 @@ class Batch:
         if self.deadline is not None:
             wait = min(wait, max(0.0, self.deadline - now))
         if self.expected_game_s is not None:  # look for overdue workers a few times a wait
-            opt = self.options
-            wait = min(wait, max(0.002, 0.25 * max(opt.overdue_floor_s, opt.overdue_factor * self.expected_game_s)))
+            wait = min(wait, max(0.002, 0.25 * self._overdue_after_s()))
         return wait
+
+    def _overdue_after_s(self) -> float:
+        """How long a worker with games may be silent before it is overdue [s]."""
+        return max(self.options.overdue_floor_s, self.options.overdue_factor * self.expected_game_s)
 
     def _miss_deadline(self, now: float) -> None:
         """Every game without an answer fails; the workers that hold one are suspect (a worker
@@ -257,8 +260,7 @@ class Batch:
         with room; the overdue worker is suspect from now."""
         if self.expected_game_s is None:
             return []
-        opt = self.options
-        wait = max(opt.overdue_floor_s, opt.overdue_factor * self.expected_game_s)
+        opt, wait = self.options, self._overdue_after_s()
         sends = []
         for req in list(self.requests.values()):
             todo = [(g, a) for g, a in req.items if g in req.open and g not in self.results and g not in self.copied]
@@ -299,12 +301,9 @@ class Batch:
     def _budgeted(self, job: GameJob, now: float) -> GameJob:
         """The job with a wall-time budget that ends at the deadline: the worker stops there and
         answers what it has, instead of solving on for nobody."""
-        if self.deadline is None:
+        if self.deadline is None or self.deadline - now >= job.options.time_limit_s:
             return job
-        budget = min(job.options.time_limit_s, max(MIN_BUDGET_S, self.deadline - now))
-        if budget >= job.options.time_limit_s:
-            return job
-        return replace(job, options=replace(job.options, time_limit_s=budget))
+        return replace(job, options=replace(job.options, time_limit_s=max(MIN_BUDGET_S, self.deadline - now)))
 
     def _fail_unsent(self) -> None:
         for gid, _ in self.pending:

@@ -22,6 +22,7 @@ import numpy as np
 
 from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.messages import GameJob, GameResult
+from lucidgames.protocol.solution import SolveStatus
 from lucidgames.workers.sqp import solve_game
 
 from .batch import MISSED_DEADLINE
@@ -98,7 +99,7 @@ class Method:
             return late
         sol = solve_game(GameProblem(core.spec, x, core.plan_theta()), core.plan_warm, core.local_options(),
                          core.plan_duals)
-        return out_of_time(core) or Planned(Plan.of(sol), sol.X)
+        return stopped_at_budget(core, sol) or Planned(Plan.of(sol), sol.X)
 
     def after_plan(self, core: "CoordinatorCore", sol: Plan, plan_mean: np.ndarray | None, est: Estimate) -> None:
         pass
@@ -115,8 +116,7 @@ class ConstantVelocity(Method):
 
     def plan(self, core, x, est):
         sol, pred = plan_constant_velocity(core.spec, x, core.robot_theta, core.plan_warm, core.local_options())
-        sol = Plan.of(sol)
-        return out_of_time(core) or Planned(sol, np.concatenate([sol.X, pred], 0))
+        return stopped_at_budget(core, sol) or Planned(Plan.of(sol), np.concatenate([sol.X, pred], 0))
 
 
 def _measured(core: "CoordinatorCore", rep, b, x: np.ndarray, **more) -> Estimate:
@@ -205,7 +205,7 @@ class Robust(Method):
             # the road (into a lane that closes ahead), which undoes the safety the ellipses
             # are for: plan without them this step
             sol = solve_game(GameProblem(spec, x, theta), core.plan_warm, core.local_options(), core.plan_duals)
-        return out_of_time(core) or Planned(Plan.of(sol), sol.X, ellipses, fallback)
+        return stopped_at_budget(core, sol) or Planned(Plan.of(sol), sol.X, ellipses, fallback)
 
 
 def previous_plan(core: "CoordinatorCore") -> Planned:
@@ -216,9 +216,15 @@ def previous_plan(core: "CoordinatorCore") -> Planned:
 
 
 def out_of_time(core: "CoordinatorCore") -> Planned | None:
-    """The previous plan if the step's time is up and there is one; else None (the plan solved
-    stands, or there is nothing better to follow)."""
+    """The previous plan if the step's time is up and there is one; else None."""
     return previous_plan(core) if core.out_of_time() and core.plan_warm is not None else None
+
+
+def stopped_at_budget(core: "CoordinatorCore", sol) -> Planned | None:
+    """The previous plan if this step's solve stopped at its budget and there is one; else None
+    (a plan that converged stands, however late: its time is spent either way)."""
+    late = sol.status is SolveStatus.TIME_LIMIT and core.plan_warm is not None
+    return previous_plan(core) if late else None
 
 
 METHODS = {m.name: m for m in (Lucidgames(), Robust(), Oracle(), Method(), ConstantVelocity())}

@@ -26,7 +26,8 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.codec import DecodeError
-from lucidgames.protocol.messages import BUSY_PREFIX, LIMITS, REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request, encode_solve_reply
+from lucidgames.protocol.messages import (BUSY_PREFIX, REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request,
+                                          encode_solve_reply, oversized_request)
 from lucidgames.protocol.session import direct_callback
 
 from .sqp import solve_game
@@ -40,20 +41,19 @@ class _Inbox:
     network thread that brought them (a reply and a drop: no solve, no decode)."""
 
     def __init__(self, limit: int = MAX_QUEUED):
-        self.limit, self.busy = limit, 0
+        self.limit = limit
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._waiting = 0
 
     def put(self, query) -> None:
-        size = len(query.payload) if query.payload is not None else 0
-        if size > LIMITS.max_bytes:  # refused before a copy of it is made, or it waits in the queue
-            self._refuse(query, f"{REFUSAL_PREFIX}solve_request: {size} bytes, more than {LIMITS.max_bytes}")
+        too_big = oversized_request(len(query.payload) if query.payload is not None else 0)
+        if too_big:  # refused before a copy of it is made, or it waits in the queue
+            self._refuse(query, REFUSAL_PREFIX + too_big)
             return
         with self._lock:
             full = self._waiting >= self.limit
             self._waiting += not full
-            self.busy += full
         if not full:
             self._queue.put(query)
             return
@@ -112,7 +112,8 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
     with zenoh.open(config) as session:
         key = keys.worker_solve(namespace, worker)
         inbox = _Inbox()
-        queryable = session.declare_queryable(key, direct_callback(inbox.put))  # tiny callback: hand over only
+        # a tiny callback: it queues the query, or refuses it without decoding
+        queryable = session.declare_queryable(key, direct_callback(inbox.put))
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()

@@ -72,11 +72,14 @@ class TrackedCoordinator:
                 if vid != robot:
                     self.mixture.observe(vid, obs.t, x[vid][:2])
         out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
+        straight = self._straight(x)
         if self.mixture is not None:
-            out = replace(out, prediction=self._mixed(out.prediction, x, obs.t), weights=self._weights())
+            out = replace(out, prediction=self._mixed(out.prediction, straight, obs.t), weights=self._weights())
         self._remember(obs.t, x)
         self.prev_step, self.prev_t = obs.step, obs.t
-        return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out), others=self._straight(x, chosen))
+        others = tuple(v for v in x if v not in chosen)
+        X_others = np.array([straight[v] for v in others]).reshape(len(others), self.scene.n_knots, 4)
+        return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out), others=(others, X_others))
 
     def _weights(self) -> np.ndarray:
         w = np.full((len(self.core_ids), len(HYPOTHESES)), np.nan)
@@ -84,29 +87,26 @@ class TrackedCoordinator:
             w[i] = self.mixture.weights(vid)
         return w
 
-    def _mixed(self, prediction: np.ndarray, x: dict, t: float) -> np.ndarray:
+    def _mixed(self, prediction: np.ndarray, straight: dict, t: float) -> np.ndarray:
         """The game's prediction (M, N, 4) with each other vehicle's row replaced by the
         mixture's mean; every vehicle's hypotheses remembered for the next steps' weights (one
         left out of the game has constant velocity for both)."""
-        n, dt = self.scene.n_knots, self.scene.dt
         out = prediction.copy()
         rows = {vid: i for i, vid in enumerate(self.core_ids) if i > 0}
-        for vid, s in x.items():
+        for vid, line in straight.items():
             if vid == self.core_ids[0]:
                 continue
-            straight = constant_velocity_predictions(s[None], n, dt)[0]
-            game = prediction[rows[vid]] if vid in rows else straight
-            hyps = {GAME: game, CONSTANT_VELOCITY: straight}
+            hyps = {GAME: prediction[rows[vid]] if vid in rows else line, CONSTANT_VELOCITY: line}
             self.mixture.remember(vid, t, hyps)
             if vid in rows:
                 out[rows[vid]] = self.mixture.blend(vid, hyps)
         return out
 
-    def _straight(self, x: dict, chosen: tuple[str, ...]) -> tuple[tuple[str, ...], np.ndarray]:
-        """The plausible vehicles left out of the game, predicted at constant velocity."""
-        ids = tuple(v for v in x if v not in chosen)
+    def _straight(self, x: dict) -> dict[str, np.ndarray]:
+        """Every plausible vehicle predicted at constant velocity (N, 4), by id."""
+        ids = list(x)
         states = np.array([x[v] for v in ids]).reshape(-1, 4)
-        return ids, constant_velocity_predictions(states, self.scene.n_knots, self.scene.dt)
+        return dict(zip(ids, constant_velocity_predictions(states, self.scene.n_knots, self.scene.dt)))
 
     def _plausible(self, ids, obs: Observation) -> tuple[dict, dict]:
         """(id -> state of the plausible vehicles, id -> why for the others); an implausible

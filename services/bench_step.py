@@ -9,7 +9,7 @@ import uuid
 
 import numpy as np
 
-from .episode import EpisodeConfig, Infrastructure, run_episode
+from .episode import EpisodeConfig, Infrastructure, episode_scenario, run_episode
 from .faults import FAULTS, FakeWorker, StopWorkerAt
 
 LISTEN = "tcp/127.0.0.1:7449"
@@ -22,7 +22,8 @@ def _episode(cfg: EpisodeConfig, fault: str, progress_factory=None):
         infra.require_workers()
         hook, fake = None, None
         if fault == "hang-worker":
-            hook = StopWorkerAt(infra.pool.pids[0], int(round(cfg.duration_s / 0.15)) // 3)
+            dt = episode_scenario(cfg.scenario, cfg.players, cfg.seed)[0].spec.dt
+            hook = StopWorkerAt(infra.pool.pids[0], int(round(cfg.duration_s / dt)) // 3)
         elif fault != "none":
             target = infra.dispatcher.live_workers()[0]
             fake = FakeWorker(fault, list(cfg.listen), cfg.namespace, target)

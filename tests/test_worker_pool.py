@@ -11,12 +11,11 @@ import numpy as np
 import zenoh
 
 from lucidgames.protocol import codec, keys
-from lucidgames.protocol.messages import (BUSY_PREFIX, PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, GameResult, SolveReply,
-                                         SolveRequest, decode_solve_reply, decode_solve_request, encode_solve_reply,
+from lucidgames.protocol.messages import (BUSY_PREFIX, PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveReply,
+                                         SolveRequest, decode_solve_reply, encode_solve_reply,
                                          encode_solve_request)
-from lucidgames.workers.potential import layout_of
-from lucidgames.workers.sqp import initial_guess
 from lucidgames.services.dispatch import DispatchOptions, Dispatcher
+from lucidgames.services.faults import impostor_results
 from lucidgames.services.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 from lucidgames.protocol.game import GameProblem
@@ -248,16 +247,8 @@ def _scripted_worker(session, ns, wid, answer):
             elif what in ("rolled-out", "nan"):
                 # an impostor: answers at once, every game "solved", with zero controls rolled
                 # out from x0 (dynamically consistent, no equilibrium) or with NaN states
-                req = decode_solve_request(q.payload.to_bytes())
-                results = []
-                for job in req.games:
-                    X, U = initial_guess(job.problem)
-                    if what == "nan":
-                        X = np.full_like(X, np.nan)
-                    L = layout_of(job.problem)
-                    results.append(GameResult(job.id, "solved", X, U, dual_dynamics=np.zeros((L.M, L.N - 1, 4)),
-                                              dual_inequality=np.zeros(L.nin)))
-                q.reply(key, encode_solve_reply(SolveReply("rogue", wid, tuple(results))))
+                results = impostor_results(q.payload.to_bytes(), nan=what == "nan")
+                q.reply(key, encode_solve_reply(SolveReply("rogue", wid, results)))
             elif what == "solve":
                 # the real worker code, its per-game replies sent as one (as older workers did)
                 replies = []
@@ -414,14 +405,8 @@ def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
             answered = []
 
             def lie(q):
-                req = decode_solve_request(q.payload.to_bytes())
-                results = []
-                for job in req.games:
-                    X, U = initial_guess(job.problem)
-                    L = layout_of(job.problem)
-                    results.append(GameResult(job.id, "solved", X, U, dual_dynamics=np.zeros((L.M, L.N - 1, 4)),
-                                              dual_inequality=np.zeros(L.nin)))
-                q.reply(key, encode_solve_reply(SolveReply("rogue", "rogue", tuple(results))))
+                results = impostor_results(q.payload.to_bytes())
+                q.reply(key, encode_solve_reply(SolveReply("rogue", "rogue", results)))
                 answered.append(len(results))
                 q.drop()
 

@@ -11,7 +11,6 @@ service still answers a valid input correctly.
 from __future__ import annotations
 
 import dataclasses
-import os
 import queue
 import socket
 import threading
@@ -356,7 +355,6 @@ def fuzz(endpoints: list[str], cases: int, seed: int = 0) -> list[FuzzCounts]:
     unknown = sorted(set(endpoints) - set(ENDPOINTS))
     if unknown or cases < 1:
         raise ValueError(f"fuzz: endpoints from {ENDPOINTS} (got unknown {unknown}) and cases >= 1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     bench = FuzzBench()
     try:
         return [FUZZERS[e](bench, cases, seed) for e in endpoints]

@@ -11,7 +11,7 @@ from lucidgames.workers import dynamics, potential
 from lucidgames.workers.certificates import best_response_gap, kkt_residual, player_cost
 from lucidgames.protocol.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road
 from lucidgames.protocol.solution import SolverOptions
-from lucidgames.workers.sqp import initial_guess, solve_game
+from lucidgames.workers.sqp import initial_guess, solve_game, solve_games
 
 
 def small_interacting_game() -> GameProblem:
@@ -498,3 +498,90 @@ def test_a_car_alongside_in_the_next_lane_is_no_conflict_with_a_lateral_scale():
     assert iso.solved and aniso.solved
     drift = lambda s: np.max(np.abs(s.X[:, :, 1] - x0[:, None, 1]))  # noqa: E731
     assert drift(iso) > 0.1 and drift(aniso) < 1e-6
+
+
+def _mixed_games():
+    """Games of several shapes and kinds, as one request may carry them: cold and warm
+    starts of one scenario at other parameters, a 3-player ramp game, keep-out ellipses on
+    the robot, a start inside another car (relaxed rows) and a game with other options."""
+    rng = np.random.default_rng(4)
+    sc = make_scenario("merging", 2, 1)
+    first = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+    X, U = dynamics.shift_plan(first.X, first.U, sc.spec.dt)
+    duals = potential.shift_duals(first.dual_dynamics, first.dual_inequality, sc.spec.n_knots)
+    games = []
+    for k in range(4):
+        th = sc.theta + rng.normal(0.0, 0.3, sc.theta.shape) * [1.0, 0.3, 0.05]
+        games.append((GameProblem(sc.spec, X[:, 0], th), None if k == 0 else (X, U), SolverOptions(),
+                      None if k < 2 else duals))
+    ramp = make_scenario("merging", 3, 2)
+    games.append((GameProblem(ramp.spec, ramp.x0, ramp.theta), None, SolverOptions(), None))
+    ov = make_scenario("overtaking", 2, 0)
+    X0, _ = initial_guess(GameProblem(ov.spec, ov.x0, ov.theta))
+    ko = KeepOut(0, X0[1:, 1:, :2] + [[4.0, 0.5]], np.broadcast_to(np.eye(2) / 4.0, (1, ov.spec.n_knots - 1, 2, 2)).copy())
+    games.append((GameProblem(ov.spec, ov.x0, ov.theta, ko), None, SolverOptions(), None))
+    x0 = np.array([[0.0, 1.8, 0.0, 0.0], [0.3, 1.8 + np.sqrt(2.15**2 - 0.3**2), 0.0, 0.0]])
+    spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=0.0, y_max=7.2), recovery_knots=10)
+    games.append((GameProblem(spec, x0, np.array([[12.0, 1.8, 1.0], [12.0, 5.4, 1.0]])), None, SolverOptions(), None))
+    games.append((GameProblem(sc.spec, sc.x0, sc.theta), None, SolverOptions(max_iterations=2), None))
+    return games
+
+
+def test_games_solved_together_are_each_the_game_solved_alone():
+    """Lock-step solving changes no result: every game's solution, multipliers, status and
+    counts are bit-identical to its solve alone, whatever the other games of the call, and
+    each game is reported once, as it ends."""
+    games = _mixed_games()
+    seen = []
+    together = solve_games(*(list(a) for a in zip(*games)), on_solved=lambda i, s: seen.append((i, s)))
+    assert sorted(i for i, _ in seen) == list(range(len(games)))
+    assert all(together[i] is s for i, s in seen)
+    assert together[-1].status.value == "max_iterations" and sum(s.solved for s in together) == len(games) - 1
+    for (pb, ws, opts, wd), both in zip(games, together):
+        alone = solve_game(pb, ws, opts, wd)
+        assert (both.status, both.iterations, both.qp_iterations, both.active_set_steps) == \
+            (alone.status, alone.iterations, alone.qp_iterations, alone.active_set_steps)
+        for a, b in [(both.X, alone.X), (both.U, alone.U), (both.dual_dynamics, alone.dual_dynamics),
+                     (both.dual_inequality, alone.dual_inequality)]:
+            np.testing.assert_array_equal(a, b)
+        assert both.potential == alone.potential and both.stationarity == alone.stationarity
+
+
+def test_games_solved_together_share_the_wall_time():
+    """Each game's solve time is its share of the call's time: the shares add up to no more
+    than the wall time, and every game is charged some of it."""
+    import time
+
+    games = _mixed_games()
+    t0 = time.perf_counter()
+    sols = solve_games(*(list(a) for a in zip(*games)))
+    wall = time.perf_counter() - t0
+    assert all(s.solve_time_s > 0 for s in sols)
+    assert sum(s.solve_time_s for s in sols) <= wall
+
+
+def test_games_linearised_together_are_each_linearised_alone():
+    """`linearise_many` over stacked games (a ramp's curved edge, a lateral scale, keep-out
+    ellipses) gives each game exactly what `linearise` gives it alone, Hessian models too."""
+    rng = np.random.default_rng(2)
+    sc = make_scenario("merging", 3, 3)
+    spec = dataclasses.replace(sc.spec, weights=dataclasses.replace(sc.spec.weights, lateral_scale=2.0))
+    X0, _ = initial_guess(GameProblem(spec, sc.x0, sc.theta))
+    pbs = []
+    for _ in range(3):
+        ko = KeepOut(0, X0[1:2, 1:, :2] + rng.normal(size=(1, spec.n_knots - 1, 2)),
+                     np.broadcast_to(np.eye(2) / 3.0, (1, spec.n_knots - 1, 2, 2)).copy())
+        pbs.append(GameProblem(spec, sc.x0 + rng.normal(0.0, 0.2, sc.x0.shape), sc.theta * rng.uniform(0.9, 1.1, (3, 3)), ko))
+    L = potential.layout_of(pbs[0])
+    Z = np.stack([L.pack(*initial_guess(p)) for p in pbs]) + 0.1 * rng.normal(size=(3, L.nz))
+    Y, MU = rng.normal(size=(3, L.neq)), rng.uniform(0.0, 2.0, (3, L.nin))
+    many = potential.linearise_many(pbs, Z, Y, MU, 1e-4, 1e3)
+    for i, (pb, lin) in enumerate(zip(pbs, many)):
+        one = potential.linearise(pb, Z[i], Y[i], MU[i], 1e-4, 1e3)
+        assert lin.value == one.value
+        for a, b in [(lin.grad, one.grad), (lin.c, one.c), (lin.g, one.g), (lin.A_vals, one.A_vals),
+                     (lin.H_exact, one.H_exact), (lin.H_convex, one.H_convex), (lin.H_damped(0.3), one.H_damped(0.3))]:
+            np.testing.assert_array_equal(a, b)
+        ev = potential.evaluate_many(pbs, Z)[i]
+        assert ev.value == potential.evaluate(pb, Z[i]).value
+        np.testing.assert_array_equal(ev.g, one.g)

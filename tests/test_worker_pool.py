@@ -304,9 +304,10 @@ def test_an_error_reply_is_retried_but_a_refusal_fails_at_once():
 
 
 def test_a_request_of_several_games_is_answered_game_by_game():
-    """A real worker answers each game of a request as soon as it is solved, in order, with
-    the in-process result; all of them arrive (the get asks for no consolidation, which
-    would keep only the last reply on the worker's key)."""
+    """A real worker answers each game of a request as soon as it is solved (the games of a
+    request are solved together, so in the order they end), once each, with the in-process
+    result; all of them arrive (the get asks for no consolidation, which would keep only the
+    last reply on the worker's key)."""
     jobs = _jobs(3, players=2)
     with _one_real_worker() as (s, key):
         payload = encode_solve_request(SolveRequest("multi", tuple(jobs)))
@@ -314,9 +315,10 @@ def test_a_request_of_several_games_is_answered_game_by_game():
     assert all(r.ok is not None for r in replies)
     decoded = [decode_solve_reply(r.ok.payload.to_bytes()) for r in replies]
     assert [len(rep.results) for rep in decoded] == [1, 1, 1]
-    assert [rep.results[0].id for rep in decoded] == [j.id for j in jobs]
-    for rep, j in zip(decoded, jobs):
-        np.testing.assert_array_equal(rep.results[0].U, solve_game(j.problem).U)
+    by_id = {rep.results[0].id: rep.results[0] for rep in decoded}
+    assert sorted(by_id) == sorted(j.id for j in jobs)
+    for j in jobs:
+        np.testing.assert_array_equal(by_id[j.id].U, solve_game(j.problem).U)
 
 
 def test_games_go_several_to_a_request_and_a_worker_answering_all_at_once_is_understood():

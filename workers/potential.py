@@ -12,6 +12,7 @@ shape; it is built once per shape and cached.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -244,69 +245,107 @@ class Linearisation:
                                              _psd_clip(p["b0"], self._floor).ravel(), p["pen_gn"].ravel()]))
 
 
-def _weights(problem: GameProblem, L: Layout):
-    w = problem.spec.weights
-    inv_g = 1.0 / problem.theta[:, 2]
-    Q = np.zeros((L.M, L.N - 1, 4))
-    Q[:, :, 1:] = np.array(w.q)
-    Q[:, -1, 1:] = np.array(w.q_terminal)
-    if problem.spec.lane_weights:
-        Q[:, :, 1] *= problem.spec.lane_factors[:, None]
-    Q *= inv_g[:, None, None]
-    R = np.array(w.r)[None, None, :] * inv_g[:, None, None]
-    ref = np.zeros((L.M, 4))
-    ref[:, 1] = problem.theta[:, 1]
-    ref[:, 3] = problem.theta[:, 0]
+class _Stack:
+    """G problems of one shape solved together: their common spec and layout, and their
+    per-game data stacked on a leading axis: x0 (G, M, 4), theta (G, M, 3), relaxation
+    (three arrays (G, ., N-1) or None), keep-out centres (G, K, N-1, 2) and shapes
+    (G, K, N-1, 2, 2) or None."""
+
+    def __init__(self, problems: Sequence[GameProblem]):
+        p0 = problems[0]
+        self.spec, self.L, self.G = p0.spec, layout_of(p0), len(problems)
+        self.x0 = np.stack([p.x0 for p in problems])
+        self.theta = np.stack([p.theta for p in problems])
+        relax = [p.relaxation for p in problems]
+        self.relaxation = None if relax[0] is None else [np.stack(parts) for parts in zip(*relax)]
+        ko = p0.keep_out
+        self.ko_player = None if ko is None else ko.player
+        self.ko_centers = None if ko is None else np.stack([p.keep_out.centers for p in problems])
+        self.ko_shapes = None if ko is None else np.stack([p.keep_out.shapes for p in problems])
+
+    def unpack(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Z (G, nz) -> X (G, M, N, 4), U (G, M, N-1, 2)."""
+        L = self.L
+        X = np.empty((self.G, L.M, L.N, 4))
+        X[:, :, 0] = self.x0
+        X[:, :, 1:] = Z[:, L.ix]
+        return X, Z[:, L.iu]
+
+
+def stack_key(problem: GameProblem) -> tuple:
+    """Problems with equal keys can be evaluated and linearised together (`linearise_many`)."""
+    ko = problem.keep_out
+    return (problem.spec, layout_of(problem), problem.relaxation is None, None if ko is None else ko.player)
+
+
+def _weights(S: _Stack):
+    L, w = S.L, S.spec.weights
+    inv_g = 1.0 / S.theta[:, :, 2]  # (G, M)
+    Q = np.zeros((S.G, L.M, L.N - 1, 4))
+    Q[..., 1:] = np.array(w.q)
+    Q[:, :, -1, 1:] = np.array(w.q_terminal)
+    if S.spec.lane_weights:
+        Q[..., 1] *= S.spec.lane_factors[:, None]
+    Q *= inv_g[..., None, None]
+    R = np.array(w.r)[None, None, None, :] * inv_g[..., None, None]  # (G, M, 1, 2)
+    ref = np.zeros((S.G, L.M, 4))
+    ref[..., 1] = S.theta[..., 1]
+    ref[..., 3] = S.theta[..., 0]
     return Q, R, ref
 
 
-def _pair_geometry(X: np.ndarray, L: Layout, problem: GameProblem):
-    p = X[:, 1:, :2]
-    delta = p[L.pi] - p[L.pj]  # (P, T, 2)
+def _pair_geometry(X: np.ndarray, S: _Stack):
+    L = S.L
+    p = X[:, :, 1:, :2]
+    delta = p[:, L.pi] - p[:, L.pj]  # (G, P, T, 2)
     d = np.sqrt(np.sum(delta**2, -1))
     n = delta / np.maximum(d, 1e-9)[..., None]
-    r = np.asarray(problem.spec.radii)
+    r = np.asarray(S.spec.radii)
     rsum = (r[L.pi] + r[L.pj])[:, None]
     return d, n, rsum
 
 
-def _inequalities(X: np.ndarray, U: np.ndarray, L: Layout, problem: GameProblem, d, rsum, curvature=False):
-    spec = problem.spec
+def _inequalities(X: np.ndarray, U: np.ndarray, S: _Stack, d, rsum, curvature=False):
+    spec, G = S.spec, S.G
     r = np.asarray(spec.radii)[:, None]
-    px, py, v = X[:, 1:, 0], X[:, 1:, 1], X[:, 1:, 3]
+    px, py, v = X[:, :, 1:, 0], X[:, :, 1:, 1], X[:, :, 1:, 3]
     low, dlow, d2low = spec.road.lower(px, curvature) if curvature else (*spec.road.lower(px), None)
     parts = [d - rsum, spec.road.y_max - r - py, py - r - low]
-    if problem.relaxation is not None:
-        parts = [g + allow for g, allow in zip(parts, problem.relaxation)]
-    parts = [g.ravel() for g in parts]
+    if S.relaxation is not None:
+        parts = [g + allow for g, allow in zip(parts, S.relaxation)]
+    parts = [g.reshape(G, -1) for g in parts]
     ko_geom = None
-    ko = problem.keep_out
-    if ko is not None:
-        delta = X[ko.player, 1:, :2][None] - ko.centers  # (K, T, 2)
-        Ed = np.einsum("ktij,ktj->kti", ko.shapes, delta)
+    if S.ko_centers is not None:
+        delta = X[:, S.ko_player, 1:, :2][:, None] - S.ko_centers  # (G, K, T, 2)
+        Ed = np.einsum("gktij,gktj->gkti", S.ko_shapes, delta)
         sq = np.sqrt(np.maximum(np.sum(delta * Ed, -1), 1e-12))
-        parts.append((sq - 1.0).ravel())
+        parts.append((sq - 1.0).reshape(G, -1))
         ko_geom = (Ed, sq)
     b = spec.bounds
-    om, a = U[:, :, 0].ravel(), U[:, :, 1].ravel()
-    vv = v.ravel()
+    om, a = U[..., 0].reshape(G, -1), U[..., 1].reshape(G, -1)
+    vv = v.reshape(G, -1)
     parts += [b.yaw_rate_max - om, om + b.yaw_rate_max, b.accel_max - a, a - b.accel_min, vv, b.speed_max - vv]
-    return np.concatenate(parts), dlow, d2low, ko_geom
+    return np.concatenate(parts, 1), dlow, d2low, ko_geom
 
 
 def evaluate(problem: GameProblem, z: np.ndarray) -> Evaluation:
-    L = layout_of(problem)
-    X, U = L.unpack(z, problem.x0)
-    Q, R, ref = _weights(problem, L)
-    e = X[:, 1:] - ref[:, None, :]
-    val = 0.5 * np.sum(Q * e * e) + 0.5 * np.sum(R * U * U)
-    d, n, rsum = _pair_geometry(X, L, problem)
-    eta = problem.spec.weights.eta
-    ds, _ = _penalty_distance(X, L, problem.spec.weights.lateral_scale, d, n)
-    val += np.sum(np.maximum(0.0, eta * rsum - ds) ** 2)
-    c = (X[:, 1:] - dynamics.step(X[:, :-1], U, problem.spec.dt)).transpose(1, 0, 2).ravel()
-    g, _, _, _ = _inequalities(X, U, L, problem, d, rsum)
-    return Evaluation(float(val), c, g)
+    return evaluate_many([problem], z[None])[0]
+
+
+def evaluate_many(problems: Sequence[GameProblem], Z: np.ndarray) -> list[Evaluation]:
+    """Potential value, c and g of problems of one `stack_key` at Z (G, nz)."""
+    S = _Stack(problems)
+    X, U = S.unpack(Z)
+    Q, R, ref = _weights(S)
+    e = X[:, :, 1:] - ref[:, :, None, :]
+    val = 0.5 * np.sum(Q * e * e, axis=(1, 2, 3)) + 0.5 * np.sum(R * U * U, axis=(1, 2, 3))
+    d, n, rsum = _pair_geometry(X, S)
+    eta = S.spec.weights.eta
+    ds, _ = _penalty_distance(X, S.L, S.spec.weights.lateral_scale, d, n)
+    val = val + np.sum(np.maximum(0.0, eta * rsum - ds) ** 2, axis=(1, 2))
+    c = (X[:, :, 1:] - dynamics.step(X[:, :, :-1], U, S.spec.dt)).transpose(0, 2, 1, 3).reshape(S.G, -1)
+    g, _, _, _ = _inequalities(X, U, S, d, rsum)
+    return [Evaluation(float(val[i]), c[i], g[i]) for i in range(S.G)]
 
 
 def _psd_clip(B: np.ndarray, floor: float) -> np.ndarray:
@@ -316,10 +355,10 @@ def _psd_clip(B: np.ndarray, floor: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Pairs:
-    """Pair geometry at knots 1..N-1: distances d (P, T) [m], unit normals n (P, T, 2), radius
-    sums rsum (P, 1) [m], and the proximity penalty's gap max(0, eta rsum - ds) (P, T) [m], with
-    its distance ds (P, T) [m] and that distance's gradient gs (P, T, 2) in p_i (d and n
-    themselves without a lateral scale)."""
+    """Pair geometry at knots 1..N-1: distances d (G, P, T) [m], unit normals n (G, P, T, 2),
+    radius sums rsum (P, 1) [m], and the proximity penalty's gap max(0, eta rsum - ds)
+    (G, P, T) [m], with its distance ds (G, P, T) [m] and that distance's gradient gs
+    (G, P, T, 2) in p_i (d and n themselves without a lateral scale)."""
 
     d: np.ndarray
     n: np.ndarray
@@ -332,15 +371,15 @@ class _Pairs:
 
 @dataclass(frozen=True)
 class _Constraints:
-    """Values and Jacobian entries of the dynamics rows c and the inequality rows g, with what
-    the Hessian needs of them: the dynamics' curvature weighted by the multipliers, the road
-    edge's slope and curvature, and the keep-out rows' geometry."""
+    """Values and Jacobian entries of the dynamics rows c (G, neq) and the inequality rows g
+    (G, nin), with what the Hessian needs of them: the dynamics' curvature weighted by the
+    multipliers, the road edge's slope and curvature, and the keep-out rows' geometry."""
 
     c: np.ndarray
     g: np.ndarray
     eq_vals: np.ndarray
     A_vals: np.ndarray
-    curv: np.ndarray  # (M, T, 4, 4) over (psi, v, om, a)
+    curv: np.ndarray  # (G, M, T, 4, 4) over (psi, v, om, a)
     d2low: np.ndarray | None
     ko_geom: tuple | None
 
@@ -348,114 +387,128 @@ class _Constraints:
 def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray,
               hessian_floor: float, rho: float) -> Linearisation:
     """Everything one SQP iteration needs at z, with multipliers y (neq,) and mu (nin,)."""
-    L = layout_of(problem)
-    X, U = L.unpack(z, problem.x0)
-    Q, R, ref = _weights(problem, L)
-    val, grad, pairs = _cost(problem, L, X, U, Q, R, ref)
-    cons = _constraints(problem, L, X, U, y, pairs)
-    parts = _hessian_parts(problem, L, Q, R, mu, pairs, cons, rho)
-    return Linearisation(L, val, grad, cons.c, cons.g, cons.A_vals, parts, hessian_floor)
+    return linearise_many([problem], z[None], y[None], mu[None], hessian_floor, rho)[0]
 
 
-def _cost(problem: GameProblem, L: Layout, X, U, Q, R, ref) -> tuple[float, np.ndarray, _Pairs]:
-    """The potential's value and gradient (nz,): tracking, control effort and proximity penalty."""
-    e = X[:, 1:] - ref[:, None, :]
-    val = 0.5 * np.sum(Q * e * e) + 0.5 * np.sum(R * U * U)
-    grad = np.zeros(L.nz)
-    grad[L.ix] = Q * e
-    grad[L.iu] = R * U
-    d, n, rsum = _pair_geometry(X, L, problem)
-    kappa = problem.spec.weights.lateral_scale
+def linearise_many(problems: Sequence[GameProblem], Z: np.ndarray, Y: np.ndarray, MU: np.ndarray,
+                   hessian_floor: float, rho: float) -> list[Linearisation]:
+    """`linearise` of G problems of one `stack_key` at once, Z (G, nz), Y (G, neq), MU
+    (G, nin): one pass of numpy calls over the stacked arrays instead of one per game, whose
+    overhead is most of a small game's linearisation. Each game's values are those it gets
+    alone."""
+    S = _Stack(problems)
+    X, U = S.unpack(Z)
+    Q, R, ref = _weights(S)
+    val, grad, pairs = _cost(S, X, U, Q, R, ref)
+    cons = _constraints(S, X, U, Y, pairs)
+    parts = _hessian_parts(S, Q, R, MU, pairs, cons, rho)
+    return [Linearisation(S.L, float(val[i]), grad[i], cons.c[i], cons.g[i], cons.A_vals[i],
+                          {k: v[i] for k, v in parts.items()}, hessian_floor) for i in range(S.G)]
+
+
+def _cost(S: _Stack, X, U, Q, R, ref) -> tuple[np.ndarray, np.ndarray, _Pairs]:
+    """The potential's values (G,) and gradients (G, nz): tracking, control effort and
+    proximity penalty."""
+    L = S.L
+    e = X[:, :, 1:] - ref[:, :, None, :]
+    val = 0.5 * np.sum(Q * e * e, axis=(1, 2, 3)) + 0.5 * np.sum(R * U * U, axis=(1, 2, 3))
+    grad = np.zeros((S.G, L.nz))
+    grad[:, L.ix] = Q * e
+    grad[:, L.iu] = R * U
+    d, n, rsum = _pair_geometry(X, S)
+    kappa = S.spec.weights.lateral_scale
     ds, gs = _penalty_distance(X, L, kappa, d, n)
-    gap = np.maximum(0.0, problem.spec.weights.eta * rsum - ds)  # (P, T)
-    val += np.sum(gap**2)
+    gap = np.maximum(0.0, S.spec.weights.eta * rsum - ds)  # (G, P, T)
+    val = val + np.sum(gap**2, axis=(1, 2))
     gp = -2.0 * gap[..., None] * gs  # d pen / d p_i
-    np.add.at(grad, L.ix[L.pi, :, 0:2], gp)
-    np.add.at(grad, L.ix[L.pj, :, 0:2], -gp)
-    return float(val), grad, _Pairs(d, n, rsum, gap, ds, gs, kappa)
+    every = slice(None)
+    np.add.at(grad, (every, L.ix[L.pi, :, 0:2]), gp)
+    np.add.at(grad, (every, L.ix[L.pj, :, 0:2]), -gp)
+    return val, grad, _Pairs(d, n, rsum, gap, ds, gs, kappa)
 
 
 def _penalty_distance(X: np.ndarray, L: Layout, kappa: float, d: np.ndarray, n: np.ndarray):
-    """(ds (P, T), its gradient in p_i (P, T, 2)): the proximity penalty's distance
+    """(ds (G, P, T), its gradient in p_i (G, P, T, 2)): the proximity penalty's distance
     sqrt(dx^2 + (kappa dy)^2); d and the unit normal n when kappa is 1."""
     if kappa == 1.0:
         return d, n
-    p = X[:, 1:, :2]
-    delta = p[L.pi] - p[L.pj]
+    p = X[:, :, 1:, :2]
+    delta = p[:, L.pi] - p[:, L.pj]
     s2 = np.array([1.0, kappa * kappa])
     ds = np.sqrt(np.sum(s2 * delta**2, -1))
     return ds, s2 * delta / np.maximum(ds, 1e-9)[..., None]
 
 
-def _constraints(problem: GameProblem, L: Layout, X, U, y, pairs: _Pairs) -> _Constraints:
-    spec = problem.spec
+def _constraints(S: _Stack, X, U, Y, pairs: _Pairs) -> _Constraints:
+    L, G = S.L, S.G
     M, T = L.M, L.N - 1
-    ym = y.reshape(T, M, 4).transpose(1, 0, 2)
-    fk, Ad, Bd, curv = dynamics.step_derivatives(X[:, :-1], U, ym, spec.dt)
-    c = (X[:, 1:] - fk).transpose(1, 0, 2).ravel()
+    ym = Y.reshape(G, T, M, 4).transpose(0, 2, 1, 3)
+    fk, Ad, Bd, curv = dynamics.step_derivatives(X[:, :, :-1], U, ym, S.spec.dt)
+    c = (X[:, :, 1:] - fk).transpose(0, 2, 1, 3).reshape(G, -1)
     eq_vals = np.concatenate([
-        np.ones(L.neq),
-        -Ad[:, 1:, L.a_ent[:, 0], L.a_ent[:, 1]].ravel(),
-        -Bd[:, :, L.b_ent[:, 0], L.b_ent[:, 1]].ravel(),
-    ])
+        np.ones((G, L.neq)),
+        -Ad[:, :, 1:, L.a_ent[:, 0], L.a_ent[:, 1]].reshape(G, -1),
+        -Bd[:, :, :, L.b_ent[:, 0], L.b_ent[:, 1]].reshape(G, -1),
+    ], 1)
     n = pairs.n
-    g, dlow, d2low, ko_geom = _inequalities(X, U, L, problem, pairs.d, pairs.rsum, curvature=bool(spec.road.steps))
-    G_parts = [n[..., 0].ravel(), n[..., 1].ravel(), -n[..., 0].ravel(), -n[..., 1].ravel(),
-               -np.ones(M * T), -dlow.ravel(), np.ones(M * T)]
+    g, dlow, d2low, ko_geom = _inequalities(X, U, S, pairs.d, pairs.rsum, curvature=bool(S.spec.road.steps))
+    G_parts = [n[..., 0].reshape(G, -1), n[..., 1].reshape(G, -1), -n[..., 0].reshape(G, -1), -n[..., 1].reshape(G, -1),
+               -np.ones((G, M * T)), -dlow.reshape(G, -1), np.ones((G, M * T))]
     if ko_geom is not None:
         Ed, sq = ko_geom
-        G_parts += [(Ed[..., 0] / sq).ravel(), (Ed[..., 1] / sq).ravel()]
-    G_parts.append(L.bound_sign)
-    A_vals = np.concatenate([eq_vals, -np.concatenate(G_parts)])
+        G_parts += [(Ed[..., 0] / sq).reshape(G, -1), (Ed[..., 1] / sq).reshape(G, -1)]
+    G_parts.append(np.broadcast_to(L.bound_sign, (G, L.bound_sign.size)))
+    A_vals = np.concatenate([eq_vals, -np.concatenate(G_parts, 1)], 1)
     return _Constraints(c, g, eq_vals, A_vals, -curv, d2low, ko_geom)
 
 
-def _hessian_parts(problem: GameProblem, L: Layout, Q, R, mu, pairs: _Pairs, cons: _Constraints, rho: float) -> dict:
-    """Pieces of the Hessian of the Lagrangian P + y.c - mu.g (see Linearisation)."""
-    spec = problem.spec
+def _hessian_parts(S: _Stack, Q, R, MU, pairs: _Pairs, cons: _Constraints, rho: float) -> dict:
+    """Pieces of the Hessian of the Lagrangian P + y.c - mu.g (see Linearisation), each with
+    the games on its leading axis."""
+    L, G = S.L, S.G
     M, T = L.M, L.N - 1
-    diag = np.zeros(L.nz)
-    diag[L.ix[:, :, 1]] = Q[:, :, 1]
-    diag[L.ix[:, -1, 2:4]] = Q[:, -1, 2:4]
+    diag = np.zeros((G, L.nz))
+    diag[:, L.ix[:, :, 1]] = Q[..., 1]
+    diag[:, L.ix[:, -1, 2:4]] = Q[:, :, -1, 2:4]
     diag_exact = diag
-    if spec.road.steps:
+    if S.spec.road.steps:
         # curvature of the rows py - r - lower(px) >= 0 where the edge bends (a ramp's
         # taper, an obstacle's step), weighted by -mu; exact model only, it has either sign
         r = L.rows
         start = r.collision + r.road_upper
-        mu_low = mu[start: start + r.road_lower].reshape(M, T)
+        mu_low = MU[:, start: start + r.road_lower].reshape(G, M, T)
         diag_exact = diag.copy()
-        diag_exact[L.ix[:, :, 0]] += mu_low * cons.d2low
+        diag_exact[:, L.ix[:, :, 0]] += mu_low * cons.d2low
     curv = cons.curv
-    blk = curv[:, 1:].copy()
+    blk = curv[:, :, 1:].copy()
     idx = np.arange(4)
-    blk[..., idx, idx] += np.concatenate([Q[:, :-1, 2:4], R[:, :, :].repeat(T - 1, 1)], -1)
-    b0 = curv[:, 0, 2:, 2:].copy()
-    b0[..., [0, 1], [0, 1]] += R[:, 0, :]
-    pen_gn, pen_exact = _pair_hessians(L, mu, pairs)
-    ko_hess = np.zeros((0,))
+    blk[..., idx, idx] += np.concatenate([Q[:, :, :-1, 2:4], R.repeat(T - 1, 2)], -1)
+    b0 = curv[:, :, 0, 2:, 2:].copy()
+    b0[..., [0, 1], [0, 1]] += R[:, :, 0, :]
+    pen_gn, pen_exact = _pair_hessians(L, MU, pairs)
+    ko_hess = np.zeros((G, 0))
     if cons.ko_geom is not None:
-        # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu: (T, 2, 2)
+        # keep-out rows sqrt(dp^T E dp) - 1 >= 0 of one player, weighted by -mu: (G, T, 2, 2)
         Ed, sq = cons.ko_geom
         r = L.rows
         start = r.collision + r.road_upper + r.road_lower
-        mu_ko = mu[start: start + r.keep_out].reshape(Ed.shape[:2])
-        hess = problem.keep_out.shapes / sq[..., None, None] - Ed[..., :, None] * Ed[..., None, :] / sq[..., None, None] ** 3
-        ko_hess = -np.sum(mu_ko[..., None, None] * hess, axis=0)
-    jtj_v = np.concatenate([cons.eq_vals, [0.0]])[L.jtj_src]  # (neq, 6)
-    jtj = rho * jtj_v[:, :, None] * jtj_v[:, None, :]
+        mu_ko = MU[:, start: start + r.keep_out].reshape(Ed.shape[:3])
+        hess = S.ko_shapes / sq[..., None, None] - Ed[..., :, None] * Ed[..., None, :] / sq[..., None, None] ** 3
+        ko_hess = -np.sum(mu_ko[..., None, None] * hess, axis=1)
+    jtj_v = np.concatenate([cons.eq_vals, np.zeros((G, 1))], 1)[:, L.jtj_src]  # (G, neq, 6)
+    jtj = rho * jtj_v[..., :, None] * jtj_v[..., None, :]
     return {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact,
             "jtj": jtj, "ko": ko_hess}
 
 
-def _pair_hessians(L: Layout, mu, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray]:
-    """(Gauss-Newton, exact) Hessians (P, T, 4, 4) of each pair's penalty and collision row
-    over (p_i, p_j)."""
+def _pair_hessians(L: Layout, MU, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray]:
+    """(Gauss-Newton, exact) Hessians (G, P, T, 4, 4) of each pair's penalty and collision
+    row over (p_i, p_j)."""
     n, d, gap, gs = pairs.n, pairs.d, pairs.gap, pairs.gs
     act = (gap > 0)[..., None]
-    vvec = np.concatenate([gs, -gs], -1) * act  # (P, T, 4)
+    vvec = np.concatenate([gs, -gs], -1) * act  # (G, P, T, 4)
     pen_gn = 2.0 * vvec[..., :, None] * vvec[..., None, :]
-    mu_col = mu[: L.rows.collision].reshape(gap.shape)
+    mu_col = MU[:, : L.rows.collision].reshape(gap.shape)
     # d2 ||dp|| = (I - n n^T) / d on dp = p_i - p_j; penalty weight -2 gap, constraint -mu
     Kt = (np.eye(2) - n[..., :, None] * n[..., None, :]) / np.maximum(d, 1e-9)[..., None, None]
     if pairs.lateral_scale == 1.0:

@@ -14,6 +14,7 @@ otherwise Clarabel solves it."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import clarabel
@@ -178,15 +179,125 @@ def solve_game(
     The initial state of the warm start is replaced by problem.x0. Non-convergence is
     reported in the status, never raised.
     """
-    t0 = time.perf_counter()
-    sqp = _SQP(problem, options, warm_start, warm_duals)
-    status = sqp.run(t0)
-    solution = sqp.solution(status, time.perf_counter() - t0)
-    if options.certify:
-        from .certificates import certify
+    return solve_games([problem], [warm_start], [options], [warm_duals])[0]
 
-        solution = certify(problem, solution)
-    return solution
+
+def solve_games(
+    problems: Sequence[GameProblem],
+    warm_starts: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
+    options: Sequence[SolverOptions] | None = None,
+    warm_duals: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
+    on_solved: Callable[[int, GameSolution], None] | None = None,
+) -> list[GameSolution]:
+    """Solve several games, each as `solve_game` would, in lock-step: the games of one
+    problem shape and options iterate together, their linearisations taken in one
+    vectorised pass (`potential.linearise_many`). `on_solved(i, solution)` is called as
+    game i ends, before the others have. A game's `solve_time_s` is its share of the wall
+    time: each pass's time split evenly over the games in it. Its time limit runs from the
+    start of its group."""
+    n = len(problems)
+    warm_starts = [None] * n if warm_starts is None else list(warm_starts)
+    options = [SolverOptions()] * n if options is None else list(options)
+    warm_duals = [None] * n if warm_duals is None else list(warm_duals)
+    if not len(warm_starts) == len(options) == len(warm_duals) == n:
+        raise ValueError("solve_games: one warm start, options and warm duals (or None) per problem")
+    groups: dict = {}
+    for i, (p, o) in enumerate(zip(problems, options)):
+        groups.setdefault((potential.stack_key(p), o), []).append(i)
+    out: list = [None] * n
+    for idx in groups.values():
+        t0 = time.perf_counter()
+        sqps = [_SQP(problems[i], options[i], warm_starts[i], warm_duals[i]) for i in idx]
+
+        def finished(k: int, sol: GameSolution, idx=idx) -> None:
+            if options[idx[k]].certify:
+                from .certificates import certify
+
+                sol = certify(problems[idx[k]], sol)
+            out[idx[k]] = sol
+            if on_solved is not None:
+                on_solved(idx[k], sol)
+
+        _lockstep(sqps, t0, finished)
+    return out
+
+
+def _lockstep(sqps: list["_SQP"], started: float, finished: Callable[[int, GameSolution], None]) -> None:
+    """Iterate games of one problem shape and options together until each has a status."""
+    o = sqps[0].options
+    stop_at = started + o.time_limit_s
+    spent = [0.0] * len(sqps)  # each game's share of the wall time [s]
+    clock = [started]
+
+    def share(games) -> None:
+        now = time.perf_counter()
+        for k in games:
+            spent[k] += (now - clock[0]) / len(games)
+        clock[0] = now
+
+    def end(k: int, status: SolveStatus) -> None:
+        finished(k, sqps[k].solution(status, spent[k]))
+
+    everyone = list(range(len(sqps)))
+    _model(sqps, everyone, [(s.z, s.y, s.mu) for s in sqps])
+    live = everyone
+    share(live)
+    while live:
+        going, failed = [], []
+        for k in live:
+            s = sqps[k]
+            status = (SolveStatus.SOLVED if s.converged() else SolveStatus.MAX_ITERATIONS
+                      if s.iterations >= o.max_iterations else SolveStatus.TIME_LIMIT
+                      if time.perf_counter() >= stop_at else None)
+            if status is None:
+                going.append(k)
+            else:
+                end(k, status)
+        dirs = {}
+        for k in going:
+            sqps[k].iterations += 1
+            dr = sqps[k].direction()
+            if dr is None:
+                failed.append((k, SolveStatus.QP_FAILED))
+            else:
+                dirs[k] = dr
+        # near the solution an exact step is judged by the KKT residual at its end point
+        tried = [k for k, dr in dirs.items() if dr.exact and o.local_acceptance < 1.0]
+        trials = dict(zip(tried, _linearisations(sqps, tried, [(sqps[k].z + dirs[k].d, dirs[k].y, dirs[k].mu)
+                                                               for k in tried])))
+        relinearise, live = [], []
+        for k, dr in dirs.items():
+            s = sqps[k]
+            trial = trials.get(k)
+            if trial is not None:
+                trial = (trial, _kkt(trial, dr.y, dr.mu))
+            step = s.accept(dr, trial)
+            if step is None:
+                failed.append((k, SolveStatus.LINE_SEARCH_FAILED))
+                continue
+            if s.advance(dr, *step):
+                relinearise.append(k)
+            live.append(k)
+        _model(sqps, relinearise, [(sqps[k].z, sqps[k].y, sqps[k].mu) for k in relinearise])
+        share(live + [k for k, _ in failed])
+        for k, status in failed:
+            end(k, status)
+
+
+def _linearisations(sqps: list["_SQP"], ks: list[int], points) -> list[potential.Linearisation]:
+    if not ks:
+        return []
+    o = sqps[ks[0]].options
+    Z, Y, MU = (np.stack(a) for a in zip(*points))
+    return potential.linearise_many([sqps[k].problem for k in ks], Z, Y, MU, o.hessian_floor, o.augmentation)
+
+
+def _model(sqps: list["_SQP"], ks: list[int], points) -> None:
+    """The model of each game k at its point (z, y, mu)."""
+    for k, (_, y, mu), lin in zip(ks, points, _linearisations(sqps, ks, points)):
+        sqps[k].lin = lin
+        sqps[k].kkt = _kkt(lin, y, mu)
+        sqps[k].best_kkt = min(sqps[k].best_kkt, max(sqps[k].kkt))
 
 
 def _start(problem: GameProblem, L: potential.Layout, warm_start, warm_duals) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -238,35 +349,15 @@ class _SQP:
         self.iterations = self.qp_iterations = self.active_set_steps = 0
         self.use_exact = warm_start is not None
         self.skip, self.backoff_len = 0, 1
-        self.lin = self._linearise(self.z, self.y, self.mu)
-        self.kkt = _kkt(self.lin, self.y, self.mu)
-        self.best_kkt = max(self.kkt)
-
-    def _linearise(self, z, y, mu) -> potential.Linearisation:
-        return potential.linearise(self.problem, z, y, mu, self.options.hessian_floor, self.options.augmentation)
+        # the model at the iterate, set by the driver (`_lockstep`), which linearises games together
+        self.lin: potential.Linearisation | None = None
+        self.kkt = (np.inf, np.inf, np.inf)
+        self.best_kkt = np.inf
 
     def converged(self) -> bool:
         stat, linf, comp = self.kkt
         o = self.options
         return stat <= o.tol_stationarity and linf <= o.tol_feasibility and comp <= o.tol_complementarity
-
-    def run(self, started: float | None = None) -> SolveStatus:
-        """Iterate to convergence; `started` (time.perf_counter() [s]) starts the time limit."""
-        stop_at = (time.perf_counter() if started is None else started) + self.options.time_limit_s
-        while not self.converged():
-            if self.iterations >= self.options.max_iterations:
-                return SolveStatus.MAX_ITERATIONS
-            if time.perf_counter() >= stop_at:
-                return SolveStatus.TIME_LIMIT
-            self.iterations += 1
-            direction = self.direction()
-            if direction is None:
-                return SolveStatus.QP_FAILED
-            step = self.accept(direction)
-            if step is None:
-                return SolveStatus.LINE_SEARCH_FAILED
-            self.advance(direction, *step)
-        return SolveStatus.SOLVED
 
     def _set_qp_tolerance(self) -> None:
         o = self.options
@@ -328,22 +419,20 @@ class _SQP:
         self.qp_iterations += sol.iterations
         return sol
 
-    def accept(self, dr: _Direction) -> tuple[float, tuple | None] | None:
+    def accept(self, dr: _Direction, trial: tuple | None) -> tuple[float, tuple | None] | None:
         """(step length, the full step's linearisation and KKT residuals if it was made), or
-        None when the line search fails."""
+        None when the line search fails. `trial`: the full step's (linearisation, KKT
+        residuals) when the step is exact and local acceptance is on, else None."""
         o, lin = self.options, self.lin
         self.nu = max(self.nu, 1.1 * float(max(np.max(np.abs(dr.y), initial=0.0), np.max(dr.mu, initial=0.0))))
         merit0 = lin.value + self.nu * dr.l1
         slope = float(lin.grad @ dr.d) - self.nu * dr.l1
-        trial = None
-        if dr.exact and o.local_acceptance < 1.0:
+        if trial is not None:
             # near the solution the full exact step is a Newton step on the KKT conditions,
             # which the l1 merit can refuse for its second-order constraint violation (the
             # Maratos effect); it is taken when it cuts the KKT residual enough instead.
             # Judged against the best residual so far, not the current one: against the
             # current one this test and the merit's alternated in a two-iterate cycle
-            t = self._linearise(self.z + dr.d, dr.y, dr.mu)
-            trial = (t, _kkt(t, dr.y, dr.mu))
             if max(trial[1]) <= o.local_acceptance * self.best_kkt:
                 return 1.0, trial
         alpha = 1.0
@@ -357,7 +446,8 @@ class _SQP:
             alpha *= o.backtrack
         return None
 
-    def advance(self, dr: _Direction, alpha: float, trial) -> None:
+    def advance(self, dr: _Direction, alpha: float, trial) -> bool:
+        """Take the step; whether the new iterate still needs its model (else the trial's is it)."""
         o = self.options
         self.z = self.z + alpha * dr.d
         # Newton-like phase once the convexified model takes full steps near feasibility. An
@@ -375,10 +465,9 @@ class _SQP:
         self.mu = self.mu + alpha * (dr.mu - self.mu)
         if alpha == 1.0 and trial is not None:
             self.lin, self.kkt = trial
-        else:
-            self.lin = self._linearise(self.z, self.y, self.mu)
-            self.kkt = _kkt(self.lin, self.y, self.mu)
-        self.best_kkt = min(self.best_kkt, max(self.kkt))
+            self.best_kkt = min(self.best_kkt, max(self.kkt))
+            return False
+        return True
 
     def solution(self, status: SolveStatus, solve_time_s: float) -> GameSolution:
         L, lin, problem = self.L, self.lin, self.problem

@@ -6,7 +6,8 @@ Every request carries all the worker needs (spec, state, parameters, warm start,
 nothing is kept between requests but the index layouts and QP workspaces of each problem
 shape, which change no result (see `workers.sqp._QP`). A request that does not decode gets an error
 reply naming the problem, and the worker goes on serving. A request may carry several games:
-each gets its own reply as soon as it is solved, and the query ends after the last. At most
+they are solved together (`workers.sqp.solve_games`), each gets its own reply as soon as it
+ends, and the query ends after the last. At most
 `MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood costs its sender
 a round trip and the dispatcher sends the game elsewhere, instead of a queue without end.
 """
@@ -30,7 +31,7 @@ from lucidgames.protocol.messages import (BUSY_PREFIX, REFUSAL_PREFIX, GameResul
                                           encode_solve_reply, oversized_request)
 from lucidgames.protocol.session import direct_callback
 
-from .sqp import solve_game
+from .sqp import solve_game, solve_games
 
 
 MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.max_in_flight out
@@ -99,8 +100,22 @@ def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -
         return f"{REFUSAL_PREFIX}could not be read ({type(exc).__name__}: {exc})"
     if any(job.options.certify for job in req.games):
         return f"{REFUSAL_PREFIX}certify: workers compute no certificates on request"
-    for job in req.games:
-        send(encode_solve_reply(SolveReply(req.batch, worker, (_solve(job),))))
+    sent: set[int] = set()
+
+    def solved(i: int, solution) -> None:
+        sent.add(i)
+        send(encode_solve_reply(SolveReply(req.batch, worker, (GameResult.from_solution(req.games[i].id, solution),))))
+
+    jobs = req.games
+    try:
+        solve_games([j.problem for j in jobs], [j.warm_start for j in jobs], [j.options for j in jobs],
+                    [j.warm_duals for j in jobs], on_solved=solved)
+    except Exception:
+        # one bad game (a warm start of the wrong shape, a solver bug) must not cost the others
+        # their answers: those not yet answered are solved one by one, each with its own error
+        for i, job in enumerate(jobs):
+            if i not in sent:
+                send(encode_solve_reply(SolveReply(req.batch, worker, (_solve(job),))))
     return None
 
 

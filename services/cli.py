@@ -319,7 +319,7 @@ def cmd_replay(a) -> int:
 
     cfg = ReplayConfig(tuple(a.logs), a.scene_file, a.robot, a.method, a.workers, a.namespace,
                        listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config,
-                       prediction=a.prediction)
+                       prediction=a.prediction, game_prediction=a.game_prediction)
     with tqdm(desc="replay", unit="log", disable=a.json) as bar:
         summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
     if a.out:
@@ -454,6 +454,9 @@ def _study_parsers(sub) -> None:
     r.add_argument("--method", choices=METHODS, default="lucidgames")
     r.add_argument("--prediction", choices=("game", "mixture"), default=None,
                    help="the other vehicles' prediction (default: the scene file's estimator.prediction)")
+    r.add_argument("--game-prediction", choices=("mean", "sigma-mean"), default=None,
+                   help="the game's prediction: at the belief mean, or the sigma points' weighted mean "
+                        "(default: the scene file's estimator.game_prediction)")
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--json", action="store_true")
     r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")

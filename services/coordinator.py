@@ -86,6 +86,7 @@ class StepOutput:
     # tracked vehicles with a mixture prediction: the weights (M, H) of services.hypotheses'
     # HYPOTHESES behind each row of `prediction` (the robot's row NaN)
     weights: np.ndarray | None = None
+    sigma_weights: np.ndarray | None = None  # (S,) the UKF mean weights of sigma_trajectories
 
 
 def _stopped_in_time(r) -> bool:
@@ -250,7 +251,8 @@ class CoordinatorCore:
                           self.belief if self.strategy.reports_belief else None, planned.ellipses,
                           est.sigma_trajectories, time.perf_counter() - t0,
                           est.games + (est.planned is None), est.redispatched, est.failed, sol.status,
-                          planned.robust_fallback, stuck, est.reselected, est.update, est.inflated, late=est.late)
+                          planned.robust_fallback, stuck, est.reselected, est.update, est.inflated, late=est.late,
+                          sigma_weights=None if est.sigma is None else est.sigma.wm)
 
     def _checked(self, obs: Observation) -> np.ndarray:
         x = np.asarray(obs.x, float)

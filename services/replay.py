@@ -62,6 +62,7 @@ class ReplayConfig:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     prediction: str | None = None  # the scene's `estimator.prediction` overridden ("game", "mixture")
+    game_prediction: str | None = None  # the scene's `estimator.game_prediction` overridden
 
 
 @dataclass
@@ -132,6 +133,8 @@ def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]
     scene = load_scene(cfg.scene_file)
     if cfg.prediction is not None:
         scene = replace(scene, prediction=cfg.prediction)
+    if cfg.game_prediction is not None:
+        scene = replace(scene, game_prediction=cfg.game_prediction)
     files = [f for p in cfg.logs for f in log_files(p)]
     scores = []
     with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file) as infra:
@@ -178,7 +181,7 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
     return {
         "replay": {"logs": len(files), "vehicles": int(sum(s.vehicles for s in scores)), "steps": int(steps.size),
                    "scored": int(ade.size), "scene": scene.name, "method": cfg.method,
-                   "prediction": scene.prediction},
+                   "prediction": scene.prediction, "game_prediction": scene.game_prediction},
         "ade_m": {cfg.method: _stats(ade), "constant-velocity": _stats(cv)},
         "ade_by_time": by_t,
         "ade_at_s": at,  # the median ADE at 1, 3, 6, 9 s into the scenes

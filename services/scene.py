@@ -61,6 +61,10 @@ class SceneConfig:
     # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2
     # keeps a car alongside in the next lane out of the interaction zone (measured, as above)
     lateral_scale: float = 2.0
+    # the game's prediction of the others: "mean" (the game at the belief mean from the current
+    # state, the paper's) or "sigma-mean" (the UKF-weighted mean of the sigma points' games, as
+    # solved for the last measurement update, moved to start at the current positions)
+    game_prediction: str = "mean"
 
     def spec(self, players: int | None = None) -> GameSpec:
         M = self.players if players is None else players
@@ -108,8 +112,9 @@ _CLOSURE = {"lane", "x_start", "x_end", "taper"}
 _ROBOT = {"id", "desired_speed", "lane", "aggressiveness"}
 _GAME = {"players", "knots", "dt", "recovery_knots", "lateral_scale"}
 _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std",
-              "prediction"}
+              "prediction", "game_prediction"}
 PREDICTIONS = ("game", "mixture")
+GAME_PREDICTIONS = ("mean", "sigma-mean")
 
 
 def load_scene(path: str) -> SceneConfig:
@@ -160,8 +165,11 @@ def parse_scene(data: dict, name: str = "scene") -> SceneConfig:
     prediction = est_table.get("prediction", SceneConfig.prediction)
     if prediction not in PREDICTIONS:
         raise SceneError(f"estimator.prediction: {prediction!r}; choose one of {list(PREDICTIONS)}")
+    game_prediction = est_table.get("game_prediction", SceneConfig.game_prediction)
+    if game_prediction not in GAME_PREDICTIONS:
+        raise SceneError(f"estimator.game_prediction: {game_prediction!r}; choose one of {list(GAME_PREDICTIONS)}")
     cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est, recovery,
-                      prediction, lateral)
+                      prediction, lateral, game_prediction)
     cfg.spec()  # the game's own checks, here rather than at the first observation
     return cfg
 

@@ -72,6 +72,8 @@ class TrackedCoordinator:
                 if vid != robot:
                     self.mixture.observe(vid, obs.t, x[vid][:2])
         out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
+        if self.scene.game_prediction == "sigma-mean":
+            out = replace(out, prediction=sigma_mean_prediction(out, rows))
         straight = self._straight(x)
         if self.mixture is not None:
             out = replace(out, prediction=self._mixed(out.prediction, straight, obs.t), weights=self._weights())
@@ -196,3 +198,16 @@ class TrackedCoordinator:
         for k, vid in enumerate(ids):
             cov[3 * k: 3 * k + 3, 3 * k: 3 * k + 3] = self.store[vid][1]
         return ids, names, mean, cov
+
+
+def sigma_mean_prediction(out: StepOutput, x: np.ndarray) -> np.ndarray:
+    """The prediction (M, N, 4) with the others' rows the UKF-weighted mean of the sigma
+    points' trajectories, each moved by where the mean missed the observed positions x (M, 4)
+    at knot 0; the game's at the belief mean where there are none (a step without an update)."""
+    if out.sigma_trajectories is None or out.sigma_weights is None:
+        return out.prediction
+    mean = np.einsum("s,smnk->mnk", out.sigma_weights, out.sigma_trajectories)
+    mean[:, :, :2] += (x[:, :2] - mean[:, 0, :2])[:, None, :]
+    pred = out.prediction.copy()
+    pred[1:] = mean[1:]
+    return pred

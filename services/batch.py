@@ -11,8 +11,8 @@ The policies, in the order `poll` applies them:
 - the queued games are shared out over the live workers, least loaded first, at most
   `max_in_flight` in flight per worker and `games_per_request` in one request; a worker that
   left a request unanswered is suspect for `suspect_s` and gets games only if no other can;
-- once nothing is left to send, an idle worker gets a copy of a game still queued behind another
-  on a busy worker (a backup): the first answer counts;
+- with `backup_tail`, once nothing is left to send, an idle worker gets a copy of a game still
+  queued behind another on a busy worker (a backup): the first answer counts;
 - a worker with games in flight that has answered nothing for `overdue_factor` times the games'
   expected time (measured online by the dispatcher; at least `overdue_floor_s`) is overdue: it is
   suspect and its open games are copied to the other workers, so a hung worker costs a few game
@@ -35,24 +35,26 @@ MIN_BUDGET_S = 1e-3  # [s] a game sent just before the deadline still gets this 
 
 @dataclass(frozen=True)
 class DispatchOptions:
-    # games in flight per worker: with games queued at a worker it starts the next one as it
-    # answers the last, instead of a round trip later
-    max_in_flight: int = 4
+    # games in flight per worker: a worker iterates them together (workers.sqp.Lockstep) and
+    # takes the next one in as it answers one, instead of a round trip later
+    max_in_flight: int = 8
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
     max_attempts: int = 8
     retry_pause_s: float = 0.01  # before attempt k+1: retry_pause_s * 2**(k-1), at most retry_pause_max_s
     retry_pause_max_s: float = 0.5
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
     suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
-    backup_tail: bool = True  # copies of queued games to idle workers at the end of a batch
+    # copies of queued games to idle workers at the end of a batch: off, since a worker iterates
+    # its games together, none waits behind another, and a copy only doubles work in progress
+    backup_tail: bool = False
     # a worker whose answer failed its check (services.answers) gets no games for this long
     quarantine_s: float = 30.0
     check_answers: bool = True  # check every answer (services.answers) before it is used
     # at most this many games in one get: the worker answers each as it is solved, so a
     # request of several saves the per-get costs of both ends and loses no game's answer time
     games_per_request: int = 4
-    # a worker silent this many expected game times is overdue (it may have games of several
-    # requests queued: max_in_flight of them, answered one after the other)
+    # a worker silent this many expected game times is overdue (a game's time is its answer's,
+    # the other games it is iterated with included)
     overdue_factor: float = 6.0
     overdue_floor_s: float = 0.02  # and at least this long [s]
 

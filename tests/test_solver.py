@@ -11,7 +11,7 @@ from lucidgames.workers import dynamics, potential
 from lucidgames.workers.certificates import best_response_gap, kkt_residual, player_cost
 from lucidgames.protocol.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road
 from lucidgames.protocol.solution import SolverOptions
-from lucidgames.workers.sqp import initial_guess, solve_game, solve_games
+from lucidgames.workers.sqp import Lockstep, initial_guess, solve_game, solve_games
 
 
 def small_interacting_game() -> GameProblem:
@@ -547,17 +547,25 @@ def test_games_solved_together_are_each_the_game_solved_alone():
         assert both.potential == alone.potential and both.stationarity == alone.stationarity
 
 
-def test_games_solved_together_share_the_wall_time():
-    """Each game's solve time is its share of the call's time: the shares add up to no more
-    than the wall time, and every game is charged some of it."""
+def test_a_game_solved_together_reports_the_time_its_answer_took():
+    """A game's solve time in a `Lockstep` is the wall time from when it was added to its
+    end, the other games' rounds in between included."""
     import time
 
     games = _mixed_games()
+    pool, ends = Lockstep(), []
     t0 = time.perf_counter()
-    sols = solve_games(*(list(a) for a in zip(*games)))
-    wall = time.perf_counter() - t0
-    assert all(s.solve_time_s > 0 for s in sols)
-    assert sum(s.solve_time_s for s in sols) <= wall
+    for pb, ws, opts, wd in games:
+        pool.add(pb, ws, opts, wd, lambda sol: ends.append((time.perf_counter(), sol)))
+    t1 = time.perf_counter()
+    rounds = []  # when each round started
+    while pool:
+        rounds.append(time.perf_counter())
+        pool.round()
+    assert len(ends) == len(games) and len(pool) == 0
+    for t, sol in ends:
+        # it ended in the last round that started before its report
+        assert max(r for r in rounds if r < t) - t1 <= sol.solve_time_s <= t - t0
 
 
 def test_games_linearised_together_are_each_linearised_alone():

@@ -21,7 +21,7 @@ from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, w
 from lucidgames.protocol.game import GameProblem
 from lucidgames.workers.sqp import solve_game
 from lucidgames.protocol.session import make_config
-from lucidgames.workers.worker import MAX_QUEUED, answer_request
+from lucidgames.workers.worker import MAX_QUEUED, MAX_SOLVING, answer_request
 
 GET_TIMEOUT_S = 20.0
 
@@ -50,9 +50,10 @@ def test_batch_on_two_workers_equals_in_process():
         np.testing.assert_allclose(remote.U, local.U, atol=1e-12)
 
 
-def test_an_idle_worker_takes_a_copy_of_a_queued_game():
-    """One long game and short ones on two workers, two in flight each: the short ones run
-    out while the game queued behind the long one still waits, so the idle worker is sent
+def test_with_backups_on_an_idle_worker_takes_a_copy_of_an_unanswered_game():
+    """One long game and short ones on two workers, two in flight each, with the backup
+    option on (off by default, since a worker iterates its games together): the short ones
+    run out while the game sent beside the long one is unanswered, so the idle worker is sent
     a copy; every game keeps its in-process answer and is counted once."""
     ns, ep = unique_namespace(), free_endpoint()
     sc = make_scenario("overtaking", 4, 2)
@@ -62,12 +63,13 @@ def test_an_idle_worker_takes_a_copy_of_a_queued_game():
     with host_session(ep) as s, workers(2, ns, ep), Dispatcher(s, ns) as d:
         assert d.wait_for_workers(2, 30.0)
         d.solve(_jobs(2), batch="warmup")  # imports and workspaces, so timing is the games'
-        rep = d.solve(jobs)
-        plain = Dispatcher(s, ns, DispatchOptions(backup_tail=False))
+        backing = Dispatcher(s, ns, DispatchOptions(backup_tail=True, max_in_flight=2, games_per_request=1))
         try:
-            rep_plain = plain.solve(jobs)
+            assert backing.wait_for_workers(2, 30.0)
+            rep = backing.solve(jobs)
         finally:
-            plain.close()
+            backing.close()
+        rep_plain = d.solve(jobs)
     assert rep.backups >= 1 and rep_plain.backups == 0
     assert rep.failed == 0 and set(rep.results) == {j.id for j in jobs}
     assert sum(rep.by_worker.values()) == len(jobs)
@@ -424,8 +426,9 @@ def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
 
 
 def test_a_flood_is_answered_busy_and_a_valid_request_still_gets_through():
-    """200 requests at once at one worker: those past its queue are answered busy at once
-    (none is left without a reply), and a valid request sent after the flood is solved."""
+    """200 requests at once at one worker: those past its queue and the games it iterates are
+    answered busy at once (none is left without a reply), and a valid request sent after the
+    flood is solved."""
     job = _jobs(1, players=3, scenario="overtaking")[0]
     with _one_real_worker() as (s, key):
         payload = encode_solve_request(SolveRequest("flood", (job,)))
@@ -445,7 +448,7 @@ def test_a_flood_is_answered_busy_and_a_valid_request_still_gets_through():
             time.sleep(0.05)
         after = _get(s, key, payload)
     assert len(ended) == 200 and len(busy) + len(solved) == 200
-    assert len(busy) >= 200 - 2 * MAX_QUEUED and len(solved) >= 1
+    assert len(busy) >= 200 - 2 * (MAX_QUEUED + MAX_SOLVING) and len(solved) >= 1
     assert decode_solve_reply(after.ok.payload.to_bytes()).results[0].status == "solved"
 
 
@@ -474,3 +477,30 @@ def test_a_token_holder_that_never_answers_costs_a_few_game_times_and_then_no_mo
     assert holder.asked == asked and second.failed == 0  # suspect until it answers: no more games
     for j in jobs:
         np.testing.assert_allclose(first.results[j.id].X, solve_game(j.problem).X, atol=1e-9)
+
+
+def test_a_request_that_arrives_while_a_worker_solves_joins_the_games_in_progress():
+    """A real worker iterating a slow game (a cold 4-player overtaking game of 40 SQP
+    iterations, 0.15 s alone) takes a request sent just after it into the same rounds: the
+    quick game's answer comes back before the slow one's, and both are the in-process result."""
+    sc = make_scenario("overtaking", 4, 2)
+    slow = GameJob("slow", GameProblem(sc.spec, sc.x0, sc.theta))
+    quick = _jobs(1, players=2)[0]
+    alone = solve_game(slow.problem)
+    assert alone.iterations >= 20  # slow enough for the second request to arrive mid-solve
+    order, done = [], threading.Event()
+    with _one_real_worker() as (s, key):
+        def on_reply(r):
+            res = decode_solve_reply(r.ok.payload.to_bytes()).results[0]
+            order.append(res)
+            if len(order) == 2:
+                done.set()
+
+        for job in (slow, quick):
+            s.get(key, zenoh.handlers.Callback(on_reply, lambda: None),
+                  payload=encode_solve_request(SolveRequest(job.id, (job,))), timeout=GET_TIMEOUT_S)
+        assert done.wait(GET_TIMEOUT_S)
+    assert [r.id for r in order] == ["g0", "slow"]
+    np.testing.assert_array_equal(order[1].U, alone.U)
+    assert order[1].iterations == alone.iterations
+    np.testing.assert_array_equal(order[0].U, solve_game(quick.problem).U)

@@ -189,115 +189,164 @@ def solve_games(
     warm_duals: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
     on_solved: Callable[[int, GameSolution], None] | None = None,
 ) -> list[GameSolution]:
-    """Solve several games, each as `solve_game` would, in lock-step: the games of one
-    problem shape and options iterate together, their linearisations taken in one
-    vectorised pass (`potential.linearise_many`). `on_solved(i, solution)` is called as
-    game i ends, before the others have. A game's `solve_time_s` is its share of the wall
-    time: each pass's time split evenly over the games in it. Its time limit runs from the
-    start of its group."""
+    """Solve several games, each as `solve_game` would, in lock-step (`Lockstep`).
+    `on_solved(i, solution)` is called as game i ends, before the others have."""
     n = len(problems)
     warm_starts = [None] * n if warm_starts is None else list(warm_starts)
     options = [SolverOptions()] * n if options is None else list(options)
     warm_duals = [None] * n if warm_duals is None else list(warm_duals)
     if not len(warm_starts) == len(options) == len(warm_duals) == n:
         raise ValueError("solve_games: one warm start, options and warm duals (or None) per problem")
-    groups: dict = {}
-    for i, (p, o) in enumerate(zip(problems, options)):
-        groups.setdefault((potential.stack_key(p), o), []).append(i)
     out: list = [None] * n
-    for idx in groups.values():
-        t0 = time.perf_counter()
-        sqps = [_SQP(problems[i], options[i], warm_starts[i], warm_duals[i]) for i in idx]
+    pool = Lockstep()
 
-        def finished(k: int, sol: GameSolution, idx=idx) -> None:
-            if options[idx[k]].certify:
-                from .certificates import certify
+    def done(i: int, sol: GameSolution) -> None:
+        if options[i].certify:
+            from .certificates import certify
 
-                sol = certify(problems[idx[k]], sol)
-            out[idx[k]] = sol
-            if on_solved is not None:
-                on_solved(idx[k], sol)
+            sol = certify(problems[i], sol)
+        out[i] = sol
+        if on_solved is not None:
+            on_solved(i, sol)
 
-        _lockstep(sqps, t0, finished)
+    for i in range(n):
+        pool.add(problems[i], warm_starts[i], options[i], warm_duals[i], lambda sol, i=i: done(i, sol))
+    while pool:
+        pool.round()
     return out
 
 
-def _lockstep(sqps: list["_SQP"], started: float, finished: Callable[[int, GameSolution], None]) -> None:
-    """Iterate games of one problem shape and options together until each has a status."""
-    o = sqps[0].options
-    stop_at = started + o.time_limit_s
-    spent = [0.0] * len(sqps)  # each game's share of the wall time [s]
-    clock = [started]
+@dataclass
+class _Entry:
+    """A game in a `Lockstep`: its iterates, when its time is up, what its end is reported to."""
 
-    def share(games) -> None:
-        now = time.perf_counter()
-        for k in games:
-            spent[k] += (now - clock[0]) / len(games)
-        clock[0] = now
+    sqp: "_SQP"
+    started: float  # time.perf_counter() [s] when it was added
+    done: Callable[[GameSolution], None]
+    error: Callable[[Exception], None] | None
 
-    def end(k: int, status: SolveStatus) -> None:
-        finished(k, sqps[k].solution(status, spent[k]))
+    @property
+    def stop_at(self) -> float:
+        return self.started + self.sqp.options.time_limit_s
 
-    everyone = list(range(len(sqps)))
-    _model(sqps, everyone, [(s.z, s.y, s.mu) for s in sqps])
-    live = everyone
-    share(live)
-    while live:
-        going, failed = [], []
-        for k in live:
-            s = sqps[k]
-            status = (SolveStatus.SOLVED if s.converged() else SolveStatus.MAX_ITERATIONS
-                      if s.iterations >= o.max_iterations else SolveStatus.TIME_LIMIT
-                      if time.perf_counter() >= stop_at else None)
-            if status is None:
-                going.append(k)
-            else:
-                end(k, status)
-        dirs = {}
-        for k in going:
-            sqps[k].iterations += 1
-            dr = sqps[k].direction()
-            if dr is None:
-                failed.append((k, SolveStatus.QP_FAILED))
-            else:
-                dirs[k] = dr
-        # near the solution an exact step is judged by the KKT residual at its end point
-        tried = [k for k, dr in dirs.items() if dr.exact and o.local_acceptance < 1.0]
-        trials = dict(zip(tried, _linearisations(sqps, tried, [(sqps[k].z + dirs[k].d, dirs[k].y, dirs[k].mu)
-                                                               for k in tried])))
-        relinearise, live = [], []
-        for k, dr in dirs.items():
-            s = sqps[k]
-            trial = trials.get(k)
-            if trial is not None:
-                trial = (trial, _kkt(trial, dr.y, dr.mu))
-            step = s.accept(dr, trial)
-            if step is None:
-                failed.append((k, SolveStatus.LINE_SEARCH_FAILED))
+    def status(self) -> SolveStatus | None:
+        s = self.sqp
+        if s.converged():
+            return SolveStatus.SOLVED
+        if s.iterations >= s.options.max_iterations:
+            return SolveStatus.MAX_ITERATIONS
+        return SolveStatus.TIME_LIMIT if time.perf_counter() >= self.stop_at else None
+
+
+class Lockstep:
+    """Games iterated together: each `round` takes one SQP iteration of every game, and the
+    games of one problem shape and options share the round's linearisations (one vectorised
+    pass, `potential.linearise_many`, instead of one per game, whose numpy overhead is most
+    of a small game's linearisation). Games may join between rounds: a worker adds the
+    requests that arrive while it solves, so that a slow game does not hold back the next
+    ones. Every game's iterates, and so its solution, are those of its solve alone.
+
+    A game's `solve_time_s` is the wall time from when it was added to its end, the other
+    games' iterations in between included (what its answer took); its time limit runs from
+    when it was added too. When a round raises
+    (a solver bug), each game of that group goes to its `error` callback, or the exception
+    propagates if it has none."""
+
+    def __init__(self):
+        self._groups: dict = {}  # (stack key, options) -> games iterating
+        self._joining: dict = {}  # the same -> games added since the last round
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def add(self, problem: GameProblem, warm_start, options: SolverOptions, warm_duals,
+            done: Callable[[GameSolution], None], error: Callable[[Exception], None] | None = None) -> None:
+        """A game to iterate from the next round; ValueError for a warm start that does not fit."""
+        entry = _Entry(_SQP(problem, options, warm_start, warm_duals), time.perf_counter(), done, error)
+        self._joining.setdefault((potential.stack_key(problem), options), []).append(entry)
+        self._n += 1
+
+    def round(self) -> None:
+        for key in list(set(self._groups) | set(self._joining)):
+            games, joining = self._groups.pop(key, []), self._joining.pop(key, [])
+            group = games + joining
+            try:
+                going = _round(games, joining)
+            except Exception as exc:
+                self._n -= len(group)
+                if any(e.error is None for e in group):
+                    raise
+                for e in group:
+                    e.error(exc)
                 continue
-            if s.advance(dr, *step):
-                relinearise.append(k)
-            live.append(k)
-        _model(sqps, relinearise, [(sqps[k].z, sqps[k].y, sqps[k].mu) for k in relinearise])
-        share(live + [k for k, _ in failed])
-        for k, status in failed:
-            end(k, status)
+            self._n -= len(group) - len(going)
+            if going:
+                self._groups[key] = going
 
 
-def _linearisations(sqps: list["_SQP"], ks: list[int], points) -> list[potential.Linearisation]:
-    if not ks:
+def _round(games: list[_Entry], joining: list[_Entry]) -> list[_Entry]:
+    """One iteration of each game of a group (the joining ones get their first model and are
+    checked first); returns the games still going, after the others' ends are reported."""
+    ended = []
+    if joining:
+        _model([e.sqp for e in joining], [(e.sqp.z, e.sqp.y, e.sqp.mu) for e in joining])
+        for e in joining:
+            st = e.status()
+            if st is None:
+                games.append(e)
+            else:
+                ended.append((e, st))
+    o = games[0].sqp.options if games else None
+    dirs = []
+    for e in games:
+        e.sqp.iterations += 1
+        dr = e.sqp.direction()
+        if dr is None:
+            ended.append((e, SolveStatus.QP_FAILED))
+        else:
+            dirs.append((e, dr))
+    # near the solution an exact step is judged by the KKT residual at its end point
+    tried = [(e, dr) for e, dr in dirs if dr.exact and o.local_acceptance < 1.0]
+    lins = _linearisations([e.sqp for e, _ in tried], [(e.sqp.z + dr.d, dr.y, dr.mu) for e, dr in tried])
+    trials = {id(e): (lin, _kkt(lin, dr.y, dr.mu)) for (e, dr), lin in zip(tried, lins)}
+    relinearise, stepped = [], []
+    for e, dr in dirs:
+        step = e.sqp.accept(dr, trials.get(id(e)))
+        if step is None:
+            ended.append((e, SolveStatus.LINE_SEARCH_FAILED))
+            continue
+        if e.sqp.advance(dr, *step):
+            relinearise.append(e)
+        stepped.append(e)
+    _model([e.sqp for e in relinearise], [(e.sqp.z, e.sqp.y, e.sqp.mu) for e in relinearise])
+    going = []
+    for e in stepped:
+        st = e.status()
+        if st is None:
+            going.append(e)
+        else:
+            ended.append((e, st))
+    for e, st in ended:
+        e.done(e.sqp.solution(st, time.perf_counter() - e.started))
+    return going
+
+
+def _linearisations(sqps: list["_SQP"], points) -> list[potential.Linearisation]:
+    """The linearisations of games of one group at their points (z, y, mu), in one pass."""
+    if not sqps:
         return []
-    o = sqps[ks[0]].options
+    o = sqps[0].options
     Z, Y, MU = (np.stack(a) for a in zip(*points))
-    return potential.linearise_many([sqps[k].problem for k in ks], Z, Y, MU, o.hessian_floor, o.augmentation)
+    return potential.linearise_many([s.problem for s in sqps], Z, Y, MU, o.hessian_floor, o.augmentation)
 
 
-def _model(sqps: list["_SQP"], ks: list[int], points) -> None:
-    """The model of each game k at its point (z, y, mu)."""
-    for k, (_, y, mu), lin in zip(ks, points, _linearisations(sqps, ks, points)):
-        sqps[k].lin = lin
-        sqps[k].kkt = _kkt(lin, y, mu)
-        sqps[k].best_kkt = min(sqps[k].best_kkt, max(sqps[k].kkt))
+def _model(sqps: list["_SQP"], points) -> None:
+    """The model of each game at its point (z, y, mu)."""
+    for s, (_, y, mu), lin in zip(sqps, points, _linearisations(sqps, points)):
+        s.lin = lin
+        s.kkt = _kkt(lin, y, mu)
+        s.best_kkt = min(s.best_kkt, max(s.kkt))
 
 
 def _start(problem: GameProblem, L: potential.Layout, warm_start, warm_duals) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -6,10 +6,11 @@ Every request carries all the worker needs (spec, state, parameters, warm start,
 nothing is kept between requests but the index layouts and QP workspaces of each problem
 shape, which change no result (see `workers.sqp._QP`). A request that does not decode gets an error
 reply naming the problem, and the worker goes on serving. A request may carry several games:
-they are solved together (`workers.sqp.solve_games`), each gets its own reply as soon as it
-ends, and the query ends after the last. At most
-`MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood costs its sender
-a round trip and the dispatcher sends the game elsewhere, instead of a queue without end.
+they are iterated together with the other requests' (`workers.sqp.Lockstep`), each gets its own
+reply as soon as it ends, and the query ends after the last. At most `MAX_SOLVING` games are in
+progress and `MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood
+costs its sender a round trip and the dispatcher sends the game elsewhere, instead of a queue
+without end.
 """
 
 from __future__ import annotations
@@ -31,10 +32,13 @@ from lucidgames.protocol.messages import (BUSY_PREFIX, REFUSAL_PREFIX, GameResul
                                           encode_solve_reply, oversized_request)
 from lucidgames.protocol.session import direct_callback
 
-from .sqp import solve_game, solve_games
+from .sqp import Lockstep, solve_game, solve_games
 
 
 MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.max_in_flight out
+# games iterated at once: a coordinator's requests to one worker (DispatchOptions.max_in_flight)
+# and some of another's; further requests wait in the inbox
+MAX_SOLVING = 16
 
 
 class _Inbox:
@@ -68,7 +72,8 @@ class _Inbox:
             query.drop()
 
     def get(self, timeout: float):
-        query = self._queue.get(timeout=timeout)
+        """The next query, waiting up to timeout [s] (0: not at all); queue.Empty if none."""
+        query = self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
         with self._lock:
             self._waiting -= 1
         return query
@@ -86,20 +91,30 @@ def _solve(job) -> GameResult:
         return GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}")
 
 
-def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -> str | None:
-    """Decode a request and `send` one reply per game as each is solved (the dispatcher
-    hears of each game as early as it can); the error text of a request that does not
-    decode, before anything is sent. A request for certificates is refused: they cost a
-    best response per player, several solves' worth, and a reply has no room for them (the
-    coordinator checks answers itself; `lucidgames solve` certifies a game locally)."""
+def _read_request(payload: bytes):
+    """(the request, None), or (None, the refusal's text) for one that does not decode or asks
+    for certificates: they cost a best response per player, several solves' worth, and a reply
+    has no room for them (the coordinator checks answers itself; `lucidgames solve` certifies a
+    game locally)."""
     try:
         req = decode_solve_request(payload)
     except DecodeError as exc:
-        return f"{REFUSAL_PREFIX}{exc}"
+        return None, f"{REFUSAL_PREFIX}{exc}"
     except Exception as exc:  # a decoder bug: still a refusal, never a silence
-        return f"{REFUSAL_PREFIX}could not be read ({type(exc).__name__}: {exc})"
+        return None, f"{REFUSAL_PREFIX}could not be read ({type(exc).__name__}: {exc})"
     if any(job.options.certify for job in req.games):
-        return f"{REFUSAL_PREFIX}certify: workers compute no certificates on request"
+        return None, f"{REFUSAL_PREFIX}certify: workers compute no certificates on request"
+    return req, None
+
+
+def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -> str | None:
+    """Decode a request and `send` one reply per game as each is solved (the dispatcher
+    hears of each game as early as it can); the refusal's text, before anything is sent, for a
+    request that `_read_request` refuses. The request's games alone, in lock-step (`serve`
+    also lets the next requests join them)."""
+    req, err = _read_request(payload)
+    if err is not None:
+        return err
     sent: set[int] = set()
 
     def solved(i: int, solution) -> None:
@@ -119,9 +134,58 @@ def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -
     return None
 
 
+class _Request:
+    """A query being answered: one reply per game as it ends, and the query finalised after the
+    last (the dispatcher's get ends there)."""
+
+    def __init__(self, query, key: str, batch: str, worker: str, games: int):
+        self.query, self.key, self.batch, self.worker, self.left = query, key, batch, worker, games
+        if games == 0:
+            query.drop()
+
+    def answer(self, result: GameResult) -> None:
+        try:
+            self.query.reply(self.key, encode_solve_reply(SolveReply(self.batch, self.worker, (result,))),
+                             encoding=zenoh.Encoding("application/msgpack"))
+        except Exception as exc:  # the querier may be gone; keep serving the others
+            print(f"lucidgames worker {self.worker}: could not answer a query: {exc}", file=sys.stderr, flush=True)
+        finally:
+            self.left -= 1
+            if self.left == 0:
+                self.query.drop()
+
+
+def _take(query, key: str, worker: str, pool: Lockstep) -> None:
+    """A query's games into the pool, or its refusal sent."""
+    try:
+        req, err = _read_request(query.payload.to_bytes() if query.payload is not None else b"")
+    except Exception as exc:
+        req, err = None, f"{REFUSAL_PREFIX}could not be read ({type(exc).__name__}: {exc})"
+    if err is not None:
+        try:
+            query.reply_err(err.encode())
+        except Exception as exc:
+            print(f"lucidgames worker {worker}: could not answer a query: {exc}", file=sys.stderr, flush=True)
+        finally:
+            query.drop()
+        return
+    r = _Request(query, key, req.batch, worker, len(req.games))
+    for job in req.games:
+        try:
+            # a game whose group fails in a round (a solver bug) is solved again alone, so that
+            # it gets its own answer or error and the others theirs
+            pool.add(job.problem, job.warm_start, job.options, job.warm_duals,
+                     done=lambda sol, job=job: r.answer(GameResult.from_solution(job.id, sol)),
+                     error=lambda exc, job=job: r.answer(_solve(job)))
+        except Exception as exc:  # a warm start that does not fit its game
+            r.answer(GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}"))
+
+
 def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
           stop: threading.Event | None = None, ready: threading.Event | None = None) -> None:
-    """Serve solve requests until `stop` is set or the process is signalled."""
+    """Serve solve requests until `stop` is set or the process is signalled. The games of the
+    requests taken are iterated together (`workers.sqp.Lockstep`), at most `MAX_SOLVING` of
+    them; a request that arrives meanwhile joins them at the next round."""
     worker = keys.worker_id(worker or new_worker_id())
     stop = stop or threading.Event()
     with zenoh.open(config) as session:
@@ -132,22 +196,17 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()
+        pool = Lockstep()
         try:
             while not stop.is_set():
-                try:
-                    query = inbox.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                try:
-                    payload = query.payload.to_bytes() if query.payload is not None else b""
-                    err = answer_request(payload, worker,
-                                         lambda r: query.reply(key, r, encoding=zenoh.Encoding("application/msgpack")))
-                    if err is not None:
-                        query.reply_err(err.encode())
-                except Exception as exc:  # the querier may be gone; keep serving the others
-                    print(f"lucidgames worker {worker}: could not answer a query: {exc}", file=sys.stderr, flush=True)
-                finally:
-                    query.drop()
+                while len(pool) < MAX_SOLVING:
+                    try:
+                        query = inbox.get(timeout=0.0 if pool else 0.2)
+                    except queue.Empty:
+                        break
+                    _take(query, key, worker, pool)
+                if pool:
+                    pool.round()
         finally:
             token.undeclare()
             queryable.undeclare()

@@ -288,15 +288,9 @@ class Lockstep:
 def _round(games: list[_Entry], joining: list[_Entry]) -> list[_Entry]:
     """One iteration of each game of a group (the joining ones get their first model and are
     checked first); returns the games still going, after the others' ends are reported."""
-    ended = []
-    if joining:
-        _model([e.sqp for e in joining], [(e.sqp.z, e.sqp.y, e.sqp.mu) for e in joining])
-        for e in joining:
-            st = e.status()
-            if st is None:
-                games.append(e)
-            else:
-                ended.append((e, st))
+    ended: list = []
+    _model([e.sqp for e in joining])
+    _sort_out(joining, games, ended)
     o = games[0].sqp.options if games else None
     dirs = []
     for e in games:
@@ -319,17 +313,22 @@ def _round(games: list[_Entry], joining: list[_Entry]) -> list[_Entry]:
         if e.sqp.advance(dr, *step):
             relinearise.append(e)
         stepped.append(e)
-    _model([e.sqp for e in relinearise], [(e.sqp.z, e.sqp.y, e.sqp.mu) for e in relinearise])
-    going = []
-    for e in stepped:
+    _model([e.sqp for e in relinearise])
+    going: list = []
+    _sort_out(stepped, going, ended)
+    for e, st in ended:
+        e.done(e.sqp.solution(st, time.perf_counter() - e.started))
+    return going
+
+
+def _sort_out(entries: list[_Entry], going: list, ended: list) -> None:
+    """Each game to `going`, or with its status to `ended` when it has one."""
+    for e in entries:
         st = e.status()
         if st is None:
             going.append(e)
         else:
             ended.append((e, st))
-    for e, st in ended:
-        e.done(e.sqp.solution(st, time.perf_counter() - e.started))
-    return going
 
 
 def _linearisations(sqps: list["_SQP"], points) -> list[potential.Linearisation]:
@@ -341,11 +340,11 @@ def _linearisations(sqps: list["_SQP"], points) -> list[potential.Linearisation]
     return potential.linearise_many([s.problem for s in sqps], Z, Y, MU, o.hessian_floor, o.augmentation)
 
 
-def _model(sqps: list["_SQP"], points) -> None:
-    """The model of each game at its point (z, y, mu)."""
-    for s, (_, y, mu), lin in zip(sqps, points, _linearisations(sqps, points)):
+def _model(sqps: list["_SQP"]) -> None:
+    """The model of each game at its iterate."""
+    for s, lin in zip(sqps, _linearisations(sqps, [(s.z, s.y, s.mu) for s in sqps])):
         s.lin = lin
-        s.kkt = _kkt(lin, y, mu)
+        s.kkt = _kkt(lin, s.y, s.mu)
         s.best_kkt = min(s.best_kkt, max(s.kkt))
 
 

@@ -212,3 +212,39 @@ def test_tracked_vehicles_come_and_go_and_the_game_holds_the_robot_and_its_neare
     assert mean.shape == (3 * len(ids),) and np.all(np.linalg.eigvalsh(cov) >= 0)
     with pytest.raises(ValueError, match="the robot 'ego' is not among"):
         tc.step(Observation("demo", 12, 1.8, np.zeros((1, 4)), ids=("zz",)))
+
+
+def test_the_sigma_mean_prediction_is_the_weighted_mean_of_the_sigma_points_games_from_the_observation():
+    """With estimator.game_prediction = "sigma-mean" each other vehicle's row is the UKF
+    mean-weighted sum of the sigma points' trajectories of the step's update, moved to start
+    at the observed position (checked against a plain loop over the sigma points); the
+    robot's row stays its plan, and a step without an update keeps the game's at the mean (the
+    mixture, off here, would blend the row with constant velocity's)."""
+    from lucidgames.protocol.messages import GameResult, Observation
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.tracking import TrackedCoordinator
+    from lucidgames.workers.sqp import solve_game
+
+    def solve_batch(jobs, deadline=None):
+        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+               for j in jobs}
+        return BatchReport(res, len(jobs), 0, 0, 0.0)
+
+    data = {"road": {"lanes": 3, "lane_width": 3.5}, "robot": {"id": "ego"}, "game": {"players": 2},
+            "estimator": {"game_prediction": "sigma-mean", "prediction": "game"}}
+    tc = TrackedCoordinator(parse_scene(data), "lucidgames", solve_batch)
+    for k in range(4):
+        t = 0.15 * k
+        x = np.array([[25.0 * t, 5.25, 0.0, 25.0], [12.0 + 22.0 * t, 1.75 + 0.1 * t, 0.02, 22.0]])
+        out = tc.step(Observation("demo", k, t, x, ids=("ego", "a")))
+        if out.sigma_trajectories is None:
+            continue
+        S, w = out.sigma_trajectories, out.sigma_weights
+        expect = sum(w[i] * S[i, 1] for i in range(S.shape[0]))
+        expect[:, :2] += x[1, :2] - expect[0, :2]
+        np.testing.assert_allclose(out.prediction[1], expect, atol=1e-12)
+        np.testing.assert_array_equal(out.prediction[0], out.plan)
+        np.testing.assert_allclose(out.prediction[1, 0, :2], x[1, :2], atol=1e-12)
+    assert k == 3 and out.sigma_trajectories is not None
+    with pytest.raises(SceneError, match="estimator.game_prediction: 'median'"):
+        parse_scene({**data, "estimator": {"game_prediction": "median"}})

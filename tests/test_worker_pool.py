@@ -305,22 +305,26 @@ def test_an_error_reply_is_retried_but_a_refusal_fails_at_once():
         assert "x0: contains NaN" in rep.results["g0"].error
 
 
-def test_a_request_of_several_games_is_answered_game_by_game():
-    """A real worker answers each game of a request as soon as it is solved (the games of a
-    request are solved together, so in the order they end), once each, with the in-process
-    result; all of them arrive (the get asks for no consolidation, which would keep only the
-    last reply on the worker's key)."""
-    jobs = _jobs(3, players=2)
+def test_a_request_of_several_games_is_answered_as_its_games_end():
+    """A real worker iterates a request's games together and answers those that end in one
+    round in one reply at its end: one reply per distinct iteration count, in that order, every
+    game once, each with the in-process result; all of them arrive (the get asks for no
+    consolidation, which would keep only the last reply on the worker's key)."""
+    sc = make_scenario("overtaking", 2, 0)
+    jobs = _jobs(3, players=2) + [GameJob("long", GameProblem(sc.spec, sc.x0, sc.theta))]
+    alone = {j.id: solve_game(j.problem) for j in jobs}
     with _one_real_worker() as (s, key):
         payload = encode_solve_request(SolveRequest("multi", tuple(jobs)))
         replies = list(s.get(key, payload=payload, timeout=GET_TIMEOUT_S, consolidation=zenoh.ConsolidationMode.NONE))
     assert all(r.ok is not None for r in replies)
     decoded = [decode_solve_reply(r.ok.payload.to_bytes()) for r in replies]
-    assert [len(rep.results) for rep in decoded] == [1, 1, 1]
-    by_id = {rep.results[0].id: rep.results[0] for rep in decoded}
-    assert sorted(by_id) == sorted(j.id for j in jobs)
-    for j in jobs:
-        np.testing.assert_array_equal(by_id[j.id].U, solve_game(j.problem).U)
+    iterations = sorted({sol.iterations for sol in alone.values()})
+    assert len(iterations) >= 2  # the games end in different rounds
+    assert [{res.iterations for res in rep.results} for rep in decoded] == [{n} for n in iterations]
+    by_id = {res.id: res for rep in decoded for res in rep.results}
+    assert sorted(by_id) == sorted(alone) and sum(len(rep.results) for rep in decoded) == len(jobs)
+    for gid, sol in alone.items():
+        np.testing.assert_array_equal(by_id[gid].U, sol.U)
 
 
 def test_games_go_several_to_a_request_and_a_worker_answering_all_at_once_is_understood():

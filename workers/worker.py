@@ -6,8 +6,9 @@ Every request carries all the worker needs (spec, state, parameters, warm start,
 nothing is kept between requests but the index layouts and QP workspaces of each problem
 shape, which change no result (see `workers.sqp._QP`). A request that does not decode gets an error
 reply naming the problem, and the worker goes on serving. A request may carry several games:
-they are iterated together with the other requests' (`workers.sqp.Lockstep`), each gets its own
-reply as soon as it ends, and the query ends after the last. At most `MAX_SOLVING` games are in
+they are iterated together with the other requests' (`workers.sqp.Lockstep`), the games of a
+request that end in one round are answered in one reply at its end, and the query ends after
+the last. At most `MAX_SOLVING` games are in
 progress and `MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood
 costs its sender a round trip and the dispatcher sends the game elsewhere, instead of a queue
 without end.
@@ -135,28 +136,37 @@ def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -
 
 
 class _Request:
-    """A query being answered: one reply per game as it ends, and the query finalised after the
-    last (the dispatcher's get ends there)."""
+    """A query being answered: the games that end in one round in one reply, sent after the
+    round (`flush`), and the query finalised after the last (the dispatcher's get ends there)."""
 
-    def __init__(self, query, key: str, batch: str, worker: str, games: int):
+    def __init__(self, query, key: str, batch: str, worker: str, games: int, ready: set):
         self.query, self.key, self.batch, self.worker, self.left = query, key, batch, worker, games
+        self.ready, self.results = ready, []
         if games == 0:
             query.drop()
 
     def answer(self, result: GameResult) -> None:
+        self.results.append(result)
+        self.ready.add(self)
+
+    def flush(self) -> None:
+        results, self.results = tuple(self.results), []
+        if not results:
+            return
         try:
-            self.query.reply(self.key, encode_solve_reply(SolveReply(self.batch, self.worker, (result,))),
+            self.query.reply(self.key, encode_solve_reply(SolveReply(self.batch, self.worker, results)),
                              encoding=zenoh.Encoding("application/msgpack"))
         except Exception as exc:  # the querier may be gone; keep serving the others
             print(f"lucidgames worker {self.worker}: could not answer a query: {exc}", file=sys.stderr, flush=True)
         finally:
-            self.left -= 1
+            self.left -= len(results)
             if self.left == 0:
                 self.query.drop()
 
 
-def _take(query, key: str, worker: str, pool: Lockstep) -> None:
-    """A query's games into the pool, or its refusal sent."""
+def _take(query, key: str, worker: str, pool: Lockstep, ready: set) -> None:
+    """A query's games into the pool, or its refusal sent; the answers of games that could not
+    be added wait in `ready` with the others."""
     try:
         req, err = _read_request(query.payload.to_bytes() if query.payload is not None else b"")
     except Exception as exc:
@@ -169,7 +179,7 @@ def _take(query, key: str, worker: str, pool: Lockstep) -> None:
         finally:
             query.drop()
         return
-    r = _Request(query, key, req.batch, worker, len(req.games))
+    r = _Request(query, key, req.batch, worker, len(req.games), ready)
     for job in req.games:
         try:
             # a game whose group fails in a round (a solver bug) is solved again alone, so that
@@ -196,17 +206,19 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()
-        pool = Lockstep()
+        pool, ready = Lockstep(), set()
         try:
             while not stop.is_set():
                 while len(pool) < MAX_SOLVING:
                     try:
-                        query = inbox.get(timeout=0.0 if pool else 0.2)
+                        query = inbox.get(timeout=0.0 if pool or ready else 0.2)
                     except queue.Empty:
                         break
-                    _take(query, key, worker, pool)
+                    _take(query, key, worker, pool, ready)
                 if pool:
                     pool.round()
+                while ready:
+                    ready.pop().flush()
         finally:
             token.undeclare()
             queryable.undeclare()

@@ -1,8 +1,9 @@
 """A mixture over driver hypotheses for each tracked vehicle: the game-playing driver of the
-paper (the game's prediction at the belief) and a lane-keeping driver that holds its speed
-(constant velocity), weighted by how well each has predicted the vehicle so far. The paper's
-footnote proposes a multimodal belief; this is its two-hypothesis form, with the game's
-Gaussian belief inside the first component.
+paper (the game's prediction at the belief), a lane-keeping driver that holds its speed
+(constant velocity), and a lane-keeping driver whose observed acceleration fades (it is on its
+way to a speed of its own: `services.planner.fading_acceleration_predictions`), weighted by how
+well each has predicted the vehicle so far. The paper's footnote proposes a multimodal belief;
+this is a form of it with the game's Gaussian belief inside the first component.
 
 Each step, every hypothesis' earlier predictions of the vehicle (made `1..max_lag` knots ago)
 are compared with where the vehicle is now; a prediction made l knots ago is trusted to
@@ -20,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GAME, CONSTANT_VELOCITY = "game", "constant-velocity"
-HYPOTHESES = (GAME, CONSTANT_VELOCITY)
+GAME, CONSTANT_VELOCITY, FADING_ACCELERATION = "game", "constant-velocity", "fading-acceleration"
+HYPOTHESES = (GAME, CONSTANT_VELOCITY, FADING_ACCELERATION)
 
 
 @dataclass(frozen=True)
@@ -30,17 +31,23 @@ class MixtureOptions:
     max_lag: int = 7  # [knots] the oldest prediction compared (about 1 s at 0.15 s knots)
     forgetting: float = 0.97  # per step, of the log-weights
     floor: float = 0.001  # no hypothesis' weight falls below this
-    # a vehicle first seen is believed to hold its speed and lane: the game has to earn its weight
+    # a vehicle first seen is believed to keep its lane: the game has to earn its weight; the
+    # rest is shared between holding its speed and its fading acceleration
     prior_game: float = 0.02
+    prior_acceleration: float = 0.49
 
     def __post_init__(self):
         if not (self.position_std_m > 0 and self.max_lag >= 1 and 0 < self.forgetting <= 1
-                and 0 <= self.floor < 1 / len(HYPOTHESES) and 0 < self.prior_game < 1):
+                and 0 <= self.floor < 1 / len(HYPOTHESES) and 0 < self.prior_game and 0 < self.prior_acceleration
+                and self.prior_game + self.prior_acceleration < 1):
             raise ValueError("MixtureOptions: position_std_m > 0, max_lag >= 1, forgetting in (0, 1], "
-                             f"floor in [0, {1 / len(HYPOTHESES):g}), prior_game in (0, 1)")
+                             f"floor in [0, {1 / len(HYPOTHESES):g}), prior_game and prior_acceleration > 0 "
+                             "with a sum below 1")
 
     def prior_log_weights(self) -> np.ndarray:
-        return np.log(np.array([self.prior_game, 1.0 - self.prior_game]))
+        """(len(HYPOTHESES),) in HYPOTHESES' order."""
+        g, a = self.prior_game, self.prior_acceleration
+        return np.log(np.array([g, 1.0 - g - a, a]))
 
 
 class DriverMixture:

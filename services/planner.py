@@ -131,6 +131,24 @@ def constant_velocity_predictions(x: np.ndarray, n_knots: int, dt: float) -> np.
     return dynamics.rollout(x, U, dt)
 
 
+def fading_acceleration_predictions(x: np.ndarray, accel: np.ndarray, n_knots: int, dt: float,
+                                    fade_s: float, speed_max: float) -> np.ndarray:
+    """Straight lines along each heading whose speed changes by an acceleration that fades:
+    a(t) = accel exp(-t / fade_s), the speed kept within [0, speed_max] [m/s]. x (A, 4),
+    accel (A,) [m/s^2], fade_s [s] -> X (A, N, 4); positions by the trapezoid rule on the
+    knots' speeds."""
+    t = dt * np.arange(n_knots)
+    v = x[:, 3:4] + accel[:, None] * fade_s * (1.0 - np.exp(-t / fade_s))[None]
+    v = np.clip(v, 0.0, speed_max)  # (A, N)
+    s = np.concatenate([np.zeros((x.shape[0], 1)), np.cumsum(0.5 * dt * (v[:, 1:] + v[:, :-1]), 1)], 1)
+    X = np.empty((x.shape[0], n_knots, 4))
+    X[..., 0] = x[:, 0:1] + np.cos(x[:, 2:3]) * s
+    X[..., 1] = x[:, 1:2] + np.sin(x[:, 2:3]) * s
+    X[..., 2] = x[:, 2:3]
+    X[..., 3] = v
+    return X
+
+
 def plan_constant_velocity(spec: GameSpec, x: np.ndarray, robot_theta: np.ndarray,
                            warm: tuple[np.ndarray, np.ndarray] | None, options: SolverOptions):
     """The robot alone, keeping out of disks around the agents' straight-line predictions.

@@ -15,10 +15,12 @@ import numpy as np
 from lucidgames.protocol.messages import Observation
 
 from .episode import Infrastructure, run_lockstep
-from .planner import constant_velocity_predictions
+from lucidgames.protocol.game import Bounds
+
+from .planner import constant_velocity_predictions, fading_acceleration_predictions
 from .replay_log import Recording, log_files, read_log, record
 from .scene import SceneConfig, load_scene
-from .tracking import TrackedCoordinator
+from .tracking import ACCEL_WINDOW_S, FADE_S, TrackedCoordinator
 
 
 class LogWorld:
@@ -80,19 +82,22 @@ class SceneScore:
     speed_error_final: list[float]  # relative, of the vehicles whose desired speed the log has
     snapshots: list  # (k, in-game ids, prediction (M, N, 4)) at a few steps, for the figure
     near: list[list[bool]] | None = None  # per scored pair of ade: another vehicle within NEAR_M
+    # per scored pair of ade: the ADE of the fading-acceleration lane keeper alone (a reference)
+    ade_fading: list[list[float]] | None = None
 
 
 NEAR_M = 6.6  # [m] another vehicle this near is in the interaction zone (eta (r + r) at 1.1 m radii)
 
 
-def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[list[float]], list[list[float]],
-                                                                          list[list[bool]]]:
+def score(rec: Recording, outputs: list, n_knots: int, dt: float, bounds: Bounds = Bounds()
+          ) -> tuple[list[list[float]], list[list[float]], list[list[bool]], list[list[float]]]:
     """(ADE of the predictions, ADE of constant velocity, whether another vehicle was within
-    NEAR_M) per step: the mean over knots 1..N-1 of the position error against the log, for
-    the same vehicles and times."""
-    ade, cv, near = [], [], []
+    NEAR_M, ADE of the fading-acceleration lane keeper alone) per step: the mean over knots
+    1..N-1 of the position error against the log, for the same vehicles and times."""
+    ade, cv, near, fading = [], [], [], []
+    window = max(1, int(round(ACCEL_WINDOW_S / dt)))
     for k, out in enumerate(outputs):
-        a, c, n = [], [], []
+        a, c, n, f = [], [], [], []
         if k + n_knots - 1 < len(rec.t):
             for row, vid in enumerate(out.in_game[1:], start=1):
                 future = [rec.state(k + j, vid) for j in range(1, n_knots)]
@@ -100,13 +105,32 @@ def score(rec: Recording, outputs: list, n_knots: int, dt: float) -> tuple[list[
                     continue
                 future = np.stack(future)[:, :2]
                 a.append(float(np.mean(np.linalg.norm(out.prediction[row, 1:, :2] - future, axis=-1))))
-                straight = constant_velocity_predictions(rec.state(k, vid)[None], n_knots, dt)[0, 1:, :2]
+                now = rec.state(k, vid)
+                straight = constant_velocity_predictions(now[None], n_knots, dt)[0, 1:, :2]
                 c.append(float(np.mean(np.linalg.norm(straight - future, axis=-1))))
                 n.append(_nearest_other(rec, k, vid) < NEAR_M)
+                line = _fading_line(rec, k, vid, window, n_knots, dt, bounds)
+                f.append(float(np.mean(np.linalg.norm(line - future, axis=-1))))
         ade.append(a)
         cv.append(c)
         near.append(n)
-    return ade, cv, near
+        fading.append(f)
+    return ade, cv, near, fading
+
+
+def _fading_line(rec: Recording, k: int, vid: str, window: int, n_knots: int, dt: float, b: Bounds) -> np.ndarray:
+    """The fading-acceleration lane keeper's positions (N-1, 2) at knots 1..N-1 from step k, its
+    acceleration read as the tracked coordinator reads it (over `window` steps, or as many as
+    it has been seen, at least half of them)."""
+    now = rec.state(k, vid)
+    accel = 0.0
+    for back in range(window, (window + 1) // 2 - 1, -1):
+        then = rec.state(k - back, vid) if k - back >= 0 else None
+        if then is not None:
+            accel = (now[3] - then[3]) / (back * dt)
+            break
+    accel = float(np.clip(accel, b.accel_min, b.accel_max))
+    return fading_acceleration_predictions(now[None], np.array([accel]), n_knots, dt, FADE_S, b.speed_max)[0, 1:, :2]
 
 
 def _nearest_other(rec: Recording, k: int, vid: str) -> float:
@@ -119,14 +143,14 @@ def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, 
     outputs = []
     tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve)
     run_lockstep(infra.session, infra.namespace, name, tc, LogWorld(rec, scene.radius), len(rec.t) - 1, outputs.append)
-    ade, cv, near = score(rec, outputs, scene.n_knots, scene.dt)
+    ade, cv, near, fading = score(rec, outputs, scene.n_knots, scene.dt, scene.spec(1).bounds)
     errs = [abs(tc.store[v][0][0] - rec.desired_speed[v]) / rec.desired_speed[v]
             for v in tc.store if v in rec.desired_speed and rec.desired_speed[v] > 0]
     in_game = {v for o in outputs for v in o.in_game[1:]}
     picks = sorted({0, len(outputs) // 3, 2 * len(outputs) // 3}) if outputs else []
     snaps = [(k, outputs[k].in_game, outputs[k].prediction) for k in picks]
     return SceneScore(rec, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
-                      sum(o.failed for o in outputs), len(in_game), errs, snaps, near)
+                      sum(o.failed for o in outputs), len(in_game), errs, snaps, near, fading)
 
 
 def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]]:
@@ -160,6 +184,7 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
     flat = lambda rows: np.array([v for r in rows for v in r], float)  # noqa: E731
     ade = flat([r for s in scores for r in s.ade])
     cv = flat([r for s in scores for r in s.ade_cv])
+    fa = flat([r for s in scores for r in (s.ade_fading or [])])
     steps = np.array([v for s in scores for v in s.step_ms])
     T = max((len(s.ade) for s in scores), default=0)
     by_t = {"t": [round(k * scene.dt, 6) for k in range(T)], cfg.method: [], "constant-velocity": []}
@@ -182,7 +207,9 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
         "replay": {"logs": len(files), "vehicles": int(sum(s.vehicles for s in scores)), "steps": int(steps.size),
                    "scored": int(ade.size), "scene": scene.name, "method": cfg.method,
                    "prediction": scene.prediction, "game_prediction": scene.game_prediction},
-        "ade_m": {cfg.method: _stats(ade), "constant-velocity": _stats(cv)},
+        "ade_m": {cfg.method: _stats(ade), "constant-velocity": _stats(cv),
+                  # a reference, not a method: the mixture's fading-acceleration hypothesis alone
+                  "fading-acceleration": _stats(fa)},
         "ade_by_time": by_t,
         "ade_at_s": at,  # the median ADE at 1, 3, 6, 9 s into the scenes
         f"ade_by_zone_{NEAR_M:g}m": zone,  # another vehicle within NEAR_M, or not

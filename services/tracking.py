@@ -7,12 +7,14 @@ carries on; when it changes a new core starts from what is known of each chosen 
 belief so far, or the prior from its first observation), and its first step measures nothing.
 The belief is kept per id; a vehicle unseen for `drop_after_s` is forgotten. Vehicles left out
 of the game are reported with the reason and predicted at constant velocity. With the scene's
-`prediction = "mixture"` each vehicle's published prediction is the mixture of the game's and
-constant velocity's (`services.hypotheses`).
+`prediction = "mixture"` each vehicle's published prediction is the mixture of the game's,
+constant velocity's and its fading acceleration's (`services.hypotheses`); a vehicle's
+acceleration is read from its observed speeds over the last `ACCEL_WINDOW_S`.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import replace
 
 import numpy as np
@@ -21,12 +23,16 @@ from lucidgames.protocol.messages import Observation
 
 from .coordinator import BatchSolver, CoordinatorCore, StepOutput, check_advance, implausible
 from .estimator import Belief, ParameterSpace
-from .hypotheses import CONSTANT_VELOCITY, GAME, HYPOTHESES, DriverMixture
-from .planner import constant_velocity_predictions
+from .hypotheses import CONSTANT_VELOCITY, FADING_ACCELERATION, GAME, HYPOTHESES, DriverMixture
+from .planner import constant_velocity_predictions, fading_acceleration_predictions
 from .scene import SceneConfig
 
 DROP_AFTER_S = 1.0  # [s] a vehicle unseen this long is forgotten
 OFF_ROAD_M = 1.0  # [m] past an edge (beyond the radius) a vehicle is not on the described road
+# [s] a vehicle's acceleration is its speed's change over about this long, and fades with the
+# time constant FADE_S over its prediction (both chosen on recorded traffic: docs/results/replay.md)
+ACCEL_WINDOW_S = 0.6
+FADE_S = 4.0
 
 
 class TrackedCoordinator:
@@ -43,6 +49,7 @@ class TrackedCoordinator:
         self.store: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # id -> (mean (3,), cov (3, 3))
         self.last_seen: dict[str, float] = {}
         self.last_x: dict[str, np.ndarray] = {}  # id -> its last plausible state (4,)
+        self.speeds: dict[str, deque] = {}  # id -> its recent (t [s], speed [m/s])
         self.core: CoordinatorCore | None = None
         self.core_ids: tuple[str, ...] = ()
         self.prev_step, self.prev_t = -1, None
@@ -76,7 +83,10 @@ class TrackedCoordinator:
             out = replace(out, prediction=sigma_mean_prediction(out, rows))
         straight = self._straight(x)
         if self.mixture is not None:
-            out = replace(out, prediction=self._mixed(out.prediction, straight, obs.t), weights=self._weights())
+            hyps = {vid: {CONSTANT_VELOCITY: line} for vid, line in straight.items()}
+            for vid, line in self._fading(x, obs.t).items():
+                hyps[vid][FADING_ACCELERATION] = line
+            out = replace(out, prediction=self._mixed(out.prediction, hyps, obs.t), weights=self._weights())
         self._remember(obs.t, x)
         self.prev_step, self.prev_t = obs.step, obs.t
         others = tuple(v for v in x if v not in chosen)
@@ -89,20 +99,38 @@ class TrackedCoordinator:
             w[i] = self.mixture.weights(vid)
         return w
 
-    def _mixed(self, prediction: np.ndarray, straight: dict, t: float) -> np.ndarray:
+    def _mixed(self, prediction: np.ndarray, kinematic: dict, t: float) -> np.ndarray:
         """The game's prediction (M, N, 4) with each other vehicle's row replaced by the
-        mixture's mean; every vehicle's hypotheses remembered for the next steps' weights (one
-        left out of the game has constant velocity for both)."""
+        mixture's mean; every vehicle's hypotheses (`kinematic`: id -> the lane keepers'
+        trajectories) remembered for the next steps' weights (one left out of the game has
+        constant velocity for the game's)."""
         out = prediction.copy()
         rows = {vid: i for i, vid in enumerate(self.core_ids) if i > 0}
-        for vid, line in straight.items():
+        for vid, lines in kinematic.items():
             if vid == self.core_ids[0]:
                 continue
-            hyps = {GAME: prediction[rows[vid]] if vid in rows else line, CONSTANT_VELOCITY: line}
+            hyps = {GAME: prediction[rows[vid]] if vid in rows else lines[CONSTANT_VELOCITY], **lines}
             self.mixture.remember(vid, t, hyps)
             if vid in rows:
                 out[rows[vid]] = self.mixture.blend(vid, hyps)
         return out
+
+    def _fading(self, x: dict, t: float) -> dict[str, np.ndarray]:
+        """Every plausible vehicle predicted with its acceleration fading (N, 4), by id; the
+        acceleration from its speed about ACCEL_WINDOW_S ago (0 for a vehicle just seen)."""
+        ids = list(x)
+        b = self.scene.spec(1).bounds
+        accel = np.zeros(len(ids))
+        for i, vid in enumerate(ids):
+            hist = self.speeds.setdefault(vid, deque(maxlen=16))
+            older = [(ts, v) for ts, v in hist if t - ts >= 0.5 * ACCEL_WINDOW_S]
+            if older:
+                ts, v = min(older, key=lambda s: abs(t - s[0] - ACCEL_WINDOW_S))
+                accel[i] = np.clip((x[vid][3] - v) / (t - ts), b.accel_min, b.accel_max)
+            hist.append((t, float(x[vid][3])))
+        states = np.array([x[v] for v in ids]).reshape(-1, 4)
+        X = fading_acceleration_predictions(states, accel, self.scene.n_knots, self.scene.dt, FADE_S, b.speed_max)
+        return dict(zip(ids, X))
 
     def _straight(self, x: dict) -> dict[str, np.ndarray]:
         """Every plausible vehicle predicted at constant velocity (N, 4), by id."""
@@ -123,6 +151,7 @@ class TrackedCoordinator:
                 odd[vid] = why
                 self.store.pop(vid, None)
                 self.last_x.pop(vid, None)
+                self.speeds.pop(vid, None)
                 if self.mixture is not None:
                     self.mixture.forget(vid)
             else:
@@ -185,6 +214,7 @@ class TrackedCoordinator:
         for vid in [v for v, ts in self.last_seen.items() if t - ts > self.drop_after_s]:
             self.last_seen.pop(vid)
             self.last_x.pop(vid, None)
+            self.speeds.pop(vid, None)
             self.store.pop(vid, None)
             if self.mixture is not None:
                 self.mixture.forget(vid)

@@ -8,11 +8,12 @@ import pytest
 
 from lucidgames.protocol.messages import GameResult, Observation
 from lucidgames.services.dispatch import BatchReport
-from lucidgames.services.hypotheses import CONSTANT_VELOCITY, GAME, HYPOTHESES, DriverMixture, MixtureOptions
+from lucidgames.services.hypotheses import (CONSTANT_VELOCITY, FADING_ACCELERATION, GAME, HYPOTHESES, DriverMixture,
+                                            MixtureOptions)
 from lucidgames.services.scenarios import Scenario
 from lucidgames.services.scene import load_scene
 from lucidgames.services.simulator import World
-from lucidgames.services.tracking import TrackedCoordinator
+from lucidgames.services.tracking import FADE_S, TrackedCoordinator
 from lucidgames.workers.sqp import solve_game
 
 DT, N = 0.15, 21
@@ -24,20 +25,20 @@ def _accelerating(x0, v0, a, t0):
     return np.stack([x0 + v0 * t + 0.5 * a * t ** 2, np.full(N, 2.0)], -1)
 
 
-@pytest.mark.parametrize("truth", [GAME, CONSTANT_VELOCITY])
+@pytest.mark.parametrize("truth", HYPOTHESES)
 def test_the_weights_move_to_the_hypothesis_that_generated_the_data(truth):
-    """Two made-up hypotheses for one car: "game" says it accelerates at 1 m/s^2, constant
-    velocity that it holds 20 m/s. The car does one of them; after 3 s its hypothesis holds
-    almost all the weight, and the blend is near its prediction."""
+    """Three made-up hypotheses for one car: "game" says it accelerates at 1 m/s^2, constant
+    velocity that it holds 20 m/s, the fading acceleration one that it brakes at 1 m/s^2. The
+    car does one of them; after 3 s its hypothesis holds almost all the weight, and the blend
+    is near its prediction."""
     mix = DriverMixture(DT)
-    a_true = 1.0 if truth == GAME else 0.0
+    accel = {GAME: 1.0, CONSTANT_VELOCITY: 0.0, FADING_ACCELERATION: -1.0}
     for k in range(20):
         t = k * DT
-        here = _accelerating(0.0, 20.0, a_true, t)[0]
+        here = _accelerating(0.0, 20.0, accel[truth], t)[0]
         w = mix.observe("car", t, here)
-        v_now = 20.0 + a_true * t
-        hyps = {GAME: np.c_[_accelerating(here[0], v_now, 1.0, 0.0), np.zeros((N, 2))],
-                CONSTANT_VELOCITY: np.c_[_accelerating(here[0], v_now, 0.0, 0.0), np.zeros((N, 2))]}
+        v_now = 20.0 + accel[truth] * t
+        hyps = {h: np.c_[_accelerating(here[0], v_now, a, 0.0), np.zeros((N, 2))] for h, a in accel.items()}
         mix.remember("car", t, hyps)
     assert w[HYPOTHESES.index(truth)] > 0.95
     blended = mix.blend("car", hyps)
@@ -45,13 +46,15 @@ def test_the_weights_move_to_the_hypothesis_that_generated_the_data(truth):
 
 
 def test_the_weights_of_a_new_car_are_the_priors_and_none_falls_below_the_floor():
-    mix = DriverMixture(DT, MixtureOptions(floor=0.02, prior_game=0.3))
-    np.testing.assert_allclose(mix.weights("new"), [0.02 + 0.96 * 0.3, 0.02 + 0.96 * 0.7])
-    mix.remember("c", 0.0, {GAME: np.zeros((N, 2)), CONSTANT_VELOCITY: np.full((N, 2), 100.0)})
+    mix = DriverMixture(DT, MixtureOptions(floor=0.02, prior_game=0.3, prior_acceleration=0.5))
+    np.testing.assert_allclose(mix.weights("new"), [0.02 + 0.94 * 0.3, 0.02 + 0.94 * 0.2, 0.02 + 0.94 * 0.5])
+    mix.remember("c", 0.0, {GAME: np.zeros((N, 2)), CONSTANT_VELOCITY: np.full((N, 2), 100.0),
+                            FADING_ACCELERATION: np.full((N, 2), 100.0)})
     w = mix.observe("c", DT, np.zeros(2))
     assert w.sum() == pytest.approx(1.0) and w.min() == pytest.approx(0.02)
-    with pytest.raises(ValueError):
-        MixtureOptions(floor=0.6)
+    for bad in (dict(floor=0.4), dict(prior_game=0.6, prior_acceleration=0.4), dict(prior_acceleration=0.0)):
+        with pytest.raises(ValueError):
+            MixtureOptions(**bad)
 
 
 def _local(jobs, deadline=None):
@@ -67,27 +70,76 @@ def _highway(**changes):
     return replace(scene, prediction="mixture", prior="fixed", players=2, **changes)
 
 
-def test_on_steady_traffic_constant_velocity_wins_and_on_the_games_own_traffic_the_game_does():
+def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_lane_change():
     """The tracked coordinator with the mixture and the real game. A car that holds 24 m/s in
-    its lane while the prior's desired speed is 30 m/s: the game predicts it speeds up, constant
-    velocity does not, and constant velocity wins. A car that wants 30 m/s, starts at 22 m/s and
-    drives the joint game of the paper's world: the game (at the prior, here its true
-    parameters) predicts its acceleration, and the game wins."""
+    its lane while the prior's desired speed is 30 m/s: the game predicts it speeds up, the lane
+    keepers do not, and they win. A car of the paper's world that wants 30 m/s from 22 m/s:
+    its acceleration fades as it nears its speed, which the fading acceleration predicts better
+    than the game's open-loop plan. A car of the paper's world that wants the next lane: only
+    the game predicts the lane change, and the game wins."""
     scene = _highway(estimator=replace(_highway().estimator, prior_speed=30.0))
-    lane0, lane1 = scene.lane_centre(0), scene.lane_centre(1)
+    lane0, lane1, lane2 = scene.lane_centre(0), scene.lane_centre(1), scene.lane_centre(2)
     tc = TrackedCoordinator(scene, "lucidgames", _local)
     for k in range(25):
         t = k * DT
         x = np.array([[30.0 * t, lane0, 0.0, 30.0], [15.0 + 24.0 * t, lane1, 0.0, 24.0]])
         tc.step(Observation("s", k, t, x, ids=("robot", "steady")))
-    assert tc.mixture.weights("steady")[HYPOTHESES.index(CONSTANT_VELOCITY)] > 0.8
+    # the two lane keepers predict it alike (its acceleration is 0): between them they win
+    w = tc.mixture.weights("steady")
+    assert w[HYPOTHESES.index(CONSTANT_VELOCITY)] + w[HYPOTHESES.index(FADING_ACCELERATION)] > 0.8
 
-    sc = Scenario("accelerating", scene.spec(2), np.array([[0.0, lane0, 0.0, 30.0], [20.0, lane1, 0.0, 22.0]]),
-                  np.array([[30.0, lane0, 1.0], [30.0, lane1, scene.estimator.prior_gamma]]))
-    world = World(sc, 1)
-    tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, desired_speed=30.0, lane=0)), "lucidgames",
-                            _local)
-    for _ in range(25):
-        out = tc.step(replace(world.observe(), ids=("robot", "keen")))
-        world.advance(out.u)
-    assert tc.mixture.weights("keen")[HYPOTHESES.index(GAME)] > 0.8
+    def drive(x0, theta, robot_speed, name):
+        world = World(Scenario(name, scene.spec(2), x0, theta), 1)
+        tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, desired_speed=robot_speed, lane=0)),
+                                "lucidgames", _local)
+        for _ in range(25):
+            out = tc.step(replace(world.observe(), ids=("robot", name)))
+            world.advance(out.u)
+        return tc.mixture.weights(name)
+
+    gamma = scene.estimator.prior_gamma
+    w = drive(np.array([[0.0, lane0, 0.0, 30.0], [20.0, lane1, 0.0, 22.0]]),
+              np.array([[30.0, lane0, 1.0], [30.0, lane1, gamma]]), 30.0, "keen")
+    assert w[HYPOTHESES.index(FADING_ACCELERATION)] > 0.8
+    w = drive(np.array([[0.0, lane0, 0.0, 26.0], [30.0, lane2, 0.0, 26.0]]),
+              np.array([[26.0, lane0, 1.0], [26.0, lane1, gamma]]), 26.0, "changing")
+    assert w[HYPOTHESES.index(GAME)] > 0.8
+
+
+def test_the_fading_acceleration_line_integrates_its_speed():
+    """Against a fine Euler integration of v' = a0 exp(-t / tau), x' = v (cos psi, sin psi):
+    the knots agree to the trapezoid rule's error, and a braking car stops at 0 m/s and stays."""
+    from lucidgames.services.planner import fading_acceleration_predictions
+
+    x = np.array([[5.0, 2.0, 0.1, 20.0], [0.0, 0.0, 0.0, 3.0]])
+    a0 = np.array([1.5, -4.0])
+    X = fading_acceleration_predictions(x, a0, N, DT, 2.0, 45.0)
+    h = DT / 1000.0
+    for i in range(2):
+        p, v = x[i, :2].copy(), x[i, 3]
+        for k in range(1, N):
+            for j in range(1000):
+                t = (k - 1) * DT + j * h
+                v_next = max(0.0, v + h * a0[i] * np.exp(-(t + 0.5 * h) / 2.0))
+                p += 0.5 * h * (v + v_next) * np.array([np.cos(x[i, 2]), np.sin(x[i, 2])])
+                v = v_next
+            assert X[i, k, 3] == pytest.approx(v, abs=1e-6)
+            np.testing.assert_allclose(X[i, k, :2], p, atol=0.02)  # the braking car's kink at v = 0
+    assert X[1, -1, 3] == 0.0 and np.all(np.diff(X[1, :, 0]) >= 0)
+
+
+def test_the_tracked_acceleration_is_read_from_the_observed_speeds():
+    """A car observed accelerating at 1.2 m/s^2: its fading acceleration line starts at that
+    rate; one first seen has none yet (its line is constant velocity's)."""
+    scene = _highway()
+    tc = TrackedCoordinator(scene, "constant-velocity", _local)
+    lane0, lane1 = scene.lane_centre(0), scene.lane_centre(1)
+    for k in range(8):
+        t = k * DT
+        x = {"robot": np.array([25.0 * t, lane0, 0.0, 25.0]),
+             "car": np.array([10.0 + 20.0 * t + 0.6 * t * t, lane1, 0.0, 20.0 + 1.2 * t])}
+        lines = tc._fading(x, t)
+        if k == 0:
+            np.testing.assert_allclose(lines["car"][:, 3], 20.0)
+    v = lines["car"][:, 3]
+    assert (v[1] - v[0]) / DT == pytest.approx(1.2 * np.exp(-0.5 * DT / FADE_S), rel=0.02)

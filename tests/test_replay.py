@@ -65,10 +65,11 @@ def test_constant_velocity_scores_zero_on_straight_traffic_and_a_wrong_predictio
             X = np.stack([np.stack([rec.state(k + j, v) for j in range(N)]) for v in game])
         X = X + np.array([0.0, 0.5, 0.0, 0.0])  # half a metre aside all along
         outputs.append(SimpleNamespace(in_game=game, prediction=X))
-    ade, cv, _ = score(rec, outputs, N, 0.15)
+    ade, cv, _, fading = score(rec, outputs, N, 0.15)
     scored = [k for k, a in enumerate(ade) if a]
     assert scored == list(range(len(rec.t) - N + 1))  # every step whose future is logged, and only those
     np.testing.assert_allclose([cv[k][0] for k in scored], 0.0, atol=1e-9)
+    np.testing.assert_allclose([fading[k][0] for k in scored], 0.0, atol=1e-9)  # no acceleration: constant velocity
     np.testing.assert_allclose([ade[k][0] for k in scored], 0.5, atol=1e-9)
 
 

@@ -166,7 +166,8 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
         assert all(by_step[k]["update"] == "done" and by_step[k]["games"] >= 7 for k in (1, 2, 3))
         # the scene's default mixture prediction says how much of each row is the game's
         last = predictions[-1]
-        assert last["hypotheses"] == ["game", "constant-velocity"] and last["weights"].shape == (3, 2)
+        assert last["hypotheses"] == ["game", "constant-velocity", "fading-acceleration"]
+        assert last["weights"].shape == (3, 3)
         assert np.all(np.isnan(last["weights"][0])) and np.allclose(last["weights"][1:].sum(1), 1.0)
     finally:
         proc.terminate()

@@ -34,7 +34,7 @@ class MixtureOptions:
     # a vehicle first seen is believed to keep its lane: the game has to earn its weight; the
     # rest is shared between holding its speed and its fading acceleration
     prior_game: float = 0.02
-    prior_acceleration: float = 0.49
+    prior_acceleration: float = 0.9
 
     def __post_init__(self):
         if not (self.position_std_m > 0 and self.max_lag >= 1 and 0 < self.forgetting <= 1
@@ -103,6 +103,19 @@ class DriverMixture:
         """The mixture's mean trajectory (N, 4): the hypotheses' trajectories weighted."""
         w = self.weights(vid)
         return sum(w[h] * np.asarray(trajectories[name], float) for h, name in enumerate(HYPOTHESES))
+
+
+def observed_acceleration(times: np.ndarray, speeds: np.ndarray, window_s: float) -> float:
+    """A vehicle's acceleration [m/s^2]: the least-squares slope of its speeds [m/s] at times
+    [s] over the last window_s (a fit over several samples, since a difference of two noisy
+    speeds is mostly noise); 0 with fewer than 3 samples or less than half the window."""
+    t, v = np.asarray(times, float), np.asarray(speeds, float)
+    keep = t >= t[-1] - window_s - 1e-9 if t.size else t.astype(bool)
+    t, v = t[keep], v[keep]
+    if t.size < 3 or t[-1] - t[0] < 0.5 * window_s:
+        return 0.0
+    dt = t - t.mean()
+    return float(np.sum(dt * (v - v.mean())) / np.sum(dt * dt))
 
 
 def _at(positions: np.ndarray, lag: float) -> np.ndarray:

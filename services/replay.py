@@ -20,6 +20,7 @@ from lucidgames.protocol.game import Bounds
 from .planner import constant_velocity_predictions, fading_acceleration_predictions
 from .replay_log import Recording, log_files, read_log, record
 from .scene import SceneConfig, load_scene
+from .hypotheses import observed_acceleration
 from .tracking import ACCEL_WINDOW_S, FADE_S, TrackedCoordinator
 
 
@@ -95,7 +96,7 @@ def score(rec: Recording, outputs: list, n_knots: int, dt: float, bounds: Bounds
     NEAR_M, ADE of the fading-acceleration lane keeper alone) per step: the mean over knots
     1..N-1 of the position error against the log, for the same vehicles and times."""
     ade, cv, near, fading = [], [], [], []
-    window = max(1, int(round(ACCEL_WINDOW_S / dt)))
+    window = int(round(ACCEL_WINDOW_S / dt))
     for k, out in enumerate(outputs):
         a, c, n, f = [], [], [], []
         if k + n_knots - 1 < len(rec.t):
@@ -120,16 +121,12 @@ def score(rec: Recording, outputs: list, n_knots: int, dt: float, bounds: Bounds
 
 def _fading_line(rec: Recording, k: int, vid: str, window: int, n_knots: int, dt: float, b: Bounds) -> np.ndarray:
     """The fading-acceleration lane keeper's positions (N-1, 2) at knots 1..N-1 from step k, its
-    acceleration read as the tracked coordinator reads it (over `window` steps, or as many as
-    it has been seen, at least half of them)."""
+    acceleration read as the tracked coordinator reads it (its speeds over the last `window`
+    steps it was seen)."""
     now = rec.state(k, vid)
-    accel = 0.0
-    for back in range(window, (window + 1) // 2 - 1, -1):
-        then = rec.state(k - back, vid) if k - back >= 0 else None
-        if then is not None:
-            accel = (now[3] - then[3]) / (back * dt)
-            break
-    accel = float(np.clip(accel, b.accel_min, b.accel_max))
+    seen = [(rec.t[j], rec.state(j, vid)[3]) for j in range(max(0, k - window), k + 1) if rec.state(j, vid) is not None]
+    ts, vs = zip(*seen)
+    accel = float(np.clip(observed_acceleration(np.array(ts), np.array(vs), ACCEL_WINDOW_S), b.accel_min, b.accel_max))
     return fading_acceleration_predictions(now[None], np.array([accel]), n_knots, dt, FADE_S, b.speed_max)[0, 1:, :2]
 
 
@@ -245,6 +242,9 @@ def write_replay_report(summary: dict, scores: list[SceneScore], out: str) -> No
              "| method | median ADE [m] | mean ADE [m] |", "| --- | --- | --- |"]
     for key in (m, "constant-velocity"):
         lines.append(f"| {key} | {a[key]['median']} | {a[key]['mean']} |")
+    if a.get("fading-acceleration", {}).get("median") is not None:
+        fa = a["fading-acceleration"]
+        lines.append(f"| (reference: the fading-acceleration hypothesis alone) | {fa['median']} | {fa['mean']} |")
     s = summary["step_ms"]
     lines += ["", f"Step time p50 {s['p50']} ms, p99 {s['p99']} ms, max {s['max']} ms; games solved "
               f"{summary['games']['solved']}, failed {summary['games']['failed']}; final desired-speed error "

@@ -23,15 +23,15 @@ from lucidgames.protocol.messages import Observation
 
 from .coordinator import BatchSolver, CoordinatorCore, StepOutput, check_advance, implausible
 from .estimator import Belief, ParameterSpace
-from .hypotheses import CONSTANT_VELOCITY, FADING_ACCELERATION, GAME, HYPOTHESES, DriverMixture
+from .hypotheses import CONSTANT_VELOCITY, FADING_ACCELERATION, GAME, HYPOTHESES, DriverMixture, observed_acceleration
 from .planner import constant_velocity_predictions, fading_acceleration_predictions
 from .scene import SceneConfig
 
 DROP_AFTER_S = 1.0  # [s] a vehicle unseen this long is forgotten
 OFF_ROAD_M = 1.0  # [m] past an edge (beyond the radius) a vehicle is not on the described road
-# [s] a vehicle's acceleration is its speed's change over about this long, and fades with the
-# time constant FADE_S over its prediction (both chosen on recorded traffic: docs/results/replay.md)
-ACCEL_WINDOW_S = 0.6
+# [s] a vehicle's acceleration is read from its speeds over this long, and fades with the time
+# constant FADE_S over its prediction (both chosen on recorded traffic: docs/results/replay.md)
+ACCEL_WINDOW_S = 1.2
 FADE_S = 4.0
 
 
@@ -117,17 +117,17 @@ class TrackedCoordinator:
 
     def _fading(self, x: dict, t: float) -> dict[str, np.ndarray]:
         """Every plausible vehicle predicted with its acceleration fading (N, 4), by id; the
-        acceleration from its speed about ACCEL_WINDOW_S ago (0 for a vehicle just seen)."""
+        acceleration from its speeds over the last ACCEL_WINDOW_S (0 for a vehicle just seen)."""
         ids = list(x)
         b = self.scene.spec(1).bounds
         accel = np.zeros(len(ids))
         for i, vid in enumerate(ids):
-            hist = self.speeds.setdefault(vid, deque(maxlen=16))
-            older = [(ts, v) for ts, v in hist if t - ts >= 0.5 * ACCEL_WINDOW_S]
-            if older:
-                ts, v = min(older, key=lambda s: abs(t - s[0] - ACCEL_WINDOW_S))
-                accel[i] = np.clip((x[vid][3] - v) / (t - ts), b.accel_min, b.accel_max)
+            hist = self.speeds.setdefault(vid, deque(maxlen=32))
+            while hist and t - hist[0][0] > ACCEL_WINDOW_S + 1e-9:
+                hist.popleft()
             hist.append((t, float(x[vid][3])))
+            ts, vs = zip(*hist)
+            accel[i] = np.clip(observed_acceleration(np.array(ts), np.array(vs), ACCEL_WINDOW_S), b.accel_min, b.accel_max)
         states = np.array([x[v] for v in ids]).reshape(-1, 4)
         X = fading_acceleration_predictions(states, accel, self.scene.n_knots, self.scene.dt, FADE_S, b.speed_max)
         return dict(zip(ids, X))

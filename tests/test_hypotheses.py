@@ -73,10 +73,11 @@ def _highway(**changes):
 def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_lane_change():
     """The tracked coordinator with the mixture and the real game. A car that holds 24 m/s in
     its lane while the prior's desired speed is 30 m/s: the game predicts it speeds up, the lane
-    keepers do not, and they win. A car of the paper's world that wants 30 m/s from 22 m/s:
-    its acceleration fades as it nears its speed, which the fading acceleration predicts better
-    than the game's open-loop plan. A car of the paper's world that wants the next lane: only
-    the game predicts the lane change, and the game wins."""
+    keepers do not, and they win. One that brakes gently, 0.8 m/s^2: only the fading
+    acceleration follows it. A car of the paper's world that wants 30 m/s from 22 m/s: the game
+    (at the prior, here its true parameters) predicts its acceleration from the first step,
+    before the lane keeper has read it, and the game wins; so it does for a car of the paper's
+    world that wants the next lane, whose lane change only the game predicts."""
     scene = _highway(estimator=replace(_highway().estimator, prior_speed=30.0))
     lane0, lane1, lane2 = scene.lane_centre(0), scene.lane_centre(1), scene.lane_centre(2)
     tc = TrackedCoordinator(scene, "lucidgames", _local)
@@ -87,6 +88,12 @@ def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_l
     # the two lane keepers predict it alike (its acceleration is 0): between them they win
     w = tc.mixture.weights("steady")
     assert w[HYPOTHESES.index(CONSTANT_VELOCITY)] + w[HYPOTHESES.index(FADING_ACCELERATION)] > 0.8
+    tc = TrackedCoordinator(scene, "lucidgames", _local)
+    for k in range(25):
+        t = k * DT
+        x = np.array([[30.0 * t, lane0, 0.0, 30.0], [15.0 + 24.0 * t - 0.4 * t * t, lane1, 0.0, 24.0 - 0.8 * t]])
+        tc.step(Observation("s", k, t, x, ids=("robot", "braking")))
+    assert tc.mixture.weights("braking")[HYPOTHESES.index(FADING_ACCELERATION)] > 0.8
 
     def drive(x0, theta, robot_speed, name):
         world = World(Scenario(name, scene.spec(2), x0, theta), 1)
@@ -100,7 +107,7 @@ def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_l
     gamma = scene.estimator.prior_gamma
     w = drive(np.array([[0.0, lane0, 0.0, 30.0], [20.0, lane1, 0.0, 22.0]]),
               np.array([[30.0, lane0, 1.0], [30.0, lane1, gamma]]), 30.0, "keen")
-    assert w[HYPOTHESES.index(FADING_ACCELERATION)] > 0.8
+    assert w[HYPOTHESES.index(GAME)] > 0.8
     w = drive(np.array([[0.0, lane0, 0.0, 26.0], [30.0, lane2, 0.0, 26.0]]),
               np.array([[26.0, lane0, 1.0], [26.0, lane1, gamma]]), 26.0, "changing")
     assert w[HYPOTHESES.index(GAME)] > 0.8
@@ -143,3 +150,17 @@ def test_the_tracked_acceleration_is_read_from_the_observed_speeds():
             np.testing.assert_allclose(lines["car"][:, 3], 20.0)
     v = lines["car"][:, 3]
     assert (v[1] - v[0]) / DT == pytest.approx(1.2 * np.exp(-0.5 * DT / FADE_S), rel=0.02)
+
+
+def test_the_observed_acceleration_is_the_least_squares_slope_of_the_last_window():
+    """Against numpy's polynomial fit of the samples in the window; a vehicle seen for less
+    than half the window, or twice, has none."""
+    from lucidgames.services.hypotheses import observed_acceleration
+
+    rng = np.random.default_rng(3)
+    t = DT * np.arange(15)
+    v = 20.0 + 0.7 * t + rng.normal(0.0, 0.2, t.size)
+    keep = t >= t[-1] - 1.2 - 1e-9
+    assert observed_acceleration(t, v, 1.2) == pytest.approx(np.polyfit(t[keep], v[keep], 1)[0], rel=1e-9)
+    assert observed_acceleration(t[:4], v[:4], 1.2) == 0.0  # 0.45 s seen
+    assert observed_acceleration(t[:2], v[:2], 0.1) == 0.0  # two samples

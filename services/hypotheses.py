@@ -108,11 +108,11 @@ class DriverMixture:
 def observed_acceleration(times: np.ndarray, speeds: np.ndarray, window_s: float) -> float:
     """A vehicle's acceleration [m/s^2]: the least-squares slope of its speeds [m/s] at times
     [s] over the last window_s (a fit over several samples, since a difference of two noisy
-    speeds is mostly noise); 0 with fewer than 3 samples or less than half the window."""
+    speeds is mostly noise); 0 with fewer than 3 samples."""
     t, v = np.asarray(times, float), np.asarray(speeds, float)
     keep = t >= t[-1] - window_s - 1e-9 if t.size else t.astype(bool)
     t, v = t[keep], v[keep]
-    if t.size < 3 or t[-1] - t[0] < 0.5 * window_s:
+    if t.size < 3:
         return 0.0
     dt = t - t.mean()
     return float(np.sum(dt * (v - v.mean())) / np.sum(dt * dt))

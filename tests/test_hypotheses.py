@@ -153,8 +153,8 @@ def test_the_tracked_acceleration_is_read_from_the_observed_speeds():
 
 
 def test_the_observed_acceleration_is_the_least_squares_slope_of_the_last_window():
-    """Against numpy's polynomial fit of the samples in the window; a vehicle seen for less
-    than half the window, or twice, has none."""
+    """Against numpy's polynomial fit of the samples in the window, from the third sample on;
+    a vehicle seen twice has none."""
     from lucidgames.services.hypotheses import observed_acceleration
 
     rng = np.random.default_rng(3)
@@ -162,5 +162,5 @@ def test_the_observed_acceleration_is_the_least_squares_slope_of_the_last_window
     v = 20.0 + 0.7 * t + rng.normal(0.0, 0.2, t.size)
     keep = t >= t[-1] - 1.2 - 1e-9
     assert observed_acceleration(t, v, 1.2) == pytest.approx(np.polyfit(t[keep], v[keep], 1)[0], rel=1e-9)
-    assert observed_acceleration(t[:4], v[:4], 1.2) == 0.0  # 0.45 s seen
-    assert observed_acceleration(t[:2], v[:2], 0.1) == 0.0  # two samples
+    assert observed_acceleration(t[:3], v[:3], 1.2) == pytest.approx(np.polyfit(t[:3], v[:3], 1)[0], rel=1e-9)
+    assert observed_acceleration(t[:2], v[:2], 1.2) == 0.0

@@ -54,9 +54,9 @@ class SceneConfig:
     # knots over which a start inside another car or past the road's edge must be undone
     # (GameSpec.recovery_knots): recorded traffic does not always keep to the modelled road
     recovery_knots: int = 0
-    # the other vehicles' published prediction: "mixture" (services.hypotheses: the game's and
-    # constant velocity's, weighted by how well each has predicted the vehicle), or "game" (the
-    # game's at the belief, the paper's); the mixture's default was measured on recorded traffic
+    # the other vehicles' published prediction: "mixture" (services.hypotheses: the game's,
+    # constant velocity's and a fading acceleration's, weighted by how well each has predicted
+    # the vehicle), or "game" (the game's at the belief, the paper's); measured on recorded traffic
     prediction: str = "mixture"
     # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2
     # keeps a car alongside in the next lane out of the interaction zone (measured, as above)

@@ -35,18 +35,18 @@ MIN_BUDGET_S = 1e-3  # [s] a game sent just before the deadline still gets this 
 
 @dataclass(frozen=True)
 class DispatchOptions:
-    # games in flight per worker: a worker iterates them together (workers.sqp.Lockstep) and
-    # takes the next one in as it answers one, instead of a round trip later
-    max_in_flight: int = 8
+    # games in flight per worker: a worker takes the next one in as it answers one, instead of a
+    # round trip later; more would tie games to a worker that the others could take sooner
+    max_in_flight: int = 4
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
     max_attempts: int = 8
     retry_pause_s: float = 0.01  # before attempt k+1: retry_pause_s * 2**(k-1), at most retry_pause_max_s
     retry_pause_max_s: float = 0.5
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
     suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
-    # copies of queued games to idle workers at the end of a batch: off, since a worker iterates
-    # its games together, none waits behind another, and a copy only doubles work in progress
-    backup_tail: bool = False
+    # copies of queued games to idle workers at the end of a batch: a game with a deadline's budget
+    # waits its turn at a worker (workers.sqp.Lockstep), and a copy brings it in sooner
+    backup_tail: bool = True
     # a worker whose answer failed its check (services.answers) gets no games for this long
     quarantine_s: float = 30.0
     check_answers: bool = True  # check every answer (services.answers) before it is used

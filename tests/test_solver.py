@@ -593,3 +593,64 @@ def test_games_linearised_together_are_each_linearised_alone():
         ev = potential.evaluate_many(pbs, Z)[i]
         assert ev.value == potential.evaluate(pb, Z[i]).value
         np.testing.assert_array_equal(ev.g, one.g)
+
+
+def test_games_that_differ_only_in_their_time_limits_are_linearised_together(monkeypatch):
+    """A deadline gives each game a budget of its own: they still share each round's
+    linearisation, and each stops at its own limit (a limit already spent ends a game at once,
+    with its start and the status time_limit)."""
+    import dataclasses as dc
+
+    games = _mixed_games()[:4]
+    passes = []
+    original = potential.linearise_many
+    monkeypatch.setattr(potential, "linearise_many", lambda pbs, *a: passes.append(len(pbs)) or original(pbs, *a))
+    pool, out = Lockstep(), {}
+    for k, (pb, ws, opts, wd) in enumerate(games):
+        pool.add(pb, ws, dc.replace(opts, time_limit_s=1e-9 if k == 0 else 5.0 + k), wd,
+                 lambda sol, k=k: out.__setitem__(k, sol))
+    while pool:
+        pool.round()
+    assert passes[0] == 4  # the first models of all four in one pass
+    assert out[0].status.value == "time_limit" and out[0].iterations == 0  # a cold start, spent
+    for k in range(1, 4):
+        alone = solve_game(*games[k])
+        assert out[k].status == alone.status and np.array_equal(out[k].U, alone.U)
+
+
+def test_with_a_limit_games_take_turns_in_the_order_they_came():
+    """Lockstep(limit=2) on four games: at most two iterate in a round, the first two added
+    end before the last two start, and every result is its solve alone."""
+    games = _mixed_games()[:4]
+    pool, order = Lockstep(limit=2), []
+    for k, g in enumerate(games):
+        pool.add(*g, lambda sol, k=k: order.append((k, sol)))
+    rounds = 0
+    while pool:
+        pool.round()
+        rounds += 1
+    ks = [k for k, _ in order]
+    assert sorted(ks) == [0, 1, 2, 3] and set(ks[:2]) == {0, 1}
+    for k, sol in order:
+        alone = solve_game(*games[k])
+        assert sol.iterations == alone.iterations and np.array_equal(sol.X, alone.X)
+    with pytest.raises(ValueError):
+        Lockstep(limit=0)
+
+
+def test_games_with_a_deadlines_budget_take_turns_one_at_a_time():
+    """Lockstep(limit=4, budgeted_limit=1): games sent with a budget (a deadline's) iterate one
+    at a time, in the order they came, while games without one share rounds."""
+    import dataclasses as dc
+
+    games = _mixed_games()[:3]
+    pool, order = Lockstep(limit=4, budgeted_limit=1), []
+    for k, (pb, ws, opts, wd) in enumerate(games):
+        pool.add(pb, ws, dc.replace(opts, time_limit_s=5.0), wd, lambda sol, k=k: order.append(k))
+    counts = []
+    while pool:
+        pool.round()
+        counts.append(len(pool))
+    assert order == [0, 1, 2]
+    # one game at a time: each round ends at most one, and the pool shrinks one by one
+    assert all(a - b in (0, 1) for a, b in zip([3] + counts, counts))

@@ -52,9 +52,9 @@ def test_batch_on_two_workers_equals_in_process():
 
 def test_with_backups_on_an_idle_worker_takes_a_copy_of_an_unanswered_game():
     """One long game and short ones on two workers, two in flight each, with the backup
-    option on (off by default, since a worker iterates its games together): the short ones
-    run out while the game sent beside the long one is unanswered, so the idle worker is sent
-    a copy; every game keeps its in-process answer and is counted once."""
+    option on: the short ones run out while the game sent beside the long one is unanswered,
+    so the idle worker is sent a copy (and with the option off, none); every game keeps its
+    in-process answer and is counted once."""
     ns, ep = unique_namespace(), free_endpoint()
     sc = make_scenario("overtaking", 4, 2)
     long = [GameJob("long", GameProblem(sc.spec, sc.x0, sc.theta))]  # cold: some 40 iterations
@@ -69,7 +69,11 @@ def test_with_backups_on_an_idle_worker_takes_a_copy_of_an_unanswered_game():
             rep = backing.solve(jobs)
         finally:
             backing.close()
-        rep_plain = d.solve(jobs)
+        plain = Dispatcher(s, ns, DispatchOptions(backup_tail=False, max_in_flight=2, games_per_request=1))
+        try:
+            rep_plain = plain.solve(jobs)
+        finally:
+            plain.close()
     assert rep.backups >= 1 and rep_plain.backups == 0
     assert rep.failed == 0 and set(rep.results) == {j.id for j in jobs}
     assert sum(rep.by_worker.values()) == len(jobs)

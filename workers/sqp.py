@@ -14,8 +14,9 @@ otherwise Clarabel solves it."""
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import clarabel
 import numpy as np
@@ -27,6 +28,7 @@ from lucidgames.protocol.game import GameProblem, check_trajectories
 from lucidgames.protocol.solution import GameSolution, SolverOptions, SolveStatus
 
 _QP_OK = {"Solved", "AlmostSolved"}
+_ANY_TIME = SolverOptions().time_limit_s  # the time limit in a Lockstep group's key
 _MAX_BACKOFF = 8  # iterations without the exact model after repeated failures of it
 _QP_TOL_MAX = 1e-4  # loosest QP tolerance of an adaptive solve
 
@@ -227,6 +229,8 @@ class _Entry:
 
     @property
     def stop_at(self) -> float:
+        # from its arrival: a budget is the sender's deadline, and a game that waited past it
+        # (a step that has moved on) ends at its first turn instead of taking one
         return self.started + self.sqp.options.time_limit_s
 
     def status(self) -> SolveStatus | None:
@@ -246,28 +250,51 @@ class Lockstep:
     requests that arrive while it solves, so that a slow game does not hold back the next
     ones. Every game's iterates, and so its solution, are those of its solve alone.
 
-    A game's `solve_time_s` is the wall time from when it was added to its end, the other
-    games' iterations in between included (what its answer took); its time limit runs from
-    when it was added too. When a round raises
-    (a solver bug), each game of that group goes to its `error` callback, or the exception
-    propagates if it has none."""
+    With `limit`, at most that many games iterate at once and the others wait their turn in the
+    order they came; a game with a budget (a time limit below the default: a deadline's) waits
+    until fewer than `budgeted_limit` iterate. Each round shares the time between the games in
+    it: without a deadline that costs nothing and saves the vectorised share, but with one for
+    all of them it brings every game to its end late, where turns bring most of them in early
+    (measured: 3 players at a 0.1 s deadline had 5-10 times the late games in shared rounds).
 
-    def __init__(self):
+    A game's `solve_time_s` is the wall time from when it was added to its end, its wait and
+    the other games' iterations in between included (what its answer took); its time limit runs
+    from when it was added too. When a round raises (a solver bug), each game of that group
+    goes to its `error` callback, or the exception propagates if it has none."""
+
+    def __init__(self, limit: int | None = None, budgeted_limit: int | None = None):
+        if any(n is not None and n < 1 for n in (limit, budgeted_limit)):
+            raise ValueError(f"Lockstep: limits must be at least 1, got {limit} and {budgeted_limit}")
+        self.limit, self.budgeted_limit = limit, budgeted_limit
         self._groups: dict = {}  # (stack key, options) -> games iterating
-        self._joining: dict = {}  # the same -> games added since the last round
+        self._joining: dict = {}  # the same -> games to join at the next round
+        self._waiting: deque = deque()  # (key, game) waiting for a turn
         self._n = 0
+        self._iterating = 0
 
     def __len__(self) -> int:
         return self._n
 
     def add(self, problem: GameProblem, warm_start, options: SolverOptions, warm_duals,
             done: Callable[[GameSolution], None], error: Callable[[Exception], None] | None = None) -> None:
-        """A game to iterate from the next round; ValueError for a warm start that does not fit."""
+        """A game to iterate from the next round it has a turn in; ValueError for a warm start
+        that does not fit."""
         entry = _Entry(_SQP(problem, options, warm_start, warm_duals), time.perf_counter(), done, error)
-        self._joining.setdefault((potential.stack_key(problem), options), []).append(entry)
+        # each game keeps its own time limit: games that differ only in theirs (a deadline's
+        # budgets, computed game by game) iterate together
+        key = (potential.stack_key(problem), replace(options, time_limit_s=_ANY_TIME))
+        self._waiting.append((key, entry))
         self._n += 1
 
     def round(self) -> None:
+        while self._waiting:
+            budgeted = self._waiting[0][1].sqp.options.time_limit_s < _ANY_TIME
+            cap = self.budgeted_limit if budgeted and self.budgeted_limit is not None else self.limit
+            if cap is not None and self._iterating >= cap:
+                break
+            key, entry = self._waiting.popleft()
+            self._joining.setdefault(key, []).append(entry)
+            self._iterating += 1
         for key in list(set(self._groups) | set(self._joining)):
             games, joining = self._groups.pop(key, []), self._joining.pop(key, [])
             group = games + joining
@@ -275,12 +302,14 @@ class Lockstep:
                 going = _round(games, joining)
             except Exception as exc:
                 self._n -= len(group)
+                self._iterating -= len(group)
                 if any(e.error is None for e in group):
                     raise
                 for e in group:
                     e.error(exc)
                 continue
             self._n -= len(group) - len(going)
+            self._iterating -= len(group) - len(going)
             if going:
                 self._groups[key] = going
 

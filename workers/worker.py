@@ -37,9 +37,12 @@ from .sqp import Lockstep, solve_game, solve_games
 
 
 MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.max_in_flight out
-# games iterated at once: a coordinator's requests to one worker (DispatchOptions.max_in_flight)
-# and some of another's; further requests wait in the inbox
+# games taken in: a coordinator's requests to one worker (DispatchOptions.max_in_flight) and some
+# of another's; further requests wait in the inbox
 MAX_SOLVING = 16
+# of them iterated at once (a request's worth), the others in turn; games with a deadline's
+# budget one at a time, since shared rounds would bring every one in late (workers.sqp.Lockstep)
+ITERATED = 4
 
 
 class _Inbox:
@@ -194,8 +197,9 @@ def _take(query, key: str, worker: str, pool: Lockstep, ready: set) -> None:
 def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
           stop: threading.Event | None = None, ready: threading.Event | None = None) -> None:
     """Serve solve requests until `stop` is set or the process is signalled. The games of the
-    requests taken are iterated together (`workers.sqp.Lockstep`), at most `MAX_SOLVING` of
-    them; a request that arrives meanwhile joins them at the next round."""
+    requests taken (at most `MAX_SOLVING`) are iterated together, `ITERATED` at a time, and one
+    at a time those with a deadline's budget (`workers.sqp.Lockstep`); a request that arrives
+    meanwhile joins them at the next round."""
     worker = keys.worker_id(worker or new_worker_id())
     stop = stop or threading.Event()
     with zenoh.open(config) as session:
@@ -206,7 +210,7 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()
-        pool, ready = Lockstep(), set()
+        pool, ready = Lockstep(ITERATED, budgeted_limit=1), set()
         try:
             while not stop.is_set():
                 while len(pool) < MAX_SOLVING:

@@ -9,10 +9,12 @@ network or a clock of its own, so every transition can be tested with made-up ev
 The policies, in the order `poll` applies them:
 - a game whose pause is over is queued again, at the front;
 - the queued games are shared out over the live workers, least loaded first, at most
-  `max_in_flight` in flight per worker and `games_per_request` in one request; a worker that
-  left a request unanswered is suspect for `suspect_s` and gets games only if no other can;
-- with `backup_tail`, once nothing is left to send, an idle worker gets a copy of a game still
-  queued behind another on a busy worker (a backup): the first answer counts;
+  `max_in_flight` in flight per worker (`max_in_flight_unhurried` without a deadline) and
+  `games_per_request` in one request; a worker that left a request unanswered is suspect for
+  `suspect_s` and gets games only if no other can;
+- with `backup_tail` (`backup_tail_unhurried` without a deadline), once nothing is left to
+  send, an idle worker gets a copy of a game still queued behind another on a busy worker (a
+  backup): the first answer counts;
 - a worker with games in flight that has answered nothing for `overdue_factor` times the games'
   expected time (measured online by the dispatcher; at least `overdue_floor_s`) is overdue: it is
   suspect and its open games are copied to the other workers, so a hung worker costs a few game
@@ -35,18 +37,22 @@ MIN_BUDGET_S = 1e-3  # [s] a game sent just before the deadline still gets this 
 
 @dataclass(frozen=True)
 class DispatchOptions:
-    # games in flight per worker: a worker takes the next one in as it answers one, instead of a
-    # round trip later; more would tie games to a worker that the others could take sooner
+    # games in flight per worker with a deadline: a worker takes the next one in as it answers
+    # one, instead of a round trip later; more would tie games to a worker that the others could
+    # take sooner. Without a deadline a worker iterates them together, and more are cheaper
     max_in_flight: int = 4
+    max_in_flight_unhurried: int = 8
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
     max_attempts: int = 8
     retry_pause_s: float = 0.01  # before attempt k+1: retry_pause_s * 2**(k-1), at most retry_pause_max_s
     retry_pause_max_s: float = 0.5
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
     suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
-    # copies of queued games to idle workers at the end of a batch: a game with a deadline's budget
-    # waits its turn at a worker (workers.sqp.Lockstep), and a copy brings it in sooner
+    # copies of queued games to idle workers at the end of a batch with a deadline: a game with a
+    # deadline's budget waits its turn at a worker (workers.sqp.Lockstep), and a copy brings it
+    # in sooner; without a deadline the games at a worker are in progress, and a copy doubles work
     backup_tail: bool = True
+    backup_tail_unhurried: bool = False
     # a worker whose answer failed its check (services.answers) gets no games for this long
     quarantine_s: float = 30.0
     check_answers: bool = True  # check every answer (services.answers) before it is used
@@ -59,7 +65,7 @@ class DispatchOptions:
     overdue_floor_s: float = 0.02  # and at least this long [s]
 
     def __post_init__(self):
-        if self.max_in_flight < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0 or self.games_per_request < 1:
+        if min(self.max_in_flight, self.max_in_flight_unhurried) < 1 or self.max_attempts < 1 or self.query_timeout_s <= 0 or self.games_per_request < 1:
             raise ValueError("DispatchOptions: max_in_flight, max_attempts, query_timeout_s and games_per_request "
                              "must be positive")
         if self.suspect_s < 0 or self.retry_pause_s < 0 or self.retry_pause_max_s < 0:
@@ -145,6 +151,9 @@ class Batch:
         self.redispatched = 0
         self.last_worker_seen = now
         self.expected_game_s = expected_game_s  # None: not known yet, nothing is overdue
+        hurried = deadline is not None
+        self.cap = options.max_in_flight if hurried else options.max_in_flight_unhurried  # per worker
+        self.backups = options.backup_tail if hurried else options.backup_tail_unhurried
         # worker -> when (monotonic [s]) it was found holding games past their expected time or
         # the deadline
         self.overdue: dict[str, float] = {}
@@ -165,7 +174,7 @@ class Batch:
         if live:
             self.last_worker_seen = now
         sends = self._copy_overdue(live, now, perf) + self._share_out(live, now, perf)
-        if self.options.backup_tail and live and not self.retry_at and all(g in self.results for g, _ in self.pending):
+        if self.backups and live and not self.retry_at and all(g in self.results for g, _ in self.pending):
             sends += self._backups(live, now, perf)
         if not live and now - self.last_worker_seen > self.options.no_worker_timeout_s:
             self._fail_unsent()
@@ -215,11 +224,11 @@ class Batch:
             # least loaded until its liveliness token goes: others first, for a while
             trusted = [w for w in live if self.suspect_until.get(w, 0.0) <= now] or self._least_suspect(live)
             wid = min(trusted, key=lambda w: load.get(w, 0))
-            free = opt.max_in_flight - load.get(wid, 0)
+            free = self.cap - load.get(wid, 0)
             if free <= 0:
                 break
             # the games left shared out over the workers with room, a request each
-            room = sum(1 for w in trusted if load.get(w, 0) < opt.max_in_flight)
+            room = sum(1 for w in trusted if load.get(w, 0) < self.cap)
             items = self._take(min(opt.games_per_request, free, -(-len(self.pending) // room)))
             if not items:
                 break
@@ -271,11 +280,11 @@ class Batch:
             self.overdue.setdefault(req.worker, now)
             self.suspect_until[req.worker] = max(self.suspect_until.get(req.worker, 0.0), now + opt.suspect_s)
             others = [w for w in live if w != req.worker and self.suspect_until.get(w, 0.0) <= now
-                      and self.load.get(w, 0) < opt.max_in_flight]
+                      and self.load.get(w, 0) < self.cap]
             if not others:
                 continue
             target = min(others, key=lambda w: self.load.get(w, 0))
-            items = todo[:min(opt.max_in_flight - self.load.get(target, 0), opt.games_per_request)]
+            items = todo[:min(self.cap - self.load.get(target, 0), opt.games_per_request)]
             self.copied.update(g for g, _ in items)
             sends.append(self._send(target, items, now, perf))
         return sends

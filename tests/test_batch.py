@@ -84,7 +84,7 @@ def test_a_refused_request_of_several_is_sent_again_game_by_game_and_only_the_ba
 
 
 def test_an_idle_worker_gets_a_copy_of_the_last_game_queued_on_a_busy_one_and_the_first_answer_counts():
-    b = Batch(_jobs(3), DispatchOptions(games_per_request=4, backup_tail=True), "b", now=0.0)
+    b = Batch(_jobs(3), DispatchOptions(games_per_request=4, backup_tail_unhurried=True), "b", now=0.0)
     (s,) = b.poll(["w1"], 0.0, 0.0)  # all three on the only worker
     (backup,) = b.poll(["w1", "w2"], 0.0, 0.0)
     assert backup.worker == "w2" and _ids(backup) == ["g2"]

@@ -63,13 +63,14 @@ def test_with_backups_on_an_idle_worker_takes_a_copy_of_an_unanswered_game():
     with host_session(ep) as s, workers(2, ns, ep), Dispatcher(s, ns) as d:
         assert d.wait_for_workers(2, 30.0)
         d.solve(_jobs(2), batch="warmup")  # imports and workspaces, so timing is the games'
-        backing = Dispatcher(s, ns, DispatchOptions(backup_tail=True, max_in_flight=2, games_per_request=1))
+        backing = Dispatcher(s, ns, DispatchOptions(backup_tail_unhurried=True, max_in_flight_unhurried=2,
+                                                    games_per_request=1))
         try:
             assert backing.wait_for_workers(2, 30.0)
             rep = backing.solve(jobs)
         finally:
             backing.close()
-        plain = Dispatcher(s, ns, DispatchOptions(backup_tail=False, max_in_flight=2, games_per_request=1))
+        plain = Dispatcher(s, ns, DispatchOptions(max_in_flight_unhurried=2, games_per_request=1))
         try:
             rep_plain = plain.solve(jobs)
         finally:
@@ -374,8 +375,8 @@ def test_a_refused_request_of_several_games_fails_only_the_game_refused_alone():
 def test_dispatch_options_refuse_what_cannot_work():
     import pytest
 
-    for bad in (dict(games_per_request=0), dict(max_in_flight=0), dict(max_attempts=0), dict(query_timeout_s=0.0),
-                dict(suspect_s=-1.0)):
+    for bad in (dict(games_per_request=0), dict(max_in_flight=0), dict(max_in_flight_unhurried=0), dict(max_attempts=0),
+                dict(query_timeout_s=0.0), dict(suspect_s=-1.0)):
         with pytest.raises(ValueError, match="DispatchOptions"):
             DispatchOptions(**bad)
 

@@ -40,9 +40,10 @@ MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.
 # games taken in: a coordinator's requests to one worker (DispatchOptions.max_in_flight) and some
 # of another's; further requests wait in the inbox
 MAX_SOLVING = 16
-# of them iterated at once (a request's worth), the others in turn; games with a deadline's
-# budget one at a time, since shared rounds would bring every one in late (workers.sqp.Lockstep)
-ITERATED = 4
+# of them iterated at once (a coordinator's without a deadline: DispatchOptions
+# .max_in_flight_unhurried), the others in turn; games with a deadline's budget one at a time,
+# since shared rounds would bring every one in late (workers.sqp.Lockstep)
+ITERATED = 8
 
 
 class _Inbox:

@@ -254,8 +254,7 @@ class Lockstep:
     order they came; a game with a budget (a time limit below the default: a deadline's) waits
     until fewer than `budgeted_limit` iterate. Each round shares the time between the games in
     it: without a deadline that costs nothing and saves the vectorised share, but with one for
-    all of them it brings every game to its end late, where turns bring most of them in early
-    (measured: 3 players at a 0.1 s deadline had 5-10 times the late games in shared rounds).
+    all of them it brings every game to its end late, where turns bring most of them in early.
 
     A game's `solve_time_s` is the wall time from when it was added to its end, its wait and
     the other games' iterations in between included (what its answer took); its time limit runs
@@ -267,13 +266,10 @@ class Lockstep:
             raise ValueError(f"Lockstep: limits must be at least 1, got {limit} and {budgeted_limit}")
         self.limit, self.budgeted_limit = limit, budgeted_limit
         self._groups: dict = {}  # (stack key, options) -> games iterating
-        self._joining: dict = {}  # the same -> games to join at the next round
         self._waiting: deque = deque()  # (key, game) waiting for a turn
-        self._n = 0
-        self._iterating = 0
 
     def __len__(self) -> int:
-        return self._n
+        return len(self._waiting) + sum(map(len, self._groups.values()))
 
     def add(self, problem: GameProblem, warm_start, options: SolverOptions, warm_duals,
             done: Callable[[GameSolution], None], error: Callable[[Exception], None] | None = None) -> None:
@@ -284,32 +280,28 @@ class Lockstep:
         # budgets, computed game by game) iterate together
         key = (potential.stack_key(problem), replace(options, time_limit_s=_ANY_TIME))
         self._waiting.append((key, entry))
-        self._n += 1
 
     def round(self) -> None:
+        iterating, joining = sum(map(len, self._groups.values())), {}
         while self._waiting:
             budgeted = self._waiting[0][1].sqp.options.time_limit_s < _ANY_TIME
             cap = self.budgeted_limit if budgeted and self.budgeted_limit is not None else self.limit
-            if cap is not None and self._iterating >= cap:
+            if cap is not None and iterating >= cap:
                 break
             key, entry = self._waiting.popleft()
-            self._joining.setdefault(key, []).append(entry)
-            self._iterating += 1
-        for key in list(set(self._groups) | set(self._joining)):
-            games, joining = self._groups.pop(key, []), self._joining.pop(key, [])
-            group = games + joining
+            joining.setdefault(key, []).append(entry)
+            iterating += 1
+        for key in list(set(self._groups) | set(joining)):
+            games, new = self._groups.pop(key, []), joining.get(key, [])
+            group = games + new
             try:
-                going = _round(games, joining)
+                going = _round(games, new)
             except Exception as exc:
-                self._n -= len(group)
-                self._iterating -= len(group)
                 if any(e.error is None for e in group):
                     raise
                 for e in group:
                     e.error(exc)
                 continue
-            self._n -= len(group) - len(going)
-            self._iterating -= len(group) - len(going)
             if going:
                 self._groups[key] = going
 

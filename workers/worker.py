@@ -33,16 +33,13 @@ from lucidgames.protocol.messages import (BUSY_PREFIX, REFUSAL_PREFIX, GameResul
                                           encode_solve_reply, oversized_request)
 from lucidgames.protocol.session import direct_callback
 
-from .sqp import Lockstep, solve_game, solve_games
+from .sqp import Lockstep, solve_game
 
 
 MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.max_in_flight out
-# games taken in: a coordinator's requests to one worker (DispatchOptions.max_in_flight) and some
-# of another's; further requests wait in the inbox
-MAX_SOLVING = 16
-# of them iterated at once (a coordinator's without a deadline: DispatchOptions
-# .max_in_flight_unhurried), the others in turn; games with a deadline's budget one at a time,
-# since shared rounds would bring every one in late (workers.sqp.Lockstep)
+MAX_SOLVING = 16  # games taken in; further requests wait in the inbox
+# of them iterated at once (DispatchOptions.max_in_flight_unhurried); a deadline's games take
+# turns one at a time (workers.sqp.Lockstep says why)
 ITERATED = 8
 
 
@@ -112,30 +109,30 @@ def _read_request(payload: bytes):
     return req, None
 
 
+def _add(req, pool: Lockstep, answer: Callable[[GameResult], None]) -> None:
+    """A request's games into the pool, each answered through `answer` as it ends. A game whose
+    group fails in a round (a solver bug) is solved again alone, and one whose warm start does
+    not fit is answered with its error, so that each gets its own answer and the others theirs."""
+    for job in req.games:
+        try:
+            pool.add(job.problem, job.warm_start, job.options, job.warm_duals,
+                     done=lambda sol, job=job: answer(GameResult.from_solution(job.id, sol)),
+                     error=lambda exc, job=job: answer(_solve(job)))
+        except Exception as exc:
+            answer(GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}"))
+
+
 def answer_request(payload: bytes, worker: str, send: Callable[[bytes], None]) -> str | None:
-    """Decode a request and `send` one reply per game as each is solved (the dispatcher
-    hears of each game as early as it can); the refusal's text, before anything is sent, for a
-    request that `_read_request` refuses. The request's games alone, in lock-step (`serve`
-    also lets the next requests join them)."""
+    """Decode a request and `send` one reply per game as each is solved; the refusal's text,
+    before anything is sent, for a request that `_read_request` refuses. The request's games
+    alone, in lock-step (`serve` also lets the next requests join them)."""
     req, err = _read_request(payload)
     if err is not None:
         return err
-    sent: set[int] = set()
-
-    def solved(i: int, solution) -> None:
-        sent.add(i)
-        send(encode_solve_reply(SolveReply(req.batch, worker, (GameResult.from_solution(req.games[i].id, solution),))))
-
-    jobs = req.games
-    try:
-        solve_games([j.problem for j in jobs], [j.warm_start for j in jobs], [j.options for j in jobs],
-                    [j.warm_duals for j in jobs], on_solved=solved)
-    except Exception:
-        # one bad game (a warm start of the wrong shape, a solver bug) must not cost the others
-        # their answers: those not yet answered are solved one by one, each with its own error
-        for i, job in enumerate(jobs):
-            if i not in sent:
-                send(encode_solve_reply(SolveReply(req.batch, worker, (_solve(job),))))
+    pool = Lockstep()
+    _add(req, pool, lambda result: send(encode_solve_reply(SolveReply(req.batch, worker, (result,)))))
+    while pool:
+        pool.round()
     return None
 
 
@@ -143,15 +140,15 @@ class _Request:
     """A query being answered: the games that end in one round in one reply, sent after the
     round (`flush`), and the query finalised after the last (the dispatcher's get ends there)."""
 
-    def __init__(self, query, key: str, batch: str, worker: str, games: int, ready: set):
+    def __init__(self, query, key: str, batch: str, worker: str, games: int, answered: set):
         self.query, self.key, self.batch, self.worker, self.left = query, key, batch, worker, games
-        self.ready, self.results = ready, []
+        self.answered, self.results = answered, []
         if games == 0:
             query.drop()
 
     def answer(self, result: GameResult) -> None:
         self.results.append(result)
-        self.ready.add(self)
+        self.answered.add(self)
 
     def flush(self) -> None:
         results, self.results = tuple(self.results), []
@@ -168,9 +165,9 @@ class _Request:
                 self.query.drop()
 
 
-def _take(query, key: str, worker: str, pool: Lockstep, ready: set) -> None:
-    """A query's games into the pool, or its refusal sent; the answers of games that could not
-    be added wait in `ready` with the others."""
+def _take(query, key: str, worker: str, pool: Lockstep, answered: set) -> None:
+    """A query's games into the pool, or its refusal sent; the requests with answers to send
+    go into `answered`."""
     try:
         req, err = _read_request(query.payload.to_bytes() if query.payload is not None else b"")
     except Exception as exc:
@@ -183,16 +180,7 @@ def _take(query, key: str, worker: str, pool: Lockstep, ready: set) -> None:
         finally:
             query.drop()
         return
-    r = _Request(query, key, req.batch, worker, len(req.games), ready)
-    for job in req.games:
-        try:
-            # a game whose group fails in a round (a solver bug) is solved again alone, so that
-            # it gets its own answer or error and the others theirs
-            pool.add(job.problem, job.warm_start, job.options, job.warm_duals,
-                     done=lambda sol, job=job: r.answer(GameResult.from_solution(job.id, sol)),
-                     error=lambda exc, job=job: r.answer(_solve(job)))
-        except Exception as exc:  # a warm start that does not fit its game
-            r.answer(GameResult(job.id, "error", error=f"{type(exc).__name__}: {exc}"))
+    _add(req, pool, _Request(query, key, req.batch, worker, len(req.games), answered).answer)
 
 
 def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
@@ -211,19 +199,19 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()
-        pool, ready = Lockstep(ITERATED, budgeted_limit=1), set()
+        pool, answered = Lockstep(ITERATED, budgeted_limit=1), set()
         try:
             while not stop.is_set():
                 while len(pool) < MAX_SOLVING:
                     try:
-                        query = inbox.get(timeout=0.0 if pool or ready else 0.2)
+                        query = inbox.get(timeout=0.0 if pool or answered else 0.2)
                     except queue.Empty:
                         break
-                    _take(query, key, worker, pool, ready)
+                    _take(query, key, worker, pool, answered)
                 if pool:
                     pool.round()
-                while ready:
-                    ready.pop().flush()
+                while answered:
+                    answered.pop().flush()
         finally:
             token.undeclare()
             queryable.undeclare()

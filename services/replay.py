@@ -17,11 +17,10 @@ from lucidgames.protocol.messages import Observation
 from .episode import Infrastructure, run_lockstep
 from lucidgames.protocol.game import Bounds
 
-from .planner import constant_velocity_predictions, fading_acceleration_predictions
+from .planner import constant_velocity_predictions
 from .replay_log import Recording, log_files, read_log, record
 from .scene import SceneConfig, load_scene
-from .hypotheses import observed_acceleration
-from .tracking import ACCEL_WINDOW_S, FADE_S, TrackedCoordinator
+from .tracking import ACCEL_WINDOW_S, TrackedCoordinator, fading_lines
 
 
 class LogWorld:
@@ -120,14 +119,10 @@ def score(rec: Recording, outputs: list, n_knots: int, dt: float, bounds: Bounds
 
 
 def _fading_line(rec: Recording, k: int, vid: str, window: int, n_knots: int, dt: float, b: Bounds) -> np.ndarray:
-    """The fading-acceleration lane keeper's positions (N-1, 2) at knots 1..N-1 from step k, its
-    acceleration read as the tracked coordinator reads it (its speeds over the last `window`
-    steps it was seen)."""
-    now = rec.state(k, vid)
+    """The fading-acceleration lane keeper's positions (N-1, 2) at knots 1..N-1 from step k, as
+    the tracked coordinator predicts them from the speeds it has seen over the last `window` steps."""
     seen = [(rec.t[j], rec.state(j, vid)[3]) for j in range(max(0, k - window), k + 1) if rec.state(j, vid) is not None]
-    ts, vs = zip(*seen)
-    accel = float(np.clip(observed_acceleration(np.array(ts), np.array(vs), ACCEL_WINDOW_S), b.accel_min, b.accel_max))
-    return fading_acceleration_predictions(now[None], np.array([accel]), n_knots, dt, FADE_S, b.speed_max)[0, 1:, :2]
+    return fading_lines(rec.state(k, vid)[None], [seen], b, n_knots, dt)[0, 1:, :2]
 
 
 def _nearest_other(rec: Recording, k: int, vid: str) -> float:

@@ -19,6 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from lucidgames.protocol.game import Bounds
 from lucidgames.protocol.messages import Observation
 
 from .coordinator import BatchSolver, CoordinatorCore, StepOutput, check_advance, implausible
@@ -55,6 +56,7 @@ class TrackedCoordinator:
         self.prev_step, self.prev_t = -1, None
         self.robot_theta: np.ndarray | None = None
         self.mixture = DriverMixture(scene.dt) if scene.prediction == "mixture" else None
+        self.bounds = scene.spec(1).bounds
 
     def fresh(self) -> "TrackedCoordinator":
         return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s)
@@ -116,20 +118,15 @@ class TrackedCoordinator:
         return out
 
     def _fading(self, x: dict, t: float) -> dict[str, np.ndarray]:
-        """Every plausible vehicle predicted with its acceleration fading (N, 4), by id; the
-        acceleration from its speeds over the last ACCEL_WINDOW_S (0 for a vehicle just seen)."""
+        """Every plausible vehicle predicted with its acceleration fading (N, 4), by id."""
         ids = list(x)
-        b = self.scene.spec(1).bounds
-        accel = np.zeros(len(ids))
-        for i, vid in enumerate(ids):
-            hist = self.speeds.setdefault(vid, deque(maxlen=32))
+        for vid in ids:
+            hist = self.speeds.setdefault(vid, deque())
             while hist and t - hist[0][0] > ACCEL_WINDOW_S + 1e-9:
                 hist.popleft()
             hist.append((t, float(x[vid][3])))
-            ts, vs = zip(*hist)
-            accel[i] = np.clip(observed_acceleration(np.array(ts), np.array(vs), ACCEL_WINDOW_S), b.accel_min, b.accel_max)
         states = np.array([x[v] for v in ids]).reshape(-1, 4)
-        X = fading_acceleration_predictions(states, accel, self.scene.n_knots, self.scene.dt, FADE_S, b.speed_max)
+        X = fading_lines(states, [self.speeds[v] for v in ids], self.bounds, self.scene.n_knots, self.scene.dt)
         return dict(zip(ids, X))
 
     def _straight(self, x: dict) -> dict[str, np.ndarray]:
@@ -228,6 +225,17 @@ class TrackedCoordinator:
         for k, vid in enumerate(ids):
             cov[3 * k: 3 * k + 3, 3 * k: 3 * k + 3] = self.store[vid][1]
         return ids, names, mean, cov
+
+
+def fading_lines(states: np.ndarray, speeds: list, bounds: Bounds, n_knots: int, dt: float) -> np.ndarray:
+    """The fading-acceleration lane keeper's predictions (A, N, 4) of vehicles at states (A, 4),
+    each one's acceleration read from its recent (t [s], speed [m/s]) samples in `speeds` (A
+    sequences, the last at the state; 0 for a vehicle just seen)."""
+    accel = np.zeros(len(speeds))
+    for i, samples in enumerate(speeds):
+        ts, vs = (np.array(a, float) for a in zip(*samples))
+        accel[i] = np.clip(observed_acceleration(ts, vs, ACCEL_WINDOW_S), bounds.accel_min, bounds.accel_max)
+    return fading_acceleration_predictions(states, accel, n_knots, dt, FADE_S, bounds.speed_max)
 
 
 def sigma_mean_prediction(out: StepOutput, x: np.ndarray) -> np.ndarray:

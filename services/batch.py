@@ -37,9 +37,8 @@ MIN_BUDGET_S = 1e-3  # [s] a game sent just before the deadline still gets this 
 
 @dataclass(frozen=True)
 class DispatchOptions:
-    # games in flight per worker with a deadline: a worker takes the next one in as it answers
-    # one, instead of a round trip later; more would tie games to a worker that the others could
-    # take sooner. Without a deadline a worker iterates them together, and more are cheaper
+    # games in flight per worker: with a deadline few, so that a late worker's games can go to
+    # another; without one more, since a worker iterates them together
     max_in_flight: int = 4
     max_in_flight_unhurried: int = 8
     query_timeout_s: float = 10.0  # a get with no reply by then is re-dispatched
@@ -48,9 +47,8 @@ class DispatchOptions:
     retry_pause_max_s: float = 0.5
     no_worker_timeout_s: float = 30.0  # fail the remaining games when no worker shows up for this long
     suspect_s: float = 1.0  # a worker that left a get unanswered gets new games only if no other can
-    # copies of queued games to idle workers at the end of a batch with a deadline: a game with a
-    # deadline's budget waits its turn at a worker (workers.sqp.Lockstep), and a copy brings it
-    # in sooner; without a deadline the games at a worker are in progress, and a copy doubles work
+    # copies of queued games to idle workers at a batch's end: with a deadline a game waits its
+    # turn at a worker, without one it is in progress there and a copy only doubles work
     backup_tail: bool = True
     backup_tail_unhurried: bool = False
     # a worker whose answer failed its check (services.answers) gets no games for this long

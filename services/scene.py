@@ -61,9 +61,8 @@ class SceneConfig:
     # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2
     # keeps a car alongside in the next lane out of the interaction zone (measured, as above)
     lateral_scale: float = 2.0
-    # the game's prediction of the others: "mean" (the game at the belief mean from the current
-    # state, the paper's) or "sigma-mean" (the UKF-weighted mean of the sigma points' games, as
-    # solved for the last measurement update, moved to start at the current positions)
+    # the game's prediction of the others: "mean" (at the belief mean, the paper's) or
+    # "sigma-mean" (tracking.sigma_mean_prediction)
     game_prediction: str = "mean"
 
     def spec(self, players: int | None = None) -> GameSpec:

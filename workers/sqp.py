@@ -418,7 +418,7 @@ class _SQP:
         self.iterations = self.qp_iterations = self.active_set_steps = 0
         self.use_exact = warm_start is not None
         self.skip, self.backoff_len = 0, 1
-        # the model at the iterate, set by the driver (`_lockstep`), which linearises games together
+        # the model at the iterate, set by `Lockstep`, which linearises its games together
         self.lin: potential.Linearisation | None = None
         self.kkt = (np.inf, np.inf, np.inf)
         self.best_kkt = np.inf

@@ -221,8 +221,12 @@ class GameJob:
 
 @dataclass(frozen=True)
 class SolveRequest:
+    """A request's games; an urgent one is served before the worker's other games (a plan the
+    robot waits for, among the estimator's games)."""
+
     batch: str
     games: tuple[GameJob, ...]
+    urgent: bool = False
 
 
 def job_to_wire(job: GameJob) -> dict:
@@ -240,8 +244,11 @@ def job_to_wire(job: GameJob) -> dict:
 
 
 def encode_solve_request(req: SolveRequest) -> bytes:
-    return pack({"v": PROTOCOL_VERSION, "kind": "solve_request", "batch": req.batch,
-                 "games": [job_to_wire(g) for g in req.games]})
+    msg = {"v": PROTOCOL_VERSION, "kind": "solve_request", "batch": req.batch,
+           "games": [job_to_wire(g) for g in req.games]}
+    if req.urgent:  # absent means not urgent: a worker that does not know the field ignores it
+        msg["urgent"] = True
+    return pack(msg)
 
 
 def _job_from_wire(g, i: int) -> GameJob:
@@ -320,11 +327,14 @@ def decode_solve_request(data: bytes) -> SolveRequest:
         raise DecodeError("solve_request.games: empty")
     if len(games) > LIMITS.max_games:
         raise DecodeError(f"solve_request.games: {len(games)} games, more than {LIMITS.max_games} in one request")
+    urgent = msg.get("urgent", False)
+    if type(urgent) is not bool:
+        raise DecodeError(f"solve_request.urgent: expected true or false, got {urgent!r}")
     jobs = tuple(_job_from_wire(g, i) for i, g in enumerate(games))
     ids = [j.id for j in jobs]
     if len(set(ids)) != len(ids):
         raise DecodeError("solve_request.games: duplicate game ids")
-    return SolveRequest(batch, jobs)
+    return SolveRequest(batch, jobs, urgent)
 
 
 @dataclass(frozen=True)
@@ -510,6 +520,7 @@ class StepStatus:
     late: int = 0  # of this step's games, those that missed its deadline (among the failed)
     in_game: tuple[str, ...] = ()  # tracked vehicles' ids in the game, the robot first
     out_of_game: tuple[tuple[str, str], ...] = ()  # (id, why) of the others, predicted at constant velocity
+    control_latency_s: float = 0.0  # from the observation's arrival to the control's publication
 
 
 def status_map(s: StepStatus) -> dict:

@@ -1,7 +1,9 @@
 """`lucidgames bench step`: per-step time of estimator + planner in the closed loop (the
-paper's timing table), on the ramp-merging scenario; with `--deadline` the share of steps that
-published their control in time, and with `--fault` the same episodes with a fault of
-`services.faults` beside clean ones, to compare what they estimated."""
+paper's timing table), on the ramp-merging scenario, and the latency from each observation to
+its control; with `--deadline` the share of steps that published their control in time, with
+`--fault` the same episodes with a fault of `services.faults` beside clean ones, to compare
+what they estimated, and with `--realtime` a world that observes at its own period instead of
+waiting for each control."""
 
 from __future__ import annotations
 
@@ -40,6 +42,9 @@ def _episode(cfg: EpisodeConfig, fault: str, progress_factory=None):
 
 def _stats(eps, deadline_s: float | None) -> dict:
     t = np.array([o.step_time_s for ep in eps for o in ep.outputs[1:]])  # step 0 has no estimator update
+    # from the observation's arrival to the control: the step's own time, less the update
+    # after the control and plus any wait behind the step before
+    c = np.array([o.control_latency_s for ep in eps for o in ep.outputs[1:]])
     pred = [r["prediction_error_m"] for ep in eps for r in ep.rows if r["prediction_error_m"] is not None]
     final = {k: float(np.mean([ep.summary["final_rel_error"][k] for ep in eps]))
              for k in ("speed", "lane", "aggressiveness")}
@@ -48,19 +53,22 @@ def _stats(eps, deadline_s: float | None) -> dict:
            # the tail is what a robot feels
            "step_p50_ms": 1e3 * float(np.percentile(t, 50)), "step_p95_ms": 1e3 * float(np.percentile(t, 95)),
            "step_p99_ms": 1e3 * float(np.percentile(t, 99)), "step_max_ms": 1e3 * float(t.max()),
+           "control_p50_ms": 1e3 * float(np.percentile(c, 50)), "control_p95_ms": 1e3 * float(np.percentile(c, 95)),
+           "control_p99_ms": 1e3 * float(np.percentile(c, 99)), "control_max_ms": 1e3 * float(c.max()),
            "hz": float(1.0 / t.mean()), "prediction_error_m": float(np.mean(pred)), "final_rel_error": final,
            "missed_controls": int(sum(ep.summary["missed_controls"] for ep in eps)),
            "late_games": int(sum(ep.summary["late_games"] for ep in eps)),
            "rejected_answers": int(sum(ep.summary["rejected_answers"] for ep in eps)),
            "failed_games": int(sum(ep.summary["failed"] for ep in eps))}
     if deadline_s is not None:
-        out["deadline_met"] = float(np.mean(t <= deadline_s))
+        out["deadline_met"] = float(np.mean(c <= deadline_s))
     return out
 
 
 def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds: int = 4,
                method: str = "lucidgames", scenario: str = "merging", progress_factory=None,
-               deadline_s: float | None = None, fault: str = "none") -> dict:
+               deadline_s: float | None = None, fault: str = "none", realtime: bool = False,
+               pipeline: bool = True) -> dict:
     if fault not in FAULTS:
         raise ValueError(f"bench step: --fault one of {FAULTS}")
     if fault == "hang-worker" and workers < 2:
@@ -73,10 +81,10 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
             for seed in range(seeds):
                 cfg = EpisodeConfig(scenario=scenario, players=M, method=method, seed=seed, duration_s=duration_s,
                                     workers=workers, namespace=f"lucidbench{uuid.uuid4().hex[:8]}",
-                                    listen=(LISTEN,), deadline_s=deadline_s)
+                                    listen=(LISTEN,), deadline_s=deadline_s, realtime=realtime, pipeline=pipeline)
                 eps.append(_episode(cfg, run, progress_factory))
             entry = {"players": M, "workers": workers, "scenario": scenario, "method": method, "fault": run,
-                     "deadline_s": deadline_s, **_stats(eps, deadline_s)}
+                     "deadline_s": deadline_s, "realtime": realtime, "pipeline": pipeline, **_stats(eps, deadline_s)}
             if run != "none":
                 clean = results[-1]
                 entry["prediction_error_vs_clean"] = entry["prediction_error_m"] / clean["prediction_error_m"]

@@ -56,7 +56,7 @@ def cmd_bench(a) -> int:
 
         fault = "hang-worker" if a.hang_worker else a.fault
         out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, deadline_s=a.deadline or None,
-                         fault=fault)
+                         fault=fault, realtime=a.realtime, pipeline=not a.no_pipeline)
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
     from .machine import describe
@@ -140,7 +140,8 @@ def cmd_run(a) -> int:
     namespace(a.namespace)
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
                         tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file,
-                        deadline_s=a.deadline or None, secure=a.secure)
+                        deadline_s=a.deadline or None, secure=a.secure, realtime=a.realtime,
+                        pipeline=not a.no_pipeline)
     live = LiveTrace(a.trace) if a.trace else None
     try:
         ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"),
@@ -183,7 +184,7 @@ def cmd_coordinator(a) -> int:
         else:
             sc = make_scenario(a.scenario, a.players, a.seed)
             core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta,
-                                   deadline_s=a.deadline or None)
+                                   deadline_s=a.deadline or None, pipeline=not a.no_pipeline)
         service = CoordinatorService(session, a.namespace, a.scene, core,
                                      on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True))
         stop = threading.Event()
@@ -388,6 +389,7 @@ def _service_parsers(sub) -> None:
     r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
     r.add_argument("--deadline", type=float, default=0.0,
                    help="[s] a control by then each step (default 0: none, the simulator waits in lock-step)")
+    _timing_args(r)
     _world_arg(r)
     add_connection_args(r)
     r.set_defaults(func=cmd_run)
@@ -396,6 +398,7 @@ def _service_parsers(sub) -> None:
     _scenario_args(c, method=True)
     # a robot needs a control every period, whatever the pool does: the 0.15 s knots less a margin
     c.add_argument("--deadline", type=float, default=0.13, help="[s] a control by then each step (0: none)")
+    c.add_argument("--no-pipeline", action="store_true", help=_NO_PIPELINE)
     add_connection_args(c)
     c.set_defaults(func=cmd_coordinator)
 
@@ -497,7 +500,19 @@ def _study_parsers(sub) -> None:
     b.add_argument("--fault", choices=FAULTS, default="none",
                    help="bench step: a fault from a third of each episode on, beside clean episodes")
     b.add_argument("--hang-worker", action="store_true", help="bench step: --fault hang-worker (one worker SIGSTOPped)")
+    _timing_args(b)
     b.set_defaults(func=cmd_bench)
+
+
+_NO_PIPELINE = ("solve each step's estimator games after its observation, with the plan, instead of "
+                "ahead, from the step before (the control then waits for the update)")
+
+
+def _timing_args(p) -> None:
+    p.add_argument("--realtime", action="store_true",
+                   help="the simulated world observes every knot (0.15 s) of wall time, as a sensor does, "
+                        "instead of waiting for each control")
+    p.add_argument("--no-pipeline", action="store_true", help=_NO_PIPELINE)
 
 
 def _terminate(signum, frame):

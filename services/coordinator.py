@@ -23,6 +23,7 @@ from .batch import MIN_BUDGET_S
 from .dispatch import BatchReport, merge_reports
 from .estimator import Belief, EstimatorOptions, Estimator, SigmaBatch
 from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned
+from .pending import PendingBatch
 from .planner import Ellipses, plan_constant_velocity
 
 METHODS = tuple(_STRATEGIES)
@@ -87,6 +88,7 @@ class StepOutput:
     # HYPOTHESES behind each row of `prediction` (the robot's row NaN)
     weights: np.ndarray | None = None
     sigma_weights: np.ndarray | None = None  # (S,) the UKF mean weights of sigma_trajectories
+    control_latency_s: float = 0.0  # [s] from the observation's arrival to the control
 
 
 def _stopped_in_time(r) -> bool:
@@ -101,7 +103,7 @@ class CoordinatorCore:
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
                  solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS,
                  reselect_steps: int = RESELECT_STEPS, initial: Initial | None = None,
-                 deadline_s: float | None = None):
+                 deadline_s: float | None = None, pipeline: bool = False):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -111,7 +113,7 @@ class CoordinatorCore:
                 raise ValueError(f"{name}: need an integer >= 0, got {v!r}")
         self._args = dict(spec=spec, robot_theta=robot_theta, method=method, solve_batch=solve_batch,
                           theta_true=theta_true, estimator=estimator, solver=solver, stuck_steps=stuck_steps,
-                          reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s)
+                          reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline)
         self.spec, self.method, self.solve_batch, self.solver = spec, method, solve_batch, solver
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
@@ -134,6 +136,11 @@ class CoordinatorCore:
         self.deadline_s = deadline_s
         self._step_deadline: float | None = None  # monotonic [s] by which this step's games must be in
         self._plan_deadline: float | None = None  # and by which its local plan solves must end
+        # the next step's sigma-point games solved ahead (services.pending), with a solve_batch
+        # that may be called from two threads at once (a dispatcher)
+        self.pipeline = bool(pipeline)
+        self._pending: PendingBatch | None = None
+        self._last_gap = 1.0  # knots between the last two observations: the next gap expected
 
     @property
     def estimates(self) -> bool:
@@ -171,13 +178,26 @@ class CoordinatorCore:
                   cold: tuple[GameJob, ...] = ()) -> BatchReport:
         """Solve a sigma-point batch with `extra` and `cold` games riding along, and keep each
         sigma game's solution, shifted, as the next step's warm start."""
+        rep, warm = self.solve_sigma(b, extra, shift, cold, self._step_deadline)
+        self.keep_warm(b, warm)
+        return rep
+
+    def keep_warm(self, b: SigmaBatch, warm: list) -> None:
+        self.sigma_warm = warm
+        self.sigma_points = b.sigma.points
+
+    def solve_sigma(self, b: SigmaBatch, extra: tuple[GameJob, ...] = (), shift: int | None = None,
+                    cold: tuple[GameJob, ...] = (), deadline: float | None = None,
+                    on_central=None) -> tuple[BatchReport, list]:
+        """(the batch's report, each sigma game's solution shifted as a warm start or None),
+        changing nothing of the core's: a pending batch runs this in a thread of its own."""
         # shift: steps from this batch's state to the next one's (a first batch at the current
         # state is followed by one from the same state)
         k = int(round(b.gap)) if shift is None else shift
         if b.central_first:
-            rep = self._central_first(b, extra, cold, k)
+            rep = self._central_first(b, extra, cold, k, deadline, on_central)
         else:
-            rep = self._solve(list(b.jobs) + list(extra) + list(cold))
+            rep = self._solve(list(b.jobs) + list(extra) + list(cold), deadline)
         res = [rep.results.get(j.id) for j in b.jobs]
         # a game stopped at its budget is no measurement, but where it got to is a better
         # start for the next step's game than a cold one
@@ -189,26 +209,54 @@ class CoordinatorCore:
                                          self.spec.dt, k)
             for n, i in enumerate(done):
                 warm[i] = ((Xs[n], Us[n]), self._shifted_duals(res[i], k))
-        self.sigma_warm = warm
-        self.sigma_points = b.sigma.points
-        return rep
+        return rep, warm
 
-    def _central_first(self, b: SigmaBatch, extra, cold, k: int) -> BatchReport:
+    def _central_first(self, b: SigmaBatch, extra, cold, k: int, deadline, on_central) -> BatchReport:
         """After a large update no earlier game is near the new sigma points, but the central
         game, solved first, is: the others then start warm from it (about half the work)."""
-        first = self._solve([b.jobs[0]])
+        first = self._solve([b.jobs[0]], deadline)
         r0 = first.results.get(b.jobs[0].id)
+        if on_central is not None:
+            on_central(r0)
         if r0 is not None and r0.solved:
             b = b.rewarm(r0)
-            # the plan rides along at the mean the central game was solved for, one step on
-            start = dynamics.shift_plan(r0.X, r0.U, self.spec.dt, k)
-            extra = tuple(replace(j, warm_start=start, warm_duals=self._shifted_duals(r0, k)) for j in extra)
-        return merge_reports(first, self._solve(list(b.jobs[1:]) + list(extra) + list(cold)))
+            extra = tuple(self.from_central(j, r0, k) for j in extra)
+        return merge_reports(first, self._solve(list(b.jobs[1:]) + list(extra) + list(cold), deadline))
 
-    def _solve(self, jobs: list[GameJob]) -> BatchReport:
-        if self._step_deadline is None:
-            return self.solve_batch(jobs)
-        return self.solve_batch(jobs, deadline=self._step_deadline)
+    def from_central(self, job: GameJob, r0, k: int) -> GameJob:
+        """The plan's job warm-started from the central game's solution, `k` knots on: it was
+        solved at the plan's parameters, from the state before."""
+        return replace(job, warm_start=dynamics.shift_plan(r0.X, r0.U, self.spec.dt, k),
+                       warm_duals=self._shifted_duals(r0, k))
+
+    def _solve(self, jobs: list[GameJob], deadline: float | None, urgent: bool = False) -> BatchReport:
+        kw = {} if deadline is None else {"deadline": deadline}
+        if urgent:
+            kw["urgent"] = True
+        return self.solve_batch(jobs, **kw)
+
+    def solve_plan(self, jobs: list[GameJob]) -> BatchReport:
+        """The plan's games, urgent: the workers serve them before a pending batch's."""
+        return self._solve(jobs, self._step_deadline, urgent=True)
+
+    def take_pending(self, gap: float | None) -> PendingBatch | None:
+        """The batch solved ahead for this observation, if it was started from the previous
+        state for this gap; a batch for another is dropped (its answers come to nobody)."""
+        p, self._pending = self._pending, None
+        if p is None or gap is None or gap != p.gap or self.prev_x is None or not np.array_equal(p.x_prev, self.prev_x):
+            return None
+        return p
+
+    def _start_pending(self, x: np.ndarray, step: int, gap: float) -> None:
+        """The next step's sigma-point games, started now from this state and belief, for an
+        observation `gap` knots on (the last gap again)."""
+        self._pending = None
+        if not (self.pipeline and self.strategy.pipelines and self.estimates and self.est.bridges(gap)):
+            return
+        b = self.est.batch(self.belief, x, step + 1, self.sigma_warm, self.sigma_points, gap)
+        deadline = None if self.deadline_s is None else time.monotonic() + GAMES_SHARE * self.deadline_s
+        self._pending = PendingBatch(b, gap, lambda on_central: self.solve_sigma(b, deadline=deadline,
+                                                                                 on_central=on_central))
 
     def local_options(self) -> SolverOptions:
         """The solver options of a plan solved here: with a deadline, a budget that ends by
@@ -227,12 +275,18 @@ class CoordinatorCore:
             return None
         return shift_duals(r.dual_dynamics, r.dual_inequality, self.spec.n_knots, k)
 
-    def step(self, obs: Observation) -> StepOutput:
+    def step(self, obs: Observation, on_control: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+             received: float | None = None) -> StepOutput:
+        """One observation's step. `on_control(step, u (2,), plan (N, 4))` hears of the control
+        as soon as it is chosen (with a pending batch, before the measurement update);
+        `received` (time.monotonic() [s]) is when the observation came, the start of its
+        deadline and of the control's latency (default: now)."""
         t0 = time.perf_counter()
-        # the games of this step must be in by then; the planning after them takes the rest
         start = time.monotonic()
-        self._step_deadline = None if self.deadline_s is None else start + GAMES_SHARE * self.deadline_s
-        self._plan_deadline = None if self.deadline_s is None else start + PLAN_SHARE * self.deadline_s
+        received = start if received is None else min(received, start)
+        # the games of this step must be in by then; the planning after them takes the rest
+        self._step_deadline = None if self.deadline_s is None else received + GAMES_SHARE * self.deadline_s
+        self._plan_deadline = None if self.deadline_s is None else received + PLAN_SHARE * self.deadline_s
         x = self._checked(obs)
         if self.initial is not None and self.prev_step < 0:
             self.robot_theta, self.belief = self.initial(x, self.est.space)
@@ -243,16 +297,24 @@ class CoordinatorCore:
         est: Estimate = self.strategy.estimate(self, x, obs.step, gap)
         planned: Planned = self.strategy.plan(self, x, est)
         sol = planned.plan
-        self.strategy.after_plan(self, sol, plan_mean, est)
         u, plan, stuck = self._control(x, sol)
+        control_s = time.monotonic() - received
+        if on_control is not None:
+            on_control(obs.step, u, plan)
+        if est.pending is not None:
+            est = self.strategy.measure(self, est, x)
+        self.strategy.after_plan(self, sol, plan_mean, est)
         self.prev_x, self.prev_step, self.prev_t = x, obs.step, float(obs.t)
         self.steps_planned += 1
+        if gap is not None:
+            self._last_gap = gap
+        self._start_pending(x, obs.step, self._last_gap)
         return StepOutput(obs.step, obs.t, u, plan.copy(), planned.prediction,
                           self.belief if self.strategy.reports_belief else None, planned.ellipses,
                           est.sigma_trajectories, time.perf_counter() - t0,
                           est.games + (est.planned is None), est.redispatched, est.failed, sol.status,
                           planned.robust_fallback, stuck, est.reselected, est.update, est.inflated, late=est.late,
-                          sigma_weights=None if est.sigma is None else est.sigma.wm)
+                          sigma_weights=None if est.sigma is None else est.sigma.wm, control_latency_s=control_s)
 
     def _checked(self, obs: Observation) -> np.ndarray:
         x = np.asarray(obs.x, float)

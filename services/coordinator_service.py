@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import queue
 import threading
+import time
 from typing import Callable
 
 import numpy as np
@@ -49,7 +50,7 @@ class CoordinatorService:
         self.skipped = 0  # valid observations passed over for a newer one that queued behind them
 
     def _on_obs(self, sample: zenoh.Sample):
-        self._inbox.put(sample.payload.to_bytes())
+        self._inbox.put((time.monotonic(), sample.payload.to_bytes()))
 
     def _on_belief_query(self, query: zenoh.Query):
         with self._lock:
@@ -69,8 +70,15 @@ class CoordinatorService:
         self.errors += 1
         self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error("observation", message, step))
 
-    def handle(self, payload: bytes) -> StepOutput | None:
+    def handle(self, payload: bytes, received: float | None = None) -> StepOutput | None:
+        """One observation's step (`received`: when it came, time.monotonic() [s]); the control
+        is published as soon as it is chosen, the belief and prediction after the update."""
         step = None
+        ns, sc = self.ns, self.scene
+
+        def publish_control(step: int, u: np.ndarray, plan: np.ndarray) -> None:
+            self.session.put(keys.control(ns, sc), encode_control(Control(sc, step, u, plan)))
+
         try:
             obs = decode_observation(payload, self.core.players)
             if obs.scene != self.scene:
@@ -78,15 +86,13 @@ class CoordinatorService:
             step = obs.step
             if obs.reset:
                 self.core = self.core.fresh()
-            out = self.core.step(obs)
+            out = self.core.step(obs, publish_control, received)
         except (DecodeError, ValueError) as exc:
             self._error(str(exc), step)
             return None
         except Exception as exc:  # a bug in one step must not stop the service
             self._error(f"step failed: {type(exc).__name__}: {exc}", step)
             return None
-        ns, sc = self.ns, self.scene
-        self.session.put(keys.control(ns, sc), encode_control(Control(sc, out.step, out.u, out.plan)))
         snap = belief_snapshot(self.core, sc, out)
         with self._lock:
             self._belief = snap
@@ -109,13 +115,13 @@ class CoordinatorService:
         return StepStatus(self.scene, int(out.step), float(out.t), int(out.prediction.shape[0]), int(out.games),
                           int(out.failed), int(out.redispatched), out.update, tuple(out.inflated), str(out.plan_status),
                           fallback, bool(out.reselected), self.skipped, self.errors, float(out.step_time_s),
-                          int(out.late), out.in_game, out.out_of_game)
+                          int(out.late), out.in_game, out.out_of_game, float(out.control_latency_s))
 
-    def newest(self, first: bytes) -> bytes | None:
-        """`first` and whatever queued behind it while a step ran: a source that publishes
-        faster than the steps run would otherwise be answered later and later. Only the
-        newest valid observation gets a step (the estimator measures across the gap); the
-        ones that do not decode are reported as errors."""
+    def newest(self, first: tuple[float, bytes]) -> tuple[float, bytes] | None:
+        """`first` (arrival [s], payload) and whatever queued behind it while a step ran: a
+        source that publishes faster than the steps run would otherwise be answered later and
+        later. Only the newest valid observation gets a step (the estimator measures across the
+        gap); the ones that do not decode are reported as errors."""
         pending = [first]
         while True:
             try:
@@ -125,7 +131,8 @@ class CoordinatorService:
         if len(pending) == 1:
             return first
         best, best_step, valid = None, None, 0
-        for payload in pending:
+        for item in pending:
+            payload = item[1]
             try:
                 obs = decode_observation(payload, self.core.players)
                 if obs.scene != self.scene:
@@ -135,19 +142,19 @@ class CoordinatorService:
                 continue
             valid += 1
             if best is None or obs.step > best_step:
-                best, best_step = payload, obs.step
+                best, best_step = item, obs.step
         self.skipped += max(0, valid - 1)
         return best
 
     def serve(self, stop: threading.Event):
         while not stop.is_set():
             try:
-                payload = self._inbox.get(timeout=0.1)
+                item = self._inbox.get(timeout=0.1)
             except queue.Empty:
                 continue
-            payload = self.newest(payload)
-            if payload is not None:
-                self.handle(payload)
+            item = self.newest(item)
+            if item is not None:
+                self.handle(item[1], item[0])
 
     def close(self):
         self._sub.undeclare()

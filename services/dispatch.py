@@ -49,6 +49,7 @@ class Dispatcher:
     def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions()):
         self.session, self.ns, self.options = session, keys.namespace(namespace), options
         self._lock = threading.Lock()
+        self._book = threading.Lock()  # what batches in several threads read and keep of the workers
         self._live: dict[str, str] = {}  # worker id -> Zenoh id of the session holding its token
         self._changed = threading.Event()
         self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), direct_callback(self._on_token),
@@ -99,24 +100,28 @@ class Dispatcher:
     def __exit__(self, *exc):
         self.close()
 
-    def solve(self, jobs: list, batch: str | None = None, deadline: float | None = None) -> BatchReport:
+    def solve(self, jobs: list, batch: str | None = None, deadline: float | None = None,
+              urgent: bool = False) -> BatchReport:
         """Solve every job (a list of GameJob); returns when each has a result or has failed,
-        at the latest at `deadline` (time.monotonic() [s]), when what has not come fails."""
+        at the latest at `deadline` (time.monotonic() [s]), when what has not come fails.
+        Urgent games are served before the workers' others. Batches may run in several threads
+        at once (the coordinator's plan beside the estimator's games)."""
         t0 = time.perf_counter()
-        now = time.monotonic()
-        self._quarantined = {w: t for w, t in self._quarantined.items() if t > now}
-        suspects = dict(self._quarantined)
-        for w, since in list(self._overdue.items()):
-            if self._last_answer.get(w, -math.inf) > since:
-                del self._overdue[w]
-            else:  # the longer it has been silent, the longer it stays behind the others
-                suspects[w] = max(suspects.get(w, 0.0), now + self.options.suspect_s + (now - since))
-        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, suspects, deadline,
-                  self.expected_game_s())
+        with self._book:
+            now = time.monotonic()
+            self._quarantined = {w: t for w, t in self._quarantined.items() if t > now}
+            suspects = dict(self._quarantined)
+            for w, since in list(self._overdue.items()):
+                if self._last_answer.get(w, -math.inf) > since:
+                    del self._overdue[w]
+                else:  # the longer it has been silent, the longer it stays behind the others
+                    suspects[w] = max(suspects.get(w, 0.0), now + self.options.suspect_s + (now - since))
+            expected = self.expected_game_s()
+        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, suspects, deadline, expected)
         events: queue.SimpleQueue = queue.SimpleQueue()
         while not b.done:
             for send in b.poll(self.live_workers(), time.monotonic(), time.perf_counter()):
-                self._send(send, events)
+                self._send(send, events, urgent)
             if b.done:
                 break
             try:
@@ -127,13 +132,15 @@ class Dispatcher:
         for r in b.results.values():
             if r.status == "error":
                 log.warning("game %s failed: %s", r.id, r.error)
-        for w, until in b.quarantined.items():
-            log.warning("worker %s gets no new games for %.1f s: %s", w, until - time.monotonic(), b.why_quarantined[w])
-            self._quarantined[w] = max(until, self._quarantined.get(w, 0.0))
         b.close(time.monotonic(), time.perf_counter())
-        for w, since in b.overdue.items():
-            self._overdue[w] = since
-        self._solve_times.extend(r.solve_time_s for r in b.results.values() if r.solved)
+        with self._book:
+            for w, until in b.quarantined.items():
+                log.warning("worker %s gets no new games for %.1f s: %s", w, until - time.monotonic(),
+                            b.why_quarantined[w])
+                self._quarantined[w] = max(until, self._quarantined.get(w, 0.0))
+            for w, since in b.overdue.items():
+                self._overdue[w] = since
+            self._solve_times.extend(r.solve_time_s for r in b.results.values() if r.solved)
         return b.report(time.perf_counter() - t0)
 
     def expected_game_s(self) -> float | None:
@@ -146,8 +153,8 @@ class Dispatcher:
     def _heard(self, worker: str) -> None:
         self._last_answer[worker] = time.monotonic()  # one dict store: no lock on the network thread
 
-    def _send(self, send: Send, events: queue.SimpleQueue) -> None:
-        payload = encode_solve_request(SolveRequest(send.request_id, send.jobs))
+    def _send(self, send: Send, events: queue.SimpleQueue, urgent: bool = False) -> None:
+        payload = encode_solve_request(SolveRequest(send.request_id, send.jobs, urgent))
         def on_reply(reply, tk=send.token, w=send.worker):
             if reply.ok is not None and self._holds(w, reply):
                 self._heard(w)

@@ -44,6 +44,11 @@ class EpisodeConfig:
     # [s] a control by then each step, from what has arrived (None: wait for every game, lock-step)
     deadline_s: float | None = None
     secure: str | None = None  # a certificate directory (protocol.secure): TLS through a secured router
+    # the next step's estimator games solved while the world moves on (services.pending)
+    pipeline: bool = True
+    # the world publishes an observation every knot of wall time, whether or not the control
+    # came (a robot's sensor), instead of waiting for it (lock-step)
+    realtime: bool = False
 
 
 @dataclass
@@ -144,13 +149,13 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         infra.require_workers()
     reports = []
 
-    def solve_batch(jobs, deadline=None):
-        rep = disp.solve(jobs, deadline=deadline)
-        reports.append(rep)
+    def solve_batch(jobs, deadline=None, urgent=False):
+        rep = disp.solve(jobs, deadline=deadline, urgent=urgent)
+        reports.append(rep)  # from the step's thread and a pending batch's: a list's append is atomic
         return rep
 
     core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, deadline_s=cfg.deadline_s,
-                           **core_options)
+                           pipeline=cfg.pipeline, **core_options)
     world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
     def stepped(out):
         ep.outputs.append(out)
@@ -158,16 +163,18 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
             on_step(out)
 
     sim = run_lockstep(session, ns, cfg.scene, core, world, steps, stepped, progress_factory,
-                       world_session=infra.world_session)
+                       world_session=infra.world_session, period_s=spec.dt if cfg.realtime else None)
     ep.truth = sim.truth
     _finish(ep, reports, sim.missed_controls)
     return ep
 
 
 def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorCore, world, steps: int,
-                 on_step, progress_factory=None, world_session: zenoh.Session | None = None) -> SimulatorService:
+                 on_step, progress_factory=None, world_session: zenoh.Session | None = None,
+                 period_s: float | None = None) -> SimulatorService:
     """The coordinator service and a world (simulated, or a replayed log) in lock-step over
-    Zenoh for `steps` steps; returns the finished simulator service (its truth and counts)."""
+    Zenoh for `steps` steps, or with an observation every `period_s` of wall time; returns the
+    finished simulator service (its truth and counts)."""
     service = CoordinatorService(session, ns, scene, core, on_step=on_step)
     stop = threading.Event()
     th = threading.Thread(target=service.serve, args=(stop,), daemon=True)
@@ -176,7 +183,7 @@ def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorC
     time.sleep(0.05)  # the coordinator's subscriber is declared; let routes settle
     bar = progress_factory(steps) if progress_factory else None
     try:
-        sim.run(steps, progress=(lambda: bar.update(1)) if bar else None)
+        sim.run(steps, progress=(lambda: bar.update(1)) if bar else None, period_s=period_s)
     finally:
         if bar:
             bar.close()

@@ -25,8 +25,9 @@ from lucidgames.protocol.messages import GameJob, GameResult
 from lucidgames.protocol.solution import SolveStatus
 from lucidgames.workers.sqp import solve_game
 
-from .batch import MISSED_DEADLINE
+from .batch import MISSED_DEADLINE, BatchReport, merge_reports
 from .estimator import EstimatorStep
+from .pending import PendingBatch
 from .planner import (Ellipses, braking_start, braking_stays_on_road, plan_constant_velocity, robust_keep_out,
                       shift_trajectories)
 from .ukf import SigmaPoints
@@ -73,6 +74,10 @@ class Estimate:
     update: str = "none: this method estimates nothing"  # the measurement update, done or why not
     late: int = 0  # games failed at the step's deadline
     inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
+    # the batch solved ahead for this step (services.pending) and the plan's own report: the
+    # update waits for the batch, after the control
+    pending: PendingBatch | None = None
+    plan_report: BatchReport | None = None
 
 
 @dataclass(frozen=True)
@@ -89,6 +94,7 @@ class Method:
     name = "prior"
     estimates = False
     reports_belief = True
+    pipelines = False  # its next step's games can be solved ahead (services.pending)
 
     def estimate(self, core: "CoordinatorCore", x: np.ndarray, step: int, gap: int | None) -> Estimate:
         return Estimate()
@@ -131,24 +137,42 @@ def _measured(core: "CoordinatorCore", rep, b, x: np.ndarray, **more) -> Estimat
 class Lucidgames(Method):
     name = "lucidgames"
     estimates = True
+    pipelines = True
 
     def estimate(self, core, x, step, gap):
         if core.prev_x is None:
             return Estimate(update=FIRST_UPDATE)
-        b = core.est.batch(core.belief, core.prev_x, step, core.sigma_warm, core.sigma_points, gap)
         # the paper's order: plan at the current belief mean, then update it, so the plan
-        # rides in the sigma-point batch instead of after it
+        # rides in the sigma-point batch instead of after it, or goes alone beside the batch
+        # solved ahead for this step
         pb = GameProblem(core.spec, x, core.plan_theta())
         plan_job = GameJob(f"p{step}", pb, core.plan_warm, core.solver, core.plan_duals)
         cold = (GameJob(f"p{step}-cold", pb, None, core.solver),) if core.reselect_due() else ()
-        rep = core.run_batch(b, (plan_job,), cold=cold)
+        pending = core.take_pending(gap)
+        if pending is None:
+            b = core.est.batch(core.belief, core.prev_x, step, core.sigma_warm, core.sigma_points, gap)
+            rep = core.run_batch(b, (plan_job,), cold=cold)
+        else:
+            central = pending.central()  # as in a batch solved now, the plan starts from it
+            if central is not None and central.solved:
+                plan_job = core.from_central(plan_job, central, int(round(pending.gap)))
+            rep = core.solve_plan([plan_job, *cold])
         planned = rep.results.get(plan_job.id)
         reselected = False
         if cold:
             warm_plan = planned
             planned = lower_potential(warm_plan, rep.results.get(cold[0].id))
             reselected = planned is not warm_plan and elsewhere(planned, warm_plan, min(core.spec.radii))
+        if pending is not None:
+            return Estimate(planned=planned, reselected=reselected, pending=pending, plan_report=rep)
         return _measured(core, rep, b, x, planned=planned, reselected=reselected)
+
+    def measure(self, core, est: Estimate, x: np.ndarray) -> Estimate:
+        """The update from the batch solved ahead, once it is in (after the control)."""
+        sigma_rep, warm = est.pending.result()
+        core.keep_warm(est.pending.batch, warm)
+        return _measured(core, merge_reports(sigma_rep, est.plan_report), est.pending.batch, x,
+                         planned=est.planned, reselected=est.reselected)
 
     def plan(self, core, x, est):
         if est.planned is not None and est.planned.X is not None:

@@ -152,23 +152,30 @@ class SimulatorService:
             except queue.Empty:
                 return False
 
-    def _wait_control(self, step: int):
-        """The control for `step`, or None on timeout or when the coordinator refused it."""
-        deadline = time.monotonic() + self.timeout
+    def _wait_control(self, step: int, until: float | None = None):
+        """The control for `step`, or None on timeout (at `until`, time.monotonic() [s], if
+        given) or when the coordinator refused it."""
+        deadline = time.monotonic() + self.timeout if until is None else until
         while time.monotonic() < deadline:
             if self._refused_step(step):
                 return None
             try:
-                c = decode_control(self._controls.get(timeout=0.05))
+                c = decode_control(self._controls.get(timeout=max(0.0, min(0.05, deadline - time.monotonic()))))
             except (queue.Empty, DecodeError):
                 continue
             if c.scene == self.scene and c.step == step:
                 return c
         return None
 
-    def run(self, steps: int, progress=None, stop=None) -> None:
+    def run(self, steps: int, progress=None, stop=None, period_s: float | None = None) -> None:
+        """Lock-step: each observation waits for the control of the one before. With
+        `period_s`, a sensor's clock: an observation every `period_s` of wall time, and a
+        control not in by the next one is missed (the last one is held)."""
         last_u = np.zeros(2)
-        for _ in range(steps + 1):
+        t0 = time.monotonic()
+        for k in range(steps + 1):
+            if period_s is not None:
+                time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
             w = self.world
             obs = w.observe()
             self.truth.append({"step": w.step_index, "t": w.t, "x": w.x.copy(), "obs": obs.x.copy(),
@@ -177,7 +184,7 @@ class SimulatorService:
                 break
             self.session.put(keys.observation(self.ns, self.scene),
                              encode_observation(replace(obs, scene=self.scene)))
-            c = self._wait_control(obs.step)
+            c = self._wait_control(obs.step, None if period_s is None else t0 + (k + 1) * period_s)
             if c is None:
                 self.missed_controls += 1
                 u = last_u

@@ -61,7 +61,8 @@ class TrackedCoordinator:
     def fresh(self) -> "TrackedCoordinator":
         return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s)
 
-    def step(self, obs: Observation) -> StepOutput:
+    def step(self, obs: Observation, on_control=None, received: float | None = None) -> StepOutput:
+        """As `CoordinatorCore.step`, over the vehicles chosen for the game."""
         check_advance(obs, self.prev_step, self.prev_t)
         ids = obs.ids if obs.ids is not None else tuple(str(i) for i in range(len(obs.x)))
         # without ids the rows are fixed and the first is the robot, as everywhere else
@@ -80,7 +81,7 @@ class TrackedCoordinator:
             for vid in x:
                 if vid != robot:
                     self.mixture.observe(vid, obs.t, x[vid][:2])
-        out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows))
+        out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows), on_control, received)
         if self.scene.game_prediction == "sigma-mean":
             out = replace(out, prediction=sigma_mean_prediction(out, rows))
         straight = self._straight(x)

@@ -47,6 +47,17 @@ def test_solve_request_round_trip():
     assert h.options == g.options
 
 
+def test_urgency_travels_and_is_absent_when_not_asked():
+    req = _request()
+    assert "urgent" not in codec.unpack(encode_solve_request(req))  # an older worker never sees it
+    assert decode_solve_request(encode_solve_request(req)).urgent is False
+    urgent = SolveRequest(req.batch, req.games, urgent=True)
+    assert decode_solve_request(encode_solve_request(urgent)).urgent is True
+    for bad in (1, "yes", None):
+        with pytest.raises(DecodeError, match="urgent: expected true or false"):
+            decode_solve_request(_mutated(lambda m, bad=bad: m.update(urgent=bad)))
+
+
 def test_options_on_the_wire_are_the_changed_ones_only(monkeypatch):
     """An older worker refuses option names it does not know; a request leaves out every
     option at its default, so that such a worker still takes it (simulated here by a decoder

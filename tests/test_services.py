@@ -284,3 +284,110 @@ def test_with_a_deadline_the_pool_stopped_mid_episode_costs_no_step_more_than_a_
     assert all(np.all(np.isfinite(o.u)) for o in after)
     # a step took about a deadline, not a lease (seconds): 1 s is far from either
     assert max(o.step_time_s for o in after) < 1.0
+
+
+def _loop(core, sc, steps: int, skip: int, on_control=None):
+    """Beliefs (steps, q) of `core` in the world of `sc`, which moves on by the plan's first
+    control; at step `skip` one observation is lost (the next comes two knots on)."""
+    from lucidgames.services.simulator import World
+
+    world, means = World(sc, 0), []
+    for k in range(steps):
+        if k == skip:
+            world.advance(np.zeros(2))
+        out = core.step(world.observe(), on_control)
+        means.append(out.belief.mean.copy())
+        world.advance(out.u)
+    return np.array(means)
+
+
+def test_the_estimator_games_solved_ahead_give_the_beliefs_of_the_games_solved_after_each_observation():
+    """With real workers, a core that solves each step's sigma-point games ahead (from the
+    step before, while the world moves on) and sends its plan alone, urgent, has the beliefs,
+    bit for bit, of one that solves them after the observation with the plan: through the
+    first steps' batches whose central game goes first, a reselection step, and a lost
+    observation (the batch solved ahead for the wrong gap is dropped)."""
+    sc = make_scenario("merging", 3, 1)
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, workers(2, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(2, TIMEOUT_S)
+        calls = []
+
+        def solve(jobs, deadline=None, urgent=False):
+            calls.append((len(jobs), urgent, jobs[0].id))
+            return d.solve(jobs, deadline=deadline, urgent=urgent)
+
+        plain = _loop(CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", d.solve, theta_true=sc.theta), sc, 14, 9)
+        ahead = _loop(CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve, theta_true=sc.theta, pipeline=True),
+                      sc, 14, 9)
+    np.testing.assert_array_equal(ahead, plain)
+    assert any(n == 1 and jid.endswith("-0") for n, _, jid in calls)  # a central game went first
+    assert any(u and n == 2 for n, u, _ in calls)  # the plan and its cold start (a reselection)
+    # after the first, every step sent its plan alone, urgent, but the lost observation's and
+    # the next one's (its batch was solved ahead for the last gap again, two knots)
+    assert sum(u for _, u, _ in calls) == 14 - 3
+
+
+def test_the_control_goes_out_before_the_update_waits_for_a_slow_batch():
+    """A pool whose sigma-point batches take 0.3 s more than their games (not the central game
+    that goes first after a large update: the plan starts from it): a core that solves them
+    ahead publishes each control after its plan alone, and the step then waits for the batch;
+    the control's latency is far below the step's time."""
+    sc = make_scenario("merging", 2, 0)
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, TIMEOUT_S)
+
+        def slow_pool(jobs, deadline=None, urgent=False):
+            rep = d.solve(jobs, deadline=deadline, urgent=urgent)
+            if not urgent and len(jobs) > 1:
+                time.sleep(0.3)
+            return rep
+
+        core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", slow_pool, theta_true=sc.theta, pipeline=True)
+        heard = []
+        from lucidgames.services.simulator import World
+
+        world = World(sc, 0)
+        outs = []
+        for _ in range(5):
+            t = time.monotonic()
+            out = core.step(world.observe(), lambda step, u, plan: heard.append((step, time.monotonic() - t, u)))
+            outs.append(out)
+            world.advance(out.u)
+    assert [h[0] for h in heard] == [o.step for o in outs]
+    for (_, at, u), o in zip(heard[2:], outs[2:]):
+        np.testing.assert_array_equal(u, o.u)
+        assert o.update == "done"
+        assert at < 0.25 and o.step_time_s > 0.3  # the control came before the batch was in
+        assert o.control_latency_s < 0.25
+
+
+def test_a_world_on_a_sensors_clock_observes_every_period_and_holds_the_last_control_when_one_is_late():
+    """With `period_s` the simulator publishes an observation every period of wall time: a
+    coordinator slower than that (every batch 0.25 s against 0.15 s) misses controls, which the
+    world answers by holding the last one, and the episode still takes its steps' periods."""
+    from lucidgames.services.episode import run_lockstep
+    from lucidgames.services.simulator import World
+
+    sc = make_scenario("merging", 2, 0)
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, TIMEOUT_S)
+
+        def slow(jobs, deadline=None):
+            time.sleep(0.25)
+            return d.solve(jobs, deadline=deadline)
+
+        # the prompt pool's period is twice the knot, room for a loaded machine's first steps
+        for batch, steps, period in ((d.solve, 6, 2 * sc.spec.dt), (slow, 8, sc.spec.dt)):
+            core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", batch, theta_true=sc.theta)
+            outs = []
+            t0 = time.monotonic()
+            sim = run_lockstep(s, ns, "demo", core, World(sc, 0), steps, outs.append, period_s=period)
+            took = time.monotonic() - t0
+            assert len(sim.truth) == steps + 1 and took < steps * period + 1.0
+            if batch is slow:
+                assert sim.missed_controls >= 3
+            else:
+                assert sim.missed_controls == 0 and took >= steps * period

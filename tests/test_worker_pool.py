@@ -513,3 +513,39 @@ def test_a_request_that_arrives_while_a_worker_solves_joins_the_games_in_progres
     np.testing.assert_array_equal(order[1].U, alone.U)
     assert order[1].iterations == alone.iterations
     np.testing.assert_array_equal(order[0].U, solve_game(quick.problem).U)
+
+
+def _answer_order(requests) -> list:
+    """The results of `requests` (SolveRequest, sent in order to one real worker) in the
+    order their replies came."""
+    order, n, done = [], sum(len(r.games) for r in requests), threading.Event()
+    with _one_real_worker() as (s, key):
+        def on_reply(r):
+            order.extend(decode_solve_reply(r.ok.payload.to_bytes()).results)
+            if len(order) == n:
+                done.set()
+
+        for req in requests:
+            s.get(key, zenoh.handlers.Callback(on_reply, lambda: None), payload=encode_solve_request(req),
+                  timeout=GET_TIMEOUT_S)
+        assert done.wait(GET_TIMEOUT_S)
+    return order
+
+
+def test_an_urgent_request_is_served_before_the_games_in_progress():
+    """A worker iterating eight slow games together (cold 4-player overtaking games, each
+    round costing eight games' iterations) serves an urgent game sent after them in rounds of
+    its own: it is answered before any of the eight, and sent without urgency the same game
+    waits for a free place among them. Every answer is the in-process result."""
+    sc = make_scenario("overtaking", 4, 2)
+    slow = tuple(GameJob(f"slow{i}", GameProblem(sc.spec, sc.x0, sc.theta)) for i in range(8))
+    quick = GameJob("quick", GameProblem(sc.spec, sc.x0, sc.theta), options=slow[0].options)
+    alone = solve_game(slow[0].problem)
+    assert alone.iterations >= 20  # slow enough for the second request to arrive mid-solve
+    for urgent in (True, False):
+        order = _answer_order([SolveRequest("slow", slow), SolveRequest("quick", (quick,), urgent=urgent)])
+        ids = [r.id for r in order]
+        assert (ids[0] == "quick") is urgent, ids
+        for r in order:
+            np.testing.assert_array_equal(r.U, alone.U)
+            assert r.iterations == alone.iterations

@@ -165,9 +165,9 @@ class _Request:
                 self.query.drop()
 
 
-def _take(query, key: str, worker: str, pool: Lockstep, answered: set) -> None:
-    """A query's games into the pool, or its refusal sent; the requests with answers to send
-    go into `answered`."""
+def _take(query, key: str, worker: str, pool: Lockstep, urgent: Lockstep, answered: set) -> None:
+    """A query's games into the pool (an urgent request's into `urgent`), or its refusal sent;
+    the requests with answers to send go into `answered`."""
     try:
         req, err = _read_request(query.payload.to_bytes() if query.payload is not None else b"")
     except Exception as exc:
@@ -180,7 +180,7 @@ def _take(query, key: str, worker: str, pool: Lockstep, answered: set) -> None:
         finally:
             query.drop()
         return
-    _add(req, pool, _Request(query, key, req.batch, worker, len(req.games), answered).answer)
+    _add(req, urgent if req.urgent else pool, _Request(query, key, req.batch, worker, len(req.games), answered).answer)
 
 
 def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
@@ -188,7 +188,8 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
     """Serve solve requests until `stop` is set or the process is signalled. The games of the
     requests taken (at most `MAX_SOLVING`) are iterated together, `ITERATED` at a time, and one
     at a time those with a deadline's budget (`workers.sqp.Lockstep`); a request that arrives
-    meanwhile joins them at the next round."""
+    meanwhile joins them at the next round. Urgent requests' games have rounds of their own,
+    before any other game's next round."""
     worker = keys.worker_id(worker or new_worker_id())
     stop = stop or threading.Event()
     with zenoh.open(config) as session:
@@ -199,16 +200,18 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()
-        pool, answered = Lockstep(ITERATED, budgeted_limit=1), set()
+        pool, urgent, answered = Lockstep(ITERATED, budgeted_limit=1), Lockstep(ITERATED, budgeted_limit=1), set()
         try:
             while not stop.is_set():
-                while len(pool) < MAX_SOLVING:
+                while len(pool) + len(urgent) < MAX_SOLVING:
                     try:
-                        query = inbox.get(timeout=0.0 if pool or answered else 0.2)
+                        query = inbox.get(timeout=0.0 if pool or urgent or answered else 0.2)
                     except queue.Empty:
                         break
-                    _take(query, key, worker, pool, answered)
-                if pool:
+                    _take(query, key, worker, pool, urgent, answered)
+                if urgent:
+                    urgent.round()
+                elif pool:
                     pool.round()
                 while answered:
                     answered.pop().flush()

@@ -40,7 +40,7 @@ def _episode(cfg: EpisodeConfig, fault: str, progress_factory=None):
                 fake.close()
 
 
-def _stats(eps, deadline_s: float | None) -> dict:
+def _stats(eps, deadline_s: float | None, realtime: bool = False) -> dict:
     t = np.array([o.step_time_s for ep in eps for o in ep.outputs[1:]])  # step 0 has no estimator update
     # from the observation's arrival to the control: the step's own time, less the update
     # after the control and plus any wait behind the step before
@@ -55,7 +55,8 @@ def _stats(eps, deadline_s: float | None) -> dict:
            "step_p99_ms": 1e3 * float(np.percentile(t, 99)), "step_max_ms": 1e3 * float(t.max()),
            "control_p50_ms": 1e3 * float(np.percentile(c, 50)), "control_p95_ms": 1e3 * float(np.percentile(c, 95)),
            "control_p99_ms": 1e3 * float(np.percentile(c, 99)), "control_max_ms": 1e3 * float(c.max()),
-           "hz": float(1.0 / t.mean()), "prediction_error_m": float(np.mean(pred)), "final_rel_error": final,
+           # on a sensor's clock the steps come at its rate, whatever they take
+           "hz": None if realtime else float(1.0 / t.mean()), "prediction_error_m": float(np.mean(pred)), "final_rel_error": final,
            "missed_controls": int(sum(ep.summary["missed_controls"] for ep in eps)),
            "late_games": int(sum(ep.summary["late_games"] for ep in eps)),
            "rejected_answers": int(sum(ep.summary["rejected_answers"] for ep in eps)),
@@ -84,7 +85,7 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
                                     listen=(LISTEN,), deadline_s=deadline_s, realtime=realtime, pipeline=pipeline)
                 eps.append(_episode(cfg, run, progress_factory))
             entry = {"players": M, "workers": workers, "scenario": scenario, "method": method, "fault": run,
-                     "deadline_s": deadline_s, "realtime": realtime, "pipeline": pipeline, **_stats(eps, deadline_s)}
+                     "deadline_s": deadline_s, "realtime": realtime, "pipeline": pipeline, **_stats(eps, deadline_s, realtime)}
             if run != "none":
                 clean = results[-1]
                 entry["prediction_error_vs_clean"] = entry["prediction_error_m"] / clean["prediction_error_m"]

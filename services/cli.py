@@ -180,7 +180,8 @@ def cmd_coordinator(a) -> int:
             Dispatcher(session, a.namespace) as disp:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
-            core = TrackedCoordinator(scene, a.method, disp.solve, deadline_s=a.deadline or None)
+            core = TrackedCoordinator(scene, a.method, disp.solve, deadline_s=a.deadline or None,
+                                      pipeline=not a.no_pipeline)
         else:
             sc = make_scenario(a.scenario, a.players, a.seed)
             core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta,
@@ -320,7 +321,7 @@ def cmd_replay(a) -> int:
 
     cfg = ReplayConfig(tuple(a.logs), a.scene_file, a.robot, a.method, a.workers, a.namespace,
                        listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config,
-                       prediction=a.prediction, game_prediction=a.game_prediction)
+                       prediction=a.prediction, game_prediction=a.game_prediction, pipeline=not a.no_pipeline)
     with tqdm(desc="replay", unit="log", disable=a.json) as bar:
         summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
     if a.out:
@@ -463,6 +464,7 @@ def _study_parsers(sub) -> None:
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--json", action="store_true")
     r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")
+    r.add_argument("--no-pipeline", action="store_true", help=_NO_PIPELINE)
     r.add_argument("--namespace", default="lucidreplay")
     add_connection_args(r, secure=False)
     r.set_defaults(func=cmd_replay)

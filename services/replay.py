@@ -65,6 +65,7 @@ class ReplayConfig:
     config_file: str | None = None
     prediction: str | None = None  # the scene's `estimator.prediction` overridden ("game", "mixture")
     game_prediction: str | None = None  # the scene's `estimator.game_prediction` overridden
+    pipeline: bool = True  # each step's estimator games solved ahead (services.pending); no result changes
 
 
 @dataclass
@@ -131,9 +132,11 @@ def _nearest_other(rec: Recording, k: int, vid: str) -> float:
     return float(min(d, default=np.inf))
 
 
-def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, method: str, name: str) -> SceneScore:
+def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, method: str, name: str,
+                     pipeline: bool = True) -> SceneScore:
     outputs = []
-    tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve)
+    tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve,
+                            pipeline=pipeline)
     run_lockstep(infra.session, infra.namespace, name, tc, LogWorld(rec, scene.radius), len(rec.t) - 1, outputs.append)
     ade, cv, near, fading = score(rec, outputs, scene.n_knots, scene.dt, scene.spec(1).bounds)
     errs = [abs(tc.store[v][0][0] - rec.desired_speed[v]) / rec.desired_speed[v]
@@ -161,7 +164,7 @@ def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]
             rec = record(log, cfg.robot or scene.robot.id or log.first_id, scene.dt)
             if len(rec.t) < 2:
                 continue
-            scores.append(replay_recording(infra, scene, rec, cfg.method, f"replay-{i}"))
+            scores.append(replay_recording(infra, scene, rec, cfg.method, f"replay-{i}", cfg.pipeline))
             if progress:
                 progress(os.path.basename(f))
     return summarise(cfg, files, scores, scene), scores

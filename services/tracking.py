@@ -42,11 +42,11 @@ class TrackedCoordinator:
     players = None  # an observation may have any number of rows
 
     def __init__(self, scene: SceneConfig, method: str, solve_batch: BatchSolver, drop_after_s: float = DROP_AFTER_S,
-                 deadline_s: float | None = None):
+                 deadline_s: float | None = None, pipeline: bool = False):
         if method == "oracle":
             raise ValueError("method oracle needs the true parameters, which tracked traffic does not have")
         self.scene, self.method, self.solve_batch, self.drop_after_s = scene, method, solve_batch, drop_after_s
-        self.deadline_s = deadline_s
+        self.deadline_s, self.pipeline = deadline_s, pipeline  # pipeline: see CoordinatorCore
         self.store: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # id -> (mean (3,), cov (3, 3))
         self.last_seen: dict[str, float] = {}
         self.last_x: dict[str, np.ndarray] = {}  # id -> its last plausible state (4,)
@@ -59,7 +59,8 @@ class TrackedCoordinator:
         self.bounds = scene.spec(1).bounds
 
     def fresh(self) -> "TrackedCoordinator":
-        return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s)
+        return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s,
+                                  self.pipeline)
 
     def step(self, obs: Observation, on_control=None, received: float | None = None) -> StepOutput:
         """As `CoordinatorCore.step`, over the vehicles chosen for the game."""
@@ -184,7 +185,7 @@ class TrackedCoordinator:
         # with nobody else in the game there is nothing to estimate: the robot plans alone
         method = self.method if len(chosen) > 1 else "prior"
         self.core = CoordinatorCore(spec, np.zeros(3), method, self.solve_batch, estimator=scene.estimator,
-                                    initial=self._initial, deadline_s=self.deadline_s)
+                                    initial=self._initial, deadline_s=self.deadline_s, pipeline=self.pipeline)
         self.core_ids = chosen
 
     def _initial(self, x: np.ndarray, space: ParameterSpace) -> tuple[np.ndarray, Belief]:

@@ -34,6 +34,18 @@ def test_bench_solve_json_schema():
     assert m["cores"] >= 1 and m["reference_qp_ms"] > 0 and m["clarabel"] != "?"
 
 
+def test_bench_step_on_a_sensors_clock_reports_the_control_latency():
+    """Real workers and a world observing every 0.15 s of wall time: each step's latency from
+    its observation to its control, and no step rate (the sensor sets it)."""
+    out = _run("bench", "step", "--players", "2", "--seeds", "1", "--duration", "1.5", "--realtime", "--json")
+    assert out.returncode == 0, out.stderr
+    (r,) = json.loads(out.stdout)["results"]
+    assert r["realtime"] is True and r["pipeline"] is True and r["hz"] is None and r["steps"] == 9
+    lat = [r[f"control_{q}_ms"] for q in ("p50", "p95", "p99", "max")]
+    assert 0 < lat[0] <= lat[1] <= lat[2] <= lat[3]
+    assert r["missed_controls"] == 0
+
+
 @pytest.mark.parametrize("args, message", [
     (("solve", "--scenario", "roundabout"), "invalid choice"),
     (("solve", "--players", "7"), "invalid choice"),

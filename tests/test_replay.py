@@ -104,3 +104,31 @@ def test_replay_of_a_committed_sumo_log_answers_every_step_and_scores_both_metho
     assert d["games"]["solved"] > 0 and d["step_ms"]["p99"] >= d["step_ms"]["p50"] > 0
     assert d["desired_speed_rel_error_final"]["median"] is not None
     assert len(d["ade_by_time"]["t"]) == len(d["ade_by_time"]["lucidgames"]) == len(rec.t) - 1
+
+
+def test_tracked_traffic_with_its_estimator_games_solved_ahead_scores_as_with_them_solved_after():
+    """A committed SUMO log through real workers, the tracked coordinator solving each step's
+    sigma-point games ahead (its plans sent alone, urgent) and after the observation: the same
+    predictions to the last digit."""
+    from lucidgames.services.episode import Infrastructure
+    from lucidgames.services.replay import replay_recording
+    from lucidgames.services.scene import load_scene
+
+    scene = load_scene(str(DATA / "highway.toml"))
+    log = read_log(str(DATA / "highway-000.csv"))
+    rec = record(log, scene.robot.id or log.first_id, scene.dt)
+    flags = []  # each batch's urgency
+    with Infrastructure(1, unique_namespace(), (free_endpoint(),)) as infra:
+        infra.require_workers()
+        solve = infra.dispatcher.solve
+
+        def counted(jobs, batch=None, deadline=None, urgent=False):
+            flags.append(urgent)
+            return solve(jobs, batch, deadline, urgent)
+
+        infra.dispatcher.solve = counted
+        after = replay_recording(infra, scene, rec, "lucidgames", "after", pipeline=False)
+        n_after = sum(flags)
+        ahead = replay_recording(infra, scene, rec, "lucidgames", "ahead", pipeline=True)
+    assert n_after == 0 and sum(flags) > len(rec.t) // 2
+    assert after.ade == ahead.ade and after.games == ahead.games

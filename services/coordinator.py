@@ -20,7 +20,7 @@ from lucidgames.workers import dynamics
 from lucidgames.workers.potential import shift_duals
 
 from .batch import MIN_BUDGET_S
-from .dispatch import BatchReport, merge_reports
+from .dispatch import BatchReport, Deadline, merge_reports
 from .estimator import Belief, EstimatorOptions, Estimator, SigmaBatch
 from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned
 from .pending import PendingBatch
@@ -141,6 +141,8 @@ class CoordinatorCore:
         self.pipeline = bool(pipeline)
         self._pending: PendingBatch | None = None
         self._last_gap = 1.0  # knots between the last two observations: the next gap expected
+        self._received: float | None = None  # when the last observation arrived (monotonic [s])
+        self._interval: float | None = None  # [s] between the last two arrivals: the next one expected
 
     @property
     def estimates(self) -> bool:
@@ -245,6 +247,8 @@ class CoordinatorCore:
         p, self._pending = self._pending, None
         if p is None or gap is None or gap != p.gap or self.prev_x is None or not np.array_equal(p.x_prev, self.prev_x):
             return None
+        if p.deadline is not None:  # now it is known: as for a batch sent at this observation
+            p.deadline.move(self._step_deadline)
         return p
 
     def _start_pending(self, x: np.ndarray, step: int, gap: float) -> None:
@@ -254,9 +258,16 @@ class CoordinatorCore:
         if not (self.pipeline and self.strategy.pipelines and self.estimates and self.est.bridges(gap)):
             return
         b = self.est.batch(self.belief, x, step + 1, self.sigma_warm, self.sigma_points, gap)
-        deadline = None if self.deadline_s is None else time.monotonic() + GAMES_SHARE * self.deadline_s
+        deadline = None
+        if self.deadline_s is not None:
+            # the batch's games are due GAMES_SHARE of a deadline after the observation they are
+            # for; until it comes, after the one expected (moved when it comes: take_pending)
+            now = time.monotonic()
+            expected = now if self._interval is None else max(now, self._received + self._interval)
+            deadline = Deadline(expected + GAMES_SHARE * self.deadline_s)
         self._pending = PendingBatch(b, gap, lambda on_central: self.solve_sigma(b, deadline=deadline,
-                                                                                 on_central=on_central))
+                                                                                 on_central=on_central),
+                                     deadline)
 
     def local_options(self) -> SolverOptions:
         """The solver options of a plan solved here: with a deadline, a budget that ends by
@@ -284,6 +295,9 @@ class CoordinatorCore:
         t0 = time.perf_counter()
         start = time.monotonic()
         received = start if received is None else min(received, start)
+        if self._received is not None:
+            self._interval = received - self._received
+        self._received = received
         # the games of this step must be in by then; the planning after them takes the rest
         self._step_deadline = None if self.deadline_s is None else received + GAMES_SHARE * self.deadline_s
         self._plan_deadline = None if self.deadline_s is None else received + PLAN_SHARE * self.deadline_s

@@ -34,9 +34,25 @@ from lucidgames.protocol.session import direct_callback
 from .answers import CERTIFY_SHARE, TRUST_AFTER, check_answer
 from .batch import Batch, BatchReport, DispatchOptions, Send, merge_reports
 
-__all__ = ["BatchReport", "DispatchOptions", "Dispatcher", "merge_reports"]
+__all__ = ["BatchReport", "Deadline", "DispatchOptions", "Dispatcher", "merge_reports"]
 
 log = logging.getLogger(__name__)
+
+
+class Deadline:
+    """A batch's deadline (time.monotonic() [s]) that another thread may move while the batch
+    runs: games of the estimator solved ahead learn theirs when the observation they are for
+    arrives. Games sent before a move keep the budgets they were sent with."""
+
+    def __init__(self, at: float):
+        self.at = float(at)
+        self._wake = None
+
+    def move(self, at: float) -> None:
+        self.at = float(at)
+        wake = self._wake
+        if wake is not None:
+            wake()
 
 
 EXPECTED_WINDOW = 200  # games whose solve times make the expected game time
@@ -100,12 +116,13 @@ class Dispatcher:
     def __exit__(self, *exc):
         self.close()
 
-    def solve(self, jobs: list, batch: str | None = None, deadline: float | None = None,
+    def solve(self, jobs: list, batch: str | None = None, deadline: float | Deadline | None = None,
               urgent: bool = False) -> BatchReport:
         """Solve every job (a list of GameJob); returns when each has a result or has failed,
-        at the latest at `deadline` (time.monotonic() [s]), when what has not come fails.
-        Urgent games are served before the workers' others. Batches may run in several threads
-        at once (the coordinator's plan beside the estimator's games)."""
+        at the latest at `deadline` (time.monotonic() [s], or a `Deadline` that may move), when
+        what has not come fails. Urgent games are served before the workers' others. Batches
+        may run in several threads at once (the coordinator's plan beside the estimator's games)."""
+        movable = deadline if isinstance(deadline, Deadline) else None
         t0 = time.perf_counter()
         with self._book:
             now = time.monotonic()
@@ -117,9 +134,14 @@ class Dispatcher:
                 else:  # the longer it has been silent, the longer it stays behind the others
                     suspects[w] = max(suspects.get(w, 0.0), now + self.options.suspect_s + (now - since))
             expected = self.expected_game_s()
-        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, suspects, deadline, expected)
+        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, suspects,
+                  movable.at if movable is not None else deadline, expected)
         events: queue.SimpleQueue = queue.SimpleQueue()
+        if movable is not None:
+            movable._wake = lambda: events.put(("wake", -1, None))
         while not b.done:
+            if movable is not None:
+                b.deadline = movable.at
             for send in b.poll(self.live_workers(), time.monotonic(), time.perf_counter()):
                 self._send(send, events, urgent)
             if b.done:
@@ -129,6 +151,8 @@ class Dispatcher:
             except queue.Empty:
                 continue
             self._deliver(b, kind, token, reply)
+        if movable is not None:
+            movable._wake = None
         for r in b.results.values():
             if r.status == "error":
                 log.warning("game %s failed: %s", r.id, r.error)
@@ -169,6 +193,8 @@ class Dispatcher:
                          consolidation=zenoh.ConsolidationMode.NONE)
 
     def _deliver(self, b: Batch, kind: str, token: int, reply) -> None:
+        if kind == "wake":  # the deadline moved: the next poll reads it
+            return
         if kind == "done":
             b.on_done(token, time.monotonic())
             return

@@ -22,8 +22,9 @@ class PendingBatch:
     """`run(on_central)` solves `batch` in a daemon thread; it calls `on_central(result)` with
     the central game's result when it solves that game first (`SigmaBatch.central_first`)."""
 
-    def __init__(self, batch: SigmaBatch, gap: float, run: Callable[[Callable[[GameResult | None], None]], object]):
-        self.batch, self.gap = batch, gap
+    def __init__(self, batch: SigmaBatch, gap: float, run: Callable[[Callable[[GameResult | None], None]], object],
+                 deadline=None):
+        self.batch, self.gap, self.deadline = batch, gap, deadline  # deadline: a dispatch.Deadline or None
         self._done, self._central_in = threading.Event(), threading.Event()
         self._central: GameResult | None = None
         self._value, self._error = None, None
@@ -59,8 +60,4 @@ class PendingBatch:
         if self._error is not None:
             raise self._error
         return self._value
-
-    @property
-    def done(self) -> bool:
-        return self._done.is_set()
 

@@ -409,7 +409,9 @@ def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
     replier's Zenoh id tells it from the worker: every game still ends with the worker's
     equilibrium, and the rogue's replies are counted as rejected."""
     ns, ep = unique_namespace(), free_endpoint()
-    jobs = _jobs(4, players=2)
+    # 3-player cold games take the worker tens of milliseconds: the rogue, answering at once,
+    # is heard before the batch ends even on a loaded machine
+    jobs = _jobs(4, players=3)
     with host_session(ep) as s, workers(1, ns, ep), \
             Dispatcher(s, ns, DispatchOptions(check_answers=False)) as d:
         assert d.wait_for_workers(1, 30.0)
@@ -549,3 +551,28 @@ def test_an_urgent_request_is_served_before_the_games_in_progress():
         for r in order:
             np.testing.assert_array_equal(r.U, alone.U)
             assert r.iterations == alone.iterations
+
+
+def test_a_deadline_moved_while_its_batch_runs_ends_the_batch_then():
+    """Eight slow games (cold 4-player overtaking solves, about 1 s on one worker) under a
+    deadline 20 s off, brought forward from another thread 0.2 s in: the batch ends at the
+    new deadline, its unanswered games failed as late; unmoved, every game is solved."""
+    from lucidgames.services.dispatch import Deadline
+
+    sc = make_scenario("overtaking", 4, 2)
+    jobs = [GameJob(f"slow{i}", GameProblem(sc.spec, sc.x0, sc.theta)) for i in range(8)]
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        for move in (True, False):
+            dl = Deadline(time.monotonic() + 20.0)
+            if move:
+                threading.Timer(0.2, lambda: dl.move(time.monotonic() + 0.05)).start()
+            t0 = time.monotonic()
+            rep = d.solve(jobs, deadline=dl)
+            took = time.monotonic() - t0
+            if move:
+                assert took < 0.6 and rep.late > 0
+            else:
+                assert rep.late == 0 and all(r.solved for r in rep.results.values())
+            time.sleep(1.5)  # the moved batch's games end on the worker before the next batch

@@ -140,6 +140,7 @@ class CoordinatorCore:
         # that may be called from two threads at once (a dispatcher)
         self.pipeline = bool(pipeline)
         self._pending: PendingBatch | None = None
+        self.steps_ahead = 0  # steps whose batch was solved ahead
         self._last_gap = 1.0  # knots between the last two observations: the next gap expected
         self._received: float | None = None  # when the last observation arrived (monotonic [s])
         self._interval: float | None = None  # [s] between the last two arrivals: the next one expected
@@ -249,6 +250,7 @@ class CoordinatorCore:
             return None
         if p.deadline is not None:  # now it is known: as for a batch sent at this observation
             p.deadline.move(self._step_deadline)
+        self.steps_ahead += 1
         return p
 
     def _start_pending(self, x: np.ndarray, step: int, gap: float) -> None:

@@ -7,7 +7,7 @@ strategy holds none of its own.
 
 - `lucidgames`: UKF estimate, the plan at the belief mean riding in the sigma-point batch;
 - `robust`: the same, the plan solved after the update with safety ellipses around the
-  sigma-point predictions;
+  sigma-point predictions (its batch solved ahead too, the plan waiting for it);
 - `oracle`: the game at the agents' true parameters;
 - `prior`: the game at the belief frozen at the prior;
 - `constant-velocity`: agents on straight constant-speed lines, the robot plans around them.
@@ -197,9 +197,15 @@ class Lucidgames(Method):
 class Robust(Method):
     name = "robust"
     estimates = True
+    pipelines = True  # its plan needs the update, but the batch behind it can be solved ahead
 
     def estimate(self, core, x, step, gap):
         if core.prev_x is not None:
+            pending = core.take_pending(gap)
+            if pending is not None:
+                rep, warm = pending.result()
+                core.keep_warm(pending.batch, warm)
+                return _measured(core, rep, pending.batch, x)
             b = core.est.batch(core.belief, core.prev_x, step, core.sigma_warm, core.sigma_points, gap)
             return _measured(core, core.run_batch(b), b, x)
         # first step: sigma-point predictions from the prior at the current state

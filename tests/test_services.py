@@ -320,7 +320,17 @@ def test_the_estimator_games_solved_ahead_give_the_beliefs_of_the_games_solved_a
         plain = _loop(CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", d.solve, theta_true=sc.theta), sc, 14, 9)
         ahead = _loop(CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve, theta_true=sc.theta, pipeline=True),
                       sc, 14, 9)
+        lucid_calls = list(calls)
+        # robust plans here after the update, around the sigma points' predictions: its batch
+        # goes ahead just the same
+        cores = [CoordinatorCore(sc.spec, sc.theta[0], "robust", f, theta_true=sc.theta, pipeline=p)
+                 for f, p in ((d.solve, False), (solve, True))]
+        robust = [_loop(c, sc, 8, 5) for c in cores]
     np.testing.assert_array_equal(ahead, plain)
+    np.testing.assert_array_equal(robust[1], robust[0])
+    # after the first, every robust step's batch was solved ahead but the lost observation's and the next
+    assert cores[0].steps_ahead == 0 and cores[1].steps_ahead == 8 - 3
+    calls = lucid_calls
     assert any(n == 1 and jid.endswith("-0") for n, _, jid in calls)  # a central game went first
     assert any(u and n == 2 for n, u, _ in calls)  # the plan and its cold start (a reselection)
     # after the first, every step sent its plan alone, urgent, but the lost observation's and

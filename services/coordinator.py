@@ -7,6 +7,7 @@ no plan to follow. The Zenoh service around it is `services.coordinator_service`
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, replace
 from typing import Callable
@@ -26,6 +27,7 @@ from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned
 from .pending import PendingBatch
 from .planner import Ellipses, plan_constant_velocity
 
+log = logging.getLogger(__name__)
 METHODS = tuple(_STRATEGIES)
 # Games in the loop are warm-started every 0.15 s and need their predictions only to well
 # within the measurement noise (0.05 m): one or two SQP iterations a game instead of four or
@@ -324,7 +326,10 @@ class CoordinatorCore:
         self.steps_planned += 1
         if gap is not None:
             self._last_gap = gap
-        self._start_pending(x, obs.step, self._last_gap)
+        try:
+            self._start_pending(x, obs.step, self._last_gap)
+        except Exception as exc:  # this step is done: the next one builds its batch itself
+            log.warning("the next step's games could not be started ahead: %s: %s", type(exc).__name__, exc)
         return StepOutput(obs.step, obs.t, u, plan.copy(), planned.prediction,
                           self.belief if self.strategy.reports_belief else None, planned.ellipses,
                           est.sigma_trajectories, time.perf_counter() - t0,

@@ -435,3 +435,39 @@ def test_observations_that_would_wedge_a_scene_are_refused_and_the_estimate_is_a
     assert any("off the road" in r for r in refused) and any("moved" in r for r in refused)
     np.testing.assert_array_equal(attacked.mean, clean.mean)
     np.testing.assert_array_equal(attacked.cov, clean.cov)
+
+
+def test_a_batch_that_cannot_be_started_ahead_fails_no_step():
+    """If the next step's batch cannot be built when a step ends, the step still answers and
+    the next one builds its batch itself (here the estimator refuses once, then works)."""
+    import threading
+
+    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.simulator import World
+
+    sc = make_scenario("merging", 2, 0)
+    one_at_a_time = threading.Lock()  # the solver's workspaces are not to be shared by two threads
+
+    def solve_batch(jobs, deadline=None, urgent=False):
+        with one_at_a_time:
+            res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
+                   for j in jobs}
+        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, pipeline=True)
+    real, refused = core.est.batch, []
+
+    def refuse(*a, **k):
+        refused.append(1)
+        raise np.linalg.LinAlgError("not positive definite")
+
+    core.est.batch = refuse  # when the first step ends
+    world = World(sc, 0)
+    outs = []
+    for _ in range(3):
+        outs.append(core.step(world.observe()))
+        world.advance(outs[-1].u)
+        core.est.batch = real
+    assert refused and [o.update for o in outs[1:]] == ["done", "done"]
+    assert core.steps_ahead == 1  # the second step's batch was built at its observation, the third's ahead

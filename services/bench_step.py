@@ -69,7 +69,8 @@ def _stats(eps, deadline_s: float | None, realtime: bool = False) -> dict:
 def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds: int = 4,
                method: str = "lucidgames", scenario: str = "merging", progress_factory=None,
                deadline_s: float | None = None, fault: str = "none", realtime: bool = False,
-               pipeline: bool = True) -> dict:
+               pipeline: bool | None = None) -> dict:
+    pipeline = realtime if pipeline is None else pipeline
     if fault not in FAULTS:
         raise ValueError(f"bench step: --fault one of {FAULTS}")
     if fault == "hang-worker" and workers < 2:

@@ -56,7 +56,7 @@ def cmd_bench(a) -> int:
 
         fault = "hang-worker" if a.hang_worker else a.fault
         out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, deadline_s=a.deadline or None,
-                         fault=fault, realtime=a.realtime, pipeline=not a.no_pipeline)
+                         fault=fault, realtime=a.realtime, pipeline=_pipeline(a.pipeline, a.realtime))
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
     from .machine import describe
@@ -141,7 +141,7 @@ def cmd_run(a) -> int:
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
                         tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file,
                         deadline_s=a.deadline or None, secure=a.secure, realtime=a.realtime,
-                        pipeline=not a.no_pipeline)
+                        pipeline=_pipeline(a.pipeline, a.realtime))
     live = LiveTrace(a.trace) if a.trace else None
     try:
         ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"),
@@ -181,11 +181,11 @@ def cmd_coordinator(a) -> int:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
             core = TrackedCoordinator(scene, a.method, disp.solve, deadline_s=a.deadline or None,
-                                      pipeline=not a.no_pipeline)
+                                      pipeline=_pipeline(a.pipeline, True))
         else:
             sc = make_scenario(a.scenario, a.players, a.seed)
             core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta,
-                                   deadline_s=a.deadline or None, pipeline=not a.no_pipeline)
+                                   deadline_s=a.deadline or None, pipeline=_pipeline(a.pipeline, True))
         service = CoordinatorService(session, a.namespace, a.scene, core,
                                      on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True))
         stop = threading.Event()
@@ -321,7 +321,8 @@ def cmd_replay(a) -> int:
 
     cfg = ReplayConfig(tuple(a.logs), a.scene_file, a.robot, a.method, a.workers, a.namespace,
                        listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config,
-                       prediction=a.prediction, game_prediction=a.game_prediction, pipeline=not a.no_pipeline)
+                       prediction=a.prediction, game_prediction=a.game_prediction,
+                       pipeline=_pipeline(a.pipeline, False))
     with tqdm(desc="replay", unit="log", disable=a.json) as bar:
         summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
     if a.out:
@@ -399,7 +400,7 @@ def _service_parsers(sub) -> None:
     _scenario_args(c, method=True)
     # a robot needs a control every period, whatever the pool does: the 0.15 s knots less a margin
     c.add_argument("--deadline", type=float, default=0.13, help="[s] a control by then each step (0: none)")
-    c.add_argument("--no-pipeline", action="store_true", help=_NO_PIPELINE)
+    _pipeline_arg(c, "auto: on, observations coming at their own pace")
     add_connection_args(c)
     c.set_defaults(func=cmd_coordinator)
 
@@ -464,7 +465,7 @@ def _study_parsers(sub) -> None:
     r.add_argument("--workers", type=int, default=2)
     r.add_argument("--json", action="store_true")
     r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")
-    r.add_argument("--no-pipeline", action="store_true", help=_NO_PIPELINE)
+    _pipeline_arg(r, "auto: off (lock-step)")
     r.add_argument("--namespace", default="lucidreplay")
     add_connection_args(r, secure=False)
     r.set_defaults(func=cmd_replay)
@@ -506,15 +507,24 @@ def _study_parsers(sub) -> None:
     b.set_defaults(func=cmd_bench)
 
 
-_NO_PIPELINE = ("solve each step's estimator games after its observation, with the plan, instead of "
-                "ahead, from the step before (the control then waits for the update)")
+def _pipeline(choice: str, own_pace: bool) -> bool:
+    """--pipeline: on, off, or auto, on where observations come at their own pace (a sensor,
+    --realtime): in lock-step the next observation never waits, and the batch solved ahead only
+    takes time from the next step's deadline."""
+    return own_pace if choice == "auto" else choice == "on"
+
+
+def _pipeline_arg(p, auto: str) -> None:
+    p.add_argument("--pipeline", choices=("auto", "on", "off"), default="auto",
+                   help="solve each step's estimator games ahead, from the step before, and publish the "
+                        f"control before the update ({auto})")
 
 
 def _timing_args(p) -> None:
     p.add_argument("--realtime", action="store_true",
                    help="the simulated world observes every knot (0.15 s) of wall time, as a sensor does, "
                         "instead of waiting for each control")
-    p.add_argument("--no-pipeline", action="store_true", help=_NO_PIPELINE)
+    _pipeline_arg(p, "auto: on with --realtime, off in lock-step")
 
 
 def _terminate(signum, frame):

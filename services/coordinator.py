@@ -250,8 +250,10 @@ class CoordinatorCore:
         p, self._pending = self._pending, None
         if p is None or gap is None or gap != p.gap or self.prev_x is None or not np.array_equal(p.x_prev, self.prev_x):
             return None
-        if p.deadline is not None:  # now it is known: as for a batch sent at this observation
-            p.deadline.move(self._step_deadline)
+        if p.deadline is not None:
+            # now it is known: as for a batch sent at this observation, but never less time than
+            # that from the batch's own start (an observation that queued behind the step before)
+            p.deadline.move(max(self._step_deadline, p.started + GAMES_SHARE * self.deadline_s))
         self.steps_ahead += 1
         return p
 

@@ -44,8 +44,9 @@ class EpisodeConfig:
     # [s] a control by then each step, from what has arrived (None: wait for every game, lock-step)
     deadline_s: float | None = None
     secure: str | None = None  # a certificate directory (protocol.secure): TLS through a secured router
-    # the next step's estimator games solved while the world moves on (services.pending)
-    pipeline: bool = True
+    # the next step's estimator games solved while the world moves on (services.pending);
+    # None: with realtime only (in lock-step the next observation never waits for them)
+    pipeline: bool | None = None
     # the world publishes an observation every knot of wall time, whether or not the control
     # came (a robot's sensor), instead of waiting for it (lock-step)
     realtime: bool = False
@@ -155,7 +156,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         return rep
 
     core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, deadline_s=cfg.deadline_s,
-                           pipeline=cfg.pipeline, **core_options)
+                           pipeline=cfg.realtime if cfg.pipeline is None else cfg.pipeline, **core_options)
     world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
     def stepped(out):
         ep.outputs.append(out)

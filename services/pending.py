@@ -9,6 +9,7 @@ measurement update follows, once the batch is in.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Callable
 
 import numpy as np
@@ -25,6 +26,7 @@ class PendingBatch:
     def __init__(self, batch: SigmaBatch, gap: float, run: Callable[[Callable[[GameResult | None], None]], object],
                  deadline=None):
         self.batch, self.gap, self.deadline = batch, gap, deadline  # deadline: a dispatch.Deadline or None
+        self.started = time.monotonic()
         self._done, self._central_in = threading.Event(), threading.Event()
         self._central: GameResult | None = None
         self._value, self._error = None, None

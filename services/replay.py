@@ -65,7 +65,7 @@ class ReplayConfig:
     config_file: str | None = None
     prediction: str | None = None  # the scene's `estimator.prediction` overridden ("game", "mixture")
     game_prediction: str | None = None  # the scene's `estimator.game_prediction` overridden
-    pipeline: bool = True  # each step's estimator games solved ahead (services.pending); no result changes
+    pipeline: bool = False  # each step's estimator games solved ahead (services.pending); no result changes
 
 
 @dataclass
@@ -133,7 +133,7 @@ def _nearest_other(rec: Recording, k: int, vid: str) -> float:
 
 
 def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, method: str, name: str,
-                     pipeline: bool = True) -> SceneScore:
+                     pipeline: bool = False) -> SceneScore:
     outputs = []
     tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve,
                             pipeline=pipeline)

@@ -56,7 +56,8 @@ def _stats(eps, deadline_s: float | None, realtime: bool = False) -> dict:
            "control_p50_ms": 1e3 * float(np.percentile(c, 50)), "control_p95_ms": 1e3 * float(np.percentile(c, 95)),
            "control_p99_ms": 1e3 * float(np.percentile(c, 99)), "control_max_ms": 1e3 * float(c.max()),
            # on a sensor's clock the steps come at its rate, whatever they take
-           "hz": None if realtime else float(1.0 / t.mean()), "prediction_error_m": float(np.mean(pred)), "final_rel_error": final,
+           "hz": None if realtime else float(1.0 / t.mean()),
+           "prediction_error_m": float(np.mean(pred)), "final_rel_error": final,
            "missed_controls": int(sum(ep.summary["missed_controls"] for ep in eps)),
            "late_games": int(sum(ep.summary["late_games"] for ep in eps)),
            "rejected_answers": int(sum(ep.summary["rejected_answers"] for ep in eps)),
@@ -70,7 +71,6 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
                method: str = "lucidgames", scenario: str = "merging", progress_factory=None,
                deadline_s: float | None = None, fault: str = "none", realtime: bool = False,
                pipeline: bool | None = None) -> dict:
-    pipeline = realtime if pipeline is None else pipeline
     if fault not in FAULTS:
         raise ValueError(f"bench step: --fault one of {FAULTS}")
     if fault == "hang-worker" and workers < 2:
@@ -86,7 +86,8 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
                                     listen=(LISTEN,), deadline_s=deadline_s, realtime=realtime, pipeline=pipeline)
                 eps.append(_episode(cfg, run, progress_factory))
             entry = {"players": M, "workers": workers, "scenario": scenario, "method": method, "fault": run,
-                     "deadline_s": deadline_s, "realtime": realtime, "pipeline": pipeline, **_stats(eps, deadline_s, realtime)}
+                     "deadline_s": deadline_s, "realtime": realtime, "pipeline": cfg.solves_ahead,
+                     **_stats(eps, deadline_s, realtime)}
             if run != "none":
                 clean = results[-1]
                 entry["prediction_error_vs_clean"] = entry["prediction_error_m"] / clean["prediction_error_m"]

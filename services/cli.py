@@ -56,7 +56,7 @@ def cmd_bench(a) -> int:
 
         fault = "hang-worker" if a.hang_worker else a.fault
         out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, deadline_s=a.deadline or None,
-                         fault=fault, realtime=a.realtime, pipeline=_pipeline(a.pipeline, a.realtime))
+                         fault=fault, realtime=a.realtime, pipeline=_pipeline(a.pipeline))
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
     from .machine import describe
@@ -141,7 +141,7 @@ def cmd_run(a) -> int:
     cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
                         tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file,
                         deadline_s=a.deadline or None, secure=a.secure, realtime=a.realtime,
-                        pipeline=_pipeline(a.pipeline, a.realtime))
+                        pipeline=_pipeline(a.pipeline))
     live = LiveTrace(a.trace) if a.trace else None
     try:
         ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"),
@@ -507,11 +507,10 @@ def _study_parsers(sub) -> None:
     b.set_defaults(func=cmd_bench)
 
 
-def _pipeline(choice: str, own_pace: bool) -> bool:
-    """--pipeline: on, off, or auto, on where observations come at their own pace (a sensor,
-    --realtime): in lock-step the next observation never waits, and the batch solved ahead only
-    takes time from the next step's deadline."""
-    return own_pace if choice == "auto" else choice == "on"
+def _pipeline(choice: str, auto: bool | None = None) -> bool | None:
+    """--pipeline: on, off, or auto (None: an episode's own choice, on with --realtime only: in
+    lock-step the next observation never waits for a batch solved ahead)."""
+    return auto if choice == "auto" else choice == "on"
 
 
 def _pipeline_arg(p, auto: str) -> None:

@@ -191,6 +191,12 @@ class CoordinatorCore:
         self.sigma_warm = warm
         self.sigma_points = b.sigma.points
 
+    def finish_pending(self, p: PendingBatch) -> BatchReport:
+        """The batch solved ahead, once it is in, its solutions kept as the next warm starts."""
+        rep, warm = p.result()
+        self.keep_warm(p.batch, warm)
+        return rep
+
     def solve_sigma(self, b: SigmaBatch, extra: tuple[GameJob, ...] = (), shift: int | None = None,
                     cold: tuple[GameJob, ...] = (), deadline: float | None = None,
                     on_central=None) -> tuple[BatchReport, list]:

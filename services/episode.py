@@ -51,6 +51,10 @@ class EpisodeConfig:
     # came (a robot's sensor), instead of waiting for it (lock-step)
     realtime: bool = False
 
+    @property
+    def solves_ahead(self) -> bool:
+        return self.realtime if self.pipeline is None else self.pipeline
+
 
 @dataclass
 class Episode:
@@ -156,7 +160,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         return rep
 
     core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, deadline_s=cfg.deadline_s,
-                           pipeline=cfg.realtime if cfg.pipeline is None else cfg.pipeline, **core_options)
+                           pipeline=cfg.solves_ahead, **core_options)
     world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
     def stepped(out):
         ep.outputs.append(out)

@@ -169,10 +169,8 @@ class Lucidgames(Method):
 
     def measure(self, core, est: Estimate, x: np.ndarray) -> Estimate:
         """The update from the batch solved ahead, once it is in (after the control)."""
-        sigma_rep, warm = est.pending.result()
-        core.keep_warm(est.pending.batch, warm)
-        return _measured(core, merge_reports(sigma_rep, est.plan_report), est.pending.batch, x,
-                         planned=est.planned, reselected=est.reselected)
+        rep = merge_reports(core.finish_pending(est.pending), est.plan_report)
+        return _measured(core, rep, est.pending.batch, x, planned=est.planned, reselected=est.reselected)
 
     def plan(self, core, x, est):
         if est.planned is not None and est.planned.X is not None:
@@ -203,9 +201,7 @@ class Robust(Method):
         if core.prev_x is not None:
             pending = core.take_pending(gap)
             if pending is not None:
-                rep, warm = pending.result()
-                core.keep_warm(pending.batch, warm)
-                return _measured(core, rep, pending.batch, x)
+                return _measured(core, core.finish_pending(pending), pending.batch, x)
             b = core.est.batch(core.belief, core.prev_x, step, core.sigma_warm, core.sigma_points, gap)
             return _measured(core, core.run_batch(b), b, x)
         # first step: sigma-point predictions from the prior at the current state

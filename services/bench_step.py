@@ -57,7 +57,8 @@ def _stats(eps, deadline_s: float | None, realtime: bool = False) -> dict:
            "control_p99_ms": 1e3 * float(np.percentile(c, 99)), "control_max_ms": 1e3 * float(c.max()),
            # on a sensor's clock the steps come at its rate, whatever they take
            "hz": None if realtime else float(1.0 / t.mean()),
-           "prediction_error_m": float(np.mean(pred)), "final_rel_error": final,
+           # None for episodes shorter than the horizon: no prediction has its future observed
+           "prediction_error_m": float(np.mean(pred)) if pred else None, "final_rel_error": final,
            "missed_controls": int(sum(ep.summary["missed_controls"] for ep in eps)),
            "late_games": int(sum(ep.summary["late_games"] for ep in eps)),
            "rejected_answers": int(sum(ep.summary["rejected_answers"] for ep in eps)),
@@ -88,8 +89,8 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
             entry = {"players": M, "workers": workers, "scenario": scenario, "method": method, "fault": run,
                      "deadline_s": deadline_s, "realtime": realtime, "pipeline": cfg.solves_ahead,
                      **_stats(eps, deadline_s, realtime)}
-            if run != "none":
-                clean = results[-1]
+            clean = results[-1] if run != "none" else None
+            if clean is not None and entry["prediction_error_m"] and clean["prediction_error_m"]:
                 entry["prediction_error_vs_clean"] = entry["prediction_error_m"] / clean["prediction_error_m"]
             results.append(entry)
     return {"benchmark": "step", "results": results}

@@ -44,6 +44,7 @@ def test_bench_step_on_a_sensors_clock_reports_the_control_latency():
     lat = [r[f"control_{q}_ms"] for q in ("p50", "p95", "p99", "max")]
     assert 0 < lat[0] <= lat[1] <= lat[2] <= lat[3]
     assert r["missed_controls"] == 0
+    assert r["prediction_error_m"] is None  # 1.5 s is shorter than the 3 s horizon: nothing to score
 
 
 @pytest.mark.parametrize("args, message", [

@@ -3,14 +3,15 @@
 import numpy as np
 import pytest
 
-from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.scene.scenarios import make_scenario
 from tests import tolerances as tol
-from lucidgames.workers import dynamics, potential
+from lucidgames.workers import dynamics, layout, potential
 from lucidgames.workers.active_set import ActiveSetKKT, predicted_active
 from lucidgames.protocol.game import GameProblem
-from lucidgames.workers.potential import shift_duals
+from lucidgames.workers.layout import shift_duals
 from lucidgames.protocol.solution import SolverOptions
-from lucidgames.workers.sqp import _QP, solve_game
+from lucidgames.workers.qp import QP as _QP
+from lucidgames.workers.solver import solve_game
 
 
 def warm_qp(scenario: str, players: int, seed: int):
@@ -21,7 +22,7 @@ def warm_qp(scenario: str, players: int, seed: int):
     X, U = dynamics.shift_plan(cold.X, cold.U, sc.spec.dt)
     y, mu = shift_duals(cold.dual_dynamics, cold.dual_inequality, sc.spec.n_knots)
     pb = GameProblem(sc.spec, X[:, 0], sc.theta)
-    L = potential.layout_of(pb)
+    L = layout.layout_of(pb)
     lin = potential.linearise(pb, L.pack(X, U), y.transpose(1, 0, 2).ravel(), mu, 1e-4, 1e3)
     return L, lin, np.concatenate([-lin.c, lin.g]), predicted_active(mu, lin.g)
 

@@ -7,12 +7,12 @@ import numpy as np
 from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.messages import GameJob, GameResult
 from lucidgames.protocol.solution import SolverOptions
-from lucidgames.services.answers import check_answer
-from lucidgames.services.faults import impostor_results
+from lucidgames.services.dispatch.answers import check_answer
+from lucidgames.services.tools.faults import impostor_results
 from lucidgames.protocol.messages import SolveRequest, encode_solve_request
-from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.workers import dynamics
-from lucidgames.workers.sqp import solve_game
+from lucidgames.workers.solver import solve_game
 
 
 def _job(options=SolverOptions()):

@@ -6,8 +6,9 @@ import pytest
 
 from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.messages import GameJob, GameResult
-from lucidgames.services.batch import Batch, DispatchOptions
-from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.dispatch.batch import Batch
+from lucidgames.services.dispatch.report import DispatchOptions
+from lucidgames.services.scene.scenarios import make_scenario
 
 
 def _jobs(n):
@@ -110,7 +111,7 @@ def test_duplicate_ids_are_a_caller_mistake():
 
 
 def test_at_the_deadline_what_has_not_come_fails_and_its_worker_is_suspect():
-    from lucidgames.services.batch import MISSED_DEADLINE
+    from lucidgames.services.dispatch.report import MISSED_DEADLINE
 
     b = Batch(_jobs(4), DispatchOptions(games_per_request=2, suspect_s=1.0), "b", now=0.0, deadline=0.1)
     sends = b.poll(["w1", "w2"], 0.0, 0.0)

@@ -80,7 +80,7 @@ def _two_free_ports() -> str:
 def test_a_pool_of_workers_given_one_listen_port_starts_every_worker_on_a_port_of_its_own():
     import os
 
-    from lucidgames.services.dispatch import Dispatcher
+    from lucidgames.services.dispatch.dispatcher import Dispatcher
     from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace
 
     ns, host = unique_namespace(), free_endpoint()
@@ -158,7 +158,7 @@ def test_a_pool_worker_whose_parent_dies_exits_on_its_own():
     from tests.zenoh_helpers import free_endpoint, unique_namespace
 
     ns = unique_namespace()
-    code = ("from lucidgames.services.pool import WorkerPool; import time; "
+    code = ("from lucidgames.services.dispatch.pool import WorkerPool; import time; "
             f"p = WorkerPool(1, {ns!r}, connect=[{free_endpoint()!r}]); print(p.pids[0], flush=True); time.sleep(120)")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env)

@@ -1,11 +1,12 @@
 import numpy as np
 
+from tests.inprocess import solve_in_process
 from lucidgames.protocol.messages import GameResult
-from lucidgames.services.estimator import Estimator, EstimatorOptions
-from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.estimation.estimator import Estimator, EstimatorOptions
+from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.workers import dynamics
 from lucidgames.protocol.game import GameProblem
-from lucidgames.workers.sqp import solve_game
+from lucidgames.workers.solver import solve_game
 
 
 def _solve_all(jobs):
@@ -146,9 +147,8 @@ def test_invalid_gate_options_are_refused_by_name():
 
 
 def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_there():
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
 
@@ -157,9 +157,7 @@ def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_
 
     def solve_batch(jobs):
         calls.append(list(jobs))
-        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
-               for j in jobs}
-        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+        return solve_in_process(jobs)
 
     # no cold plan of the reselection in the batches: their sizes are what is counted
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=0)
@@ -197,9 +195,9 @@ def test_robust_step_one_takes_up_the_sigma_games_of_step_zero():
     """Robust: step 0 solves the prior's sigma games at x0 for the ellipses, and step 1 (no
     update yet) measures from x0 with the same belief: the same games, started where step 0
     ended them, so already converged."""
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.dispatch.report import BatchReport
+    from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
 
@@ -289,8 +287,8 @@ def test_a_gap_past_max_gap_steps_is_a_time_update_only():
 
 def test_the_coordinator_bridges_short_gaps_and_restarts_after_long_ones():
     from lucidgames.protocol.messages import Observation
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.dispatch.report import BatchReport
 
     sc = make_scenario("merging", 2, 1)
     calls = []
@@ -329,7 +327,7 @@ def _fine_episode(sc, seconds: float, sub: float = 0.05):
     """The paper's world, noise-free: every player follows the joint game at the true parameters,
     replanned every knot; the states every `sub` s, exact under the zero-order hold."""
     from lucidgames.protocol.solution import SolverOptions
-    from lucidgames.workers.potential import shift_duals
+    from lucidgames.workers.layout import shift_duals
 
     spec, x, warm = sc.spec, sc.x0.copy(), (None, None)
     per = int(round(spec.dt / sub))
@@ -348,13 +346,9 @@ def _fine_episode(sc, seconds: float, sub: float = 0.05):
 
 def _estimate_from(sc, ts, xs, every: int, t_scale: float = 1.0):
     from lucidgames.protocol.messages import Observation
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
+    from lucidgames.services.coordinator.core import CoordinatorCore
 
-    def solve_batch(jobs):
-        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
-               for j in jobs}
-        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+    solve_batch = solve_in_process
 
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, reselect_steps=0)
     for n, i in enumerate(range(0, len(ts), every)):
@@ -380,7 +374,7 @@ def test_an_observation_whose_time_does_not_advance_is_refused_and_changes_nothi
     import pytest
 
     from lucidgames.protocol.messages import Observation
-    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.coordinator.core import CoordinatorCore
 
     sc = make_scenario("overtaking", 2, 0)
     core = CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None)
@@ -399,14 +393,10 @@ def test_observations_that_would_wedge_a_scene_are_refused_and_the_estimate_is_a
     import pytest
 
     from lucidgames.protocol.messages import Observation
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.sim.simulator import World
 
-    def solve_batch(jobs):
-        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
-               for j in jobs}
-        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+    solve_batch = solve_in_process
 
     def episode(attack: bool):
         sc = make_scenario("merging", 2, 1)
@@ -442,9 +432,9 @@ def test_a_batch_that_cannot_be_started_ahead_fails_no_step():
     the next one builds its batch itself (here the estimator refuses once, then works)."""
     import threading
 
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.dispatch.report import BatchReport
+    from lucidgames.services.sim.simulator import World
 
     sc = make_scenario("merging", 2, 0)
     one_at_a_time = threading.Lock()  # the solver's workspaces are not to be shared by two threads

@@ -3,8 +3,8 @@
 import json
 import os
 
-from lucidgames.services.evaluation import StudyConfig, run_study
-from lucidgames.services.report import checks
+from lucidgames.services.tools.evaluation import StudyConfig, run_study
+from lucidgames.services.tools.report import checks
 from tests.zenoh_helpers import free_endpoint, unique_namespace
 
 
@@ -38,7 +38,7 @@ def test_study_writes_summary_figures_and_report(tmp_path):
 
 
 def test_an_error_that_starts_at_zero_has_no_fall_to_report():
-    from lucidgames.services.report import _fall
+    from lucidgames.services.tools.report import _fall
     assert _fall({"median": [0.5, 0.1, 0.05]}) == 10.0
     assert _fall({"median": [0.0, 0.1, 0.05]}) is None  # nothing to fall from: n/a, not a fail
     assert _fall({"median": [0.5, None, 0.0]}) is None
@@ -52,7 +52,7 @@ def _timing_summary(lg, oracle, dt=0.5):
 
 
 def test_time_to_oracle_is_when_the_ratio_comes_within_the_factor_and_stays():
-    from lucidgames.services.report import oracle_timing
+    from lucidgames.services.tools.report import oracle_timing
 
     # ratios 4, 2, 1.2 (in), 1.5 (out again), 1.1, 1.0, 1.2, then unknown (future not seen yet)
     lg = [4.0, 2.0, 1.2, 1.5, 1.1, 1.0, 1.2, None]

@@ -1,6 +1,6 @@
 """A short run of `lucidgames fuzz` on every endpoint (the long run is the command's)."""
 
-from lucidgames.services.fuzz import ENDPOINTS, fuzz
+from lucidgames.services.tools.fuzz import ENDPOINTS, fuzz
 
 
 def test_every_fuzzed_input_is_answered_or_refused_and_the_services_still_answer_right():

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from lucidgames.protocol.messages import GameResult, Observation
-from lucidgames.services.dispatch import BatchReport
-from lucidgames.services.hypotheses import (CONSTANT_VELOCITY, FADING_ACCELERATION, GAME, HYPOTHESES, DriverMixture,
+from lucidgames.services.dispatch.report import BatchReport
+from lucidgames.services.estimation.hypotheses import (CONSTANT_VELOCITY, FADING_ACCELERATION, GAME, HYPOTHESES, DriverMixture,
                                             MixtureOptions)
-from lucidgames.services.scenarios import Scenario
-from lucidgames.services.scene import load_scene
-from lucidgames.services.simulator import World
-from lucidgames.services.tracking import FADE_S, TrackedCoordinator
-from lucidgames.workers.sqp import solve_game
+from lucidgames.services.scene.scenarios import Scenario
+from lucidgames.services.scene.scene_file import load_scene
+from lucidgames.services.sim.simulator import World
+from lucidgames.services.coordinator.tracking import FADE_S, TrackedCoordinator
+from lucidgames.workers.solver import solve_game
 
 DT, N = 0.15, 21
 
@@ -116,7 +116,7 @@ def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_l
 def test_the_fading_acceleration_line_integrates_its_speed():
     """Against a fine Euler integration of v' = a0 exp(-t / tau), x' = v (cos psi, sin psi):
     the knots agree to the trapezoid rule's error, and a braking car stops at 0 m/s and stays."""
-    from lucidgames.services.planner import fading_acceleration_predictions
+    from lucidgames.services.planning.planner import fading_acceleration_predictions
 
     x = np.array([[5.0, 2.0, 0.1, 20.0], [0.0, 0.0, 0.0, 3.0]])
     a0 = np.array([1.5, -4.0])
@@ -155,7 +155,7 @@ def test_the_tracked_acceleration_is_read_from_the_observed_speeds():
 def test_the_observed_acceleration_is_the_least_squares_slope_of_the_last_window():
     """Against numpy's polynomial fit of the samples in the window, from the third sample on;
     a vehicle seen twice has none."""
-    from lucidgames.services.hypotheses import observed_acceleration
+    from lucidgames.services.estimation.hypotheses import observed_acceleration
 
     rng = np.random.default_rng(3)
     t = DT * np.arange(15)

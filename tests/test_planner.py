@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
 
-from lucidgames.services.estimator import Estimator
-from lucidgames.services.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
-from lucidgames.services.scenarios import make_scenario
-from lucidgames.services.ukf import UKFOptions, sigma_points
+from tests.inprocess import solve_in_process
+from lucidgames.services.estimation.estimator import Estimator
+from lucidgames.services.planning.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
+from lucidgames.services.scene.scenarios import make_scenario
+from lucidgames.services.estimation.ukf import UKFOptions, sigma_points
 from lucidgames.protocol.game import GameProblem
-from lucidgames.workers.sqp import solve_game
+from lucidgames.workers.solver import solve_game
 
 
 def test_ellipses_contain_their_sigma_points_and_the_inflation():
@@ -68,7 +69,7 @@ def test_constant_velocity_predictions_are_straight_lines():
 
 
 def test_shrunk_ellipses_always_leave_braking_open():
-    from lucidgames.services.planner import Ellipses, braking_reference, shrink_to_admit
+    from lucidgames.services.planning.planner import Ellipses, braking_reference, shrink_to_admit
 
     slow = braking_reference(np.array([0.0, 1.8, 0.0, 6.0]), 21, 0.15)  # stops after 2 s
     assert np.all(np.diff(slow[:, 0]) >= 0) and slow[-1, 0] == pytest_approx(6.0**2 / (2 * 3.0))
@@ -95,10 +96,10 @@ def pytest_approx(v):
 def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
     from dataclasses import replace
 
-    from lucidgames.services.coordinator import LOOP_SOLVER
-    from lucidgames.services.estimator import Estimator
-    from lucidgames.services.planner import braking_start, robust_keep_out
-    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+    from lucidgames.services.coordinator.core import LOOP_SOLVER
+    from lucidgames.services.estimation.estimator import Estimator
+    from lucidgames.services.planning.planner import braking_start, robust_keep_out
+    from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
     from lucidgames.protocol.game import CostWeights
@@ -127,7 +128,7 @@ def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
 
 
 def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
-    from lucidgames.services.planner import BRAKE_DECEL, braking_stays_on_road
+    from lucidgames.services.planning.planner import BRAKE_DECEL, braking_stays_on_road
     from lucidgames.workers import dynamics
 
     spec = make_scenario("obstacle", 2, 0).spec
@@ -158,17 +159,12 @@ def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
 
 
 def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
-    from lucidgames.protocol.messages import GameResult
 
-    def solve_batch(jobs):
-        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
-               for j in jobs}
-        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+    solve_batch = solve_in_process
 
     # an obstacle run in which the ellipses of the drivers around it, at the prior's uncertainty,
     # made the robust plan swerve into the right lane, which is blocked 60 m ahead
@@ -191,17 +187,12 @@ def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head()
     its last plans the robot braked beside the driver, which squeezed in (a collision at
     3.75 s); planning alone around the drivers' constant-velocity predictions after two steps
     without a plan, it goes on and the driver merges behind."""
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
-    from lucidgames.protocol.messages import GameResult
 
-    def solve_batch(jobs):
-        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
-               for j in jobs}
-        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+    solve_batch = solve_in_process
 
     def run(stuck_steps):
         sc = make_scenario("obstacle", 3, 39)
@@ -223,7 +214,7 @@ def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head()
 
 
 def test_stuck_steps_must_be_a_non_negative_integer():
-    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.coordinator.core import CoordinatorCore
 
     sc = make_scenario("obstacle", 2, 0)
     for bad in (-1, 1.5, True):
@@ -234,9 +225,9 @@ def test_stuck_steps_must_be_a_non_negative_integer():
 def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driven_equilibrium():
     """Overtaking seed 4: the plan warm-started from the first, prior-driven steps stays on
     an equilibrium of higher potential than a cold start finds once the estimates moved."""
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.dispatch.report import BatchReport
+    from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
     from lucidgames.protocol.messages import GameResult
@@ -281,7 +272,7 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
 
 
 def test_reselect_steps_must_be_a_non_negative_integer():
-    from lucidgames.services.coordinator import CoordinatorCore
+    from lucidgames.services.coordinator.core import CoordinatorCore
 
     sc = make_scenario("obstacle", 2, 0)
     for bad in (-1, 2.5, True):
@@ -293,15 +284,10 @@ def test_a_robust_plan_past_its_deadline_is_replaced_by_the_previous_plan_shifte
     """The plan solved in the coordinator has a budget ending at 0.95 of the step's deadline:
     with a deadline far too short for it, the step follows the previous plan, shifted a knot,
     instead of publishing late."""
-    from lucidgames.protocol.messages import GameResult
-    from lucidgames.services.coordinator import CoordinatorCore
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.simulator import World
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.sim.simulator import World
 
-    def solve_batch(jobs, deadline=None):
-        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
-               for j in jobs}
-        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+    solve_batch = solve_in_process
 
     sc = make_scenario("merging", 3, 1)
     core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta)
@@ -309,8 +295,8 @@ def test_a_robust_plan_past_its_deadline_is_replaced_by_the_previous_plan_shifte
     out = core.step(world.observe())
     assert out.plan_status == "solved"
     world.advance(out.u)
-    core.deadline_s = 1e-3
-    assert core.local_options().time_limit_s == core.solver.time_limit_s  # no step under way yet
+    core.clock.deadline_s = 1e-3
+    assert core.clock.local_options(core.solver).time_limit_s == core.solver.time_limit_s  # no step under way yet
     late = core.step(world.observe())
     assert late.plan_status == "missed_deadline"
     # the previous plan one knot on: where it had the robot from its second knot

@@ -13,7 +13,7 @@ from lucidgames.protocol.messages import (
     PROTOCOL_VERSION, GameJob, Observation, SolveRequest, decode_observation, decode_solve_request,
     encode_observation, encode_solve_request, job_to_wire, spec_from_wire, spec_to_wire,
 )
-from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.solution import SolverOptions
 
@@ -79,7 +79,7 @@ def test_options_on_the_wire_are_the_changed_ones_only(monkeypatch):
         return real(cls, values)
 
     monkeypatch.setattr(solution.SolverOptions, "from_mapping", classmethod(older))
-    from lucidgames.protocol import messages
+    from lucidgames.protocol.messages import spec as messages
 
     messages._options_cached.cache_clear()
     assert decode_solve_request(encode_solve_request(req)).games[0].options.max_iterations == 7
@@ -179,7 +179,7 @@ def test_keys_are_namespaced_and_refuse_wildcards():
 
 def test_a_result_carries_its_potential_and_a_peer_without_it_reads_as_nan():
     from lucidgames.protocol.messages import GameResult, SolveReply, decode_solve_reply, encode_solve_reply
-    from lucidgames.workers.sqp import solve_game
+    from lucidgames.workers.solver import solve_game
 
     pb = _request(players=2).games[0].problem
     sol = solve_game(pb)

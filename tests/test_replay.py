@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from lucidgames.services.replay import score
-from lucidgames.services.replay_log import LogError, read_log, record
+from lucidgames.services.tools.replay import score
+from lucidgames.services.tools.replay_log import LogError, read_log, record
 from tests.zenoh_helpers import free_endpoint, unique_namespace
 
 DATA = pathlib.Path(__file__).resolve().parent / "data" / "sumo"
@@ -110,9 +110,9 @@ def test_tracked_traffic_with_its_estimator_games_solved_ahead_scores_as_with_th
     """A committed SUMO log through real workers, the tracked coordinator solving each step's
     sigma-point games ahead (its plans sent alone, urgent) and after the observation: the same
     predictions to the last digit."""
-    from lucidgames.services.episode import Infrastructure
-    from lucidgames.services.replay import replay_recording
-    from lucidgames.services.scene import load_scene
+    from lucidgames.services.sim.episode import Infrastructure
+    from lucidgames.services.tools.replay import replay_recording
+    from lucidgames.services.scene.scene_file import load_scene
 
     scene = load_scene(str(DATA / "highway.toml"))
     log = read_log(str(DATA / "highway-000.csv"))

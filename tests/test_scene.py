@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import zenoh
 
+from tests.inprocess import solve_in_process
 from lucidgames.protocol import codec, keys
 from lucidgames.protocol.game import Road, Step
 from lucidgames.protocol.messages import decode_control
-from lucidgames.services.estimator import ParameterSpace
-from lucidgames.services.scenarios import make_scenario, sample_scene
-from lucidgames.services.scene import SceneError, load_scene, parse_scene
+from lucidgames.services.estimation.estimator import ParameterSpace
+from lucidgames.services.scene.scenarios import make_scenario, sample_scene
+from lucidgames.services.scene.scene_file import SceneError, load_scene, parse_scene
 from tests.zenoh_helpers import free_endpoint, unique_namespace, workers
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -175,15 +176,10 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
 
 
 def test_tracked_vehicles_come_and_go_and_the_game_holds_the_robot_and_its_nearest():
-    from lucidgames.protocol.messages import GameResult, Observation
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.tracking import TrackedCoordinator
-    from lucidgames.workers.sqp import solve_game
+    from lucidgames.protocol.messages import Observation
+    from lucidgames.services.coordinator.tracking import TrackedCoordinator
 
-    def solve_batch(jobs):
-        res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
-               for j in jobs}
-        return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
+    solve_batch = solve_in_process
 
     scene = parse_scene({"road": {"lanes": 3, "lane_width": 3.5}, "robot": {"id": "ego"}, "game": {"players": 3}})
     tc = TrackedCoordinator(scene, "lucidgames", solve_batch, drop_after_s=0.5)
@@ -222,9 +218,9 @@ def test_the_sigma_mean_prediction_is_the_weighted_mean_of_the_sigma_points_game
     robot's row stays its plan, and a step without an update keeps the game's at the mean (the
     mixture, off here, would blend the row with constant velocity's)."""
     from lucidgames.protocol.messages import GameResult, Observation
-    from lucidgames.services.dispatch import BatchReport
-    from lucidgames.services.tracking import TrackedCoordinator
-    from lucidgames.workers.sqp import solve_game
+    from lucidgames.services.dispatch.report import BatchReport
+    from lucidgames.services.coordinator.tracking import TrackedCoordinator
+    from lucidgames.workers.solver import solve_game
 
     def solve_batch(jobs, deadline=None):
         res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))

@@ -19,9 +19,9 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.session import make_config
-from lucidgames.services.certs import make_certificates
-from lucidgames.services.episode import EpisodeConfig, run_episode
-from lucidgames.services.pool import WorkerPool
+from lucidgames.services.tools.certs import make_certificates
+from lucidgames.services.sim.episode import EpisodeConfig, run_episode
+from lucidgames.services.dispatch.pool import WorkerPool
 from tests.zenoh_helpers import unique_namespace
 
 CLI = [sys.executable, "-m", "lucidgames.services.cli"]

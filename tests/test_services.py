@@ -13,11 +13,11 @@ import zenoh
 
 from lucidgames.protocol import codec, keys
 from lucidgames.protocol.messages import Observation, decode_control, encode_observation
-from lucidgames.services.coordinator import CoordinatorCore
-from lucidgames.services.coordinator_service import CoordinatorService
-from lucidgames.services.dispatch import Dispatcher
-from lucidgames.services.episode import EpisodeConfig, run_episode
-from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.coordinator.core import CoordinatorCore
+from lucidgames.services.coordinator.service import CoordinatorService
+from lucidgames.services.dispatch.dispatcher import Dispatcher
+from lucidgames.services.sim.episode import EpisodeConfig, run_episode
+from lucidgames.services.scene.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 
 TIMEOUT_S = 30.0
@@ -172,7 +172,7 @@ def test_worker_killed_mid_episode_costs_no_step():
 def test_a_refused_step_ends_the_simulators_wait_at_once():
     """A coordinator whose step fails says so on its error key with the step; the simulator
     counts the control as missed and goes on instead of waiting out its control timeout."""
-    from lucidgames.services.simulator import SimulatorService, World
+    from lucidgames.services.sim.simulator import SimulatorService, World
 
     ns, ep = unique_namespace(), free_endpoint()
     sc = make_scenario("overtaking", 2, 0)
@@ -248,7 +248,7 @@ def test_with_a_deadline_the_pool_stopped_mid_episode_costs_no_step_more_than_a_
     copies of its games). Without a deadline a step stalls for the liveliness lease or the query
     timeout, seconds; with one every step still publishes a control: its games fail as late,
     the estimator makes a time update, and the robot follows its previous plan, shifted."""
-    from lucidgames.services import episode as ep_module
+    from lucidgames.services.sim import episode as ep_module
 
     cfg = EpisodeConfig(scenario="merging", players=2, method="lucidgames", seed=0, duration_s=3.0, workers=2,
                         namespace=unique_namespace(), listen=(free_endpoint(),), deadline_s=0.13)
@@ -289,7 +289,7 @@ def test_with_a_deadline_the_pool_stopped_mid_episode_costs_no_step_more_than_a_
 def _loop(core, sc, steps: int, skip: int, on_control=None):
     """Beliefs (steps, q) of `core` in the world of `sc`, which moves on by the plan's first
     control; at step `skip` one observation is lost (the next comes two knots on)."""
-    from lucidgames.services.simulator import World
+    from lucidgames.services.sim.simulator import World
 
     world, means = World(sc, 0), []
     for k in range(steps):
@@ -356,7 +356,7 @@ def test_the_control_goes_out_before_the_update_waits_for_a_slow_batch():
 
         core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", slow_pool, theta_true=sc.theta, pipeline=True)
         heard = []
-        from lucidgames.services.simulator import World
+        from lucidgames.services.sim.simulator import World
 
         world = World(sc, 0)
         outs = []
@@ -377,8 +377,8 @@ def test_a_world_on_a_sensors_clock_observes_every_period_and_holds_the_last_con
     """With `period_s` the simulator publishes an observation every period of wall time: a
     coordinator slower than that (every batch 0.25 s against 0.15 s) misses controls, which the
     world answers by holding the last one, and the episode still takes its steps' periods."""
-    from lucidgames.services.episode import run_lockstep
-    from lucidgames.services.simulator import World
+    from lucidgames.services.sim.episode import run_lockstep
+    from lucidgames.services.sim.simulator import World
 
     sc = make_scenario("merging", 2, 0)
     ns, ep = unique_namespace(), free_endpoint()

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from lucidgames.protocol.game import GameProblem
-from lucidgames.services.scenarios import make_scenario
-from lucidgames.services.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+from lucidgames.services.scene.scenarios import make_scenario
+from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 from lucidgames.workers import dynamics
-from lucidgames.workers.sqp import solve_game
+from lucidgames.workers.solver import solve_game
 
 QUIET = dict(dynamics_std=(0.0, 0.0, 0.0, 0.0))
 

@@ -5,13 +5,13 @@ from scipy import sparse
 import pytest
 from scipy import optimize
 
-from lucidgames.services.scenarios import SCENARIOS, make_scenario
+from lucidgames.services.scene.scenarios import SCENARIOS, make_scenario
 from tests import tolerances as tol
-from lucidgames.workers import dynamics, potential
+from lucidgames.workers import dynamics, layout, potential
 from lucidgames.workers.certificates import best_response_gap, kkt_residual, player_cost
 from lucidgames.protocol.game import Bounds, CostWeights, GameProblem, GameSpec, InvalidGame, KeepOut, Road
 from lucidgames.protocol.solution import SolverOptions
-from lucidgames.workers.sqp import Lockstep, initial_guess, solve_game, solve_games
+from lucidgames.workers.solver import Lockstep, initial_guess, solve_game, solve_games
 
 
 def small_interacting_game() -> GameProblem:
@@ -28,7 +28,7 @@ def small_interacting_game() -> GameProblem:
 def test_potential_derivatives_match_finite_differences():
     sc = make_scenario("merging", 3, 3)
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
-    L = potential.layout_of(pb)
+    L = layout.layout_of(pb)
     z = L.pack(*initial_guess(pb))
     rng = np.random.default_rng(0)
     z = z + 0.1 * rng.normal(size=z.size)
@@ -63,7 +63,7 @@ def test_lagrangian_hessian_matches_finite_differences(scenario, keep_out, playe
         shapes = 0.1 * np.einsum("ktij,ktlj->ktil", A, A) + 0.05 * np.eye(2)  # positive definite
         ko = KeepOut(0, centers, shapes)
     pb = GameProblem(sc.spec, sc.x0, sc.theta, ko)
-    L = potential.layout_of(pb)
+    L = layout.layout_of(pb)
     X, U = initial_guess(pb)
     X = X.copy()
     X[:, 1:, 1] += 0.3 * rng.normal(size=X[:, 1:, 1].shape)  # off the lane centres
@@ -98,7 +98,7 @@ def test_damped_curvature_model_drops_only_concave_pair_and_keep_out_terms():
     ko = KeepOut(0, centers, 0.1 * np.einsum("ktij,ktlj->ktil", A, A) + 0.05 * np.eye(2))
     pb = GameProblem(sc.spec, sc.x0, sc.theta, ko)
     assert not pb.spec.road.steps
-    L = potential.layout_of(pb)
+    L = layout.layout_of(pb)
     X, U = initial_guess(pb)
     z = L.pack(X, U) + 0.01 * rng.normal(size=L.nz)
     lin = potential.linearise(pb, z, rng.normal(size=L.neq), rng.uniform(0.0, 2.0, size=L.nin), 1e-4, 1e3)
@@ -134,7 +134,7 @@ def test_unconstrained_equilibrium_equals_stacked_stationarity_root():
     pb = small_interacting_game()
     sol = solve_game(pb, options=SolverOptions(tol_stationarity=1e-9))
     assert sol.solved
-    L = potential.layout_of(pb)
+    L = layout.layout_of(pb)
     ev = potential.evaluate(pb, L.pack(sol.X, sol.U))
     assert np.min(ev.g) > 1e-3, "the test game must have no active inequality"
     gaps = np.linalg.norm(sol.X[0, 1:, :2] - sol.X[1, 1:, :2], axis=-1)
@@ -253,14 +253,14 @@ def test_qp_subproblem_matches_cvxpy():
     import cvxpy as cp
     from scipy import sparse
 
-    from lucidgames.workers.sqp import _QP
+    from lucidgames.workers.qp import QP
 
     sc = make_scenario("obstacle", 2, 0)
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
-    L = potential.layout_of(pb)
+    L = layout.layout_of(pb)
     z = L.pack(*initial_guess(pb))
     lin = potential.linearise(pb, z, np.zeros(L.neq), np.zeros(L.nin), 1e-4, 1e3)
-    sol = _QP(L, L.H, SolverOptions()).solve(lin.H_convex, lin.grad, lin.A_vals, np.concatenate([-lin.c, lin.g]))
+    sol = QP(L, L.H, SolverOptions()).solve(lin.H_convex, lin.grad, lin.A_vals, np.concatenate([-lin.c, lin.g]))
     P = sparse.csc_matrix((lin.H_convex, L.H.indices, L.H.indptr), shape=L.H.shape)
     P = (P + sparse.triu(P, 1).T).toarray()
     A = L.A.matrix(lin.A_vals)
@@ -279,9 +279,9 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
     """Every QP a reused Clarabel workspace solves, failures included, gets the answer a
     fresh workspace gives. (A solver that failed once, then updated with the next QP, was
     seen failing on every later one; merging seed 5 has such a failure of the exact model.)"""
-    from lucidgames.workers import sqp
+    from lucidgames.workers import qp
 
-    real = sqp._QP.solve
+    real = qp.QP.solve
     checked, statuses, tolerances = [], [], []
 
     def compare(self, H, q, A, b):
@@ -290,7 +290,7 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
         out = real(self, H, q, A, b)
         statuses.append(out.status)
         if reused:
-            new = sqp._QP(self.L, self.pattern, SolverOptions())
+            new = qp.QP(self.L, self.pattern, SolverOptions())
             new.set_tolerance(self.tolerance)  # the adaptive tolerance this QP was given
             fresh = real(new, H, q, A, b)
             # a failed QP's iterate means nothing; a solved one must be bit-identical
@@ -298,7 +298,7 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
             checked.append((same, out.status, fresh.status))
         return out
 
-    monkeypatch.setattr(sqp._QP, "solve", compare)
+    monkeypatch.setattr(qp.QP, "solve", compare)
     sc = make_scenario("merging", 3, 0)
     clarabel_only = SolverOptions(qp_active_set_tries=0)  # every QP to a Clarabel workspace
     cold = solve_game(GameProblem(sc.spec, sc.x0, sc.theta), options=clarabel_only)
@@ -311,11 +311,11 @@ def test_every_reused_qp_answers_as_a_fresh_workspace(monkeypatch):
 
 def test_reused_qp_workspaces_change_no_result():
     """Workers keep QP workspaces per problem shape; a solve must not depend on history."""
-    from lucidgames.workers import sqp
+    from lucidgames.workers import qp
 
     a, b = make_scenario("merging", 3, 0), make_scenario("merging", 3, 7)
     pa, pb = GameProblem(a.spec, a.x0, a.theta), GameProblem(b.spec, b.x0, b.theta)
-    sqp._WORKSPACES.clear()
+    qp._LOCAL.__dict__.clear()  # this thread's workspaces
     fresh = solve_game(pb)
     solve_game(pa)
     again = solve_game(pb)
@@ -332,11 +332,11 @@ def test_inconsistent_linearisation_takes_an_elastic_step(monkeypatch):
     spec = GameSpec(radii=(1.1, 1.1), road=Road(y_base=-20.0, y_max=20.0))
     x0 = np.array([[0.0, 0.0, 0.0, 20.0], [0.0, 1.6, 0.0, 20.0]])  # 0.6 m of overlap
     theta = np.array([[20.0, 0.0, 1.0], [20.0, 1.6, 1.0]])
-    from lucidgames.workers import sqp
+    from lucidgames.workers import qp
 
     calls = []
-    real = sqp._ElasticQP.solve_elastic
-    monkeypatch.setattr(sqp._ElasticQP, "solve_elastic", lambda self, *a: calls.append(1) or real(self, *a))
+    real = qp.ElasticQP.solve_elastic
+    monkeypatch.setattr(qp.ElasticQP, "solve_elastic", lambda self, *a: calls.append(1) or real(self, *a))
     sol = solve_game(GameProblem(spec, x0, theta))
     assert calls, "the plain QP was feasible: this test does not reach elastic mode"
     assert sol.status.value != "qp_failed"
@@ -403,7 +403,7 @@ def test_a_far_warm_start_does_not_cycle_between_the_two_acceptance_tests():
     driver who wants 11.3 m/s instead of 20. Judged against the current residual, the
     KKT test took a step that raised the merit and the merit test the step back, forever
     (20 iterations, unsolved); against the best residual so far it converges."""
-    from lucidgames.services.coordinator import LOOP_SOLVER
+    from lucidgames.services.coordinator.core import LOOP_SOLVER
 
     sc = make_scenario("merging", 2, 0)
     prior = np.array([sc.theta[0], [20.0, 3.6, 1.5]])
@@ -445,7 +445,7 @@ def test_the_lateral_scale_derivatives_match_finite_differences():
     Hessian of the Lagrangian with multipliers on every row, against central differences."""
     sc = make_scenario("merging", 3, 3)
     pb = GameProblem(_lateral(sc, 2.5), sc.x0, sc.theta)
-    L = potential.layout_of(pb)
+    L = layout.layout_of(pb)
     rng = np.random.default_rng(3)
     X, U = initial_guess(pb)
     X = X.copy()
@@ -508,7 +508,7 @@ def _mixed_games():
     sc = make_scenario("merging", 2, 1)
     first = solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
     X, U = dynamics.shift_plan(first.X, first.U, sc.spec.dt)
-    duals = potential.shift_duals(first.dual_dynamics, first.dual_inequality, sc.spec.n_knots)
+    duals = layout.shift_duals(first.dual_dynamics, first.dual_inequality, sc.spec.n_knots)
     games = []
     for k in range(4):
         th = sc.theta + rng.normal(0.0, 0.3, sc.theta.shape) * [1.0, 0.3, 0.05]
@@ -580,7 +580,7 @@ def test_games_linearised_together_are_each_linearised_alone():
         ko = KeepOut(0, X0[1:2, 1:, :2] + rng.normal(size=(1, spec.n_knots - 1, 2)),
                      np.broadcast_to(np.eye(2) / 3.0, (1, spec.n_knots - 1, 2, 2)).copy())
         pbs.append(GameProblem(spec, sc.x0 + rng.normal(0.0, 0.2, sc.x0.shape), sc.theta * rng.uniform(0.9, 1.1, (3, 3)), ko))
-    L = potential.layout_of(pbs[0])
+    L = layout.layout_of(pbs[0])
     Z = np.stack([L.pack(*initial_guess(p)) for p in pbs]) + 0.1 * rng.normal(size=(3, L.nz))
     Y, MU = rng.normal(size=(3, L.neq)), rng.uniform(0.0, 2.0, (3, L.nin))
     many = potential.linearise_many(pbs, Z, Y, MU, 1e-4, 1e3)
@@ -654,3 +654,40 @@ def test_games_with_a_deadlines_budget_take_turns_one_at_a_time():
     assert order == [0, 1, 2]
     # one game at a time: each round ends at most one, and the pool shrinks one by one
     assert all(a - b in (0, 1) for a, b in zip([3] + counts, counts))
+
+
+def test_two_threads_solving_at_once_get_the_single_thread_results():
+    """The coordinator solves its plan on one thread while the batch solved ahead runs on another
+    (and an in-process pool may solve from several): with equal options, games of one shape
+    solved from two threads at once are each bit-identical to their solve on one thread. (With
+    one Clarabel workspace per shape shared by the threads, they overwrote each other's data or
+    raised "Already borrowed".)"""
+    import threading
+
+    problems = [GameProblem(sc.spec, sc.x0, sc.theta) for sc in (make_scenario("merging", 3, s) for s in range(6))]
+    options = SolverOptions(qp_active_set_tries=0)  # every QP through a Clarabel workspace
+    alone = [solve_game(p, options=options) for p in problems]
+    out: dict = {}
+    errors: list = []
+    start = threading.Barrier(2)
+
+    def solve_all(name, order):
+        try:
+            start.wait()
+            out[name] = {i: solve_game(problems[i], options=options) for i in order}
+        except BaseException as exc:  # reported below, not lost in the thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=solve_all, args=("a", range(6))),
+               threading.Thread(target=solve_all, args=("b", reversed(range(6))))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    for name in ("a", "b"):
+        for i, ref in enumerate(alone):
+            got = out[name][i]
+            assert got.status == ref.status and got.iterations == ref.iterations
+            np.testing.assert_array_equal(got.X, ref.X)
+            np.testing.assert_array_equal(got.U, ref.U)

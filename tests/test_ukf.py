@@ -1,6 +1,6 @@
 import numpy as np
 
-from lucidgames.services.ukf import UKFOptions, angle_residual, measurement_update, sigma_points
+from lucidgames.services.estimation.ukf import UKFOptions, angle_residual, measurement_update, sigma_points
 from tests import tolerances as tol
 
 

@@ -14,12 +14,13 @@ from lucidgames.protocol import codec, keys
 from lucidgames.protocol.messages import (BUSY_PREFIX, PROTOCOL_VERSION, REFUSAL_PREFIX, GameJob, SolveReply,
                                          SolveRequest, decode_solve_reply, encode_solve_reply,
                                          encode_solve_request)
-from lucidgames.services.dispatch import DispatchOptions, Dispatcher
-from lucidgames.services.faults import impostor_results
-from lucidgames.services.scenarios import make_scenario
+from lucidgames.services.dispatch.dispatcher import Dispatcher
+from lucidgames.services.dispatch.report import DispatchOptions
+from lucidgames.services.tools.faults import impostor_results
+from lucidgames.services.scene.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 from lucidgames.protocol.game import GameProblem
-from lucidgames.workers.sqp import solve_game
+from lucidgames.workers.solver import solve_game
 from lucidgames.protocol.session import make_config
 from lucidgames.workers.worker import MAX_QUEUED, MAX_SOLVING, answer_request
 
@@ -256,6 +257,13 @@ def _scripted_worker(session, ns, wid, answer):
                 # out from x0 (dynamically consistent, no equilibrium) or with NaN states
                 results = impostor_results(q.payload.to_bytes(), nan=what == "nan")
                 q.reply(key, encode_solve_reply(SolveReply("rogue", wid, results)))
+            elif what == "malformed":
+                # a reply whose envelope and arrays are fine but whose counts are not numbers
+                games = codec.unpack(q.payload.to_bytes())["games"]
+                results = [{"id": g["id"], "status": "solved", "iterations": "many", "solve_time_s": [1]}
+                           for g in games]
+                q.reply(key, codec.pack({"v": PROTOCOL_VERSION, "kind": "solve_reply", "batch": "m", "worker": wid,
+                                         "results": results}))
             elif what == "solve":
                 # the real worker code, its per-game replies sent as one (as older workers did)
                 replies = []
@@ -403,6 +411,29 @@ def test_an_impostor_token_holder_is_caught_its_games_solved_elsewhere_and_it_ge
     assert len(asked) == asked_in_first and second.rejected == 0  # quarantined: no more games
 
 
+def test_a_malformed_reply_is_rejected_counted_and_its_games_solved_elsewhere():
+    """A token holder whose replies decode as MessagePack but carry a string where a count
+    belongs: each reply is refused by the decoder (not a crash of the batch), counted as
+    rejected, its worker quarantined, and every game gets the real worker's equilibrium."""
+    with pytest.raises(codec.DecodeError, match="iterations"):
+        decode_solve_reply(codec.pack({"v": PROTOCOL_VERSION, "kind": "solve_reply", "batch": "b", "results": [
+            {"id": "g0", "status": "solved", "iterations": "many"}]}))
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(4, players=2)
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        with _scripted_worker(s, ns, "aaa-malformed", lambda n, t, ids: "malformed") as asked:
+            assert d.wait_for_workers(2, 30.0)
+            rep = d.solve(jobs)
+            asked_first = len(asked)
+            again = d.solve(_jobs(4, players=2))
+    assert asked_first >= 1 and rep.rejected >= 1 and rep.failed == 0
+    assert "aaa-malformed" not in rep.by_worker
+    for j in jobs:
+        np.testing.assert_allclose(rep.results[j.id].X, solve_game(j.problem, j.warm_start, j.options).X, atol=1e-9)
+    assert len(asked) == asked_first and again.rejected == 0  # quarantined: no more games
+
+
 def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
     """A rogue session with no token declares a queryable on a live worker's own key and
     answers at once with zero controls rolled out. With the answer checks off, only the
@@ -467,7 +498,7 @@ def test_a_token_holder_that_never_answers_costs_a_few_game_times_and_then_no_mo
     """A fake worker takes every game it is sent and never answers (its gets would end at the
     10 s query timeout). Once the dispatcher knows what a game takes, the held games are copied
     to the real worker after a few game times, and the holder gets no game in the next batch."""
-    from lucidgames.services.faults import FakeWorker
+    from lucidgames.services.tools.faults import FakeWorker
 
     ns, ep = unique_namespace(), free_endpoint()
     with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
@@ -557,7 +588,7 @@ def test_a_deadline_moved_while_its_batch_runs_ends_the_batch_then():
     """Eight slow games (cold 4-player overtaking solves, about 1 s on one worker) under a
     deadline 20 s off, brought forward from another thread 0.2 s in: the batch ends at the
     new deadline, its unanswered games failed as late; unmoved, every game is solved."""
-    from lucidgames.services.dispatch import Deadline
+    from lucidgames.services.dispatch.deadline import Deadline
 
     sc = make_scenario("overtaking", 4, 2)
     jobs = [GameJob(f"slow{i}", GameProblem(sc.spec, sc.x0, sc.theta)) for i in range(8)]

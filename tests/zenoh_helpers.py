@@ -10,7 +10,7 @@ import uuid
 import zenoh
 
 from lucidgames.protocol.session import make_config
-from lucidgames.services.pool import WorkerPool
+from lucidgames.services.dispatch.pool import WorkerPool
 
 
 def free_endpoint() -> str:

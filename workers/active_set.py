@@ -29,7 +29,7 @@ import numpy as np
 import qdldl
 from scipy import sparse
 
-from .potential import Layout, _Pattern
+from .layout import Layout, Pattern
 
 # [-] diagonal regularisation of the constraint block (quasi-definite LDL needs it for
 # degenerate active rows) and of H; both act like Clarabel's static regularisation
@@ -74,7 +74,7 @@ class ActiveSetKKT:
         a_cols = np.repeat(np.arange(nz), np.diff(L.A.indptr))
         rows = np.concatenate([hessian.indices, a_cols, nz + np.arange(m)])
         cols = np.concatenate([h_cols, nz + L.A.indices, nz + np.arange(m)])
-        self.K = _Pattern(rows, cols, (n, n), upper=False)
+        self.K = Pattern(rows, cols, (n, n), upper=False)
         self.h_diag = np.flatnonzero(hessian.indices == h_cols)  # H data slots on the diagonal
         self.a_row = L.A.indices  # row of each A data entry (CSC order)
         self.n, self.m = n, m

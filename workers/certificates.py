@@ -13,6 +13,7 @@ import numpy as np
 from scipy import optimize
 
 from . import dynamics, potential
+from .layout import Layout, layout_of
 from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.solution import GameSolution
 
@@ -43,14 +44,14 @@ def player_cost(problem: GameProblem, X: np.ndarray, U: np.ndarray, v: int) -> f
     return float(cost)
 
 
-def _player_columns(L: potential.Layout, v: int) -> np.ndarray:
+def _player_columns(L: Layout, v: int) -> np.ndarray:
     return np.concatenate([L.iu[v].ravel(), L.ix[v].ravel()])
 
 
 def kkt_residual(problem: GameProblem, sol: GameSolution, v: int) -> float:
     """Player v's KKT residual (stationarity and complementarity) with its own best
     multipliers, relative to max(1, ||grad J^v||_inf)."""
-    L = potential.layout_of(problem)
+    L = layout_of(problem)
     z = L.pack(sol.X, sol.U)
     cols = _player_columns(L, v)
     grad = np.empty(cols.size)

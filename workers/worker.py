@@ -4,9 +4,9 @@ carries) once the queryable exists.
 
 Every request carries all the worker needs (spec, state, parameters, warm start, options);
 nothing is kept between requests but the index layouts and QP workspaces of each problem
-shape, which change no result (see `workers.sqp._QP`). A request that does not decode gets an error
+shape, which change no result (see `workers.qp.QP`). A request that does not decode gets an error
 reply naming the problem, and the worker goes on serving. A request may carry several games:
-they are iterated together with the other requests' (`workers.sqp.Lockstep`), the games of a
+they are iterated together with the other requests' (`workers.lockstep.Lockstep`), the games of a
 request that end in one round are answered in one reply at its end, and the query ends after
 the last. At most `MAX_SOLVING` games are in
 progress and `MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood
@@ -33,13 +33,13 @@ from lucidgames.protocol.messages import (BUSY_PREFIX, REFUSAL_PREFIX, GameResul
                                           encode_solve_reply, oversized_request)
 from lucidgames.protocol.session import direct_callback
 
-from .sqp import Lockstep, solve_game
+from .solver import Lockstep, solve_game
 
 
 MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.max_in_flight out
 MAX_SOLVING = 16  # games taken in; further requests wait in the inbox
 # of them iterated at once (DispatchOptions.max_in_flight_unhurried); a deadline's games take
-# turns one at a time (workers.sqp.Lockstep says why)
+# turns one at a time (workers.lockstep.Lockstep says why)
 ITERATED = 8
 
 
@@ -187,7 +187,7 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
           stop: threading.Event | None = None, ready: threading.Event | None = None) -> None:
     """Serve solve requests until `stop` is set or the process is signalled. The games of the
     requests taken (at most `MAX_SOLVING`) are iterated together, `ITERATED` at a time, and one
-    at a time those with a deadline's budget (`workers.sqp.Lockstep`); a request that arrives
+    at a time those with a deadline's budget (`workers.lockstep.Lockstep`); a request that arrives
     meanwhile joins them at the next round. Urgent requests' games have rounds of their own,
     before any other game's next round."""
     worker = keys.worker_id(worker or new_worker_id())

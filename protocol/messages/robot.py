@@ -1,0 +1,78 @@
+"""The robot's messages: an observation in, a control out."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+from ..codec import DecodeError, looks_like_json, pack
+
+from .wire import PROTOCOL_VERSION, MAX_ID_CHARS, _field, _array, _envelope
+
+
+@dataclass(frozen=True)
+class Observation:
+    """The observed joint state x (M, 4) at step `step`, time t [s]; player 0 is the robot."""
+
+    scene: str
+    step: int
+    t: float
+    x: np.ndarray
+    # the scene starts anew with this observation: belief, plans and step and time counters
+    reset: bool = False
+    ids: tuple[str, ...] | None = None  # (M,) the vehicles' ids, row by row; None: the rows are fixed
+
+
+def encode_observation(o: Observation) -> bytes:
+    msg = {"v": PROTOCOL_VERSION, "kind": "observation", "scene": o.scene, "step": o.step, "t": o.t,
+           "x": np.asarray(o.x, float)}
+    if o.reset:
+        msg["reset"] = True
+    if o.ids is not None:
+        msg["ids"] = list(o.ids)
+    return pack(msg)
+
+
+def decode_observation(data: bytes, players: int | None = None) -> Observation:
+    """An observation in MessagePack (x as an array map or a plain nested list) or in JSON (a
+    payload that starts with `{`)."""
+    msg = _envelope(data, "observation", text=looks_like_json(data))
+    step = _field(msg, "step", int, "observation")
+    if step < 0:
+        raise DecodeError("observation.step: must be >= 0")
+    t = _field(msg, "t", (int, float), "observation")
+    if not np.isfinite(t):
+        raise DecodeError("observation.t: not finite")
+    x = _array(msg, "x", "observation", (players, 4))
+    reset = _field(msg, "reset", bool, "observation", optional=True) or False
+    ids = _field(msg, "ids", list, "observation", optional=True)
+    if ids is not None:
+        if len(ids) != x.shape[0] or any(not isinstance(i, str) or not 0 < len(i) <= MAX_ID_CHARS for i in ids):
+            raise DecodeError(f"observation.ids: need one id (a string of 1 to {MAX_ID_CHARS} characters) per row of x")
+        if len(set(ids)) != len(ids):
+            raise DecodeError("observation.ids: an id appears twice")
+        ids = tuple(ids)
+    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x, reset, ids)
+
+
+@dataclass(frozen=True)
+class Control:
+    """The robot's control u (2,) to apply after observation `step`, and its plan X (N, 4)."""
+
+    scene: str
+    step: int
+    u: np.ndarray
+    plan: np.ndarray
+
+
+def encode_control(c: Control) -> bytes:
+    return pack({"v": PROTOCOL_VERSION, "kind": "control", "scene": c.scene, "step": c.step,
+                 "u": np.asarray(c.u, float), "plan": np.asarray(c.plan, float)})
+
+
+def decode_control(data: bytes) -> Control:
+    msg = _envelope(data, "control")
+    return Control(_field(msg, "scene", str, "control"), _field(msg, "step", int, "control"),
+                   _array(msg, "u", "control", (2,)), _array(msg, "plan", "control", (None, 4)))

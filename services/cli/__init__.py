@@ -1,0 +1,1 @@
+"""The `lucidgames` command line."""

@@ -1,0 +1,307 @@
+"""The coordinator's core: each observation in, the robot's control and the prediction out.
+
+`CoordinatorCore.step` is the whole step, top to bottom: check the observation, bridge missed
+ones, let the method (`services.coordinator.methods`) estimate and plan, choose the control,
+update the belief (after the control when the batch was solved ahead), and start the next
+step's batch ahead. The methods return values; only the core assigns its state, which is in
+named parts (`services.coordinator.state`). The Zenoh service around it is
+`services.coordinator.service`; nothing here imports Zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from lucidgames.protocol.game import GameSpec
+from lucidgames.protocol.messages import Observation
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
+from lucidgames.services.planning.planner import Ellipses, plan_constant_velocity
+from lucidgames.workers import dynamics
+from lucidgames.workers.layout import shift_duals
+
+from .checks import check_advance, checked_state, implausible
+from .context import StepContext
+from .games import BatchSolver, Games
+from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned
+from .pending import SolvedAhead
+from .state import LastObservation, StepClock, WarmStarts
+
+__all__ = ["BatchSolver", "CoordinatorCore", "LOOP_SOLVER", "METHODS", "StepOutput", "check_advance", "implausible"]
+
+log = logging.getLogger(__name__)
+METHODS = tuple(_STRATEGIES)
+# Games in the loop are warm-started every 0.15 s and need their predictions only to well
+# within the measurement noise (0.05 m): one or two SQP iterations a game instead of four or
+# five (a real-time-iteration regime), and a game unsolved after 20 is handled as a failed one
+# rather than stalling its batch. Half the pair curvature keeps the QPs convex far more often.
+LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
+                            max_iterations=20, qp_tolerance=1e-6, pair_curvature=0.5)
+# Every this many steps, over the first RESELECT_UNTIL, the plan's game is also solved from a
+# cold start and the equilibrium of lower potential kept (0: never): a plan warm-started step
+# after step stays on the equilibrium the prior's first steps chose (docs/design.md)
+RESELECT_STEPS = 5
+RESELECT_UNTIL = 40
+PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
+# After this many steps in a row without a converged plan the robot plans alone around the
+# others' constant-velocity predictions (0: never): two cars side by side where the road
+# narrows, each yielding to the other in its own game, otherwise brake side by side
+STUCK_STEPS = 2
+# from the first observation x (M, 4) and the parameter space: the robot's objective (3,) and
+# the prior belief (a scene file's, which may take both from what it first sees)
+Initial = Callable[[np.ndarray, object], tuple[np.ndarray, Belief]]
+
+
+@dataclass(frozen=True, kw_only=True)
+class StepOutput:
+    step: int
+    t: float
+    u: np.ndarray  # (2,) robot control to apply [rad/s, m/s^2]
+    plan: np.ndarray  # (N, 4) robot's planned states
+    prediction: np.ndarray  # (M, N, 4) predicted joint trajectory (agents' rows are the prediction)
+    belief: Belief | None
+    ellipses: Ellipses | None
+    sigma_trajectories: np.ndarray | None  # (S, M, N, 4) from the current state
+    step_time_s: float
+    games: int
+    redispatched: int
+    failed: int
+    plan_status: str
+    robust_fallback: bool
+    stuck_fallback: bool = False  # the control came from the constant-velocity plan (STUCK_STEPS)
+    # the plan is the cold start's equilibrium, of lower potential, and another one than the
+    # warm start's (a car's position somewhere more than a radius apart; RESELECT_STEPS)
+    reselected: bool = False
+    update: str = ""  # the measurement update: "done", or why there was none
+    inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
+    in_game: tuple[str, ...] = ()  # tracked vehicles: the ids of the game's rows
+    out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
+    others: tuple[tuple[str, ...], np.ndarray] | None = None  # (ids (K,), constant-velocity X (K, N, 4))
+    late: int = 0  # games that missed the step's deadline (failed, the estimator's policy took over)
+    # tracked vehicles with a mixture prediction: the weights (M, H) of the hypotheses
+    # (services.estimation.hypotheses.HYPOTHESES) behind each row of `prediction` (the robot's NaN)
+    weights: np.ndarray | None = None
+    sigma_weights: np.ndarray | None = None  # (S,) the UKF mean weights of sigma_trajectories
+    control_latency_s: float = 0.0  # [s] from the observation's arrival to the control
+
+
+class CoordinatorCore:
+    """Consumes observations in order; `solve_batch` sends a list of games to the pool.
+
+    State, each part assigned here only: `belief`; `warm` (where the next games start);
+    `last` (the observation before); `clock` (this step's deadlines); `ahead` (the next step's
+    batch, solved ahead on a thread of its own when `pipeline`); two counters."""
+
+    def __init__(self, spec: GameSpec, robot_theta: np.ndarray, method: str, solve_batch: BatchSolver,
+                 theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
+                 solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS,
+                 reselect_steps: int = RESELECT_STEPS, initial: Initial | None = None,
+                 deadline_s: float | None = None, pipeline: bool = False):
+        if method not in METHODS:
+            raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
+        if method == "oracle" and theta_true is None:
+            raise ValueError("method oracle needs the true parameters")
+        for name, v in (("stuck_steps", stuck_steps), ("reselect_steps", reselect_steps)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name}: need an integer >= 0, got {v!r}")
+        self._args = dict(spec=spec, robot_theta=robot_theta, method=method, solve_batch=solve_batch,
+                          theta_true=theta_true, estimator=estimator, solver=solver, stuck_steps=stuck_steps,
+                          reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline)
+        self.spec, self.method, self.solver = spec, method, solver
+        self.strategy = _STRATEGIES[method]
+        self.robot_theta = np.asarray(robot_theta, float)
+        self.est = Estimator(spec, self.robot_theta, estimator, solver)
+        self.theta_true = None if theta_true is None else np.asarray(theta_true, float)
+        self.stuck_steps, self.reselect_steps, self.initial = stuck_steps, reselect_steps, initial
+        self.games = Games(spec, solve_batch)
+        self.clock = StepClock(deadline_s)
+        self.belief = self.est.space.prior()
+        self.warm = WarmStarts()
+        self.last: LastObservation | None = None
+        self.ahead = SolvedAhead(bool(pipeline) and self.strategy.pipelines and self.strategy.estimates)
+        self.steps_planned = 0  # steps this coordinator has answered
+        self.unsolved = 0  # steps in a row without a converged plan
+
+    @property
+    def estimates(self) -> bool:
+        return self.strategy.estimates
+
+    @property
+    def players(self) -> int:
+        """The rows an observation must have."""
+        return self.spec.n_players
+
+    @property
+    def prev_x(self) -> np.ndarray | None:
+        return None if self.last is None else self.last.x
+
+    @property
+    def prev_step(self) -> int:
+        return -1 if self.last is None else self.last.step
+
+    @property
+    def prev_t(self) -> float | None:
+        return None if self.last is None else self.last.t
+
+    @property
+    def steps_ahead(self) -> int:
+        """Steps whose batch was solved ahead."""
+        return self.ahead.taken
+
+    def belief_view(self) -> tuple[list, list[str], np.ndarray, np.ndarray]:
+        """(agents, parameter names, mean (q,), covariance (q, q)) as served to clients; the
+        oracle's are the true parameters, known exactly."""
+        space = self.est.space
+        if self.method == "oracle":
+            return space.agents, space.names, self.theta_true[1:].ravel(), np.zeros((space.q, space.q))
+        return space.agents, space.names, self.belief.mean, self.belief.cov
+
+    def fresh(self) -> "CoordinatorCore":
+        """A core as this one was built: a scene reset, without a restart."""
+        return CoordinatorCore(**self._args)
+
+    def begin(self, robot_theta: np.ndarray, belief: Belief) -> None:
+        """The robot's objective (3,) and the prior belief, before the first step."""
+        if self.last is not None:
+            raise RuntimeError("begin: this core has taken observations already")
+        self.robot_theta, self.belief = np.asarray(robot_theta, float), belief
+
+    def plan_theta(self) -> np.ndarray:
+        """(M, 3) the parameters the plan's game is solved at."""
+        if self.method == "oracle":
+            return self.theta_true
+        return self.est.space.theta(self.belief.mean, self.robot_theta)
+
+    def step(self, obs: Observation, on_control: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+             received: float | None = None) -> StepOutput:
+        """One observation's step. `on_control(step, u (2,), plan (N, 4))` hears of the control
+        as soon as it is chosen (with a batch solved ahead, before the measurement update);
+        `received` (time.monotonic() [s]) is when the observation came, the start of its
+        deadline and of the control's latency (default: now)."""
+        t0 = time.perf_counter()
+        received = self.clock.start(received)
+        x = checked_state(self.spec, obs, self.prev_step, self.prev_t, self.prev_x)
+        if self.initial is not None and self.last is None:
+            self.begin(*self.initial(x, self.est.space))
+        plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
+        gap = None if self.prev_x is None else self._knots_since(obs.t)
+        self._bridge(gap)
+        ahead = self.ahead.take(gap, self.prev_x, self.clock)
+        # 1. estimate: the sigma-point games (with the plan's riding along) and, unless their
+        # batch was solved ahead, the measurement update
+        est: Estimate = self.strategy.estimate(self._context(x, obs.step, gap, ahead))
+        self._keep(est)
+        # 2. plan, at the belief as it now is, and the control
+        ctx = self._context(x, obs.step, gap, ahead)
+        planned: Planned = self.strategy.plan(ctx, est)
+        u, plan, stuck = self._control(x, planned.plan)
+        control_s = time.monotonic() - received
+        if on_control is not None:
+            on_control(obs.step, u, plan)
+        # 3. the update from the batch solved ahead, once it is in
+        if est.pending is not None:
+            est = self.strategy.measure(ctx, est)
+            self._keep(est)
+        reseeded = self.strategy.reseed(ctx, planned.plan, plan_mean, est)
+        if reseeded is not None:
+            self.warm = replace(self.warm, sigma=reseeded)
+        # 4. this observation is the next one's baseline; the next step's batch starts now
+        self.last = LastObservation(x, obs.step, float(obs.t))
+        self.steps_planned += 1
+        if gap is not None:
+            self.clock.last_gap = gap
+        self._solve_next_ahead(x, obs.step)
+        return self._output(obs, u, plan, stuck, planned, est, time.perf_counter() - t0, control_s)
+
+    def _context(self, x: np.ndarray, step: int, gap: float | None, ahead) -> StepContext:
+        n = self.steps_planned
+        reselect = (bool(self.reselect_steps) and self.warm.plan is not None and 0 < n <= RESELECT_UNTIL
+                    and n % self.reselect_steps == 0)
+        return StepContext(spec=self.spec, x=x, step=step, gap=gap, prev_x=self.prev_x, belief=self.belief,
+                           warm=self.warm, plan_theta=self.plan_theta(), robot_theta=self.robot_theta,
+                           solver=self.solver, reselect=reselect, ahead=ahead, estimator=self.est,
+                           games=self.games, clock=self.clock)
+
+    def _keep(self, est: Estimate) -> None:
+        """What an estimate changed: the belief and the sigma-point games' warm starts."""
+        if est.belief is not None:
+            self.belief = est.belief
+        if est.sigma_warm is not None:
+            self.warm = replace(self.warm, sigma=est.sigma_warm)
+
+    def _knots_since(self, t: float) -> float:
+        """The time since the previous observation in knots: a whole number when it is one to
+        round-off (a source at the knot period), else the fraction."""
+        g = (t - self.prev_t) / self.spec.dt
+        return float(round(g)) if abs(g - round(g)) < 1e-6 else g
+
+    def _bridge(self, gap: float | None) -> None:
+        """Missed observations: the previous plan was shifted for one knot only; and past what
+        the estimator measures across, a time update, and from here on as at the first step."""
+        more = 0 if gap is None else min(int(round(gap)) - 1, self.spec.n_knots - 2)
+        w = self.warm
+        if more > 0 and w.plan is not None:
+            duals = None if w.plan_duals is None else shift_duals(*w.plan_duals, self.spec.n_knots, more)
+            self.warm = w.with_plan(dynamics.shift_plan(*w.plan, self.spec.dt, more), duals)
+        if self.estimates and gap is not None and not self.est.bridges(gap):
+            self.belief = self.est.time_update(self.belief, gap)
+            self.last = replace(self.last, x=None)
+            self.warm = replace(self.warm, sigma=None)
+
+    def _control(self, x: np.ndarray, sol: Plan) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(the robot's control (2,), its planned states (N, 4), whether the stuck fallback
+        gave them), and the next step's warm start of the plan."""
+        self.unsolved = 0 if sol.solved else self.unsolved + 1
+        stuck = None
+        # past the plan deadline there is no time for another solve: the plan at hand is followed
+        if (self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity"
+                and not self.clock.out_of_time()):
+            stuck, _ = plan_constant_velocity(self.spec, x, self.robot_theta, None,
+                                              self.clock.local_options(self.solver))
+            stuck = stuck if stuck.solved else None
+        if stuck is not None:
+            # the joint game starts afresh next step: its last start did not converge
+            self.warm = self.warm.with_plan(None, None)
+            return stuck.U[0, 0].copy(), stuck.X[0], True
+        plan = sol.X[0]
+        # an unconverged plan from this state still beats an old one, unless it is far off
+        if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
+            u = sol.U[0, 0].copy()
+            self.warm = self.warm.with_plan(dynamics.shift_plan(sol.X, sol.U, self.spec.dt),
+                                            self.games.shifted_duals(sol))
+        elif self.warm.plan is not None:
+            u = self.warm.plan[1][0, 0].copy()  # keep following the previous plan
+            self.warm = self.warm.with_plan(dynamics.shift_plan(*self.warm.plan, self.spec.dt), None)
+        else:
+            u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
+        return u, plan, False
+
+    def _solve_next_ahead(self, x: np.ndarray, step: int) -> None:
+        """The next step's sigma-point games, started now from this state and belief, for an
+        observation the last gap on."""
+        self.ahead.drop()
+        gap = self.clock.last_gap
+        try:
+            if self.ahead.enabled and self.est.bridges(gap):
+                w = self.warm.sigma
+                b = self.est.batch(self.belief, x, step + 1, None if w is None else list(w.starts),
+                                   None if w is None else w.points, gap, robot_theta=self.robot_theta)
+                self.ahead.start(b, self.games, self.clock)
+        except Exception as exc:  # this step is done: the next one builds its batch itself
+            log.warning("the next step's games could not be started ahead: %s: %s", type(exc).__name__, exc)
+
+    def _output(self, obs: Observation, u, plan, stuck: bool, planned: Planned, est: Estimate, step_time_s: float,
+                control_s: float) -> StepOutput:
+        return StepOutput(
+            step=obs.step, t=obs.t, u=u, plan=plan.copy(), prediction=planned.prediction,
+            belief=self.belief if self.strategy.reports_belief else None, ellipses=planned.ellipses,
+            sigma_trajectories=est.sigma_trajectories, step_time_s=step_time_s,
+            games=est.games + (est.planned is None), redispatched=est.redispatched, failed=est.failed,
+            plan_status=planned.plan.status, robust_fallback=planned.robust_fallback, stuck_fallback=stuck,
+            reselected=est.reselected, update=est.update, inflated=est.inflated, late=est.late,
+            sigma_weights=None if est.sigma is None else est.sigma.wm, control_latency_s=control_s)

@@ -1,0 +1,276 @@
+"""The coordinator's methods as strategies of one small interface.
+
+A step is `estimate` (what the games of this step say about the agents), then `plan` (the
+robot's plan and the prediction of the others), then, for a batch solved ahead, `measure` (the
+update, after the control), then `reseed` (the sigma-point games' next warm starts, if the plan
+gives better ones). Each reads a `StepContext` and returns a value; the core applies it.
+
+- `lucidgames`: UKF estimate, the plan at the belief mean riding in the sigma-point batch;
+- `robust`: the same, the plan solved after the update with safety ellipses around the
+  sigma-point predictions (its batch solved ahead too, the plan waiting for it);
+- `oracle`: the game at the agents' true parameters;
+- `prior`: the game at the belief frozen at the prior;
+- `constant-velocity`: agents on straight constant-speed lines, the robot plans around them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lucidgames.protocol.game import GameProblem
+from lucidgames.protocol.messages import GameJob, GameResult
+from lucidgames.protocol.solution import SolveStatus
+from lucidgames.services.dispatch.report import MISSED_DEADLINE, BatchReport, merge_reports
+from lucidgames.services.estimation.estimator import Belief, EstimatorStep, SigmaBatch
+from lucidgames.services.estimation.ukf import SigmaPoints
+from lucidgames.services.planning.planner import (Ellipses, braking_start, braking_stays_on_road,
+                                                  plan_constant_velocity, robust_keep_out, shift_trajectories)
+from lucidgames.workers.solver import solve_game
+
+from .context import StepContext
+from .pending import PendingBatch
+from .state import SigmaWarm
+
+FIRST_UPDATE = "none: the first observation (of this scene, or after a gap) sets where measuring starts"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the coordinator needs of a plan, solved here (GameSolution) or on a worker
+    (GameResult): X (M, N, 4), U (M, N-1, 2)."""
+
+    X: np.ndarray
+    U: np.ndarray
+    status: str
+    max_violation: float
+    dual_dynamics: np.ndarray | None
+    dual_inequality: np.ndarray | None
+
+    @property
+    def solved(self) -> bool:
+        return self.status == "solved"
+
+    @classmethod
+    def of(cls, s) -> "Plan":
+        status = s.status.value if hasattr(s.status, "value") else s.status
+        return cls(s.X, s.U, status, s.max_violation, s.dual_dynamics, s.dual_inequality)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What a step's estimation found: the new belief and sigma warm starts for the core to keep
+    (None: unchanged), and what it hands to the planning."""
+
+    belief: Belief | None = None  # after the measurement update
+    sigma_warm: SigmaWarm | None = None  # the next step's sigma-point warm starts
+    planned: GameResult | None = None  # the plan's game, solved in the batch
+    reselected: bool = False  # the plan is the cold start's equilibrium (RESELECT_STEPS)
+    sigma_trajectories: np.ndarray | None = None  # (S, M, N, 4) from the current state
+    sigma: SigmaPoints | None = None
+    games: int = 0
+    redispatched: int = 0
+    failed: int = 0
+    update: str = "none: this method estimates nothing"  # the measurement update, done or why not
+    late: int = 0  # games failed at the step's deadline
+    inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
+    # the batch solved ahead for this step and the plan's own report: the update waits for the
+    # batch, after the control (`measure`)
+    pending: PendingBatch | None = None
+    plan_report: BatchReport | None = None
+
+
+@dataclass(frozen=True)
+class Planned:
+    plan: Plan
+    prediction: np.ndarray  # (M, N, 4) the joint trajectory (the agents' rows are the prediction)
+    ellipses: Ellipses | None = None
+    robust_fallback: bool = False  # the ellipses were dropped this step
+
+
+class Method:
+    """A method that plans at a fixed parameter belief (the prior's mean) and estimates nothing."""
+
+    name = "prior"
+    estimates = False
+    reports_belief = True
+    pipelines = False  # its next step's games can be solved ahead (services.coordinator.pending)
+
+    def estimate(self, ctx: StepContext) -> Estimate:
+        return Estimate()
+
+    def plan(self, ctx: StepContext, est: Estimate) -> Planned:
+        late = out_of_time(ctx)  # no time left to start a solve
+        if late is not None:
+            return late
+        sol = solve_game(GameProblem(ctx.spec, ctx.x, ctx.plan_theta), ctx.warm.plan, ctx.local_options(),
+                         ctx.warm.plan_duals)
+        return stopped_at_budget(ctx, sol) or Planned(Plan.of(sol), sol.X)
+
+    def measure(self, ctx: StepContext, est: Estimate) -> Estimate:
+        return est
+
+    def reseed(self, ctx: StepContext, sol: Plan, plan_mean: np.ndarray | None, est: Estimate) -> SigmaWarm | None:
+        return None
+
+
+class Oracle(Method):
+    name = "oracle"
+    reports_belief = False
+
+
+class ConstantVelocity(Method):
+    name = "constant-velocity"
+    reports_belief = False
+
+    def plan(self, ctx, est):
+        sol, pred = plan_constant_velocity(ctx.spec, ctx.x, ctx.robot_theta, ctx.warm.plan, ctx.local_options())
+        return stopped_at_budget(ctx, sol) or Planned(Plan.of(sol), np.concatenate([sol.X, pred], 0))
+
+
+def measured(ctx: StepContext, rep: BatchReport, warm: SigmaWarm, b: SigmaBatch, **more) -> Estimate:
+    """The measurement update from a batch's results (Algorithm 1's update of the paper)."""
+    res: EstimatorStep = ctx.estimator.finish(b, rep.results, ctx.x)
+    return Estimate(belief=res.belief, sigma_warm=warm, sigma_trajectories=shift_trajectories(res.trajectories),
+                    sigma=b.sigma, games=rep.games, redispatched=rep.redispatched, failed=rep.failed,
+                    inflated=res.inflated, late=rep.late,
+                    update="done" if res.updated else f"skipped: {res.why_not}", **more)
+
+
+class Lucidgames(Method):
+    name = "lucidgames"
+    estimates = True
+    pipelines = True
+
+    def estimate(self, ctx):
+        if ctx.prev_x is None:
+            return Estimate(update=FIRST_UPDATE)
+        # the paper's order: plan at the current belief mean, then update it, so the plan
+        # rides in the sigma-point batch instead of after it, or goes alone beside the batch
+        # solved ahead for this step
+        pb = GameProblem(ctx.spec, ctx.x, ctx.plan_theta)
+        plan_job = GameJob(f"p{ctx.step}", pb, ctx.warm.plan, ctx.solver, ctx.warm.plan_duals)
+        cold = (GameJob(f"p{ctx.step}-cold", pb, None, ctx.solver),) if ctx.reselect else ()
+        ahead = ctx.ahead
+        if ahead is None:
+            b = ctx.sigma_batch(ctx.prev_x, ctx.warm.sigma, ctx.gap)
+            rep, warm = ctx.solve_sigma(b, (plan_job,), cold=cold)
+        else:
+            central = ahead.central()  # as in a batch solved now, the plan starts from it
+            if central is not None and central.solved:
+                plan_job = ctx.from_central(plan_job, central, int(round(ahead.gap)))
+            rep = ctx.solve_plan([plan_job, *cold])
+        planned = rep.results.get(plan_job.id)
+        reselected = False
+        if cold:
+            warm_plan = planned
+            planned = lower_potential(warm_plan, rep.results.get(cold[0].id))
+            reselected = planned is not warm_plan and elsewhere(planned, warm_plan, min(ctx.spec.radii))
+        if ahead is not None:
+            return Estimate(planned=planned, reselected=reselected, pending=ahead, plan_report=rep)
+        return measured(ctx, rep, warm, b, planned=planned, reselected=reselected)
+
+    def measure(self, ctx, est):
+        """The update from the batch solved ahead, once it is in (after the control)."""
+        rep, warm = est.pending.result()
+        return measured(ctx, merge_reports(rep, est.plan_report), warm, est.pending.batch, planned=est.planned,
+                        reselected=est.reselected)
+
+    def plan(self, ctx, est):
+        if est.planned is not None and est.planned.X is not None:
+            sol = Plan.of(est.planned)
+            return Planned(sol, sol.X)
+        if est.planned is not None and est.planned.error == MISSED_DEADLINE and ctx.warm.plan is not None:
+            # no time left to solve it here: the previous plan, shifted a knot, is followed
+            return previous_plan(ctx)
+        return super().plan(ctx, est)
+
+    def reseed(self, ctx, sol, plan_mean, est):
+        if not (sol.solved and (ctx.prev_x is None or est.reselected)):
+            return None
+        # the next step's sigma-point games start from this state around this belief mean: the
+        # plan's game is their central one, and a warm start for all of them; after a
+        # reselection, so that the estimator's games leave the old equilibrium too
+        duals = None if sol.dual_dynamics is None else (sol.dual_dynamics, sol.dual_inequality)
+        n_sigma = 2 * ctx.estimator.space.q + 1
+        return SigmaWarm((((sol.X, sol.U), duals),) * n_sigma, np.tile(plan_mean, (n_sigma, 1)))
+
+
+class Robust(Method):
+    name = "robust"
+    estimates = True
+    pipelines = True  # its plan needs the update, but the batch behind it can be solved ahead
+
+    def estimate(self, ctx):
+        if ctx.prev_x is not None:
+            if ctx.ahead is not None:
+                rep, warm = ctx.ahead.result()
+                return measured(ctx, rep, warm, ctx.ahead.batch)
+            b = ctx.sigma_batch(ctx.prev_x, ctx.warm.sigma, ctx.gap)
+            return measured(ctx, *ctx.solve_sigma(b), b)
+        # first step: sigma-point predictions from the prior at the current state
+        b = ctx.sigma_batch(ctx.x, None)
+        rep, warm = ctx.solve_sigma(b, shift=0)  # the next step's first batch: the same games
+        central = rep.results[b.jobs[0].id]
+        traj = (np.stack([rep.results[j.id].X if rep.results[j.id].solved else central.X for j in b.jobs])
+                if central.solved else None)
+        return Estimate(sigma_warm=warm, sigma_trajectories=traj, sigma=b.sigma, games=rep.games,
+                        redispatched=rep.redispatched, failed=rep.failed, update=FIRST_UPDATE)
+
+    def plan(self, ctx, est):
+        if est.sigma_trajectories is None:
+            return super().plan(ctx, est)
+        spec, x, theta = ctx.spec, ctx.x, ctx.plan_theta
+        keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, x[0])
+        problem = GameProblem(spec, x, theta, keep)
+        sol = solve_game(problem, ctx.warm.plan, ctx.local_options(), ctx.warm.plan_duals)
+        if not sol.solved and not ctx.out_of_time() and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.U)):
+            # the keep-out rows are not convex: from a start inside an ellipse the SQP can
+            # stall on their violation; braking straight ahead is outside them all
+            # (robust_keep_out shrank the ellipses to admit it), so start there
+            sol = solve_game(problem, braking_start(spec, x, sol), ctx.local_options())
+        fallback = not (sol.solved and braking_stays_on_road(spec, sol.X[0]))
+        if fallback and not ctx.out_of_time():
+            # the ellipses made the plan infeasible, or pushed it where braking would run off
+            # the road (into a lane that closes ahead), which undoes the safety the ellipses
+            # are for: plan without them this step
+            sol = solve_game(GameProblem(spec, x, theta), ctx.warm.plan, ctx.local_options(), ctx.warm.plan_duals)
+        return stopped_at_budget(ctx, sol) or Planned(Plan.of(sol), sol.X, ellipses, fallback)
+
+
+def previous_plan(ctx: StepContext) -> Planned:
+    """The previous plan, shifted a knot (the plan's warm start): what is followed when this
+    step's plan could not be had in time."""
+    X, U = ctx.warm.plan
+    return Planned(Plan(X, U, "missed_deadline", np.inf, None, None), X)
+
+
+def out_of_time(ctx: StepContext) -> Planned | None:
+    """The previous plan if the step's time is up and there is one; else None."""
+    return previous_plan(ctx) if ctx.out_of_time() and ctx.warm.plan is not None else None
+
+
+def stopped_at_budget(ctx: StepContext, sol) -> Planned | None:
+    """The previous plan if this step's solve stopped at its budget and there is one; else None
+    (a plan that converged stands, however late: its time is spent either way)."""
+    late = sol.status is SolveStatus.TIME_LIMIT and ctx.warm.plan is not None
+    return previous_plan(ctx) if late else None
+
+
+METHODS = {m.name: m for m in (Lucidgames(), Robust(), Oracle(), Method(), ConstantVelocity())}
+
+
+def elsewhere(a: GameResult, b: GameResult | None, distance: float) -> bool:
+    """Whether plan a has some car at some knot more than `distance` [m] from where plan b
+    has it, along x or y (True without b)."""
+    return b is None or b.X is None or bool(np.max(np.abs(a.X - b.X)[..., :2]) > distance)
+
+
+def lower_potential(a: GameResult | None, b: GameResult | None) -> GameResult | None:
+    """Of two solutions of one game, the solved one of lower potential (a on a tie)."""
+    if b is None or not b.solved:
+        return a
+    if a is None or not a.solved:
+        return b
+    return b if b.potential < a.potential - 1e-9 * max(1.0, abs(a.potential)) else a

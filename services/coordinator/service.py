@@ -1,0 +1,204 @@
+"""The coordinator as a Zenoh service: observations in; control, belief and prediction out; the
+belief served to any client's get."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import threading
+import time
+from typing import Callable, Iterator, Protocol
+
+import numpy as np
+import zenoh
+
+from lucidgames.protocol import keys
+from lucidgames.protocol.codec import DecodeError, pack
+from lucidgames.protocol.messages import (Control, StepStatus, belief_map, decode_observation, encode_control,
+                                          encode_error, encode_prediction, status_map)
+from lucidgames.protocol.session import direct_callback
+
+from lucidgames.protocol.messages import Observation
+from lucidgames.services.coordinator.core import StepOutput
+from lucidgames.services.estimation.hypotheses import HYPOTHESES
+
+
+CLAIM_TIMEOUT_S = 1.0  # [s] to hear of another coordinator's token for the scene
+
+
+class Coordinator(Protocol):
+    """What the service needs of a coordinator: `CoordinatorCore`, or `TrackedCoordinator` over
+    vehicles known by id."""
+
+    @property
+    def players(self) -> int | None:
+        """The rows an observation must have (None: any number)."""
+
+    def step(self, obs: Observation, on_control: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+             received: float | None = None) -> StepOutput:
+        """One observation's step; raises ValueError for an observation it refuses."""
+
+    def fresh(self) -> "Coordinator":
+        """A coordinator as this one was built (a scene's reset)."""
+
+    def belief_view(self) -> tuple[list, list[str], np.ndarray, np.ndarray]:
+        """(agents, parameter names, mean (q,), covariance (q, q)) as served to clients."""
+
+
+def belief_snapshot(core: Coordinator, scene: str, out: StepOutput | None) -> dict:
+    agents, names, mean, cov = core.belief_view()
+    return belief_map(scene, -1 if out is None else out.step, 0.0 if out is None else out.t, agents, names, mean, cov)
+
+
+class CoordinatorService:
+    """Binds a core to Zenoh: observations in, control/belief/prediction out, belief queryable."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, scene: str, core: Coordinator,
+                 on_step: Callable[[StepOutput], None] | None = None):
+        self.session, self.ns, self.scene, self.core, self.on_step = session, namespace, scene, core, on_step
+        token_key = keys.coordinator_token(namespace, scene)
+        # two coordinators on one scene would answer each observation twice, with two beliefs
+        if list(session.liveliness().get(token_key, timeout=CLAIM_TIMEOUT_S)):
+            raise RuntimeError(f"scene {scene!r} in namespace {namespace!r} has a coordinator already ({token_key})")
+        self._token = session.liveliness().declare_token(token_key)
+        self._inbox: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._belief = belief_snapshot(core, scene, None)
+        self._sub = session.declare_subscriber(keys.observation(namespace, scene), direct_callback(self._on_obs))
+        self._qbl = session.declare_queryable(keys.belief(namespace, scene), self._on_belief_query)
+        self.errors = 0
+        self.skipped = 0  # valid observations passed over for a newer one that queued behind them
+
+    def _on_obs(self, sample: zenoh.Sample):
+        self._inbox.put((time.monotonic(), sample.payload.to_bytes()))
+
+    def _on_belief_query(self, query: zenoh.Query):
+        with self._lock:
+            snap = self._belief
+        try:
+            fmt = query.parameters.get("format")
+            if fmt == "json":
+                query.reply(query.key_expr, json.dumps(snap).encode(), encoding=zenoh.Encoding("application/json"))
+            elif fmt in (None, "msgpack"):
+                query.reply(query.key_expr, pack(snap), encoding=zenoh.Encoding("application/msgpack"))
+            else:
+                query.reply_err(f"unknown format {fmt!r}; use msgpack or json".encode())
+        finally:
+            query.drop()
+
+    def _error(self, message: str, step: int | None = None):
+        self.errors += 1
+        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error("observation", message, step))
+
+    def handle(self, payload: bytes, received: float | None = None) -> StepOutput | None:
+        """One observation's step (`received`: when it came, time.monotonic() [s]); the control
+        is published as soon as it is chosen, the belief and prediction after the update."""
+        step = None
+        ns, sc = self.ns, self.scene
+
+        def publish_control(step: int, u: np.ndarray, plan: np.ndarray) -> None:
+            self.session.put(keys.control(ns, sc), encode_control(Control(sc, step, u, plan)))
+
+        try:
+            obs = decode_observation(payload, self.core.players)
+            if obs.scene != self.scene:
+                raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            step = obs.step
+            if obs.reset:
+                self.core = self.core.fresh()
+            out = self.core.step(obs, publish_control, received)
+        except (DecodeError, ValueError) as exc:
+            self._error(str(exc), step)
+            return None
+        except Exception as exc:  # a bug in one step must not stop the service
+            self._error(f"step failed: {type(exc).__name__}: {exc}", step)
+            return None
+        snap = belief_snapshot(self.core, sc, out)
+        with self._lock:
+            self._belief = snap
+        self.session.put(keys.belief(ns, sc), pack(snap))
+        ell = out.ellipses
+        self.session.put(keys.prediction(ns, sc), encode_prediction(
+            sc, out.step, out.t, out.prediction,
+            out.sigma_trajectories if out.sigma_trajectories is not None else np.zeros((0,) + out.prediction.shape),
+            None if ell is None else ell.centers, None if ell is None else ell.shapes, out.in_game,
+            *(((), None) if out.others is None else out.others),
+            HYPOTHESES if out.weights is not None else (), out.weights))
+        self.session.put(keys.step_report(ns, sc), pack(status_map(self._status(out))))
+        if self.on_step is not None:
+            self.on_step(out)
+        return out
+
+    def _status(self, out: StepOutput) -> StepStatus:
+        fallback = ("constant velocity" if out.stuck_fallback else
+                    "robust without ellipses" if out.robust_fallback else "")
+        return StepStatus(self.scene, int(out.step), float(out.t), int(out.prediction.shape[0]), int(out.games),
+                          int(out.failed), int(out.redispatched), out.update, tuple(out.inflated), str(out.plan_status),
+                          fallback, bool(out.reselected), self.skipped, self.errors, float(out.step_time_s),
+                          int(out.late), out.in_game, out.out_of_game, float(out.control_latency_s))
+
+    def newest(self, first: tuple[float, bytes]) -> tuple[float, bytes] | None:
+        """`first` (arrival [s], payload) and whatever queued behind it while a step ran: a
+        source that publishes faster than the steps run would otherwise be answered later and
+        later. Only the newest valid observation gets a step (the estimator measures across the
+        gap); the ones that do not decode are reported as errors."""
+        pending = [first]
+        while True:
+            try:
+                pending.append(self._inbox.get_nowait())
+            except queue.Empty:
+                break
+        if len(pending) == 1:
+            return first
+        best, best_step, valid = None, None, 0
+        for item in pending:
+            payload = item[1]
+            try:
+                obs = decode_observation(payload, self.core.players)
+                if obs.scene != self.scene:
+                    raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            except (DecodeError, ValueError) as exc:
+                self._error(str(exc))
+                continue
+            valid += 1
+            if best is None or obs.step > best_step:
+                best, best_step = item, obs.step
+        self.skipped += max(0, valid - 1)
+        return best
+
+    def serve(self, stop: threading.Event):
+        while not stop.is_set():
+            try:
+                item = self._inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            item = self.newest(item)
+            if item is not None:
+                self.handle(item[1], item[0])
+
+    def close(self):
+        self._sub.undeclare()
+        self._qbl.undeclare()
+        self._token.undeclare()
+
+
+@contextlib.contextmanager
+def serving(session: zenoh.Session, namespace: str, scene: str, core: Coordinator,
+            on_step: Callable[[StepOutput], None] | None = None) -> Iterator[CoordinatorService]:
+    """A coordinator service answering on a thread of its own until the block ends, then closed.
+
+    Threads: Zenoh's callback thread only queues the observations it receives (and answers
+    belief queries from a snapshot under a lock); this service thread takes them one at a time
+    and runs every step; a batch solved ahead runs on a thread of its own (the core's
+    `SolvedAhead`), the dispatcher's replies come back on Zenoh's threads as queued events."""
+    service = CoordinatorService(session, namespace, scene, core, on_step=on_step)
+    stop = threading.Event()
+    th = threading.Thread(target=service.serve, args=(stop,), daemon=True, name="lucidgames-coordinator")
+    th.start()
+    try:
+        yield service
+    finally:
+        stop.set()
+        th.join(10.0)
+        service.close()

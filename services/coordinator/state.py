@@ -1,0 +1,97 @@
+"""The coordinator core's state in named parts: where its games start from, the step's clock and
+deadlines, and the observation before this one. The core alone assigns them."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.services.dispatch.report import MIN_BUDGET_S
+
+# of a step's deadline: the games must be in by GAMES_SHARE of it, the local plan solves end by
+# PLAN_SHARE; the rest is for publishing
+GAMES_SHARE = 0.8
+PLAN_SHARE = 0.95
+
+
+@dataclass(frozen=True)
+class SigmaWarm:
+    """The next step's sigma-point games' warm starts: per sigma index ((X, U), duals or None)
+    shifted to the next state, or None (a cold start); solved for the parameters points (S, q)."""
+
+    starts: tuple
+    points: np.ndarray
+
+
+@dataclass(frozen=True)
+class WarmStarts:
+    """Where the next step's games start: the plan (X (M, N, 4), U (M, N-1, 2)) shifted a knot and
+    its multipliers ((M, N-1, 4), (n_in,)), and the sigma-point games'."""
+
+    plan: tuple[np.ndarray, np.ndarray] | None = None
+    plan_duals: tuple[np.ndarray, np.ndarray] | None = None
+    sigma: SigmaWarm | None = None
+
+    def with_plan(self, plan, duals) -> "WarmStarts":
+        return replace(self, plan=plan, plan_duals=duals)
+
+
+@dataclass(frozen=True)
+class LastObservation:
+    """The observation the next one is measured against: its state x (M, 4) (None once a
+    silence was too long to measure across), step and time [s]."""
+
+    x: np.ndarray | None
+    step: int
+    t: float
+
+
+class StepClock:
+    """A step's time: when its observation came, when its games must be in and its local plan
+    solves end (time.monotonic() [s]; None without a deadline), and the pace of observations."""
+
+    def __init__(self, deadline_s: float | None):
+        if deadline_s is not None and not (np.isfinite(deadline_s) and deadline_s > 0):
+            raise ValueError(f"deadline_s: need a positive time [s] or None, got {deadline_s!r}")
+        self.deadline_s = deadline_s
+        self.received: float | None = None  # when this step's observation arrived
+        self.interval: float | None = None  # [s] between the last two arrivals: the next one expected
+        self.games_due: float | None = None
+        self.plan_due: float | None = None
+        self.last_gap = 1.0  # knots between the last two observations: the next gap expected
+
+    def start(self, received: float | None) -> float:
+        """A step begins: its observation came at `received` (default now); returns that time."""
+        now = time.monotonic()
+        received = now if received is None else min(received, now)
+        if self.received is not None:
+            self.interval = received - self.received
+        self.received = received
+        d = self.deadline_s
+        self.games_due = None if d is None else received + GAMES_SHARE * d
+        self.plan_due = None if d is None else received + PLAN_SHARE * d
+        return received
+
+    def out_of_time(self) -> bool:
+        """Whether this step's plan deadline has passed (never without a deadline)."""
+        return self.plan_due is not None and time.monotonic() >= self.plan_due
+
+    def local_options(self, solver: SolverOptions) -> SolverOptions:
+        """The options of a plan solved here: with a deadline, a budget that ends by the plan's
+        deadline (the SQP stops there with status time_limit)."""
+        if self.plan_due is None:
+            return solver
+        left = max(MIN_BUDGET_S, self.plan_due - time.monotonic())
+        return solver if left >= solver.time_limit_s else replace(solver, time_limit_s=left)
+
+    def next_games_due(self) -> float | None:
+        """When the games of the next step are due, as far as it is known now: GAMES_SHARE of a
+        deadline after the observation expected next (moved when it comes)."""
+        if self.deadline_s is None:
+            return None
+        now = time.monotonic()
+        expected = now if self.interval is None else max(now, self.received + self.interval)
+        return expected + GAMES_SHARE * self.deadline_s

@@ -1,0 +1,242 @@
+"""Dispatch of games to the worker pool over Zenoh: the shell around `services.dispatch.batch`.
+
+Live workers are tracked from their liveliness tokens. A batch's games are sent as the batch's
+state machine says; every get's replies and its end come back as events on one queue, decoded
+here and fed to the batch. Replies are de-duplicated by game id there, since a re-dispatched game
+can be answered twice. Every failed game is logged with its reason.
+
+A worker's token names the Zenoh id of the session that holds it, and an answer counts only if
+its replier is that session: a queryable declared on a worker's key by anyone else is ignored
+(and its answers counted as rejected). Who may hold a token at all is the router's access
+control (`lucidgames certs`, `--secure`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import queue
+import random
+import threading
+import time
+import uuid
+from collections import deque
+
+import numpy as np
+import zenoh
+
+from lucidgames.protocol import keys
+from lucidgames.protocol.codec import DecodeError
+from lucidgames.protocol.messages import REFUSAL_PREFIX, SolveRequest, decode_solve_reply, encode_solve_request
+from lucidgames.protocol.session import direct_callback
+
+from lucidgames.services.dispatch.answers import CERTIFY_SHARE, TRUST_AFTER, check_answer
+from lucidgames.services.dispatch.batch import Batch, Send
+from lucidgames.services.dispatch.report import BatchReport, DispatchOptions, merge_reports
+from lucidgames.services.dispatch.deadline import Deadline
+
+__all__ = ["Dispatcher"]
+
+log = logging.getLogger(__name__)
+
+
+EXPECTED_WINDOW = 200  # games whose solve times make the expected game time
+EXPECTED_QUANTILE = 90  # [%] of those: a game is expected to take at most this long
+
+
+class Dispatcher:
+    """Owns a liveliness subscriber on `session`; call `close()` (or use `with`)."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions()):
+        self.session, self.ns, self.options = session, keys.namespace(namespace), options
+        # Threads: Zenoh's callbacks (tokens, replies), and every thread that calls `solve` (the
+        # coordinator's plan beside the batch solved ahead). _lock guards _live; _book guards what
+        # the batches keep of the workers (_quarantined, _overdue, _solve_times, _good_answers,
+        # _sample); _last_answer is one dict store per reply, made on Zenoh's thread.
+        self._lock = threading.Lock()
+        self._book = threading.Lock()
+        self._live: dict[str, str] = {}  # worker id -> Zenoh id of the session holding its token
+        self._changed = threading.Event()
+        self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), direct_callback(self._on_token),
+                                                            history=True)
+        self._seq = itertools.count()
+        self._quarantined: dict[str, float] = {}  # worker -> until when (monotonic [s])
+        self.check = check_answer if options.check_answers else None
+        self._good_answers: dict[str, int] = {}  # per worker, answers that passed a certificate
+        self._sample = random.Random()
+        self._solve_times: deque[float] = deque(maxlen=EXPECTED_WINDOW)  # of the last games solved [s]
+        # worker -> when it was found holding games past their expected time or a deadline; it is
+        # suspect until it answers after that (monotonic [s])
+        self._overdue: dict[str, float] = {}
+        self._last_answer: dict[str, float] = {}
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        found = keys.worker_of_token(self.ns, str(sample.key_expr))
+        if found is None:
+            return
+        wid, zid = found
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live[wid] = zid
+            elif self._live.get(wid) == zid:
+                del self._live[wid]
+        self._changed.set()
+
+    def live_workers(self) -> list[str]:
+        with self._lock:
+            return sorted(self._live)
+
+    def wait_for_workers(self, n: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while len(self.live_workers()) < n:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._changed.wait(min(left, 0.1))
+            self._changed.clear()
+        return True
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def solve(self, jobs: list, batch: str | None = None, deadline: float | Deadline | None = None,
+              urgent: bool = False) -> BatchReport:
+        """Solve every job (a list of GameJob); returns when each has a result or has failed,
+        at the latest at `deadline` (time.monotonic() [s], or a `Deadline` that may move), when
+        what has not come fails. Urgent games are served before the workers' others. Batches
+        may run in several threads at once (the coordinator's plan beside the estimator's games)."""
+        movable = deadline if isinstance(deadline, Deadline) else None
+        t0 = time.perf_counter()
+        with self._book:
+            now = time.monotonic()
+            self._quarantined = {w: t for w, t in self._quarantined.items() if t > now}
+            suspects = dict(self._quarantined)
+            for w, since in list(self._overdue.items()):
+                if self._last_answer.get(w, -math.inf) > since:
+                    del self._overdue[w]
+                else:  # the longer it has been silent, the longer it stays behind the others
+                    suspects[w] = max(suspects.get(w, 0.0), now + self.options.suspect_s + (now - since))
+            expected = self.expected_game_s()
+        b = Batch(jobs, self.options, batch or uuid.uuid4().hex[:12], now, self._seq, suspects,
+                  movable.at if movable is not None else deadline, expected)
+        events: queue.SimpleQueue = queue.SimpleQueue()
+        unwatch = movable.watch(lambda: events.put(("wake", -1, None))) if movable is not None else None
+        try:
+            self._run(b, movable, events, urgent)
+        finally:
+            if unwatch is not None:
+                unwatch()
+        for r in b.results.values():
+            if r.status == "error":
+                log.warning("game %s failed: %s", r.id, r.error)
+        b.close(time.monotonic(), time.perf_counter())
+        with self._book:
+            for w, until in b.quarantined.items():
+                log.warning("worker %s gets no new games for %.1f s: %s", w, until - time.monotonic(),
+                            b.why_quarantined[w])
+                self._quarantined[w] = max(until, self._quarantined.get(w, 0.0))
+            for w, since in b.overdue.items():
+                self._overdue[w] = since
+            self._solve_times.extend(r.solve_time_s for r in b.results.values() if r.solved)
+        return b.report(time.perf_counter() - t0)
+
+    def _run(self, b: Batch, movable: Deadline | None, events: queue.SimpleQueue, urgent: bool) -> None:
+        """The batch's state machine fed with its events until it is done."""
+        while not b.done:
+            if movable is not None:
+                b.deadline = movable.at
+            for send in b.poll(self.live_workers(), time.monotonic(), time.perf_counter()):
+                self._send(send, events, urgent)
+            if b.done:
+                break
+            try:
+                kind, token, reply = events.get(timeout=b.wait_s(time.monotonic()))
+            except queue.Empty:
+                continue
+            self._deliver(b, kind, token, reply)
+
+    def expected_game_s(self) -> float | None:
+        """What a game is expected to take on a worker [s], from the last games solved; None
+        until enough have been."""
+        if len(self._solve_times) < EXPECTED_WINDOW // 10:
+            return None
+        return float(np.percentile(self._solve_times, EXPECTED_QUANTILE))
+
+    def _heard(self, worker: str) -> None:
+        self._last_answer[worker] = time.monotonic()  # one dict store: no lock on the network thread
+
+    def _send(self, send: Send, events: queue.SimpleQueue, urgent: bool = False) -> None:
+        payload = encode_solve_request(SolveRequest(send.request_id, send.jobs, urgent))
+        def on_reply(reply, tk=send.token, w=send.worker):
+            if reply.ok is not None and self._holds(w, reply):
+                self._heard(w)
+            events.put(("reply", tk, reply))
+
+        handler = direct_callback(on_reply,
+                                  lambda tk=send.token: events.put(("done", tk, None)))
+        # every game's reply comes on the worker's one key: Zenoh's default consolidation
+        # would keep only the last of them
+        self.session.get(keys.worker_solve(self.ns, send.worker), handler, payload=payload,
+                         timeout=self.options.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"),
+                         consolidation=zenoh.ConsolidationMode.NONE)
+
+    def _deliver(self, b: Batch, kind: str, token: int, reply) -> None:
+        if kind == "wake":  # the deadline moved: the next poll reads it
+            return
+        if kind == "done":
+            b.on_done(token, time.monotonic())
+            return
+        if not self._from_holder(b, token, reply):
+            b.on_foreign(token)
+        elif reply.ok is not None:
+            try:
+                rep = decode_solve_reply(reply.ok.payload.to_bytes())
+            except DecodeError as exc:
+                b.on_unreadable(token, exc, time.monotonic())
+                return
+            b.on_results(token, self._checked(b, token, rep.results), time.perf_counter())
+        else:
+            why = reply.err.payload.to_bytes().decode(errors="replace")
+            (b.on_refused if why.startswith(REFUSAL_PREFIX) else b.on_error)(token, why)
+
+    def _from_holder(self, b: Batch, token: int, reply) -> bool:
+        """Whether the reply comes from the session that holds the token of the worker asked."""
+        req = b.requests.get(token)
+        return True if req is None else self._holds(req.worker, reply)  # over: the batch ignores it
+
+    def _holds(self, worker: str, reply) -> bool:
+        with self._lock:
+            zid = self._live.get(worker)
+        try:
+            replier = str(reply.replier_id.zid)
+        except AttributeError:  # no replier id
+            return False
+        return zid is not None and replier == zid
+
+    def _checked(self, b: Batch, token: int, results) -> list:
+        """The answers that pass their check; the others are rejected in the batch."""
+        if self.check is None:
+            return list(results)
+        worker = b.requests[token].worker if token in b.requests else "?"
+        good = []
+        for r in results:
+            if r.id not in b.jobs:
+                continue
+            with self._book:  # the trust count is shared by the batches of every thread
+                trusted = self._good_answers.get(worker, 0) >= TRUST_AFTER
+                certify = r.solved and (not trusted or self._sample.random() < CERTIFY_SHARE)
+            why = self.check(b.jobs[r.id], r, certify)
+            with self._book:
+                self._good_answers[worker] = 0 if why is not None else self._good_answers.get(worker, 0) + certify
+            if why is not None:
+                b.on_rejected(token, r.id, why, time.monotonic())
+                continue
+            good.append(r)
+        return good

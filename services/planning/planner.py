@@ -1,0 +1,164 @@
+"""The robot's planners: the game at the belief mean, optionally with safety ellipses fitted
+to the sigma-point predictions (the paper's robust planner), and a constant-velocity
+baseline that plans around straight-line predictions of the agents."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from lucidgames.workers import dynamics
+from lucidgames.protocol.game import GameProblem, GameSpec, KeepOut
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.workers.solver import solve_game
+
+CHI2_2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
+MIN_STD = 0.05  # [m] floor on an ellipse's spread, so that agreeing sigma points still make a disk
+
+
+@dataclass(frozen=True)
+class Ellipses:
+    """Per agent a and knot k = 1..N-1: centre (A, N-1, 2) [m], semi-axes (A, N-1, 2) [m]
+    along the columns of `axes` (A, N-1, 2, 2), and E = the keep-out shape matrix."""
+
+    centers: np.ndarray
+    semi_axes: np.ndarray
+    axes: np.ndarray
+    shapes: np.ndarray
+
+
+def fit_ellipses(positions: np.ndarray, wm: np.ndarray, wc: np.ndarray, inflate: np.ndarray) -> Ellipses:
+    """positions (S, A, K, 2) of S sigma points; inflate (A,) [m] the radii to add.
+
+    The ellipse is the 95 % confidence ellipse of the weighted sample, enlarged if needed so
+    that it contains every sigma point, then its semi-axes grown by `inflate`, which contains
+    the Minkowski sum of the ellipse and a disk of that radius."""
+    c = np.einsum("s,sakd->akd", wm, positions)
+    d = positions - c[None]
+    S = np.einsum("s,sakd,sake->akde", wc, d, d)
+    w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
+    w = np.maximum(w, MIN_STD**2)
+    # Mahalanobis distance of every sigma point; the scale covers the farthest and the 95 % level
+    proj = np.einsum("akde,sakd->sake", V, d)
+    m2 = np.max(np.sum(proj**2 / w[None], -1), axis=0)
+    scale = np.maximum(CHI2_2_95, m2 * (1 + 1e-9))
+    semi = np.sqrt(scale[..., None] * w) + inflate[:, None, None]
+    E = np.einsum("akdi,aki,akei->akde", V, 1.0 / semi**2, V)
+    return Ellipses(c, semi, V, E)
+
+
+def shift_trajectories(X: np.ndarray) -> np.ndarray:
+    """Trajectories from x_{t-1} (..., N, 4) re-indexed to start at x_t: drop the first knot,
+    extrapolate the last one by its final increment."""
+    out = np.concatenate([X[..., 1:, :], X[..., -1:, :] + (X[..., -1:, :] - X[..., -2:-1, :])], axis=-2)
+    return out
+
+
+BRAKE_DECEL = 3.0  # [m/s^2] the fallback manoeuvre the safety ellipses must always leave open
+SHRINK_MARGIN = 1e-3
+
+
+def _braking(x: np.ndarray, n_knots: int, dt: float, decel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N-1, 2) and speeds [m/s] (N-1,) at knots 1..N-1 braking straight ahead
+    from x (4,) to a stop."""
+    t = dt * np.arange(1, n_knots)
+    v = max(float(x[3]), 0.0)
+    t_stop = v / decel
+    s = np.where(t < t_stop, v * t - 0.5 * decel * t**2, 0.5 * v * t_stop)
+    return x[:2] + s[:, None] * np.array([np.cos(x[2]), np.sin(x[2])]), np.maximum(v - decel * t, 0.0)
+
+
+def braking_reference(x: np.ndarray, n_knots: int, dt: float, decel: float = BRAKE_DECEL) -> np.ndarray:
+    """Positions (N-1, 2) at knots 1..N-1 of braking straight ahead from x (4,) to a stop."""
+    return _braking(x, n_knots, dt, decel)[0]
+
+
+def braking_stays_on_road(spec: GameSpec, X: np.ndarray, decel: float = BRAKE_DECEL,
+                          tol: float = 0.05, spacing: float = 0.5) -> bool:
+    """Whether, from every knot of the robot's plan X (N, 4), braking to a stop at `decel`
+    [m/s^2] along the road (+x), holding the lateral position as a driver braking in its lane
+    does, keeps the robot's disk on the road (within tol [m]; checked every `spacing` [m])."""
+    r = spec.radii[0]
+    reach = np.maximum(X[:, 3], 0.0) ** 2 / (2.0 * decel)  # stopping distance [m] (N,)
+    s = np.minimum(np.arange(0.0, float(reach.max()) + spacing, spacing)[None], reach[:, None])
+    low, _ = spec.road.lower(X[:, 0, None] + s)
+    y = X[:, 1, None]
+    return bool(np.all(y - r >= low - tol) and np.all(y + r <= spec.road.y_max + tol))
+
+
+def braking_start(spec: GameSpec, x: np.ndarray, guess) -> tuple[np.ndarray, np.ndarray]:
+    """A warm start (X (M, N, 4), U (M, N-1, 2)): the robot (player 0) braking straight
+    ahead at BRAKE_DECEL from x[0] (to a stop, then standing), the agents as in guess (any
+    object with X and U)."""
+    X, U = np.array(guess.X, float), np.array(guess.U, float)
+    pos, v = _braking(x[0], spec.n_knots, spec.dt, BRAKE_DECEL)
+    X[0, 0] = x[0]
+    X[0, 1:, :2] = pos
+    X[0, 1:, 2] = x[0, 2]
+    X[0, 1:, 3] = v
+    U[0] = 0.0
+    U[0, :, 1] = np.where(v > 0.0, -BRAKE_DECEL, 0.0)
+    return X, U
+
+
+def shrink_to_admit(ell: Ellipses, ref: np.ndarray) -> Ellipses:
+    """Shrink (scale E up) every ellipse that contains the reference position of its knot,
+    ref (N-1, 2), until the reference lies just outside, so that braking stays feasible."""
+    d = ref[None] - ell.centers
+    m = np.einsum("akd,akde,ake->ak", d, ell.shapes, d)
+    scale = np.where(m < 1.0, (1.0 + SHRINK_MARGIN) / np.maximum(m, 1e-12), 1.0)
+    return Ellipses(ell.centers, ell.semi_axes / np.sqrt(scale)[..., None], ell.axes, ell.shapes * scale[..., None, None])
+
+
+def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.ndarray,
+                    x_robot: np.ndarray | None = None) -> tuple[KeepOut, Ellipses]:
+    """Safety ellipses for the robot (player 0) from sigma trajectories (S, M, N, 4) that
+    already start at the current state. With x_robot (4,), ellipses that would forbid
+    braking to a stop are shrunk to let it: under large uncertainty the robot then slows
+    down behind the keep-out zone instead of finding no plan."""
+    pos = sigma_X[:, 1:, 1:, :2]  # agents, knots 1..N-1
+    r = np.asarray(spec.radii)
+    ell = fit_ellipses(pos, wm, wc, r[1:] + r[0])
+    if x_robot is not None:
+        ell = shrink_to_admit(ell, braking_reference(x_robot, spec.n_knots, spec.dt))
+    return KeepOut(0, ell.centers, ell.shapes), ell
+
+
+def constant_velocity_predictions(x: np.ndarray, n_knots: int, dt: float) -> np.ndarray:
+    """Straight constant-speed lines: x (A, 4) -> X (A, N, 4)."""
+    U = np.zeros((x.shape[0], n_knots - 1, 2))
+    return dynamics.rollout(x, U, dt)
+
+
+def fading_acceleration_predictions(x: np.ndarray, accel: np.ndarray, n_knots: int, dt: float,
+                                    fade_s: float, speed_max: float) -> np.ndarray:
+    """Straight lines along each heading whose speed changes by an acceleration that fades:
+    a(t) = accel exp(-t / fade_s), the speed kept within [0, speed_max] [m/s]. x (A, 4),
+    accel (A,) [m/s^2], fade_s [s] -> X (A, N, 4); positions by the trapezoid rule on the
+    knots' speeds."""
+    t = dt * np.arange(n_knots)
+    v = x[:, 3:4] + accel[:, None] * fade_s * (1.0 - np.exp(-t / fade_s))[None]
+    v = np.clip(v, 0.0, speed_max)  # (A, N)
+    s = np.concatenate([np.zeros((x.shape[0], 1)), np.cumsum(0.5 * dt * (v[:, 1:] + v[:, :-1]), 1)], 1)
+    X = np.empty((x.shape[0], n_knots, 4))
+    X[..., 0] = x[:, 0:1] + np.cos(x[:, 2:3]) * s
+    X[..., 1] = x[:, 1:2] + np.sin(x[:, 2:3]) * s
+    X[..., 2] = x[:, 2:3]
+    X[..., 3] = v
+    return X
+
+
+def plan_constant_velocity(spec: GameSpec, x: np.ndarray, robot_theta: np.ndarray,
+                           warm: tuple[np.ndarray, np.ndarray] | None, options: SolverOptions):
+    """The robot alone, keeping out of disks around the agents' straight-line predictions.
+    Returns (solution of the one-player problem, predicted agents' X (A, N, 4))."""
+    pred = constant_velocity_predictions(x[1:], spec.n_knots, spec.dt)
+    r = np.asarray(spec.radii)
+    A, K = pred.shape[0], spec.n_knots - 1
+    E = np.zeros((A, K, 2, 2))
+    E[..., 0, 0] = E[..., 1, 1] = 1.0 / (r[1:] + r[0])[:, None] ** 2
+    # the spec with the robot alone: every other field carries over as it is
+    solo = replace(spec, radii=spec.radii[:1], lane_weights=spec.lane_weights[:1])
+    pb = GameProblem(solo, x[:1], robot_theta[None], KeepOut(0, pred[:, 1:, :2], E))
+    return solve_game(pb, warm, options), pred

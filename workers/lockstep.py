@@ -7,6 +7,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -16,6 +17,29 @@ from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.solution import GameSolution, SolverOptions, SolveStatus
 
 _ANY_TIME = SolverOptions().time_limit_s  # the time limit in a Lockstep group's key
+
+
+class _GroupKey:
+    """A group's key with its hash computed once: a round looks its groups up several times,
+    and hashing a GameSpec walks all its fields."""
+
+    __slots__ = ("key", "_hash")
+
+    def __init__(self, key: tuple):
+        self.key, self._hash = key, hash(key)
+
+    def __hash__(self) -> int:
+        return self._hash
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _GroupKey) and self._hash == other._hash and self.key == other.key
+
+
+@lru_cache(maxsize=256)
+def _any_time(options: SolverOptions) -> SolverOptions:
+    """The options with the default time limit: a group's key (options are few and frozen, and a
+    replace with its checks costs as much as a fifth of an iteration)."""
+    return replace(options, time_limit_s=_ANY_TIME)
 
 
 @dataclass
@@ -78,7 +102,7 @@ class Lockstep:
         entry = _Entry(SQP(problem, options, warm_start, warm_duals), time.perf_counter(), done, error)
         # each game keeps its own time limit: games that differ only in theirs (a deadline's
         # budgets, computed game by game) iterate together
-        key = (potential.stack_key(problem), replace(options, time_limit_s=_ANY_TIME))
+        key = _GroupKey((potential.stack_key(problem), _any_time(options)))
         self._waiting.append((key, entry))
 
     def round(self) -> None:
@@ -156,6 +180,10 @@ def _linearisations(sqps: list["SQP"], points) -> list[potential.Linearisation]:
     if not sqps:
         return []
     o = sqps[0].options
+    if len(sqps) == 1:  # a game alone: its own stack, no copies
+        (z, y, mu), = points
+        return potential.linearise_many([sqps[0].problem], z[None], y[None], mu[None], o.hessian_floor,
+                                        o.augmentation, sqps[0].stack)
     Z, Y, MU = (np.stack(a) for a in zip(*points))
     return potential.linearise_many([s.problem for s in sqps], Z, Y, MU, o.hessian_floor, o.augmentation)
 

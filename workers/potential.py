@@ -30,11 +30,34 @@ class Evaluation:
     g: np.ndarray
 
 
+@dataclass(frozen=True)
+class HessianParts:
+    """Pieces of the Hessian of the Lagrangian P + y.c - mu.g, in Layout.HJ's block order:
+    the diagonal (nz,) of the Gauss-Newton model and of the exact one, the dynamics blocks over
+    (psi, v, om, a) of knots 1.. (M, T-1, 4, 4) and of knot 0 (M, 2, 2), the pairs' penalty and
+    collision Hessians over (p_i, p_j) (P, T, 4, 4) in both models, rho Jc^T Jc (neq, 6, 6) and
+    the keep-out rows' (T, 2, 2) or (0,). `linearise_many` builds them with the games on a
+    leading axis; `game(i)` is one game's."""
+
+    diag: np.ndarray
+    diag_exact: np.ndarray
+    blk: np.ndarray
+    b0: np.ndarray
+    pen_gn: np.ndarray
+    pen_exact: np.ndarray
+    jtj: np.ndarray
+    ko: np.ndarray
+
+    def game(self, i: int) -> "HessianParts":
+        return HessianParts(self.diag[i], self.diag_exact[i], self.blk[i], self.b0[i], self.pen_gn[i],
+                            self.pen_exact[i], self.jtj[i], self.ko[i])
+
+
 class Linearisation:
     """Values and derivatives at one point. A_vals are the entries of [Jc ; -G] in Layout.A
     order; the Hessian models (CSC data, upper triangle) are built on demand."""
 
-    def __init__(self, L: Layout, value, grad, c, g, A_vals, parts: dict, hessian_floor: float):
+    def __init__(self, L: Layout, value, grad, c, g, A_vals, parts: HessianParts, hessian_floor: float):
         self.L, self.value, self.grad, self.c, self.g, self.A_vals = L, value, grad, c, g, A_vals
         self._p, self._floor = parts, hessian_floor
 
@@ -56,20 +79,20 @@ class Linearisation:
         costs stay exact."""
         p = self._p
         # (1 - k) a + k b: exactly a at k = 0 and exactly b at k = 1
-        diag = (1.0 - keep) * p["diag"] + keep * p["diag_exact"]
-        pen = (1.0 - keep) * p["pen_gn"] + keep * p["pen_exact"]
-        return self.L.HJ.data(np.concatenate([diag, p["blk"].ravel(), p["b0"].ravel(), pen.ravel(),
-                                              p["jtj"].ravel(), keep * p["ko"].ravel()]))
+        diag = (1.0 - keep) * p.diag + keep * p.diag_exact
+        pen = (1.0 - keep) * p.pen_gn + keep * p.pen_exact
+        return self.L.HJ.data(np.concatenate([diag, p.blk.ravel(), p.b0.ravel(), pen.ravel(), p.jtj.ravel(),
+                                              keep * p.ko.ravel()]))
 
     @cached_property
     def H_convex(self) -> np.ndarray:
         """Layout.H data: every block made positive semidefinite on its own."""
         p = self._p
-        return self.L.H.data(np.concatenate([p["diag"], _psd_clip(p["blk"], self._floor).ravel(),
-                                             _psd_clip(p["b0"], self._floor).ravel(), p["pen_gn"].ravel()]))
+        return self.L.H.data(np.concatenate([p.diag, _psd_clip(p.blk, self._floor).ravel(),
+                                             _psd_clip(p.b0, self._floor).ravel(), p.pen_gn.ravel()]))
 
 
-class _Stack:
+class Stack:
     """G problems of one shape solved together: their common spec and layout, and their
     per-game data stacked on a leading axis: x0 (G, M, 4), theta (G, M, 3), relaxation
     (three arrays (G, ., N-1) or None), keep-out centres (G, K, N-1, 2) and shapes
@@ -78,14 +101,25 @@ class _Stack:
     def __init__(self, problems: Sequence[GameProblem]):
         p0 = problems[0]
         self.spec, self.L, self.G = p0.spec, layout_of(p0), len(problems)
-        self.x0 = np.stack([p.x0 for p in problems])
-        self.theta = np.stack([p.theta for p in problems])
+        self.x0 = np.asarray(p0.x0)[None] if self.G == 1 else np.stack([p.x0 for p in problems])
+        self.theta = np.asarray(p0.theta)[None] if self.G == 1 else np.stack([p.theta for p in problems])
         relax = [p.relaxation for p in problems]
         self.relaxation = None if relax[0] is None else [np.stack(parts) for parts in zip(*relax)]
         ko = p0.keep_out
         self.ko_player = None if ko is None else ko.player
         self.ko_centers = None if ko is None else np.stack([p.keep_out.centers for p in problems])
         self.ko_shapes = None if ko is None else np.stack([p.keep_out.shapes for p in problems])
+        # the cost's weights (Q, R, ref) and the pair rows' flat places in (G, nz): a solve's
+        # every linearisation and evaluation reuses them
+        self.weights = _weights(self)
+        L, nz = self.L, self.L.nz
+        offsets = (np.arange(self.G) * nz)[:, None]
+        self.flat_pi = (offsets + L.ix[L.pi, :, 0:2].reshape(1, -1)).ravel()
+        self.flat_pj = (offsets + L.ix[L.pj, :, 0:2].reshape(1, -1)).ravel()
+        # constant Jacobian entries, read only (every use copies them into a new array)
+        MT = L.M * (L.N - 1)
+        self.ones_eq, self.ones_mt = np.ones((self.G, L.neq)), np.ones((self.G, MT))
+        self.bound_sign = np.repeat(L.bound_sign[None], self.G, 0)
 
     def unpack(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Z (G, nz) -> X (G, M, N, 4), U (G, M, N-1, 2)."""
@@ -102,7 +136,7 @@ def stack_key(problem: GameProblem) -> tuple:
     return (problem.spec, layout_of(problem), problem.relaxation is None, None if ko is None else ko.player)
 
 
-def _weights(S: _Stack):
+def _weights(S: Stack):
     L, w = S.L, S.spec.weights
     inv_g = 1.0 / S.theta[:, :, 2]  # (G, M)
     Q = np.zeros((S.G, L.M, L.N - 1, 4))
@@ -118,7 +152,7 @@ def _weights(S: _Stack):
     return Q, R, ref
 
 
-def _pair_geometry(X: np.ndarray, S: _Stack):
+def _pair_geometry(X: np.ndarray, S: Stack):
     L = S.L
     p = X[:, :, 1:, :2]
     delta = p[:, L.pi] - p[:, L.pj]  # (G, P, T, 2)
@@ -129,7 +163,7 @@ def _pair_geometry(X: np.ndarray, S: _Stack):
     return d, n, rsum
 
 
-def _inequalities(X: np.ndarray, U: np.ndarray, S: _Stack, d, rsum, curvature=False):
+def _inequalities(X: np.ndarray, U: np.ndarray, S: Stack, d, rsum, curvature=False):
     spec, G = S.spec, S.G
     r = np.asarray(spec.radii)[:, None]
     px, py, v = X[:, :, 1:, 0], X[:, :, 1:, 1], X[:, :, 1:, 3]
@@ -152,21 +186,18 @@ def _inequalities(X: np.ndarray, U: np.ndarray, S: _Stack, d, rsum, curvature=Fa
     return np.concatenate(parts, 1), dlow, d2low, ko_geom
 
 
-def evaluate(problem: GameProblem, z: np.ndarray) -> Evaluation:
-    return evaluate_many([problem], z[None])[0]
+def evaluate(problem: GameProblem, z: np.ndarray, stack: Stack | None = None) -> Evaluation:
+    """`evaluate_many` of one problem; `stack`: its Stack, if one was built already."""
+    return evaluate_many([problem], z[None], stack)[0]
 
 
-def evaluate_many(problems: Sequence[GameProblem], Z: np.ndarray) -> list[Evaluation]:
-    """Potential value, c and g of problems of one `stack_key` at Z (G, nz)."""
-    S = _Stack(problems)
+def evaluate_many(problems: Sequence[GameProblem], Z: np.ndarray, stack: Stack | None = None) -> list[Evaluation]:
+    """Potential value, c and g of problems of one `stack_key` at Z (G, nz) (`stack`: theirs,
+    if built already)."""
+    S = Stack(problems) if stack is None else stack
     X, U = S.unpack(Z)
-    Q, R, ref = _weights(S)
-    e = X[:, :, 1:] - ref[:, :, None, :]
-    val = 0.5 * np.sum(Q * e * e, axis=(1, 2, 3)) + 0.5 * np.sum(R * U * U, axis=(1, 2, 3))
-    d, n, rsum = _pair_geometry(X, S)
-    eta = S.spec.weights.eta
-    ds, _ = _penalty_distance(X, S.L, S.spec.weights.lateral_scale, d, n)
-    val = val + np.sum(np.maximum(0.0, eta * rsum - ds) ** 2, axis=(1, 2))
+    val, _, pairs = _value(S, X, U)
+    d, rsum = pairs.d, pairs.rsum
     c = (X[:, :, 1:] - dynamics.step(X[:, :, :-1], U, S.spec.dt)).transpose(0, 2, 1, 3).reshape(S.G, -1)
     g, _, _, _ = _inequalities(X, U, S, d, rsum)
     return [Evaluation(float(val[i]), c[i], g[i]) for i in range(S.G)]
@@ -209,46 +240,52 @@ class _Constraints:
 
 
 def linearise(problem: GameProblem, z: np.ndarray, y: np.ndarray, mu: np.ndarray,
-              hessian_floor: float, rho: float) -> Linearisation:
+              hessian_floor: float, rho: float, stack: Stack | None = None) -> Linearisation:
     """Everything one SQP iteration needs at z, with multipliers y (neq,) and mu (nin,)."""
-    return linearise_many([problem], z[None], y[None], mu[None], hessian_floor, rho)[0]
+    return linearise_many([problem], z[None], y[None], mu[None], hessian_floor, rho, stack)[0]
 
 
 def linearise_many(problems: Sequence[GameProblem], Z: np.ndarray, Y: np.ndarray, MU: np.ndarray,
-                   hessian_floor: float, rho: float) -> list[Linearisation]:
+                   hessian_floor: float, rho: float, stack: Stack | None = None) -> list[Linearisation]:
     """`linearise` of G problems of one `stack_key` at once, Z (G, nz), Y (G, neq), MU
     (G, nin): one pass of numpy calls over the stacked arrays instead of one per game, whose
     overhead is most of a small game's linearisation. Each game's values are those it gets
-    alone."""
-    S = _Stack(problems)
+    alone. `stack`: the problems' Stack, if one was built already."""
+    S = Stack(problems) if stack is None else stack
     X, U = S.unpack(Z)
-    Q, R, ref = _weights(S)
+    Q, R, ref = S.weights
     val, grad, pairs = _cost(S, X, U, Q, R, ref)
     cons = _constraints(S, X, U, Y, pairs)
     parts = _hessian_parts(S, Q, R, MU, pairs, cons, rho)
-    return [Linearisation(S.L, float(val[i]), grad[i], cons.c[i], cons.g[i], cons.A_vals[i],
-                          {k: v[i] for k, v in parts.items()}, hessian_floor) for i in range(S.G)]
+    return [Linearisation(S.L, float(val[i]), grad[i], cons.c[i], cons.g[i], cons.A_vals[i], parts.game(i),
+                          hessian_floor) for i in range(S.G)]
 
 
-def _cost(S: _Stack, X, U, Q, R, ref) -> tuple[np.ndarray, np.ndarray, _Pairs]:
-    """The potential's values (G,) and gradients (G, nz): tracking, control effort and
-    proximity penalty."""
-    L = S.L
+def _value(S: Stack, X, U) -> tuple[np.ndarray, np.ndarray, _Pairs]:
+    """The potential's values (G,): tracking, control effort and proximity penalty; with the
+    tracking errors (G, M, N-1, 4) and the pairs' geometry its gradient needs."""
+    Q, R, ref = S.weights
     e = X[:, :, 1:] - ref[:, :, None, :]
     val = 0.5 * np.sum(Q * e * e, axis=(1, 2, 3)) + 0.5 * np.sum(R * U * U, axis=(1, 2, 3))
+    d, n, rsum = _pair_geometry(X, S)
+    kappa = S.spec.weights.lateral_scale
+    ds, gs = _penalty_distance(X, S.L, kappa, d, n)
+    gap = np.maximum(0.0, S.spec.weights.eta * rsum - ds)  # (G, P, T)
+    return val + np.sum(gap**2, axis=(1, 2)), e, _Pairs(d, n, rsum, gap, ds, gs, kappa)
+
+
+def _cost(S: Stack, X, U, Q, R, ref) -> tuple[np.ndarray, np.ndarray, _Pairs]:
+    """The potential's values (G,) and gradients (G, nz)."""
+    L = S.L
+    val, e, pairs = _value(S, X, U)
     grad = np.zeros((S.G, L.nz))
     grad[:, L.ix] = Q * e
     grad[:, L.iu] = R * U
-    d, n, rsum = _pair_geometry(X, S)
-    kappa = S.spec.weights.lateral_scale
-    ds, gs = _penalty_distance(X, L, kappa, d, n)
-    gap = np.maximum(0.0, S.spec.weights.eta * rsum - ds)  # (G, P, T)
-    val = val + np.sum(gap**2, axis=(1, 2))
-    gp = -2.0 * gap[..., None] * gs  # d pen / d p_i
-    every = slice(None)
-    np.add.at(grad, (every, L.ix[L.pi, :, 0:2]), gp)
-    np.add.at(grad, (every, L.ix[L.pj, :, 0:2]), -gp)
-    return val, grad, _Pairs(d, n, rsum, gap, ds, gs, kappa)
+    gp = -2.0 * pairs.gap[..., None] * pairs.gs  # d pen / d p_i
+    flat = grad.reshape(-1)  # a view: add.at on flat indices takes numpy's fast path
+    np.add.at(flat, S.flat_pi, gp.reshape(-1))
+    np.add.at(flat, S.flat_pj, -gp.reshape(-1))
+    return val, grad, pairs
 
 
 def _penalty_distance(X: np.ndarray, L: Layout, kappa: float, d: np.ndarray, n: np.ndarray):
@@ -263,30 +300,30 @@ def _penalty_distance(X: np.ndarray, L: Layout, kappa: float, d: np.ndarray, n: 
     return ds, s2 * delta / np.maximum(ds, 1e-9)[..., None]
 
 
-def _constraints(S: _Stack, X, U, Y, pairs: _Pairs) -> _Constraints:
+def _constraints(S: Stack, X, U, Y, pairs: _Pairs) -> _Constraints:
     L, G = S.L, S.G
     M, T = L.M, L.N - 1
     ym = Y.reshape(G, T, M, 4).transpose(0, 2, 1, 3)
     fk, Ad, Bd, curv = dynamics.step_derivatives(X[:, :, :-1], U, ym, S.spec.dt)
     c = (X[:, :, 1:] - fk).transpose(0, 2, 1, 3).reshape(G, -1)
     eq_vals = np.concatenate([
-        np.ones((G, L.neq)),
+        S.ones_eq,
         -Ad[:, :, 1:, L.a_ent[:, 0], L.a_ent[:, 1]].reshape(G, -1),
         -Bd[:, :, :, L.b_ent[:, 0], L.b_ent[:, 1]].reshape(G, -1),
     ], 1)
     n = pairs.n
     g, dlow, d2low, ko_geom = _inequalities(X, U, S, pairs.d, pairs.rsum, curvature=bool(S.spec.road.steps))
     G_parts = [n[..., 0].reshape(G, -1), n[..., 1].reshape(G, -1), -n[..., 0].reshape(G, -1), -n[..., 1].reshape(G, -1),
-               -np.ones((G, M * T)), -dlow.reshape(G, -1), np.ones((G, M * T))]
+               -S.ones_mt, -dlow.reshape(G, -1), S.ones_mt]
     if ko_geom is not None:
         Ed, sq = ko_geom
         G_parts += [(Ed[..., 0] / sq).reshape(G, -1), (Ed[..., 1] / sq).reshape(G, -1)]
-    G_parts.append(np.broadcast_to(L.bound_sign, (G, L.bound_sign.size)))
+    G_parts.append(S.bound_sign)
     A_vals = np.concatenate([eq_vals, -np.concatenate(G_parts, 1)], 1)
     return _Constraints(c, g, eq_vals, A_vals, -curv, d2low, ko_geom)
 
 
-def _hessian_parts(S: _Stack, Q, R, MU, pairs: _Pairs, cons: _Constraints, rho: float) -> dict:
+def _hessian_parts(S: Stack, Q, R, MU, pairs: _Pairs, cons: _Constraints, rho: float) -> HessianParts:
     """Pieces of the Hessian of the Lagrangian P + y.c - mu.g (see Linearisation), each with
     the games on its leading axis."""
     L, G = S.L, S.G
@@ -321,8 +358,7 @@ def _hessian_parts(S: _Stack, Q, R, MU, pairs: _Pairs, cons: _Constraints, rho: 
         ko_hess = -np.sum(mu_ko[..., None, None] * hess, axis=1)
     jtj_v = np.concatenate([cons.eq_vals, np.zeros((G, 1))], 1)[:, L.jtj_src]  # (G, neq, 6)
     jtj = rho * jtj_v[..., :, None] * jtj_v[..., None, :]
-    return {"diag": diag, "diag_exact": diag_exact, "blk": blk, "b0": b0, "pen_gn": pen_gn, "pen_exact": pen_exact,
-            "jtj": jtj, "ko": ko_hess}
+    return HessianParts(diag, diag_exact, blk, b0, pen_gn, pen_exact, jtj, ko_hess)
 
 
 def _pair_hessians(L: Layout, MU, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray]:

@@ -97,6 +97,7 @@ class SQP:
     def __init__(self, problem: GameProblem, options: SolverOptions, warm_start, warm_duals):
         self.problem, self.options = problem, options
         self.L = layout_of(problem)
+        self.stack = potential.Stack([problem])  # its layout and weights, built once a solve
         self.z, self.y, self.mu = _start(problem, self.L, warm_start, warm_duals)
         self.qp_exact, self.qp_convex, self.qp_elastic, self.kkt_active = workspaces(self.L, options)
         self.nu = options.merit_penalty_init
@@ -199,7 +200,8 @@ class SQP:
         alpha = 1.0
         while alpha >= o.min_step:
             # the full step's values are in the trial linearisation already
-            ev = trial[0] if alpha == 1.0 and trial is not None else potential.evaluate(self.problem, self.z + alpha * dr.d)
+            ev = (trial[0] if alpha == 1.0 and trial is not None
+                  else potential.evaluate(self.problem, self.z + alpha * dr.d, self.stack))
             l1a, _ = violation(ev.c, ev.g)
             # the last term admits steps whose change is lost in floating-point round-off
             if ev.value + self.nu * l1a <= merit0 + o.armijo * alpha * min(slope, 0.0) + 1e-12 * max(1.0, abs(merit0)):

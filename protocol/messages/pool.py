@@ -11,7 +11,7 @@ from ..solution import GameSolution, SolverOptions
 
 from ..codec import DecodeError, pack
 
-from .wire import PROTOCOL_VERSION, MAX_ID_CHARS, LIMITS, _float, _field, _array, _envelope
+from .wire import PROTOCOL_VERSION, MAX_ID_CHARS, LIMITS, _field, _array, _envelope
 from .spec import _options_cached, spec_from_wire, spec_to_wire
 
 

@@ -33,7 +33,7 @@ from lucidgames.protocol.session import direct_callback
 
 from lucidgames.services.dispatch.answers import CERTIFY_SHARE, TRUST_AFTER, check_answer
 from lucidgames.services.dispatch.batch import Batch, Send
-from lucidgames.services.dispatch.report import BatchReport, DispatchOptions, merge_reports
+from lucidgames.services.dispatch.report import BatchReport, DispatchOptions
 from lucidgames.services.dispatch.deadline import Deadline
 
 __all__ = ["Dispatcher"]

@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker or service processes
+
 
 def _run(*args, timeout=300):
     out = subprocess.run([sys.executable, "-m", "lucidgames.services.cli", *args], capture_output=True, text=True, timeout=timeout)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from tests.inprocess import solve_in_process
 from lucidgames.protocol.messages import GameResult
@@ -22,6 +23,7 @@ def _recovery_start():
     return sc, est, belief, np.random.default_rng(0), sc.x0.copy(), np.abs(belief.mean - sc.theta[1])
 
 
+@pytest.mark.slow
 def test_estimator_recovers_parameters_from_data_generated_with_them():
     sc, est, belief, rng, x, first = _recovery_start()
     spec = sc.spec
@@ -127,6 +129,7 @@ def _stuck_run(gate: bool, steps: int):
     return belief, inflated, sc.theta[1, 0]
 
 
+@pytest.mark.slow
 def test_innovation_gate_widens_a_belief_stuck_where_the_prediction_is_flat():
     stuck, none_inflated, v = _stuck_run(gate=False, steps=12)
     gated, inflated, _ = _stuck_run(gate=True, steps=12)
@@ -244,6 +247,7 @@ def test_central_first_follows_the_distance_of_the_central_start():
     assert any(a < b for a, b in zip(re.warm_distance, far.warm_distance))
 
 
+@pytest.mark.slow
 def test_the_estimator_measures_across_missed_observations():
     """Every other observation lost: each update measures two steps of every sigma point's
     controls against the observation two steps on, and still recovers the parameters."""
@@ -357,6 +361,7 @@ def _estimate_from(sc, ts, xs, every: int, t_scale: float = 1.0):
     return np.abs(est[:, 0] - sc.theta[1:, 0]) / sc.theta[1:, 0]
 
 
+@pytest.mark.slow
 def test_observations_at_0_1_s_estimate_as_well_as_at_the_knot_period():
     """One episode observed every 0.15 s (the knots) and every 0.1 s: with t used, the desired
     speed is estimated as well from either; taking the 0.1 s samples as knots (t ignored) is not."""

@@ -6,6 +6,9 @@ import os
 from lucidgames.services.tools.evaluation import StudyConfig, run_study
 from lucidgames.services.tools.report import checks
 from tests.zenoh_helpers import free_endpoint, unique_namespace
+import pytest
+
+pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker or service processes
 
 
 def test_study_writes_summary_figures_and_report(tmp_path):

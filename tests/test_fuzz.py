@@ -1,6 +1,9 @@
 """A short run of `lucidgames fuzz` on every endpoint (the long run is the command's)."""
 
 from lucidgames.services.tools.fuzz import ENDPOINTS, fuzz
+import pytest
+
+pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker or service processes
 
 
 def test_every_fuzzed_input_is_answered_or_refused_and_the_services_still_answer_right():

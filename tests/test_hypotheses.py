@@ -70,6 +70,7 @@ def _highway(**changes):
     return replace(scene, prediction="mixture", prior="fixed", players=2, **changes)
 
 
+@pytest.mark.slow
 def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_lane_change():
     """The tracked coordinator with the mixture and the real game. A car that holds 24 m/s in
     its lane while the prior's desired speed is 30 m/s: the game predicts it speeds up, the lane

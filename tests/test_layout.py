@@ -114,6 +114,7 @@ def test_the_checker_sees_an_upward_import(tmp_path):
         ROOT = saved
 
 
+@pytest.mark.slow
 def test_the_only_top_level_name_installed_is_lucidgames(tmp_path):
     dist = metadata.distribution("lucidgames")
     assert dist.read_text("top_level.txt").split() == ["lucidgames"]
@@ -131,6 +132,7 @@ def test_the_only_top_level_name_installed_is_lucidgames(tmp_path):
     assert "protocol" in where
 
 
+@pytest.mark.slow
 def test_below_the_zenoh_shell_nothing_imports_zenoh(tmp_path):
     """The coordinator's core, its methods and the estimator and planner run without Zenoh."""
     pure = ["lucidgames.services.coordinator.core", "lucidgames.services.coordinator.tracking",

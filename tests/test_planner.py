@@ -127,6 +127,7 @@ def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
     assert np.min(np.einsum("kti,ktij,ktj->kt", d, keep.shapes, d)) >= 1.0 - 1e-3
 
 
+@pytest.mark.slow
 def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
     from lucidgames.services.planning.planner import BRAKE_DECEL, braking_stays_on_road
     from lucidgames.workers import dynamics
@@ -158,6 +159,7 @@ def test_braking_on_the_road_agrees_with_a_rollout_of_the_braking_car():
     assert seen == {True, False}
 
 
+@pytest.mark.slow
 def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
     from lucidgames.services.coordinator.core import CoordinatorCore
     from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
@@ -181,6 +183,7 @@ def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
     assert fallbacks < 10  # the ellipses were in force on most steps
 
 
+@pytest.mark.slow
 def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head():
     """Obstacle seed 39 of the study: the driver behind overtakes on the right into the lane
     that closes, and from 2.6 s no joint plan converges with the two side by side. Following
@@ -222,6 +225,7 @@ def test_stuck_steps_must_be_a_non_negative_integer():
             CoordinatorCore(sc.spec, sc.theta[0], "robust", lambda jobs: None, stuck_steps=bad)
 
 
+@pytest.mark.slow
 def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driven_equilibrium():
     """Overtaking seed 4: the plan warm-started from the first, prior-driven steps stays on
     an equilibrium of higher potential than a cold start finds once the estimates moved."""

@@ -202,3 +202,53 @@ def test_observation_ids_are_one_distinct_string_per_row(ids, message):
         decode_observation(msgpack.packb(msg))
     msg["ids"] = ["ego", "car 7"]
     assert decode_observation(msgpack.packb(msg)).ids == ("ego", "car 7")
+
+
+def test_every_output_message_decodes_to_what_was_encoded_and_refuses_a_malformed_one():
+    """Prediction, belief, step status and error: each has a dataclass, an encoder and a
+    decoder; a round trip gives the values back, and a field of the wrong type is refused."""
+    from lucidgames.protocol.messages import (BeliefReport, ErrorReport, Prediction, StepStatus, belief_map,
+                                              decode_belief, decode_error, decode_prediction, decode_status,
+                                              encode_error, encode_prediction, status_map)
+
+    rng = np.random.default_rng(3)
+    w = np.array([[np.nan] * 3, [0.2, 0.5, 0.3]])
+    p = Prediction(scene="demo", step=4, t=0.6, X_mean=rng.normal(size=(2, 5, 4)), X_sigma=rng.normal(size=(7, 2, 5, 4)),
+                   ellipse_centers=rng.normal(size=(1, 4, 2)), ellipse_shapes=rng.normal(size=(1, 4, 2, 2)),
+                   ids=("ego", "car7"), other_ids=("far",), X_others=rng.normal(size=(1, 5, 4)),
+                   hypotheses=("game", "constant-velocity", "fading-acceleration"), weights=w)
+    q = decode_prediction(encode_prediction(p))
+    for f in ("X_mean", "X_sigma", "ellipse_centers", "ellipse_shapes", "X_others"):
+        np.testing.assert_array_equal(getattr(q, f), getattr(p, f))
+    np.testing.assert_array_equal(q.weights, w)  # the robot's NaN row stands
+    assert (q.scene, q.step, q.t, q.ids, q.other_ids, q.hypotheses) == (p.scene, p.step, p.t, p.ids, p.other_ids,
+                                                                        p.hypotheses)
+    bare = decode_prediction(encode_prediction(Prediction(scene="d", step=0, t=0.0, X_mean=p.X_mean,
+                                                          X_sigma=np.zeros((0, 2, 5, 4)))))
+    assert bare.ellipse_centers is None and bare.ids == () and bare.weights is None
+    bad = codec.unpack(encode_prediction(p))
+    bad["X_sigma"] = rng.normal(size=(7, 3, 5, 4))  # rows that are not X_mean's
+    with pytest.raises(DecodeError, match="X_sigma"):
+        decode_prediction(codec.pack(bad))
+
+    b = BeliefReport(scene="demo", step=3, t=0.45, agents=(1, 2), param_names=("agent1.speed", "agent2.speed"),
+                     mean=np.array([20.0, 22.0]), cov=np.eye(2))
+    c = decode_belief(codec.pack(belief_map(b)))
+    assert (c.scene, c.step, c.t, c.agents, c.param_names) == (b.scene, b.step, b.t, b.agents, b.param_names)
+    np.testing.assert_array_equal(c.mean, b.mean)
+    np.testing.assert_array_equal(c.cov, b.cov)
+    with pytest.raises(DecodeError, match="schema"):
+        decode_belief(codec.pack({**belief_map(b), "schema": "other/1"}))
+
+    s = StepStatus(scene="demo", step=3, t=0.45, players=3, games=14, failed=1, redispatched=0, update="done",
+                   inflated=(2,), plan_status="solved", fallback="", reselected=False, skipped_observations=0,
+                   refused_observations=1, step_time_s=0.02, late=1, in_game=("ego", "a"),
+                   out_of_game=(("b", "off the road"),), control_latency_s=0.01)
+    assert decode_status(codec.pack(status_map(s))) == s
+    with pytest.raises(DecodeError, match="games"):
+        decode_status(codec.pack({**status_map(s), "games": "many"}))
+
+    e = ErrorReport("observation", "step 3 is not after 4", 3)
+    assert decode_error(encode_error(e)) == e
+    with pytest.raises(DecodeError, match="error"):
+        decode_error(codec.pack({"v": PROTOCOL_VERSION, "kind": "error", "where": "x", "error": 5}))

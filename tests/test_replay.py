@@ -14,6 +14,8 @@ from lucidgames.services.tools.replay import score
 from lucidgames.services.tools.replay_log import LogError, read_log, record
 from tests.zenoh_helpers import free_endpoint, unique_namespace
 
+pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker or service processes
+
 DATA = pathlib.Path(__file__).resolve().parent / "data" / "sumo"
 
 

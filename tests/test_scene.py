@@ -106,6 +106,7 @@ def _wait_for_line(proc, marker: str, timeout_s: float) -> None:
     pytest.fail(f"no {marker!r} within {timeout_s} s")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["closure", "highway", "onramp"])
 def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_client(name):
     """`lucidgames coordinator --scene-file` over real Zenoh with a real worker, on each example

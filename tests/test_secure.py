@@ -24,6 +24,7 @@ from lucidgames.services.sim.episode import EpisodeConfig, run_episode
 from lucidgames.services.dispatch.pool import WorkerPool
 from tests.zenoh_helpers import unique_namespace
 
+pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker or service processes
 CLI = [sys.executable, "-m", "lucidgames.services.cli"]
 
 
@@ -96,8 +97,8 @@ def test_an_episode_runs_through_a_secured_router_and_a_viewer_reads_the_belief(
         th.start()
         try:
             # coordinator and simulated world each on its own certificate, the worker on a third
-            ep_ = run_episode(EpisodeConfig("merging", 2, "lucidgames", 1, 1.5, workers=0, namespace=ns,
-                                            connect=(ep,), secure=certs, worker_wait_s=30.0))
+            ep_ = run_episode(EpisodeConfig(scenario="merging", players=2, method="lucidgames", seed=1, duration_s=1.5,
+                                            workers=0, namespace=ns, connect=(ep,), secure=certs, worker_wait_s=30.0))
         finally:
             stop.set()
             th.join(10.0)

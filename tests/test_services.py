@@ -20,6 +20,8 @@ from lucidgames.services.sim.episode import EpisodeConfig, run_episode
 from lucidgames.services.scene.scenarios import make_scenario
 from tests.zenoh_helpers import free_endpoint, host_session, unique_namespace, workers
 
+pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker or service processes
+
 TIMEOUT_S = 30.0
 
 

@@ -119,6 +119,7 @@ def test_damped_curvature_model_drops_only_concave_pair_and_keep_out_terms():
     np.testing.assert_array_equal(diff[~touched][:, ~touched], 0.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("keep", [0.0, 0.5])
 def test_damped_curvature_model_reaches_the_same_equilibrium(keep):
     sc = make_scenario("overtaking", 3, 0)
@@ -130,6 +131,7 @@ def test_damped_curvature_model_reaches_the_same_equilibrium(keep):
     np.testing.assert_allclose(partial.X, exact.X, atol=1e-3)  # [m], [rad], [m/s]: both at tolerance 1e-5
 
 
+@pytest.mark.slow
 def test_unconstrained_equilibrium_equals_stacked_stationarity_root():
     pb = small_interacting_game()
     sol = solve_game(pb, options=SolverOptions(tol_stationarity=1e-9))
@@ -161,6 +163,7 @@ def test_unconstrained_equilibrium_equals_stacked_stationarity_root():
     np.testing.assert_allclose(root.x.reshape(M, K, 2), sol.U, atol=tol.STACKED_ROOT)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", SCENARIOS)
 @pytest.mark.parametrize("players", [2, 3, 4])
 def test_scenarios_seed0_certified(scenario, players):
@@ -175,6 +178,7 @@ def test_scenarios_seed0_certified(scenario, players):
     np.testing.assert_allclose(dynamics.rollout(sc.x0, sol.U, sc.spec.dt), sol.X, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_certificates_reject_a_non_equilibrium():
     sc = make_scenario("merging", 3, 0)
     pb = GameProblem(sc.spec, sc.x0, sc.theta)
@@ -204,6 +208,7 @@ def test_warm_start_reaches_same_equilibrium_in_fewer_iterations():
     np.testing.assert_allclose(warm.X, cold.X, atol=tol.SAME_EQUILIBRIUM)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario,seed", [("merging", 1), ("overtaking", 2)])
 def test_full_steps_taken_on_the_kkt_residual_change_the_path_not_the_equilibrium(scenario, seed):
     """Full exact steps accepted because they cut the KKT residual (not the merit) must
@@ -345,6 +350,7 @@ def test_inconsistent_linearisation_takes_an_elastic_step(monkeypatch):
     assert gaps[0] < 0 and gaps[-1] >= -1e-6  # overlapping at first, apart by the end
 
 
+@pytest.mark.slow
 def test_a_start_inside_another_car_is_relaxed_then_recovered():
     """Two cars stopped side by side 5 cm inside each other (noise on a measured standstill)
     cannot part within a knot. With the exact constraints the SQP fails; with the
@@ -376,6 +382,7 @@ def test_recovery_knots_must_be_a_non_negative_integer():
             GameSpec(radii=(1.1,), road=Road(y_base=0.0, y_max=7.2), recovery_knots=bad)
 
 
+@pytest.mark.slow
 def test_a_players_own_lane_weight_is_the_game_its_certificates_check():
     """lane_weights scales one player's lateral tracking in the potential; the certificates
     code each player's cost apart, so a solved game with a firmer robot must still be an
@@ -398,6 +405,7 @@ def test_lane_weights_need_one_positive_factor_per_player():
             GameSpec(radii=(1.1, 1.1), road=road, lane_weights=bad)
 
 
+@pytest.mark.slow
 def test_a_far_warm_start_does_not_cycle_between_the_two_acceptance_tests():
     """Merging, 2 players: the equilibrium for the prior's belief, as a warm start for a
     driver who wants 11.3 m/s instead of 20. Judged against the current residual, the

@@ -8,6 +8,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import zenoh
 
 from lucidgames.protocol import codec, keys
@@ -24,6 +25,7 @@ from lucidgames.workers.solver import solve_game
 from lucidgames.protocol.session import make_config
 from lucidgames.workers.worker import MAX_QUEUED, MAX_SOLVING, answer_request
 
+pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker processes
 GET_TIMEOUT_S = 20.0
 
 
@@ -389,7 +391,6 @@ def test_dispatch_options_refuse_what_cannot_work():
             DispatchOptions(**bad)
 
 
-import pytest  # noqa: E402
 
 
 @pytest.mark.parametrize("lie", ["rolled-out", "nan"])

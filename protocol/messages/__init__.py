@@ -10,10 +10,27 @@ belief, step status, error).
 """
 
 from ..codec import DecodeError
-from .wire import PROTOCOL_VERSION, BELIEF_SCHEMA, STATUS_SCHEMA, MAX_ID_CHARS, RequestLimits, LIMITS, REFUSAL_PREFIX, BUSY_PREFIX
+from .wire import (
+    PROTOCOL_VERSION, BELIEF_SCHEMA, STATUS_SCHEMA, MAX_ID_CHARS, RequestLimits, LIMITS,
+    REFUSAL_PREFIX, BUSY_PREFIX)
 from .spec import spec_to_wire, spec_from_wire
-from .pool import GameJob, SolveRequest, job_to_wire, encode_solve_request, oversized_request, decode_solve_request, GameResult, SolveReply, encode_solve_reply, decode_solve_reply
-from .robot import Observation, encode_observation, decode_observation, Control, encode_control, decode_control
-from .outputs import encode_prediction, belief_map, StepStatus, status_map, encode_error, error_step
+from .pool import (
+    GameJob, SolveRequest, job_to_wire, encode_solve_request, oversized_request,
+    decode_solve_request, GameResult, SolveReply, encode_solve_reply, decode_solve_reply)
+from .robot import (
+    Observation, encode_observation, decode_observation, Control, encode_control, decode_control)
+from .outputs import (
+    Prediction, encode_prediction, decode_prediction, BeliefReport, belief_map, decode_belief,
+    StepStatus, status_map, decode_status, ErrorReport, encode_error, decode_error, error_step)
 
-__all__ = ['DecodeError', 'PROTOCOL_VERSION', 'BELIEF_SCHEMA', 'STATUS_SCHEMA', 'MAX_ID_CHARS', 'RequestLimits', 'LIMITS', 'REFUSAL_PREFIX', 'BUSY_PREFIX', 'spec_to_wire', 'spec_from_wire', 'GameJob', 'SolveRequest', 'job_to_wire', 'encode_solve_request', 'oversized_request', 'decode_solve_request', 'GameResult', 'SolveReply', 'encode_solve_reply', 'decode_solve_reply', 'Observation', 'encode_observation', 'decode_observation', 'Control', 'encode_control', 'decode_control', 'encode_prediction', 'belief_map', 'StepStatus', 'status_map', 'encode_error', 'error_step']
+__all__ = [
+    "DecodeError", "PROTOCOL_VERSION", "BELIEF_SCHEMA", "STATUS_SCHEMA", "MAX_ID_CHARS",
+    "RequestLimits", "LIMITS", "REFUSAL_PREFIX", "BUSY_PREFIX", "spec_to_wire",
+    "spec_from_wire", "GameJob", "SolveRequest", "job_to_wire", "encode_solve_request",
+    "oversized_request", "decode_solve_request", "GameResult", "SolveReply",
+    "encode_solve_reply", "decode_solve_reply", "Observation", "encode_observation",
+    "decode_observation", "Control", "encode_control", "decode_control", "Prediction",
+    "encode_prediction", "decode_prediction", "BeliefReport", "belief_map", "decode_belief",
+    "StepStatus", "status_map", "decode_status", "ErrorReport", "encode_error", "decode_error",
+    "error_step",
+]

@@ -138,8 +138,9 @@ def cmd_run(a) -> int:
     from lucidgames.services.sim.episode import EpisodeConfig, LiveTrace, run_episode, write_trace
 
     namespace(a.namespace)
-    cfg = EpisodeConfig(a.scenario, a.players, a.method, a.seed, a.duration, a.workers, a.namespace, a.scene,
-                        tuple(a.listen), tuple(a.connect), a.config, world=a.world, scene_file=a.scene_file,
+    cfg = EpisodeConfig(scenario=a.scenario, players=a.players, method=a.method, seed=a.seed, duration_s=a.duration,
+                        workers=a.workers, namespace=a.namespace, scene=a.scene, listen=tuple(a.listen),
+                        connect=tuple(a.connect), config_file=a.config, world=a.world, scene_file=a.scene_file,
                         deadline_s=a.deadline or None, secure=a.secure, realtime=a.realtime,
                         pipeline=_pipeline(a.pipeline))
     live = LiveTrace(a.trace) if a.trace else None

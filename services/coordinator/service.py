@@ -15,8 +15,9 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.codec import DecodeError, pack
-from lucidgames.protocol.messages import (Control, StepStatus, belief_map, decode_observation, encode_control,
-                                          encode_error, encode_prediction, status_map)
+from lucidgames.protocol.messages import (BeliefReport, Control, ErrorReport, Prediction, StepStatus, belief_map,
+                                          decode_observation, encode_control, encode_error, encode_prediction,
+                                          status_map)
 from lucidgames.protocol.session import direct_callback
 
 from lucidgames.protocol.messages import Observation
@@ -48,7 +49,8 @@ class Coordinator(Protocol):
 
 def belief_snapshot(core: Coordinator, scene: str, out: StepOutput | None) -> dict:
     agents, names, mean, cov = core.belief_view()
-    return belief_map(scene, -1 if out is None else out.step, 0.0 if out is None else out.t, agents, names, mean, cov)
+    return belief_map(BeliefReport(scene=scene, step=-1 if out is None else out.step, t=0.0 if out is None else out.t,
+                                   agents=tuple(agents), param_names=tuple(names), mean=mean, cov=cov))
 
 
 class CoordinatorService:
@@ -89,7 +91,7 @@ class CoordinatorService:
 
     def _error(self, message: str, step: int | None = None):
         self.errors += 1
-        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error("observation", message, step))
+        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error(ErrorReport("observation", message, step)))
 
     def handle(self, payload: bytes, received: float | None = None) -> StepOutput | None:
         """One observation's step (`received`: when it came, time.monotonic() [s]); the control
@@ -119,12 +121,14 @@ class CoordinatorService:
             self._belief = snap
         self.session.put(keys.belief(ns, sc), pack(snap))
         ell = out.ellipses
-        self.session.put(keys.prediction(ns, sc), encode_prediction(
-            sc, out.step, out.t, out.prediction,
-            out.sigma_trajectories if out.sigma_trajectories is not None else np.zeros((0,) + out.prediction.shape),
-            None if ell is None else ell.centers, None if ell is None else ell.shapes, out.in_game,
-            *(((), None) if out.others is None else out.others),
-            HYPOTHESES if out.weights is not None else (), out.weights))
+        other_ids, X_others = ((), None) if out.others is None else out.others
+        sigma = out.sigma_trajectories
+        self.session.put(keys.prediction(ns, sc), encode_prediction(Prediction(
+            scene=sc, step=out.step, t=out.t, X_mean=out.prediction,
+            X_sigma=sigma if sigma is not None else np.zeros((0,) + out.prediction.shape),
+            ellipse_centers=None if ell is None else ell.centers, ellipse_shapes=None if ell is None else ell.shapes,
+            ids=out.in_game, other_ids=other_ids, X_others=X_others,
+            hypotheses=HYPOTHESES if out.weights is not None else (), weights=out.weights)))
         self.session.put(keys.step_report(ns, sc), pack(status_map(self._status(out))))
         if self.on_step is not None:
             self.on_step(out)
@@ -133,10 +137,13 @@ class CoordinatorService:
     def _status(self, out: StepOutput) -> StepStatus:
         fallback = ("constant velocity" if out.stuck_fallback else
                     "robust without ellipses" if out.robust_fallback else "")
-        return StepStatus(self.scene, int(out.step), float(out.t), int(out.prediction.shape[0]), int(out.games),
-                          int(out.failed), int(out.redispatched), out.update, tuple(out.inflated), str(out.plan_status),
-                          fallback, bool(out.reselected), self.skipped, self.errors, float(out.step_time_s),
-                          int(out.late), out.in_game, out.out_of_game, float(out.control_latency_s))
+        return StepStatus(scene=self.scene, step=int(out.step), t=float(out.t), players=int(out.prediction.shape[0]),
+                          games=int(out.games), failed=int(out.failed), redispatched=int(out.redispatched),
+                          update=out.update, inflated=tuple(out.inflated), plan_status=str(out.plan_status),
+                          fallback=fallback, reselected=bool(out.reselected), skipped_observations=self.skipped,
+                          refused_observations=self.errors, step_time_s=float(out.step_time_s), late=int(out.late),
+                          in_game=out.in_game, out_of_game=out.out_of_game,
+                          control_latency_s=float(out.control_latency_s))
 
     def newest(self, first: tuple[float, bytes]) -> tuple[float, bytes] | None:
         """`first` (arrival [s], payload) and whatever queued behind it while a step ran: a

@@ -35,7 +35,7 @@ class RobotObjective:
     aggressiveness: float = 1.0  # [-]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SceneConfig:
     """A road and what the coordinator needs to play games on it."""
 
@@ -167,8 +167,10 @@ def parse_scene(data: dict, name: str = "scene") -> SceneConfig:
     game_prediction = est_table.get("game_prediction", SceneConfig.game_prediction)
     if game_prediction not in GAME_PREDICTIONS:
         raise SceneError(f"estimator.game_prediction: {game_prediction!r}; choose one of {list(GAME_PREDICTIONS)}")
-    cfg = SceneConfig(name, road, lanes, width, limit, radius, robot, players, knots, dt, prior, est, recovery,
-                      prediction, lateral, game_prediction)
+    cfg = SceneConfig(name=name, road=road, lanes=lanes, lane_width=width, speed_limit=limit, radius=radius,
+                      robot=robot, players=players, n_knots=knots, dt=dt, prior=prior, estimator=est,
+                      recovery_knots=recovery, prediction=prediction, lateral_scale=lateral,
+                      game_prediction=game_prediction)
     cfg.spec()  # the game's own checks, here rather than at the first observation
     return cfg
 

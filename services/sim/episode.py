@@ -25,7 +25,7 @@ from lucidgames.services.scene.scene_file import load_scene
 from lucidgames.services.sim.simulator import PAPER_WORLD, SimulatorService, World, WorldOptions
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EpisodeConfig:
     scenario: str = "merging"
     players: int = 3

@@ -26,10 +26,8 @@ from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
 from .checks import check_advance, checked_state, implausible
-from .context import StepContext
-from .games import BatchSolver, Games
-from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned
-from .pending import SolvedAhead
+from .games import BatchSolver, Games, SolvedAhead
+from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned, StepContext
 from .state import LastObservation, StepClock, WarmStarts
 
 __all__ = ["BatchSolver", "CoordinatorCore", "LOOP_SOLVER", "METHODS", "StepOutput", "check_advance", "implausible"]

@@ -44,7 +44,7 @@ class EpisodeConfig:
     # [s] a control by then each step, from what has arrived (None: wait for every game, lock-step)
     deadline_s: float | None = None
     secure: str | None = None  # a certificate directory (protocol.secure): TLS through a secured router
-    # the next step's estimator games solved while the world moves on (services.coordinator.pending);
+    # the next step's estimator games solved while the world moves on (services.coordinator.games);
     # None: with realtime only (in lock-step the next observation never waits for them)
     pipeline: bool | None = None
     # the world publishes an observation every knot of wall time, whether or not the control

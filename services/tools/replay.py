@@ -65,7 +65,7 @@ class ReplayConfig:
     config_file: str | None = None
     prediction: str | None = None  # the scene's `estimator.prediction` overridden ("game", "mixture")
     game_prediction: str | None = None  # the scene's `estimator.game_prediction` overridden
-    pipeline: bool = False  # each step's estimator games solved ahead (services.coordinator.pending); no result changes
+    pipeline: bool = False  # each step's estimator games solved ahead (services.coordinator.games); no result changes
 
 
 @dataclass

@@ -1,5 +1,10 @@
 """What an observation must be before a step takes it: the next one in step and time, by no more
-than a scene can move on, and every row a plausible vehicle of the scene."""
+than a scene can move on, and every row a plausible vehicle of the scene.
+
+An observation's time may run ahead of the coordinator's own clock since the last observation it
+took by at most `MAX_AHEAD_S` (its steps by at most `MAX_STEP_RATE` a second of it, and a few):
+one message far in the future would otherwise become the baseline against which every real
+observation after it is refused. A sensor that starts anew sends `reset`."""
 
 from __future__ import annotations
 
@@ -12,13 +17,17 @@ from lucidgames.protocol.messages import Observation
 # baseline every later observation is measured against (send `reset` to start anew instead)
 MAX_STEP_JUMP = 10_000
 MAX_TIME_JUMP_S = 600.0  # [s]
+MAX_AHEAD_S = 2.0  # [s] an observation's time past the wall time since the last one taken (13 periods of 0.15 s)
+MAX_STEP_RATE = 100.0  # [1/s] steps a second of observation time (a 100 Hz sensor), plus STEP_SLACK
+STEP_SLACK = 10
 FAR_OFF_ROAD_M = 50.0  # [m] a state this far beyond the road's edges is no observation of this scene
 
 
-def check_advance(obs: Observation, prev_step: int, prev_t: float | None) -> None:
+def check_advance(obs: Observation, prev_step: int, prev_t: float | None, elapsed_s: float | None = None) -> None:
     """Refuse an observation whose step or time does not advance from the previous one's
     (prev_step -1 and prev_t None before the first), or moves the scene on by more than a
-    scene can move."""
+    scene can move: past MAX_STEP_JUMP or MAX_TIME_JUMP_S, or, with `elapsed_s` (the wall time
+    [s] since the previous observation was taken), by more time than that and MAX_AHEAD_S."""
     if obs.step <= prev_step:
         raise ValueError(f"observation: step {obs.step} is not after {prev_step}")
     if prev_t is None:
@@ -29,6 +38,10 @@ def check_advance(obs: Observation, prev_step: int, prev_t: float | None) -> Non
     if steps > MAX_STEP_JUMP or seconds > MAX_TIME_JUMP_S:
         raise ValueError(f"observation: a jump of {steps} steps and {seconds:.4g} s is more than "
                          f"{MAX_STEP_JUMP} steps or {MAX_TIME_JUMP_S:g} s; send reset to start the scene anew")
+    if elapsed_s is not None and (seconds > elapsed_s + MAX_AHEAD_S or steps > MAX_STEP_RATE * seconds + STEP_SLACK):
+        raise ValueError(f"observation: {steps} steps and {seconds:.4g} s after the previous one, which came "
+                         f"{elapsed_s:.4g} s ago: more than {MAX_AHEAD_S:g} s ahead of this coordinator's clock, "
+                         f"or more than {MAX_STEP_RATE:g} steps a second; send reset to start the scene anew")
 
 
 def implausible(spec: GameSpec, x: np.ndarray, prev: np.ndarray | None, seconds: float | None) -> list[str]:
@@ -56,11 +69,11 @@ def check_plausible(spec: GameSpec, x: np.ndarray, prev: np.ndarray | None, seco
 
 
 def checked_state(spec: GameSpec, obs: Observation, prev_step: int, prev_t: float | None,
-                  prev_x: np.ndarray | None) -> np.ndarray:
+                  prev_x: np.ndarray | None, elapsed_s: float | None = None) -> np.ndarray:
     """The observation's joint state x (M, 4), once it is the next one and plausible."""
     x = np.asarray(obs.x, float)
     if x.shape != (spec.n_players, 4):
         raise ValueError(f"observation: x has shape {x.shape}, expected {(spec.n_players, 4)}")
-    check_advance(obs, prev_step, prev_t)
+    check_advance(obs, prev_step, prev_t, elapsed_s)
     check_plausible(spec, x, prev_x, None if prev_t is None else obs.t - prev_t)
     return x

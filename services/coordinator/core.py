@@ -22,6 +22,7 @@ from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
 from lucidgames.services.planning.planner import Ellipses, plan_constant_velocity
+from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
@@ -45,7 +46,10 @@ LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_com
 # after step stays on the equilibrium the prior's first steps chose (docs/design.md)
 RESELECT_STEPS = 5
 RESELECT_UNTIL = 40
-PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still followed
+PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still kept as a warm start
+# [s] how long after its observation a checked plan may still steer, read at the time of each
+# later observation, when no newer one passes the check; past it the minimal-risk manoeuvre
+PLAN_FRESH_S = 0.6
 # After this many steps in a row without a converged plan the robot plans alone around the
 # others' constant-velocity predictions (0: never): two cars side by side where the road
 # narrows, each yielding to the other in its own game, otherwise brake side by side
@@ -86,6 +90,10 @@ class StepOutput:
     weights: np.ndarray | None = None
     sigma_weights: np.ndarray | None = None  # (S,) the UKF mean weights of sigma_trajectories
     control_latency_s: float = 0.0  # [s] from the observation's arrival to the control
+    # why the control is not this step's plan's first: "" (it is), "previous plan: ..." (the
+    # newest checked plan read at this time) or "minimal-risk: ..." (braking in the lane)
+    fallback: str = ""
+    unsolved: int = 0  # of this step's games, those answered without converging (never a plan)
 
 
 class CoordinatorCore:
@@ -124,6 +132,7 @@ class CoordinatorCore:
         self.ahead = SolvedAhead(bool(pipeline) and self.strategy.pipelines and self.strategy.estimates)
         self.steps_planned = 0  # steps this coordinator has answered
         self.unsolved = 0  # steps in a row without a converged plan
+        self.steering: TimedPlan | None = None  # the newest plan that passed the check
 
     @property
     def estimates(self) -> bool:
@@ -183,7 +192,8 @@ class CoordinatorCore:
         deadline and of the control's latency (default: now)."""
         t0 = time.perf_counter()
         received = self.clock.start(received)
-        x = checked_state(self.spec, obs, self.prev_step, self.prev_t, self.prev_x)
+        elapsed = None if self.last is None or self.last.received is None else received - self.last.received
+        x = checked_state(self.spec, obs, self.prev_step, self.prev_t, self.prev_x, elapsed)
         if self.initial is not None and self.last is None:
             self.begin(*self.initial(x, self.est.space))
         plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
@@ -197,7 +207,7 @@ class CoordinatorCore:
         # 2. plan, at the belief as it now is, and the control
         ctx = self._context(x, obs.step, gap, ahead)
         planned: Planned = self.strategy.plan(ctx, est)
-        u, plan, stuck = self._control(x, planned.plan)
+        u, plan, stuck, fallback = self._control(x, float(obs.t), planned.plan)
         control_s = time.monotonic() - received
         if on_control is not None:
             on_control(obs.step, u, plan)
@@ -209,12 +219,13 @@ class CoordinatorCore:
         if reseeded is not None:
             self.warm = replace(self.warm, sigma=reseeded)
         # 4. this observation is the next one's baseline; the next step's batch starts now
-        self.last = LastObservation(x, obs.step, float(obs.t))
+        self.last = LastObservation(x, obs.step, float(obs.t), received)
         self.steps_planned += 1
         if gap is not None:
             self.clock.last_gap = gap
         self._solve_next_ahead(x, obs.step)
-        return self._output(obs, u, plan, stuck, planned, est, time.perf_counter() - t0, control_s)
+        out = self._output(obs, u, plan, stuck, planned, est, time.perf_counter() - t0, control_s)
+        return replace(out, fallback=fallback) if fallback else out
 
     def _context(self, x: np.ndarray, step: int, gap: float | None, ahead) -> StepContext:
         n = self.steps_planned
@@ -251,33 +262,46 @@ class CoordinatorCore:
             self.last = replace(self.last, x=None)
             self.warm = replace(self.warm, sigma=None)
 
-    def _control(self, x: np.ndarray, sol: Plan) -> tuple[np.ndarray, np.ndarray, bool]:
-        """(the robot's control (2,), its planned states (N, 4), whether the stuck fallback
-        gave them), and the next step's warm start of the plan."""
+    def _control(self, x: np.ndarray, t: float, sol: Plan) -> tuple[np.ndarray, np.ndarray, bool, str]:
+        """(the robot's control (2,), its planned states (N, 4), whether the stuck fallback gave
+        them, why the control is not this plan's: see StepOutput.fallback), and the next step's
+        warm start of the plan. Only a plan that converged and passes `check_plan` steers."""
         self.unsolved = 0 if sol.solved else self.unsolved + 1
         stuck = None
-        # past the plan deadline there is no time for another solve: the plan at hand is followed
+        # past the plan deadline there is no time for another solve
         if (self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity"
                 and not self.clock.out_of_time()):
             stuck, _ = plan_constant_velocity(self.spec, x, self.robot_theta, None,
                                               self.clock.local_options(self.solver))
-            stuck = stuck if stuck.solved else None
+            stuck = stuck if stuck.solved and check_plan(self.spec, x, stuck.X, stuck.U) is None else None
         if stuck is not None:
             # the joint game starts afresh next step: its last start did not converge
             self.warm = self.warm.with_plan(None, None)
-            return stuck.U[0, 0].copy(), stuck.X[0], True
-        plan = sol.X[0]
-        # an unconverged plan from this state still beats an old one, unless it is far off
+            self.steering = TimedPlan(t, stuck.X[0], stuck.U[0], self.spec.dt)
+            return stuck.U[0, 0].copy(), stuck.X[0], True, ""
+        why = f"this step's plan is {sol.status}" if not sol.solved else check_plan(self.spec, x, sol.X, sol.U)
+        # an unconverged plan from this state is still the better warm start, unless it is far off
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
-            u = sol.U[0, 0].copy()
             self.warm = self.warm.with_plan(dynamics.shift_plan(sol.X, sol.U, self.spec.dt),
                                             self.games.shifted_duals(sol))
         elif self.warm.plan is not None:
-            u = self.warm.plan[1][0, 0].copy()  # keep following the previous plan
             self.warm = self.warm.with_plan(dynamics.shift_plan(*self.warm.plan, self.spec.dt), None)
-        else:
-            u = np.array([0.0, -1.0])  # no plan at all: straight, gentle braking
-        return u, plan, False
+        if why is None:
+            self.steering = TimedPlan(t, sol.X[0], sol.U[0], self.spec.dt)
+            return sol.U[0, 0].copy(), sol.X[0], False, ""
+        return self._without_a_new_plan(x, t, why)
+
+    def _without_a_new_plan(self, x: np.ndarray, t: float, why: str) -> tuple[np.ndarray, np.ndarray, bool, str]:
+        """The newest checked plan, read at time t, while it is fresh; else the minimal-risk
+        manoeuvre. Never a plan past its horizon or its freshness."""
+        p = self.steering
+        u = None if p is None or t - p.t0 > PLAN_FRESH_S + 1e-9 else p.control_at(t)
+        if u is not None:
+            k = int(np.floor((t - p.t0) / p.dt + 1e-9))
+            rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on
+            return u, rest, False, f"previous plan, {t - p.t0:.2f} s old: {why}"
+        u, X = minimal_risk(self.spec, x)
+        return u, X, False, f"minimal-risk: {why}" + ("" if p is None else f"; no checked plan since {t - p.t0:.2f} s")
 
     def _solve_next_ahead(self, x: np.ndarray, step: int) -> None:
         """The next step's sigma-point games, started now from this state and belief, for an
@@ -301,5 +325,5 @@ class CoordinatorCore:
             sigma_trajectories=est.sigma_trajectories, step_time_s=step_time_s,
             games=est.games + (est.planned is None), redispatched=est.redispatched, failed=est.failed,
             plan_status=planned.plan.status, robust_fallback=planned.robust_fallback, stuck_fallback=stuck,
-            reselected=est.reselected, update=est.update, inflated=est.inflated, late=est.late,
+            reselected=est.reselected, update=est.update, inflated=est.inflated, late=est.late, unsolved=est.unsolved,
             sigma_weights=None if est.sigma is None else est.sigma.wm, control_latency_s=control_s)

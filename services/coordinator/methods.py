@@ -117,6 +117,7 @@ class Estimate:
     games: int = 0
     redispatched: int = 0
     failed: int = 0
+    unsolved: int = 0  # games answered without converging: no measurement, and never a plan
     update: str = "none: this method estimates nothing"  # the measurement update, done or why not
     late: int = 0  # games failed at the step's deadline
     inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
@@ -174,11 +175,17 @@ class ConstantVelocity(Method):
         return stopped_at_budget(ctx, sol) or Planned(Plan.of(sol), np.concatenate([sol.X, pred], 0))
 
 
+def unsolved(rep: BatchReport) -> int:
+    """A batch's games answered without converging (max_iterations, time_limit, ...)."""
+    return sum(1 for r in rep.results.values() if not r.solved and r.status != "error")
+
+
 def measured(ctx: StepContext, rep: BatchReport, warm: SigmaWarm, b: SigmaBatch, **more) -> Estimate:
     """The measurement update from a batch's results (Algorithm 1's update of the paper)."""
     res: EstimatorStep = ctx.estimator.finish(b, rep.results, ctx.x)
     return Estimate(belief=res.belief, sigma_warm=warm, sigma_trajectories=shift_trajectories(res.trajectories),
                     sigma=b.sigma, games=rep.games, redispatched=rep.redispatched, failed=rep.failed,
+                    unsolved=unsolved(rep),
                     inflated=res.inflated, late=rep.late,
                     update="done" if res.updated else f"skipped: {res.why_not}", **more)
 
@@ -261,7 +268,8 @@ class Robust(Method):
         traj = (np.stack([rep.results[j.id].X if rep.results[j.id].solved else central.X for j in b.jobs])
                 if central.solved else None)
         return Estimate(sigma_warm=warm, sigma_trajectories=traj, sigma=b.sigma, games=rep.games,
-                        redispatched=rep.redispatched, failed=rep.failed, update=FIRST_UPDATE)
+                        redispatched=rep.redispatched, failed=rep.failed, unsolved=unsolved(rep),
+                        update=FIRST_UPDATE)
 
     def plan(self, ctx, est):
         if est.sigma_trajectories is None:

@@ -135,8 +135,8 @@ class CoordinatorService:
         return out
 
     def _status(self, out: StepOutput) -> StepStatus:
-        fallback = ("constant velocity" if out.stuck_fallback else
-                    "robust without ellipses" if out.robust_fallback else "")
+        fallback = out.fallback or ("constant velocity" if out.stuck_fallback else
+                                    "robust without ellipses" if out.robust_fallback else "")
         return StepStatus(scene=self.scene, step=int(out.step), t=float(out.t), players=int(out.prediction.shape[0]),
                           games=int(out.games), failed=int(out.failed), redispatched=int(out.redispatched),
                           update=out.update, inflated=tuple(out.inflated), plan_status=str(out.plan_status),

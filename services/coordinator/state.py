@@ -47,6 +47,7 @@ class LastObservation:
     x: np.ndarray | None
     step: int
     t: float
+    received: float | None = None  # time.monotonic() [s] when it arrived
 
 
 class StepClock:

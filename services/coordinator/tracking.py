@@ -14,6 +14,7 @@ acceleration is read from its observed speeds over the last `ACCEL_WINDOW_S`.
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import replace
 
@@ -55,6 +56,7 @@ class TrackedCoordinator:
         self.core: CoordinatorCore | None = None
         self.core_ids: tuple[str, ...] = ()
         self.prev_step, self.prev_t = -1, None
+        self.prev_received: float | None = None  # time.monotonic() [s] of the last observation taken
         self.robot_theta: np.ndarray | None = None
         self.mixture = DriverMixture(scene.dt) if scene.prediction == "mixture" else None
         self.bounds = scene.spec(1).bounds
@@ -65,7 +67,9 @@ class TrackedCoordinator:
 
     def step(self, obs: Observation, on_control=None, received: float | None = None) -> StepOutput:
         """As `CoordinatorCore.step`, over the vehicles chosen for the game."""
-        check_advance(obs, self.prev_step, self.prev_t)
+        now = time.monotonic()
+        received = now if received is None else min(received, now)
+        check_advance(obs, self.prev_step, self.prev_t, None if self.prev_received is None else received - self.prev_received)
         ids = obs.ids if obs.ids is not None else tuple(str(i) for i in range(len(obs.x)))
         # without ids the rows are fixed and the first is the robot, as everywhere else
         robot = self.scene.robot.id if self.scene.robot.id is not None and obs.ids is not None else ids[0]
@@ -95,7 +99,7 @@ class TrackedCoordinator:
                 hyps[vid][FADING_ACCELERATION] = line
             out = replace(out, prediction=self._mixed(out.prediction, hyps, obs.t), weights=self._weights())
         self._remember(obs.t, x)
-        self.prev_step, self.prev_t = obs.step, obs.t
+        self.prev_step, self.prev_t, self.prev_received = obs.step, obs.t, received
         others = tuple(v for v in x if v not in chosen)
         X_others = np.array([straight[v] for v in others]).reshape(len(others), self.scene.n_knots, 4)
         return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out), others=(others, X_others))

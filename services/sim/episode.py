@@ -231,6 +231,8 @@ def _finish(ep: Episode, reports, missed: int) -> None:
         "games": int(sum(o.games for o in ep.outputs)),
         "redispatched": int(sum(o.redispatched for o in ep.outputs)),
         "failed": int(sum(o.failed for o in ep.outputs)),
+        "unsolved_games": int(sum(o.unsolved for o in ep.outputs)),  # answered without converging
+        "fallbacks": int(sum(bool(o.fallback) for o in ep.outputs)),  # steps not steered by their own plan
         "plan_not_solved": int(sum(o.plan_status != "solved" for o in ep.outputs)),
         "robust_fallbacks": int(sum(o.robust_fallback for o in ep.outputs)),
         "stuck_fallbacks": int(sum(o.stuck_fallback for o in ep.outputs)),

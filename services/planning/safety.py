@@ -1,0 +1,129 @@
+"""What the coordinator checks of a plan before it steers the robot, and the minimal-risk
+manoeuvre it takes when no checked plan is fresh enough.
+
+A plan is checked whoever solved it: every vehicle's trajectory in it must be the rollout of its
+controls from the measured state, the controls and speeds within the bounds, the robot's disk on
+the road and clear of every other vehicle's predicted disk. Only a solved answer is a plan: one
+that did not converge is never checked, let alone followed.
+
+The minimal-risk manoeuvre brakes in the lane: heading back along the road and holding the
+lateral position (back onto the road if it is off it), braking at `BRAKE_DECEL`, or as hard as
+the bounds allow when a vehicle ahead in the lane is nearer than the stopping distance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lucidgames.protocol.game import GameSpec
+from lucidgames.workers import dynamics
+
+from .planner import BRAKE_DECEL, constant_velocity_predictions
+
+DYNAMICS_TOL_M = 0.05  # [m] a plan's positions against the rollout of its controls from the measured state
+START_TOL = 1e-6  # [m, rad, m/s] its first state against the measured one
+BOUND_TOL = 1e-6  # on the controls' and speeds' bounds
+ROAD_TOL_M = 0.05  # [m] the robot's disk past a road edge
+HEADING_GAIN = 1.5  # [1/s] yaw rate per radian of heading off the road's direction
+LATERAL_GAIN = 0.1  # [rad/m] heading per metre back toward the road
+
+
+@dataclass(frozen=True)
+class TimedPlan:
+    """A checked plan and when it starts: the robot's states X (N, 4) and controls U (N-1, 2)
+    from the observation at t0 [s], each control held over its knot of dt [s]."""
+
+    t0: float
+    X: np.ndarray
+    U: np.ndarray
+    dt: float
+
+    def control_at(self, t: float) -> np.ndarray | None:
+        """The control (2,) the plan gives at time t [s], or None once t is past its horizon."""
+        k = int(np.floor((t - self.t0) / self.dt + 1e-9))
+        return None if k < 0 or k >= len(self.U) else self.U[k].copy()
+
+
+def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray) -> str | None:
+    """Why the joint plan X (M, N, 4), U (M, N-1, 2) (the robot's row first, the others' its
+    prediction of them) may not steer the robot from the measured joint state x (M, 4), or None
+    when it may. A plan of the robot alone, (1, N, 4) and (1, N-1, 2), is checked against the
+    others at constant velocity (what it was planned around)."""
+    M, N = spec.n_players, spec.n_knots
+    X, U = np.asarray(X, float), np.asarray(U, float)
+    if X.shape[:1] == (1,) and U.shape[:1] == (1,) and M > 1:
+        X = np.concatenate([X, constant_velocity_predictions(x[1:], N, spec.dt)])
+        U = np.concatenate([U, np.zeros((M - 1, N - 1, 2))])
+    if X.shape != (M, N, 4) or U.shape != (M, N - 1, 2):
+        return f"a plan of shapes {X.shape} and {U.shape}, expected {(M, N, 4)} and {(M, N - 1, 2)}"
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+        return "a plan with NaN or infinite values"
+    if np.max(np.abs(X[:, 0] - x)) > START_TOL * max(1.0, float(np.max(np.abs(x)))):
+        return "a plan that does not start at the measured state"
+    b = spec.bounds
+    if (np.any(np.abs(U[..., 0]) > b.yaw_rate_max + BOUND_TOL) or np.any(U[..., 1] > b.accel_max + BOUND_TOL)
+            or np.any(U[..., 1] < b.accel_min - BOUND_TOL)):
+        return "controls past the bounds"
+    rolled = dynamics.rollout(x, U, spec.dt)
+    if np.max(np.linalg.norm(rolled[..., :2] - X[..., :2], axis=-1)) > DYNAMICS_TOL_M:
+        return "states that are not the rollout of their controls"
+    robot = rolled[0]
+    if np.any(robot[:, 3] < -BOUND_TOL) or np.any(robot[:, 3] > b.speed_max + BOUND_TOL):
+        return "speeds past the bounds"
+    r = spec.radii[0]
+    low, _ = spec.road.lower(robot[:, 0])
+    off = np.maximum(low - (robot[:, 1] - r), robot[:, 1] + r - spec.road.y_max)  # (N,) [m] past an edge
+    # a robot measured past an edge (a lane that closes under it) may take the game's recovery
+    # knots to come back, but never go further off than it starts
+    if np.max(off) > max(ROAD_TOL_M, off[0] + ROAD_TOL_M):
+        return f"the robot {float(np.max(off)):.2f} m off the road"
+    if M > 1:
+        radii = np.asarray(spec.radii[1:], float)[:, None]
+        d = np.linalg.norm(rolled[1:, :, :2] - robot[None, :, :2], axis=-1) - r - radii
+        if np.min(d) < -ROAD_TOL_M:
+            return f"the robot {-float(np.min(d)):.2f} m into a vehicle's predicted disk"
+    return None
+
+
+def minimal_risk(spec: GameSpec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's control (2,) now and the states (N, 4) of the minimal-risk manoeuvre from the
+    joint state x (M, 4): brake in the lane (see the module's docstring), the same law applied
+    at every knot."""
+    decel = -spec.bounds.accel_min if _car_ahead_too_near(spec, x, BRAKE_DECEL) else BRAKE_DECEL
+    X = np.empty((spec.n_knots, 4))
+    X[0] = x[0]
+    u0 = None
+    for k in range(spec.n_knots - 1):
+        u = _braking_in_lane(spec, X[k], decel)
+        u0 = u if u0 is None else u0
+        X[k + 1] = dynamics.step(X[k], u, spec.dt)
+    return u0, X
+
+
+def _braking_in_lane(spec: GameSpec, s: np.ndarray, decel: float) -> np.ndarray:
+    """The control (2,) from the robot's state s (4,): heading back along the road and holding
+    the lateral position (back onto the road if past an edge), braking at decel [m/s^2] to a
+    stop, not past it."""
+    b, r = spec.bounds, spec.radii[0]
+    low = float(spec.road.lower(np.array([s[0]]))[0][0])
+    target_y = float(np.clip(s[1], low + r, spec.road.y_max - r)) if low + r <= spec.road.y_max - r else float(s[1])
+    heading = float(np.clip(LATERAL_GAIN * (target_y - s[1]), -0.2, 0.2))
+    yaw = float(np.clip(HEADING_GAIN * (heading - np.arctan2(np.sin(s[2]), np.cos(s[2]))),
+                        -b.yaw_rate_max, b.yaw_rate_max))
+    v = max(float(s[3]), 0.0)
+    return np.array([yaw if v > 0.0 else 0.0, max(-min(decel, v / spec.dt), b.accel_min)])
+
+
+def _car_ahead_too_near(spec: GameSpec, x: np.ndarray, decel: float) -> bool:
+    """Whether a vehicle ahead within the robot's width plus its own is nearer than the robot's
+    stopping distance at `decel` [m/s^2] plus the radii."""
+    s, r = x[0], spec.radii[0]
+    for k in range(1, len(x)):
+        o, rk = x[k], spec.radii[k]
+        if o[0] > s[0] and abs(o[1] - s[1]) < r + rk:
+            closing = max(float(s[3]) - max(float(o[3]), 0.0), 0.0)
+            if o[0] - s[0] - r - rk < closing ** 2 / (2.0 * decel) + 1.0:
+                return True
+    return False

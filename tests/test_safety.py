@@ -1,0 +1,188 @@
+"""The robot stays on the road: every plan is checked by the coordinator before it steers, a
+plan is read at the time of each observation, the minimal-risk manoeuvre brakes in the lane,
+and no observation can take the scene away."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lucidgames.protocol.game import GameProblem
+from lucidgames.protocol.messages import Observation
+from lucidgames.protocol.solution import SolverOptions
+from lucidgames.services.coordinator.checks import MAX_AHEAD_S
+from lucidgames.services.coordinator.core import PLAN_FRESH_S, CoordinatorCore
+from lucidgames.services.dispatch.report import BatchReport
+from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk
+from lucidgames.services.scene.scenarios import make_scenario
+from lucidgames.services.sim.simulator import World
+from lucidgames.workers import dynamics
+from lucidgames.workers.solver import solve_game
+from tests.inprocess import results_of, solve_in_process
+
+
+def _solved(name="merging", players=3, seed=1):
+    sc = make_scenario(name, players, seed)
+    return sc, solve_game(GameProblem(sc.spec, sc.x0, sc.theta))
+
+
+def test_a_solved_plan_passes_and_each_kind_of_bad_plan_is_refused_for_its_reason():
+    sc, sol = _solved()
+    assert sol.solved and check_plan(sc.spec, sc.x0, sol.X, sol.U) is None
+    X, U = sol.X.copy(), sol.U.copy()
+    moved = sc.x0.copy()
+    moved[0, 0] += 1.0
+    assert "start" in check_plan(sc.spec, moved, X, U)
+    fast = U.copy()
+    fast[0, 3, 1] = sc.spec.bounds.accel_max + 0.5
+    assert "bounds" in check_plan(sc.spec, sc.x0, X, fast)
+    # controls that turn hard while the states claim straight on: not a rollout
+    turn = U.copy()
+    turn[0, :, 0] = sc.spec.bounds.yaw_rate_max
+    assert "rollout" in check_plan(sc.spec, sc.x0, X, turn)
+    # a rollout that is consistent but leaves the road
+    off = U.copy()
+    off[0, :, 0] = sc.spec.bounds.yaw_rate_max
+    X_off = dynamics.rollout(sc.x0, off, sc.spec.dt)
+    assert "off the road" in check_plan(sc.spec, sc.x0, X_off, off)
+    # the others predicted onto the robot's own path
+    into = X.copy()
+    into[1, 5:, :2] = X[0, 5:, :2]
+    U_into = U.copy()
+    assert check_plan(sc.spec, sc.x0, into, U_into) is not None
+    assert "NaN" in check_plan(sc.spec, sc.x0, np.full_like(X, np.nan), U)
+
+
+def test_a_plan_of_the_robot_alone_is_checked_against_the_others_at_constant_velocity():
+    from lucidgames.services.planning.planner import plan_constant_velocity
+
+    sc = make_scenario("merging", 3, 1)
+    sol, pred = plan_constant_velocity(sc.spec, sc.x0, sc.theta[0], None, SolverOptions())
+    assert sol.solved and check_plan(sc.spec, sc.x0, sol.X, sol.U) is None
+    # the same plan with a vehicle parked where the robot goes
+    x = sc.x0.copy()
+    x[1] = [sol.X[0, 10, 0], sol.X[0, 10, 1], 0.0, 0.0]
+    assert "disk" in check_plan(sc.spec, x, sol.X, sol.U)
+
+
+def test_a_timed_plan_gives_the_control_of_the_knot_the_time_falls_in_and_none_past_it():
+    U = np.arange(20 * 2, dtype=float).reshape(20, 2)
+    p = TimedPlan(10.0, np.zeros((21, 4)), U, 0.15)
+    assert np.array_equal(p.control_at(10.0), U[0])
+    assert np.array_equal(p.control_at(10.1), U[0])  # a 0.1 s sensor: still the first knot
+    assert np.array_equal(p.control_at(10.2), U[1])
+    assert np.array_equal(p.control_at(10.3), U[2])  # 2 knots to round-off
+    assert p.control_at(10.0 + 20 * 0.15) is None and p.control_at(9.9) is None
+
+
+def test_the_minimal_risk_manoeuvre_brakes_in_the_lane_and_hard_behind_a_near_car():
+    sc = make_scenario("overtaking", 2, 0)
+    spec = sc.spec
+    x = np.array([[0.0, 5.4, 0.1, 25.0], [200.0, 9.0, 0.0, 20.0]])  # lanes centred at 1.8, 5.4, 9.0 m
+    u, X = minimal_risk(spec, x)
+    assert u[1] < 0 and u[1] >= spec.bounds.accel_min and abs(u[0]) <= spec.bounds.yaw_rate_max
+    assert u[0] < 0  # turning back along the road
+    assert np.all(np.diff(X[:, 3]) <= 1e-12) and np.all(X[:, 3] >= 0.0)  # slowing down, never backwards
+    assert abs(X[-1, 2]) < abs(x[0, 2])
+    low, _ = spec.road.lower(X[:, 0])
+    assert np.all(X[:, 1] - spec.radii[0] >= low) and np.all(X[:, 1] + spec.radii[0] <= spec.road.y_max)
+    # a car 15 m ahead in the lane, standing: as hard as the bounds allow
+    near = np.array([[0.0, 5.4, 0.0, 25.0], [15.0, 5.4, 0.0, 0.0]])
+    assert minimal_risk(spec, near)[0][1] == spec.bounds.accel_min
+    stopped = np.array([[0.0, 5.4, 0.0, 0.0], [200.0, 9.0, 0.0, 20.0]])
+    assert np.array_equal(minimal_risk(spec, stopped)[0], [0.0, 0.0])  # stands still
+    # past the upper edge: back toward the road while braking
+    out = np.array([[0.0, 10.5, 0.0, 20.0], [200.0, 5.4, 0.0, 20.0]])
+    assert minimal_risk(spec, out)[0][0] < 0
+
+
+def _liar(every: int, lie_u=(0.4, 2.0)):
+    """A pool whose answer to the plan's game is, every `every` steps, a lie: status
+    max_iterations, violation 0, the robot turning and accelerating, rolled out through the
+    dynamics; the other games it solves."""
+    seen = []
+
+    def solve_batch(jobs, deadline=None, urgent=False):
+        res = results_of(jobs)
+        for j in jobs:
+            step = int(j.id[1:].split("-")[0]) if j.id.startswith("p") else -1
+            if step >= 0 and step % every == 0:
+                M, N = j.problem.spec.n_players, j.problem.spec.n_knots
+                U = np.zeros((M, N - 1, 2))
+                U[0] = lie_u
+                X = dynamics.rollout(j.problem.x0, U, j.problem.spec.dt)
+                res[j.id] = replace(res[j.id], status="max_iterations", X=X, U=U, max_violation=0.0)
+                seen.append(step)
+        return BatchReport(res, len(jobs), 0, 0, 0.0)
+
+    return solve_batch, seen
+
+
+def test_an_unsolved_answer_never_steers_the_robot_and_is_counted():
+    sc = make_scenario("merging", 3, 1)
+    solve_batch, lied = _liar(every=2)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta)
+    world = World(sc, 1)
+    outs, robot = [], []
+    for _ in range(40):
+        out = core.step(world.observe())
+        world.advance(out.u)
+        outs.append(out)
+        robot.append(world.x[0].copy())
+    lie_steps = set(lied)
+    assert len(lie_steps) >= 15
+    for o in outs:
+        if o.step in lie_steps:
+            assert o.plan_status == "max_iterations" and o.fallback and o.unsolved >= 1
+            assert not np.allclose(o.u, [0.4, 2.0])
+    # the robot's true disk stays on the road the whole way
+    road, r = sc.spec.road, sc.spec.radii[0]
+    robot = np.array(robot)
+    low, _ = road.lower(robot[:, 0])
+    assert np.all(robot[:, 1] - r >= low - 0.05) and np.all(robot[:, 1] + r <= road.y_max + 0.05)
+
+
+def test_without_a_new_plan_the_newest_checked_one_is_read_at_the_observation_time_then_minimal_risk():
+    """A 0.1 s sensor against 0.15 s knots: every plan after the first is refused; the first one
+    steers at the time of each observation while it is fresh, then the robot brakes in its lane."""
+    sc = make_scenario("merging", 2, 1)
+
+    def solve_batch(jobs, deadline=None, urgent=False):
+        rep = solve_in_process(jobs)
+        return replace(rep, results={i: replace(r, status="max_iterations") for i, r in rep.results.items()})
+
+    # the first plan is solved here (no batch yet), every later one rides in a refused batch
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, stuck_steps=0,
+                           reselect_steps=0)
+    x = sc.x0.copy()
+    out0 = core.step(Observation("demo", 0, 0.0, x))
+    assert out0.fallback == "" and out0.plan_status == "solved"
+    plan_U = core.steering.U
+    outs = []
+    for k in range(1, 10):
+        t = 0.1 * k
+        xk = x.copy()
+        xk[:, 0] += xk[:, 3] * t
+        outs.append(core.step(Observation("demo", k, t, xk)))
+    for k, o in enumerate(outs, start=1):
+        t = 0.1 * k
+        if t <= PLAN_FRESH_S + 1e-9:
+            assert o.fallback.startswith("previous plan")
+            np.testing.assert_array_equal(o.u, plan_U[int(np.floor(t / sc.spec.dt + 1e-9))])
+        else:
+            assert o.fallback.startswith("minimal-risk") and o.u[1] < 0
+
+
+def test_an_observation_far_ahead_is_refused_and_the_next_real_one_is_taken():
+    sc = make_scenario("merging", 2, 1)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_in_process, theta_true=sc.theta)
+    world = World(sc, 1)
+    for _ in range(3):
+        obs = world.observe()
+        world.advance(core.step(obs).u)
+    obs = world.observe()
+    with pytest.raises(ValueError, match="ahead of this coordinator's clock"):
+        core.step(replace(obs, step=obs.step + 9998, t=obs.t + 598.85))  # 9,999 steps and 599 s on
+    out = core.step(obs)  # the real one, after the refusal
+    assert out.step == obs.step and out.plan_status == "solved"
+    assert MAX_AHEAD_S <= 5.0  # a few periods, as documented

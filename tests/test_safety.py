@@ -73,6 +73,11 @@ def test_a_timed_plan_gives_the_control_of_the_knot_the_time_falls_in_and_none_p
     assert np.array_equal(p.control_at(10.2), U[1])
     assert np.array_equal(p.control_at(10.3), U[2])  # 2 knots to round-off
     assert p.control_at(10.0 + 20 * 0.15) is None and p.control_at(9.9) is None
+    # held until the next observation: the plan's own control over one knot, else the mean over the hold
+    assert np.array_equal(p.control_over(10.0, 0.15), U[0])
+    np.testing.assert_allclose(p.control_over(10.0, 0.2), (0.15 * U[0] + 0.05 * U[1]) / 0.2)
+    np.testing.assert_allclose(p.control_over(10.1, 0.1), (0.05 * U[0] + 0.05 * U[1]) / 0.1)
+    np.testing.assert_allclose(p.control_over(10.0 + 19 * 0.15, 1.0), U[19])  # the horizon ends the mean
 
 
 def test_the_minimal_risk_manoeuvre_brakes_in_the_lane_and_hard_behind_a_near_car():
@@ -157,7 +162,7 @@ def test_without_a_new_plan_the_newest_checked_one_is_read_at_the_observation_ti
     x = sc.x0.copy()
     out0 = core.step(Observation("demo", 0, 0.0, x))
     assert out0.fallback == "" and out0.plan_status == "solved"
-    plan_U = core.steering.U
+    plan = core.steering
     outs = []
     for k in range(1, 10):
         t = 0.1 * k
@@ -168,7 +173,10 @@ def test_without_a_new_plan_the_newest_checked_one_is_read_at_the_observation_ti
         t = 0.1 * k
         if t <= PLAN_FRESH_S + 1e-9:
             assert o.fallback.startswith("previous plan")
-            np.testing.assert_array_equal(o.u, plan_U[int(np.floor(t / sc.spec.dt + 1e-9))])
+            # the plan's controls over the 0.1 s until the next observation
+            # (the core's hold is the difference of two observation times: equal to round-off)
+            np.testing.assert_allclose(o.u, plan.control_over(t, 0.1), rtol=1e-12, atol=1e-12)
+            assert plan.control_over(t, 0.1) is not None
         else:
             assert o.fallback.startswith("minimal-risk") and o.u[1] < 0
 
@@ -186,3 +194,25 @@ def test_an_observation_far_ahead_is_refused_and_the_next_real_one_is_taken():
     out = core.step(obs)  # the real one, after the refusal
     assert out.step == obs.step and out.plan_status == "solved"
     assert MAX_AHEAD_S <= 5.0  # a few periods, as documented
+
+
+def test_a_deadline_that_follows_the_sensor_is_a_share_of_the_observed_period():
+    import time
+
+    from lucidgames.services.coordinator.state import GAMES_SHARE, StepClock
+
+    clock = StepClock(None, 0.85)
+    t0 = time.monotonic() - 10.0
+    clock.start(t0)
+    assert clock.deadline_s_now is None and clock.games_due is None  # no period observed yet
+    for k in range(1, 8):
+        clock.start(t0 + 0.1 * k)
+    assert abs(clock.deadline_s_now - 0.085) < 1e-9  # 0.85 of a 0.1 s sensor's period
+    assert abs(clock.games_due - (t0 + 0.7 + GAMES_SHARE * 0.085)) < 1e-9
+    clock.start(t0 + 0.7 + 5.0)  # one long silence does not move the median of the last five
+    assert abs(clock.deadline_s_now - 0.085) < 1e-9
+    fixed = StepClock(0.13, 0.85)
+    fixed.start(t0)
+    assert fixed.deadline_s_now == 0.13  # a fixed deadline stands
+    with pytest.raises(ValueError, match="deadline_share"):
+        StepClock(None, 1.5)

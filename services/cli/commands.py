@@ -160,6 +160,16 @@ def cmd_run(a) -> int:
     return 0
 
 
+DEADLINE_SHARE = 0.85  # of the observed period: `coordinator --deadline auto`
+
+
+def _deadline_options(deadline) -> dict:
+    """A coordinator's deadline options from --deadline (seconds, 0 for none, or auto)."""
+    if deadline == "auto":
+        return {"deadline_s": None, "deadline_share": DEADLINE_SHARE}
+    return {"deadline_s": deadline or None}
+
+
 def cmd_coordinator(a) -> int:
     import zenoh
 
@@ -179,12 +189,12 @@ def cmd_coordinator(a) -> int:
             Dispatcher(session, a.namespace) as disp:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
-            core = TrackedCoordinator(scene, a.method, disp.solve, deadline_s=a.deadline or None,
+            core = TrackedCoordinator(scene, a.method, disp.solve, **_deadline_options(a.deadline),
                                       pipeline=_pipeline(a.pipeline, True))
         else:
             sc = make_scenario(a.scenario, a.players, a.seed)
             core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta,
-                                   deadline_s=a.deadline or None, pipeline=_pipeline(a.pipeline, True))
+                                   pipeline=_pipeline(a.pipeline, True), **_deadline_options(a.deadline))
         with serving(session, a.namespace, a.scene, core,
                      on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True)):
             print(f"lucidgames: coordinator for scene {a.scene!r} in namespace {a.namespace!r} ({a.method})",

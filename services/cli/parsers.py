@@ -73,8 +73,10 @@ def _service_parsers(sub) -> None:
 
     c = sub.add_parser("coordinator", help="run the coordinator service (estimator + planner)")
     _scenario_args(c, method=True)
-    # a robot needs a control every period, whatever the pool does: the 0.15 s knots less a margin
-    c.add_argument("--deadline", type=float, default=0.13, help="[s] a control by then each step (0: none)")
+    # a robot needs a control every period, whatever the pool does: a share of the period observed
+    c.add_argument("--deadline", type=_deadline, default="auto", metavar="SECONDS|auto",
+                   help="[s] a control by then each step (0: none); auto (the default): 0.85 of the period "
+                        "between observations, the median of the last five")
     _pipeline_arg(c, "auto: on, observations coming at their own pace")
     add_connection_args(c)
     c.set_defaults(func=cmd_coordinator)
@@ -180,6 +182,19 @@ def _study_parsers(sub) -> None:
     b.add_argument("--hang-worker", action="store_true", help="bench step: --fault hang-worker (one worker SIGSTOPped)")
     _timing_args(b)
     b.set_defaults(func=cmd_bench)
+
+
+def _deadline(text: str):
+    """--deadline: "auto" or a time [s] >= 0."""
+    if text == "auto":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds or auto, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"expected seconds >= 0 or auto, got {text!r}")
+    return v
 
 
 def _pipeline_arg(p, auto: str) -> None:

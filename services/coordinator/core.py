@@ -107,7 +107,7 @@ class CoordinatorCore:
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
                  solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS,
                  reselect_steps: int = RESELECT_STEPS, initial: Initial | None = None,
-                 deadline_s: float | None = None, pipeline: bool = False):
+                 deadline_s: float | None = None, pipeline: bool = False, deadline_share: float | None = None):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -117,7 +117,8 @@ class CoordinatorCore:
                 raise ValueError(f"{name}: need an integer >= 0, got {v!r}")
         self._args = dict(spec=spec, robot_theta=robot_theta, method=method, solve_batch=solve_batch,
                           theta_true=theta_true, estimator=estimator, solver=solver, stuck_steps=stuck_steps,
-                          reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline)
+                          reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline,
+                          deadline_share=deadline_share)
         self.spec, self.method, self.solver = spec, method, solver
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
@@ -125,7 +126,7 @@ class CoordinatorCore:
         self.theta_true = None if theta_true is None else np.asarray(theta_true, float)
         self.stuck_steps, self.reselect_steps, self.initial = stuck_steps, reselect_steps, initial
         self.games = Games(spec, solve_batch)
-        self.clock = StepClock(deadline_s)
+        self.clock = StepClock(deadline_s, deadline_share)
         self.belief = self.est.space.prior()
         self.warm = WarmStarts()
         self.last: LastObservation | None = None
@@ -278,7 +279,7 @@ class CoordinatorCore:
             # the joint game starts afresh next step: its last start did not converge
             self.warm = self.warm.with_plan(None, None)
             self.steering = TimedPlan(t, stuck.X[0], stuck.U[0], self.spec.dt)
-            return stuck.U[0, 0].copy(), stuck.X[0], True, ""
+            return self.steering.control_over(t, self._hold(t)), stuck.X[0], True, ""
         why = f"this step's plan is {sol.status}" if not sol.solved else check_plan(self.spec, x, sol.X, sol.U)
         # an unconverged plan from this state is still the better warm start, unless it is far off
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
@@ -288,19 +289,43 @@ class CoordinatorCore:
             self.warm = self.warm.with_plan(dynamics.shift_plan(*self.warm.plan, self.spec.dt), None)
         if why is None:
             self.steering = TimedPlan(t, sol.X[0], sol.U[0], self.spec.dt)
-            return sol.U[0, 0].copy(), sol.X[0], False, ""
+            return self.steering.control_over(t, self._hold(t)), sol.X[0], False, ""
         return self._without_a_new_plan(x, t, why)
 
+    def _hold(self, t: float) -> float:
+        """[s] how long the robot will hold this control: until the next observation, as far
+        apart as the last two (the knot, before there were two)."""
+        prev = self.prev_t
+        return self.spec.dt if prev is None or not t > prev else t - prev
+
+    def interim_control(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, str]:
+        """(control (2,), planned states (N, 4), fallback) for an observation that gets no step of
+        its own (a newer one queued behind it): the newest checked plan read at its time while it
+        is fresh, else the minimal-risk manoeuvre from its state. Changes nothing of the core's."""
+        x = np.asarray(obs.x, float)
+        if x.shape != (self.spec.n_players, 4) or not np.all(np.isfinite(x)):
+            raise ValueError(f"observation: x has shape {x.shape}, expected {(self.spec.n_players, 4)}")
+        return self.interim_for(x, float(obs.t))
+
+    def interim_for(self, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, str]:
+        """`interim_control` from the joint state x (M, 4) at time t [s]; M may be 1 (the robot
+        alone: the car-ahead check of the minimal-risk manoeuvre then has nobody to look at)."""
+        u, X, _, why = self._read_plan(self.spec, x, t, "a newer observation came before its step")
+        return u, X, why
+
     def _without_a_new_plan(self, x: np.ndarray, t: float, why: str) -> tuple[np.ndarray, np.ndarray, bool, str]:
+        return self._read_plan(self.spec, x, t, why)
+
+    def _read_plan(self, spec: GameSpec, x: np.ndarray, t: float, why: str) -> tuple[np.ndarray, np.ndarray, bool, str]:
         """The newest checked plan, read at time t, while it is fresh; else the minimal-risk
         manoeuvre. Never a plan past its horizon or its freshness."""
         p = self.steering
-        u = None if p is None or t - p.t0 > PLAN_FRESH_S + 1e-9 else p.control_at(t)
+        u = None if p is None or t - p.t0 > PLAN_FRESH_S + 1e-9 else p.control_over(t, self._hold(t))
         if u is not None:
             k = int(np.floor((t - p.t0) / p.dt + 1e-9))
             rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on
             return u, rest, False, f"previous plan, {t - p.t0:.2f} s old: {why}"
-        u, X = minimal_risk(self.spec, x)
+        u, X = minimal_risk(spec, x)
         return u, X, False, f"minimal-risk: {why}" + ("" if p is None else f"; no checked plan since {t - p.t0:.2f} s")
 
     def _solve_next_ahead(self, x: np.ndarray, step: int) -> None:

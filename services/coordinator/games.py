@@ -168,9 +168,9 @@ class SolvedAhead:
         p, self._pending = self._pending, None
         if p is None or gap is None or gap != p.gap or prev_x is None or not np.array_equal(p.x_prev, prev_x):
             return None
-        if p.deadline is not None:
+        if p.deadline is not None and clock.games_due is not None:
             # now it is known: as for a batch sent at this observation, but never less time than
             # that from the batch's own start (an observation that queued behind the step before)
-            p.deadline.move(max(clock.games_due, p.started + GAMES_SHARE * clock.deadline_s))
+            p.deadline.move(max(clock.games_due, p.started + GAMES_SHARE * clock.deadline_s_now))
         self.taken += 1
         return p

@@ -43,6 +43,9 @@ class Coordinator(Protocol):
     def fresh(self) -> "Coordinator":
         """A coordinator as this one was built (a scene's reset)."""
 
+    def interim_control(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, str]:
+        """(control (2,), planned states (N, 4), fallback) for an observation skipped for a newer one."""
+
     def belief_view(self) -> tuple[list, list[str], np.ndarray, np.ndarray]:
         """(agents, parameter names, mean (q,), covariance (q, q)) as served to clients."""
 
@@ -158,7 +161,7 @@ class CoordinatorService:
                 break
         if len(pending) == 1:
             return first
-        best, best_step, valid = None, None, 0
+        best, best_step, valid = None, None, []
         for item in pending:
             payload = item[1]
             try:
@@ -168,11 +171,29 @@ class CoordinatorService:
             except (DecodeError, ValueError) as exc:
                 self._error(str(exc))
                 continue
-            valid += 1
+            valid.append(obs)
             if best is None or obs.step > best_step:
                 best, best_step = item, obs.step
-        self.skipped += max(0, valid - 1)
+        self.skipped += max(0, len(valid) - 1)
+        for obs in valid:
+            if obs.step != best_step:
+                self._interim(obs)
         return best
+
+    def _interim(self, obs: Observation) -> None:
+        """A skipped observation still gets a control at once, and a report that says how."""
+        try:
+            u, plan, why = self.core.interim_control(obs)
+        except ValueError as exc:
+            self._error(f"skipped for a newer observation, no control: {exc}", obs.step)
+            return
+        ns, sc = self.ns, self.scene
+        self.session.put(keys.control(ns, sc), encode_control(Control(sc, obs.step, u, plan)))
+        status = StepStatus(scene=sc, step=int(obs.step), t=float(obs.t), players=int(len(obs.x)), games=0, failed=0,
+                            redispatched=0, update="none: skipped for a newer observation", inflated=(),
+                            plan_status="skipped", fallback=why, reselected=False, skipped_observations=self.skipped,
+                            refused_observations=self.errors, step_time_s=0.0)
+        self.session.put(keys.step_report(ns, sc), pack(status_map(status)))
 
     def serve(self, stop: threading.Event):
         while not stop.is_set():

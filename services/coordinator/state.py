@@ -15,6 +15,8 @@ from lucidgames.services.dispatch.report import MIN_BUDGET_S
 # PLAN_SHARE; the rest is for publishing
 GAMES_SHARE = 0.8
 PLAN_SHARE = 0.95
+PERIOD_WINDOW = 5  # observations whose intervals' median is the observed period (a deadline's share of it)
+DEADLINE_RANGE_S = (0.02, 2.0)  # [s] a deadline that follows the sensor stays within these
 
 
 @dataclass(frozen=True)
@@ -54,10 +56,16 @@ class StepClock:
     """A step's time: when its observation came, when its games must be in and its local plan
     solves end (time.monotonic() [s]; None without a deadline), and the pace of observations."""
 
-    def __init__(self, deadline_s: float | None):
+    def __init__(self, deadline_s: float | None, deadline_share: float | None = None):
         if deadline_s is not None and not (np.isfinite(deadline_s) and deadline_s > 0):
             raise ValueError(f"deadline_s: need a positive time [s] or None, got {deadline_s!r}")
-        self.deadline_s = deadline_s
+        if deadline_share is not None and not 0.0 < deadline_share <= 1.0:
+            raise ValueError(f"deadline_share: need a share of the period in (0, 1] or None, got {deadline_share!r}")
+        # a fixed deadline, or (deadline_s None) deadline_share of the observed period, none
+        # before a period is observed; this step's is `deadline_s_now`
+        self.deadline_s, self.deadline_share = deadline_s, deadline_share
+        self.deadline_s_now: float | None = deadline_s
+        self._intervals: list[float] = []
         self.received: float | None = None  # when this step's observation arrived
         self.interval: float | None = None  # [s] between the last two arrivals: the next one expected
         self.games_due: float | None = None
@@ -70,8 +78,12 @@ class StepClock:
         received = now if received is None else min(received, now)
         if self.received is not None:
             self.interval = received - self.received
+            self._intervals = (self._intervals + [self.interval])[-PERIOD_WINDOW:]
         self.received = received
         d = self.deadline_s
+        if d is None and self.deadline_share is not None and self._intervals:
+            d = float(np.clip(self.deadline_share * float(np.median(self._intervals)), *DEADLINE_RANGE_S))
+        self.deadline_s_now = d
         self.games_due = None if d is None else received + GAMES_SHARE * d
         self.plan_due = None if d is None else received + PLAN_SHARE * d
         return received
@@ -91,8 +103,8 @@ class StepClock:
     def next_games_due(self) -> float | None:
         """When the games of the next step are due, as far as it is known now: GAMES_SHARE of a
         deadline after the observation expected next (moved when it comes)."""
-        if self.deadline_s is None:
+        if self.deadline_s_now is None:
             return None
         now = time.monotonic()
         expected = now if self.interval is None else max(now, self.received + self.interval)
-        return expected + GAMES_SHARE * self.deadline_s
+        return expected + GAMES_SHARE * self.deadline_s_now

@@ -44,11 +44,12 @@ class TrackedCoordinator:
     players = None  # an observation may have any number of rows
 
     def __init__(self, scene: SceneConfig, method: str, solve_batch: BatchSolver, drop_after_s: float = DROP_AFTER_S,
-                 deadline_s: float | None = None, pipeline: bool = False):
+                 deadline_s: float | None = None, pipeline: bool = False, deadline_share: float | None = None):
         if method == "oracle":
             raise ValueError("method oracle needs the true parameters, which tracked traffic does not have")
         self.scene, self.method, self.solve_batch, self.drop_after_s = scene, method, solve_batch, drop_after_s
-        self.deadline_s, self.pipeline = deadline_s, pipeline  # pipeline: see CoordinatorCore
+        # deadline_s, deadline_share and pipeline: see CoordinatorCore
+        self.deadline_s, self.deadline_share, self.pipeline = deadline_s, deadline_share, pipeline
         self.store: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # id -> (mean (3,), cov (3, 3))
         self.last_seen: dict[str, float] = {}
         self.last_x: dict[str, np.ndarray] = {}  # id -> its last plausible state (4,)
@@ -63,7 +64,7 @@ class TrackedCoordinator:
 
     def fresh(self) -> "TrackedCoordinator":
         return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s,
-                                  self.pipeline)
+                                  pipeline=self.pipeline, deadline_share=self.deadline_share)
 
     def step(self, obs: Observation, on_control=None, received: float | None = None) -> StepOutput:
         """As `CoordinatorCore.step`, over the vehicles chosen for the game."""
@@ -103,6 +104,16 @@ class TrackedCoordinator:
         others = tuple(v for v in x if v not in chosen)
         X_others = np.array([straight[v] for v in others]).reshape(len(others), self.scene.n_knots, 4)
         return replace(out, in_game=self.core_ids, out_of_game=tuple(left_out), others=(others, X_others))
+
+    def interim_control(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, str]:
+        """As `CoordinatorCore.interim_control`, from the robot's row (the minimal-risk manoeuvre
+        then sees no car ahead: a step of its own follows at once, for the newest observation)."""
+        ids = obs.ids if obs.ids is not None else tuple(str(i) for i in range(len(obs.x)))
+        robot = self.scene.robot.id if self.scene.robot.id is not None and obs.ids is not None else ids[0]
+        if self.core is None or robot not in ids:
+            raise ValueError("observation: no step taken yet, or no robot among its vehicles")
+        x = np.asarray(obs.x, float)[[ids.index(robot)]]
+        return self.core.interim_for(x, float(obs.t))
 
     def _weights(self) -> np.ndarray:
         w = np.full((len(self.core_ids), len(HYPOTHESES)), np.nan)
@@ -192,7 +203,8 @@ class TrackedCoordinator:
         # with nobody else in the game there is nothing to estimate: the robot plans alone
         method = self.method if len(chosen) > 1 else "prior"
         self.core = CoordinatorCore(spec, np.zeros(3), method, self.solve_batch, estimator=scene.estimator,
-                                    deadline_s=self.deadline_s, pipeline=self.pipeline)
+                                    deadline_s=self.deadline_s, pipeline=self.pipeline,
+                                    deadline_share=self.deadline_share)
         self.core_ids = chosen
 
     def _initial(self, x: np.ndarray, space: ParameterSpace) -> tuple[np.ndarray, Belief]:

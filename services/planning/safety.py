@@ -6,8 +6,8 @@ controls from the measured state, the controls and speeds within the bounds, the
 the road and clear of every other vehicle's predicted disk. Only a solved answer is a plan: one
 that did not converge is never checked, let alone followed.
 
-The minimal-risk manoeuvre brakes in the lane: heading back along the road and holding the
-lateral position (back onto the road if it is off it), braking at `BRAKE_DECEL`, or as hard as
+The minimal-risk manoeuvre brakes in the lane: heading back along the road toward the centre of
+the lane it is in (back onto the road if it is off it), braking at `BRAKE_DECEL`, or as hard as
 the bounds allow when a vehicle ahead in the lane is nearer than the stopping distance.
 """
 
@@ -44,6 +44,22 @@ class TimedPlan:
         """The control (2,) the plan gives at time t [s], or None once t is past its horizon."""
         k = int(np.floor((t - self.t0) / self.dt + 1e-9))
         return None if k < 0 or k >= len(self.U) else self.U[k].copy()
+
+    def control_over(self, t: float, hold: float) -> np.ndarray | None:
+        """The control (2,) that, held from t over `hold` [s] (until the next observation), follows
+        the plan best: the time-weighted mean of its controls over [t, t + hold] (the plan's own
+        control when that is one knot, as when observations come every knot); None past its
+        horizon."""
+        a = (t - self.t0) / self.dt
+        k = int(np.floor(a + 1e-9))
+        if k < 0 or k >= len(self.U):
+            return None
+        b = min(a + max(hold, 0.0) / self.dt, float(len(self.U)))
+        if b <= k + 1 + 1e-9:
+            return self.U[k].copy()
+        edges = np.clip(np.arange(k, int(np.ceil(b - 1e-9)) + 1, dtype=float), a, b)
+        w = np.diff(edges)
+        return (w[:, None] * self.U[k:k + len(w)]).sum(0) / w.sum()
 
 
 def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray) -> str | None:
@@ -103,12 +119,17 @@ def minimal_risk(spec: GameSpec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def _braking_in_lane(spec: GameSpec, s: np.ndarray, decel: float) -> np.ndarray:
-    """The control (2,) from the robot's state s (4,): heading back along the road and holding
-    the lateral position (back onto the road if past an edge), braking at decel [m/s^2] to a
-    stop, not past it."""
-    b, r = spec.bounds, spec.radii[0]
-    low = float(spec.road.lower(np.array([s[0]]))[0][0])
-    target_y = float(np.clip(s[1], low + r, spec.road.y_max - r)) if low + r <= spec.road.y_max - r else float(s[1])
+    """The control (2,) from the robot's state s (4,): heading back along the road toward its
+    lane's centre (onto the road if past an edge), braking at decel [m/s^2] to a stop, not past it."""
+    b, r, road = spec.bounds, spec.radii[0], spec.road
+    low = float(road.lower(np.array([s[0]]))[0][0])
+    target_y = float(s[1])
+    if road.lane_width:
+        # the centre of the lane the robot is in (of the lanes above the base, on the road here)
+        lane = np.floor((s[1] - road.y_base) / road.lane_width)
+        target_y = float(road.y_base + (lane + 0.5) * road.lane_width)
+    if low + r <= road.y_max - r:
+        target_y = float(np.clip(target_y, low + r, road.y_max - r))
     heading = float(np.clip(LATERAL_GAIN * (target_y - s[1]), -0.2, 0.2))
     yaw = float(np.clip(HEADING_GAIN * (heading - np.arctan2(np.sin(s[2]), np.cos(s[2]))),
                         -b.yaw_rate_max, b.yaw_rate_max))

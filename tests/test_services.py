@@ -85,9 +85,10 @@ def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
 
 
 def test_observations_that_queue_up_during_a_step_get_one_step_at_the_newest():
-    """A source faster than the steps: what queued behind a step is not answered one by one,
+    """A source faster than the steps: what queued behind a step is not stepped one by one,
     later and later; the newest valid observation gets the next step, the others are counted
-    as skipped, and one that does not decode is still reported."""
+    as skipped and get a control at once (read off the newest checked plan, or, before there is
+    one, the minimal-risk manoeuvre), and one that does not decode is still reported."""
     sc = make_scenario("overtaking", 2, 0)
     with _prior_service(sc) as (s, ns, svc, errors, controls, start):
         # all six arrive before the service takes any: as if a step had run that long
@@ -101,9 +102,10 @@ def test_observations_that_queue_up_during_a_step_get_one_step_at_the_newest():
         while time.monotonic() < deadline and not (errors and controls):
             time.sleep(0.02)
         s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 5, 0.75, sc.x0)))
-        while time.monotonic() < deadline and len(controls) < 2:
+        while time.monotonic() < deadline and len(controls) < 6:
             time.sleep(0.02)
-    assert [c.step for c in controls] == [4, 5]
+    assert [c.step for c in controls] == [0, 1, 2, 3, 4, 5]
+    assert all(c.u[1] < 0 for c in controls[:4])  # no plan yet: braking in the lane
     assert svc.skipped == 4
     assert len(errors) == 1 and "MessagePack" in errors[0]["error"]
 

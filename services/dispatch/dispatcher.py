@@ -50,10 +50,8 @@ class Dispatcher:
 
     def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions()):
         self.session, self.ns, self.options = session, keys.namespace(namespace), options
-        # Threads: Zenoh's callbacks (tokens, replies), and every thread that calls `solve` (the
-        # coordinator's plan beside the batch solved ahead). _lock guards _live; _book guards what
-        # the batches keep of the workers (_quarantined, _overdue, _solve_times, _good_answers,
-        # _sample); _last_answer is one dict store per reply, made on Zenoh's thread.
+        # Zenoh's callbacks and every thread that calls `solve` share this: _lock guards _live,
+        # _book all the batches keep of the workers (docs/design.md, threads).
         self._lock = threading.Lock()
         self._book = threading.Lock()
         self._live: dict[str, str] = {}  # worker id -> Zenoh id of the session holding its token

@@ -216,3 +216,26 @@ def test_a_deadline_that_follows_the_sensor_is_a_share_of_the_observed_period():
     assert fixed.deadline_s_now == 0.13  # a fixed deadline stands
     with pytest.raises(ValueError, match="deadline_share"):
         StepClock(None, 1.5)
+
+
+def test_with_lead_a_plan_starts_where_the_robot_will_be_when_its_control_arrives():
+    """At a sensor's pace the control reaches the robot one latency after its observation: the
+    plan starts from the measured state moved on by the median of the last latencies (the robot
+    under the control it applies, the others straight on); in lock-step, from the measured one."""
+    sc = make_scenario("merging", 2, 1)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "prior", solve_in_process, theta_true=sc.theta, lead=True)
+    world = World(sc, 1)
+    obs0 = world.observe()
+    out = core.step(obs0)
+    np.testing.assert_array_equal(out.plan[0], np.asarray(obs0.x)[0])  # no latency measured yet
+    world.advance(out.u)
+    applied, lead = out.u.copy(), float(np.median(core.latencies))
+    assert lead > 0
+    obs = world.observe()
+    out2 = core.step(obs)
+    U = np.zeros((2, 2))
+    U[0] = applied
+    np.testing.assert_allclose(out2.plan[0], dynamics.step(np.asarray(obs.x), U, lead)[0], atol=1e-12)
+    assert np.linalg.norm(out2.plan[0, :2] - np.asarray(obs.x)[0, :2]) > 0.0
+    plain = CoordinatorCore(sc.spec, sc.theta[0], "prior", solve_in_process, theta_true=sc.theta)
+    np.testing.assert_array_equal(plain.step(Observation("demo", 0, 0.0, sc.x0)).plan[0], sc.x0[0])

@@ -165,9 +165,10 @@ DEADLINE_SHARE = 0.85  # of the observed period: `coordinator --deadline auto`
 
 def _deadline_options(deadline) -> dict:
     """A coordinator's deadline options from --deadline (seconds, 0 for none, or auto)."""
+    # the robot applies each control one latency after its observation: plans start there
     if deadline == "auto":
-        return {"deadline_s": None, "deadline_share": DEADLINE_SHARE}
-    return {"deadline_s": deadline or None}
+        return {"deadline_s": None, "deadline_share": DEADLINE_SHARE, "lead": True}
+    return {"deadline_s": deadline or None, "lead": True}
 
 
 def cmd_coordinator(a) -> int:

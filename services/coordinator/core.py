@@ -107,7 +107,8 @@ class CoordinatorCore:
                  theta_true: np.ndarray | None = None, estimator: EstimatorOptions = EstimatorOptions(),
                  solver: SolverOptions = LOOP_SOLVER, stuck_steps: int = STUCK_STEPS,
                  reselect_steps: int = RESELECT_STEPS, initial: Initial | None = None,
-                 deadline_s: float | None = None, pipeline: bool = False, deadline_share: float | None = None):
+                 deadline_s: float | None = None, pipeline: bool = False, deadline_share: float | None = None,
+                 lead: bool = False):
         if method not in METHODS:
             raise ValueError(f"method: unknown {method!r}; choose one of {list(METHODS)}")
         if method == "oracle" and theta_true is None:
@@ -118,7 +119,7 @@ class CoordinatorCore:
         self._args = dict(spec=spec, robot_theta=robot_theta, method=method, solve_batch=solve_batch,
                           theta_true=theta_true, estimator=estimator, solver=solver, stuck_steps=stuck_steps,
                           reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline,
-                          deadline_share=deadline_share)
+                          deadline_share=deadline_share, lead=lead)
         self.spec, self.method, self.solver = spec, method, solver
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
@@ -134,6 +135,11 @@ class CoordinatorCore:
         self.steps_planned = 0  # steps this coordinator has answered
         self.unsolved = 0  # steps in a row without a converged plan
         self.steering: TimedPlan | None = None  # the newest plan that passed the check
+        # with observations at a sensor's own pace (lead), plans start where the robot will be
+        # when their control reaches it: the last control applied over the expected latency
+        self.lead = bool(lead)
+        self.latencies: list[float] = []  # [s] the last steps' control latencies
+        self.applied = np.zeros(2)  # the control the robot applies until the next one
 
     @property
     def estimates(self) -> bool:
@@ -201,15 +207,21 @@ class CoordinatorCore:
         gap = None if self.prev_x is None else self._knots_since(obs.t)
         self._bridge(gap)
         ahead = self.ahead.take(gap, self.prev_x, self.clock)
+        lead_s = self._expected_latency()
+        x_plan = x if lead_s == 0.0 else self._moved_on(x, lead_s)
         # 1. estimate: the sigma-point games (with the plan's riding along) and, unless their
         # batch was solved ahead, the measurement update
-        est: Estimate = self.strategy.estimate(self._context(x, obs.step, gap, ahead))
+        est: Estimate = self.strategy.estimate(self._context(x, x_plan, obs.step, gap, ahead))
         self._keep(est)
         # 2. plan, at the belief as it now is, and the control
-        ctx = self._context(x, obs.step, gap, ahead)
+        ctx = self._context(x, x_plan, obs.step, gap, ahead)
         planned: Planned = self.strategy.plan(ctx, est)
-        u, plan, stuck, fallback = self._control(x, float(obs.t), planned.plan)
+        hold = self.spec.dt if self.prev_t is None else float(obs.t) - self.prev_t  # [s] until the next observation
+        u, plan, stuck, fallback = self._control(x_plan, float(obs.t) + lead_s, planned.plan, hold)
         control_s = time.monotonic() - received
+        self.applied = np.asarray(u, float)
+        if self.lead:
+            self.latencies = (self.latencies + [control_s])[-5:]
         if on_control is not None:
             on_control(obs.step, u, plan)
         # 3. the update from the batch solved ahead, once it is in
@@ -228,11 +240,22 @@ class CoordinatorCore:
         out = self._output(obs, u, plan, stuck, planned, est, time.perf_counter() - t0, control_s)
         return replace(out, fallback=fallback) if fallback else out
 
-    def _context(self, x: np.ndarray, step: int, gap: float | None, ahead) -> StepContext:
+    def _expected_latency(self) -> float:
+        """[s] how late after its observation this step's control is expected to reach the robot:
+        the median of the last five steps' (0 without `lead`, or before there were any)."""
+        return float(np.median(self.latencies)) if self.lead and self.latencies else 0.0
+
+    def _moved_on(self, x: np.ndarray, seconds: float) -> np.ndarray:
+        """x (M, 4) `seconds` on: the robot under the control it applies, the others straight on."""
+        U = np.zeros((len(x), 2))
+        U[0] = self.applied
+        return dynamics.step(x, U, seconds)
+
+    def _context(self, x: np.ndarray, x_plan: np.ndarray, step: int, gap: float | None, ahead) -> StepContext:
         n = self.steps_planned
         reselect = (bool(self.reselect_steps) and self.warm.plan is not None and 0 < n <= RESELECT_UNTIL
                     and n % self.reselect_steps == 0)
-        return StepContext(spec=self.spec, x=x, step=step, gap=gap, prev_x=self.prev_x, belief=self.belief,
+        return StepContext(spec=self.spec, x=x, x_plan=x_plan, step=step, gap=gap, prev_x=self.prev_x, belief=self.belief,
                            warm=self.warm, plan_theta=self.plan_theta(), robot_theta=self.robot_theta,
                            solver=self.solver, reselect=reselect, ahead=ahead, estimator=self.est,
                            games=self.games, clock=self.clock)
@@ -263,10 +286,11 @@ class CoordinatorCore:
             self.last = replace(self.last, x=None)
             self.warm = replace(self.warm, sigma=None)
 
-    def _control(self, x: np.ndarray, t: float, sol: Plan) -> tuple[np.ndarray, np.ndarray, bool, str]:
+    def _control(self, x: np.ndarray, t: float, sol: Plan, hold: float) -> tuple[np.ndarray, np.ndarray, bool, str]:
         """(the robot's control (2,), its planned states (N, 4), whether the stuck fallback gave
         them, why the control is not this plan's: see StepOutput.fallback), and the next step's
-        warm start of the plan. Only a plan that converged and passes `check_plan` steers."""
+        warm start of the plan, for the plan's start x (M, 4) at time t [s], the control held
+        `hold` [s]. Only a plan that converged and passes `check_plan` steers."""
         self.unsolved = 0 if sol.solved else self.unsolved + 1
         stuck = None
         # past the plan deadline there is no time for another solve
@@ -279,7 +303,7 @@ class CoordinatorCore:
             # the joint game starts afresh next step: its last start did not converge
             self.warm = self.warm.with_plan(None, None)
             self.steering = TimedPlan(t, stuck.X[0], stuck.U[0], self.spec.dt)
-            return self.steering.control_over(t, self._hold(t)), stuck.X[0], True, ""
+            return self.steering.control_over(t, hold), stuck.X[0], True, ""
         why = f"this step's plan is {sol.status}" if not sol.solved else check_plan(self.spec, x, sol.X, sol.U)
         # an unconverged plan from this state is still the better warm start, unless it is far off
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
@@ -289,14 +313,8 @@ class CoordinatorCore:
             self.warm = self.warm.with_plan(dynamics.shift_plan(*self.warm.plan, self.spec.dt), None)
         if why is None:
             self.steering = TimedPlan(t, sol.X[0], sol.U[0], self.spec.dt)
-            return self.steering.control_over(t, self._hold(t)), sol.X[0], False, ""
-        return self._without_a_new_plan(x, t, why)
-
-    def _hold(self, t: float) -> float:
-        """[s] how long the robot will hold this control: until the next observation, as far
-        apart as the last two (the knot, before there were two)."""
-        prev = self.prev_t
-        return self.spec.dt if prev is None or not t > prev else t - prev
+            return self.steering.control_over(t, hold), sol.X[0], False, ""
+        return self._read_plan(self.spec, x, t, why, hold)
 
     def interim_control(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, str]:
         """(control (2,), planned states (N, 4), fallback) for an observation that gets no step of
@@ -310,17 +328,16 @@ class CoordinatorCore:
     def interim_for(self, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, str]:
         """`interim_control` from the joint state x (M, 4) at time t [s]; M may be 1 (the robot
         alone: the car-ahead check of the minimal-risk manoeuvre then has nobody to look at)."""
-        u, X, _, why = self._read_plan(self.spec, x, t, "a newer observation came before its step")
+        hold = self.spec.dt if self.prev_t is None or not t > self.prev_t else t - self.prev_t
+        u, X, _, why = self._read_plan(self.spec, x, t, "a newer observation came before its step", hold)
         return u, X, why
 
-    def _without_a_new_plan(self, x: np.ndarray, t: float, why: str) -> tuple[np.ndarray, np.ndarray, bool, str]:
-        return self._read_plan(self.spec, x, t, why)
-
-    def _read_plan(self, spec: GameSpec, x: np.ndarray, t: float, why: str) -> tuple[np.ndarray, np.ndarray, bool, str]:
+    def _read_plan(self, spec: GameSpec, x: np.ndarray, t: float, why: str,
+                   hold: float) -> tuple[np.ndarray, np.ndarray, bool, str]:
         """The newest checked plan, read at time t, while it is fresh; else the minimal-risk
         manoeuvre. Never a plan past its horizon or its freshness."""
         p = self.steering
-        u = None if p is None or t - p.t0 > PLAN_FRESH_S + 1e-9 else p.control_over(t, self._hold(t))
+        u = None if p is None or t - p.t0 > PLAN_FRESH_S + 1e-9 else p.control_over(t, hold)
         if u is not None:
             k = int(np.floor((t - p.t0) / p.dt + 1e-9))
             rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on

@@ -40,6 +40,9 @@ class StepContext:
 
     spec: GameSpec
     x: np.ndarray
+    # (M, 4) where the plan starts: x moved on by the control's expected latency (the robot under
+    # the control it applies until the new one comes, the others at constant velocity), or x
+    x_plan: np.ndarray
     step: int
     gap: float | None  # knots since the previous observation (None: none to measure from)
     prev_x: np.ndarray | None  # (M, 4) the previous observation's state, if the update measures from it
@@ -150,7 +153,7 @@ class Method:
         late = out_of_time(ctx)  # no time left to start a solve
         if late is not None:
             return late
-        sol = solve_game(GameProblem(ctx.spec, ctx.x, ctx.plan_theta), ctx.warm.plan, ctx.local_options(),
+        sol = solve_game(GameProblem(ctx.spec, ctx.x_plan, ctx.plan_theta), ctx.warm.plan, ctx.local_options(),
                          ctx.warm.plan_duals)
         return stopped_at_budget(ctx, sol) or Planned(Plan.of(sol), sol.X)
 
@@ -171,7 +174,7 @@ class ConstantVelocity(Method):
     reports_belief = False
 
     def plan(self, ctx, est):
-        sol, pred = plan_constant_velocity(ctx.spec, ctx.x, ctx.robot_theta, ctx.warm.plan, ctx.local_options())
+        sol, pred = plan_constant_velocity(ctx.spec, ctx.x_plan, ctx.robot_theta, ctx.warm.plan, ctx.local_options())
         return stopped_at_budget(ctx, sol) or Planned(Plan.of(sol), np.concatenate([sol.X, pred], 0))
 
 
@@ -201,7 +204,7 @@ class Lucidgames(Method):
         # the paper's order: plan at the current belief mean, then update it, so the plan
         # rides in the sigma-point batch instead of after it, or goes alone beside the batch
         # solved ahead for this step
-        pb = GameProblem(ctx.spec, ctx.x, ctx.plan_theta)
+        pb = GameProblem(ctx.spec, ctx.x_plan, ctx.plan_theta)
         plan_job = GameJob(f"p{ctx.step}", pb, ctx.warm.plan, ctx.solver, ctx.warm.plan_duals)
         cold = (GameJob(f"p{ctx.step}-cold", pb, None, ctx.solver),) if ctx.reselect else ()
         ahead = ctx.ahead
@@ -274,7 +277,7 @@ class Robust(Method):
     def plan(self, ctx, est):
         if est.sigma_trajectories is None:
             return super().plan(ctx, est)
-        spec, x, theta = ctx.spec, ctx.x, ctx.plan_theta
+        spec, x, theta = ctx.spec, ctx.x_plan, ctx.plan_theta
         keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, x[0])
         problem = GameProblem(spec, x, theta, keep)
         sol = solve_game(problem, ctx.warm.plan, ctx.local_options(), ctx.warm.plan_duals)

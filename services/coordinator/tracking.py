@@ -44,12 +44,13 @@ class TrackedCoordinator:
     players = None  # an observation may have any number of rows
 
     def __init__(self, scene: SceneConfig, method: str, solve_batch: BatchSolver, drop_after_s: float = DROP_AFTER_S,
-                 deadline_s: float | None = None, pipeline: bool = False, deadline_share: float | None = None):
+                 deadline_s: float | None = None, pipeline: bool = False, deadline_share: float | None = None,
+                 lead: bool = False):
         if method == "oracle":
             raise ValueError("method oracle needs the true parameters, which tracked traffic does not have")
         self.scene, self.method, self.solve_batch, self.drop_after_s = scene, method, solve_batch, drop_after_s
-        # deadline_s, deadline_share and pipeline: see CoordinatorCore
-        self.deadline_s, self.deadline_share, self.pipeline = deadline_s, deadline_share, pipeline
+        # deadline_s, deadline_share, pipeline and lead: see CoordinatorCore
+        self.deadline_s, self.deadline_share, self.pipeline, self.lead = deadline_s, deadline_share, pipeline, lead
         self.store: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # id -> (mean (3,), cov (3, 3))
         self.last_seen: dict[str, float] = {}
         self.last_x: dict[str, np.ndarray] = {}  # id -> its last plausible state (4,)
@@ -64,7 +65,7 @@ class TrackedCoordinator:
 
     def fresh(self) -> "TrackedCoordinator":
         return TrackedCoordinator(self.scene, self.method, self.solve_batch, self.drop_after_s, self.deadline_s,
-                                  pipeline=self.pipeline, deadline_share=self.deadline_share)
+                                  pipeline=self.pipeline, deadline_share=self.deadline_share, lead=self.lead)
 
     def step(self, obs: Observation, on_control=None, received: float | None = None) -> StepOutput:
         """As `CoordinatorCore.step`, over the vehicles chosen for the game."""
@@ -204,7 +205,7 @@ class TrackedCoordinator:
         method = self.method if len(chosen) > 1 else "prior"
         self.core = CoordinatorCore(spec, np.zeros(3), method, self.solve_batch, estimator=scene.estimator,
                                     deadline_s=self.deadline_s, pipeline=self.pipeline,
-                                    deadline_share=self.deadline_share)
+                                    deadline_share=self.deadline_share, lead=self.lead)
         self.core_ids = chosen
 
     def _initial(self, x: np.ndarray, space: ParameterSpace) -> tuple[np.ndarray, Belief]:

@@ -160,7 +160,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         return rep
 
     core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, deadline_s=cfg.deadline_s,
-                           pipeline=cfg.solves_ahead, **core_options)
+                           pipeline=cfg.solves_ahead, lead=cfg.realtime, **core_options)
     world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
     def stepped(out):
         ep.outputs.append(out)

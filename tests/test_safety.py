@@ -65,14 +65,15 @@ def test_a_plan_of_the_robot_alone_is_checked_against_the_others_at_constant_vel
     assert "disk" in check_plan(sc.spec, x, sol.X, sol.U)
 
 
-def test_a_timed_plan_gives_the_control_of_the_knot_the_time_falls_in_and_none_past_it():
+def test_a_timed_plan_gives_its_controls_over_the_hold_and_none_past_its_horizon():
     U = np.arange(20 * 2, dtype=float).reshape(20, 2)
     p = TimedPlan(10.0, np.zeros((21, 4)), U, 0.15)
-    assert np.array_equal(p.control_at(10.0), U[0])
-    assert np.array_equal(p.control_at(10.1), U[0])  # a 0.1 s sensor: still the first knot
-    assert np.array_equal(p.control_at(10.2), U[1])
-    assert np.array_equal(p.control_at(10.3), U[2])  # 2 knots to round-off
-    assert p.control_at(10.0 + 20 * 0.15) is None and p.control_at(9.9) is None
+    # held for no time: the control of the knot the time falls in
+    assert np.array_equal(p.control_over(10.0, 0.0), U[0])
+    assert np.array_equal(p.control_over(10.1, 0.0), U[0])  # a 0.1 s sensor: still the first knot
+    assert np.array_equal(p.control_over(10.2, 0.0), U[1])
+    assert np.array_equal(p.control_over(10.3, 0.0), U[2])  # 2 knots to round-off
+    assert p.control_over(10.0 + 20 * 0.15, 0.15) is None and p.control_over(9.9, 0.15) is None
     # held until the next observation: the plan's own control over one knot, else the mean over the hold
     assert np.array_equal(p.control_over(10.0, 0.15), U[0])
     np.testing.assert_allclose(p.control_over(10.0, 0.2), (0.15 * U[0] + 0.05 * U[1]) / 0.2)

@@ -314,7 +314,7 @@ class CoordinatorCore:
         if why is None:
             self.steering = TimedPlan(t, sol.X[0], sol.U[0], self.spec.dt)
             return self.steering.control_over(t, hold), sol.X[0], False, ""
-        return self._read_plan(self.spec, x, t, why, hold)
+        return self._read_plan(x, t, why, hold)
 
     def interim_control(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, str]:
         """(control (2,), planned states (N, 4), fallback) for an observation that gets no step of
@@ -329,11 +329,10 @@ class CoordinatorCore:
         """`interim_control` from the joint state x (M, 4) at time t [s]; M may be 1 (the robot
         alone: the car-ahead check of the minimal-risk manoeuvre then has nobody to look at)."""
         hold = self.spec.dt if self.prev_t is None or not t > self.prev_t else t - self.prev_t
-        u, X, _, why = self._read_plan(self.spec, x, t, "a newer observation came before its step", hold)
+        u, X, _, why = self._read_plan(x, t, "a newer observation came before its step", hold)
         return u, X, why
 
-    def _read_plan(self, spec: GameSpec, x: np.ndarray, t: float, why: str,
-                   hold: float) -> tuple[np.ndarray, np.ndarray, bool, str]:
+    def _read_plan(self, x: np.ndarray, t: float, why: str, hold: float) -> tuple[np.ndarray, np.ndarray, bool, str]:
         """The newest checked plan, read at time t, while it is fresh; else the minimal-risk
         manoeuvre. Never a plan past its horizon or its freshness."""
         p = self.steering
@@ -342,7 +341,7 @@ class CoordinatorCore:
             k = int(np.floor((t - p.t0) / p.dt + 1e-9))
             rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on
             return u, rest, False, f"previous plan, {t - p.t0:.2f} s old: {why}"
-        u, X = minimal_risk(spec, x)
+        u, X = minimal_risk(self.spec, x)
         return u, X, False, f"minimal-risk: {why}" + ("" if p is None else f"; no checked plan since {t - p.t0:.2f} s")
 
     def _solve_next_ahead(self, x: np.ndarray, step: int) -> None:

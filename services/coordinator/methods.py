@@ -296,8 +296,9 @@ class Robust(Method):
 
 
 def previous_plan(ctx: StepContext) -> Planned:
-    """The previous plan, shifted a knot (the plan's warm start): what is followed when this
-    step's plan could not be had in time."""
+    """This step's plan could not be had in time: its status says so (the core then steers from
+    the newest checked plan, read at this time), the previous one shifted a knot stands in as the
+    prediction."""
     X, U = ctx.warm.plan
     return Planned(Plan(X, U, "missed_deadline", np.inf, None, None), X)
 

@@ -40,11 +40,6 @@ class TimedPlan:
     U: np.ndarray
     dt: float
 
-    def control_at(self, t: float) -> np.ndarray | None:
-        """The control (2,) the plan gives at time t [s], or None once t is past its horizon."""
-        k = int(np.floor((t - self.t0) / self.dt + 1e-9))
-        return None if k < 0 or k >= len(self.U) else self.U[k].copy()
-
     def control_over(self, t: float, hold: float) -> np.ndarray | None:
         """The control (2,) that, held from t over `hold` [s] (until the next observation), follows
         the plan best: the time-weighted mean of its controls over [t, t + hold] (the plan's own

@@ -55,7 +55,7 @@ def cmd_bench(a) -> int:
         from lucidgames.services.tools.bench_step import bench_step
 
         fault = "hang-worker" if a.hang_worker else a.fault
-        out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, deadline_s=a.deadline or None,
+        out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, **_episode_deadline(a.deadline),
                          fault=fault, realtime=a.realtime, pipeline=_pipeline(a.pipeline))
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
@@ -141,7 +141,7 @@ def cmd_run(a) -> int:
     cfg = EpisodeConfig(scenario=a.scenario, players=a.players, method=a.method, seed=a.seed, duration_s=a.duration,
                         workers=a.workers, namespace=a.namespace, scene=a.scene, listen=tuple(a.listen),
                         connect=tuple(a.connect), config_file=a.config, world=a.world, scene_file=a.scene_file,
-                        deadline_s=a.deadline or None, secure=a.secure, realtime=a.realtime,
+                        **_episode_deadline(a.deadline), secure=a.secure, realtime=a.realtime,
                         pipeline=_pipeline(a.pipeline))
     live = LiveTrace(a.trace) if a.trace else None
     try:
@@ -160,13 +160,19 @@ def cmd_run(a) -> int:
     return 0
 
 
-DEADLINE_SHARE = 0.85  # of the observed period: `coordinator --deadline auto`
+def _episode_deadline(deadline) -> dict:
+    """An episode's deadline options from --deadline (seconds, 0 for none, or auto)."""
+    if deadline == "auto":
+        return {"deadline_s": None}
+    return {"deadline_s": deadline or None, "follow_sensor": False}
 
 
 def _deadline_options(deadline) -> dict:
     """A coordinator's deadline options from --deadline (seconds, 0 for none, or auto)."""
     # the robot applies each control one latency after its observation: plans start there
     if deadline == "auto":
+        from lucidgames.services.coordinator.state import DEADLINE_SHARE
+
         return {"deadline_s": None, "deadline_share": DEADLINE_SHARE, "lead": True}
     return {"deadline_s": deadline or None, "lead": True}
 

@@ -64,8 +64,9 @@ def _service_parsers(sub) -> None:
     r.add_argument("--workers", type=int, default=2, help="local worker processes (0: use running workers)")
     r.add_argument("--trace", default=None, metavar="FILE", help="write JSON lines, one per step")
     r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
-    r.add_argument("--deadline", type=float, default=0.0,
-                   help="[s] a control by then each step (default 0: none, the simulator waits in lock-step)")
+    r.add_argument("--deadline", type=_deadline, default="auto", metavar="SECONDS|auto",
+                   help="[s] a control by then each step (0: none); auto (the default): none in lock-step, "
+                        "with --realtime 0.85 of the period between observations, as the coordinator's")
     _timing_args(r)
     _world_arg(r)
     add_connection_args(r)
@@ -176,7 +177,9 @@ def _study_parsers(sub) -> None:
     b.add_argument("--games", type=int, default=20)
     b.add_argument("--scenario", choices=SCENARIOS, default="merging")
     b.add_argument("--json", action="store_true")
-    b.add_argument("--deadline", type=float, default=0.0, help="[s] bench step: a control by then each step (0: none)")
+    b.add_argument("--deadline", type=_deadline, default="auto", metavar="SECONDS|auto",
+                   help="[s] bench step: a control by then each step (0: none); auto (the default): none in "
+                        "lock-step, with --realtime 0.85 of the period between observations")
     b.add_argument("--fault", choices=FAULTS, default="none",
                    help="bench step: a fault from a third of each episode on, beside clean episodes")
     b.add_argument("--hang-worker", action="store_true", help="bench step: --fault hang-worker (one worker SIGSTOPped)")

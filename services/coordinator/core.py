@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Callable
 
 import numpy as np
@@ -21,14 +21,16 @@ from lucidgames.protocol.game import GameSpec
 from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
-from lucidgames.services.planning.planner import Ellipses, plan_constant_velocity
+from lucidgames.services.planning.planner import plan_constant_velocity
 from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
 from .checks import check_advance, checked_state, implausible
 from .games import BatchSolver, Games, SolvedAhead
-from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned, StepContext
+from .behind import DEFERRED, Behind, land, waiting
+from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned, SeenSigma, StepContext
+from .output import StepOutput
 from .state import LastObservation, StepClock, WarmStarts
 
 __all__ = ["BatchSolver", "CoordinatorCore", "LOOP_SOLVER", "METHODS", "StepOutput", "check_advance", "implausible"]
@@ -57,43 +59,6 @@ STUCK_STEPS = 2
 # from the first observation x (M, 4) and the parameter space: the robot's objective (3,) and
 # the prior belief (a scene file's, which may take both from what it first sees)
 Initial = Callable[[np.ndarray, object], tuple[np.ndarray, Belief]]
-
-
-@dataclass(frozen=True, kw_only=True)
-class StepOutput:
-    step: int
-    t: float
-    u: np.ndarray  # (2,) robot control to apply [rad/s, m/s^2]
-    plan: np.ndarray  # (N, 4) robot's planned states
-    prediction: np.ndarray  # (M, N, 4) predicted joint trajectory (agents' rows are the prediction)
-    belief: Belief | None
-    ellipses: Ellipses | None
-    sigma_trajectories: np.ndarray | None  # (S, M, N, 4) from the current state
-    step_time_s: float
-    games: int
-    redispatched: int
-    failed: int
-    plan_status: str
-    robust_fallback: bool
-    stuck_fallback: bool = False  # the control came from the constant-velocity plan (STUCK_STEPS)
-    # the plan is the cold start's equilibrium, of lower potential, and another one than the
-    # warm start's (a car's position somewhere more than a radius apart; RESELECT_STEPS)
-    reselected: bool = False
-    update: str = ""  # the measurement update: "done", or why there was none
-    inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
-    in_game: tuple[str, ...] = ()  # tracked vehicles: the ids of the game's rows
-    out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
-    others: tuple[tuple[str, ...], np.ndarray] | None = None  # (ids (K,), constant-velocity X (K, N, 4))
-    late: int = 0  # games that missed the step's deadline (failed, the estimator's policy took over)
-    # tracked vehicles with a mixture prediction: the weights (M, H) of the hypotheses
-    # (services.estimation.hypotheses.HYPOTHESES) behind each row of `prediction` (the robot's NaN)
-    weights: np.ndarray | None = None
-    sigma_weights: np.ndarray | None = None  # (S,) the UKF mean weights of sigma_trajectories
-    control_latency_s: float = 0.0  # [s] from the observation's arrival to the control
-    # why the control is not this step's plan's first: "" (it is), "previous plan: ..." (the
-    # newest checked plan read at this time) or "minimal-risk: ..." (braking in the lane)
-    fallback: str = ""
-    unsolved: int = 0  # of this step's games, those answered without converging (never a plan)
 
 
 class CoordinatorCore:
@@ -140,6 +105,9 @@ class CoordinatorCore:
         self.lead = bool(lead)
         self.latencies: list[float] = []  # [s] the last steps' control latencies
         self.applied = np.zeros(2)  # the control the robot applies until the next one
+        # a step's batch solved ahead that was not in by its deadline: its update lands later
+        self.behind: Behind | None = None
+        self.seen: SeenSigma | None = None  # the newest sigma-point predictions
 
     @property
     def estimates(self) -> bool:
@@ -206,15 +174,17 @@ class CoordinatorCore:
         plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
         gap = None if self.prev_x is None else self._knots_since(obs.t)
         self._bridge(gap)
-        ahead = self.ahead.take(gap, self.prev_x, self.clock)
+        ahead = self.ahead.take(gap, self.prev_x, self.clock, self.est.bridges)
+        # an earlier step's batch still out: its update lands if it is in; this step has none
+        rest, landed = self._land_behind(float(obs.t))
         lead_s = self._expected_latency()
         x_plan = x if lead_s == 0.0 else self._moved_on(x, lead_s)
         # 1. estimate: the sigma-point games (with the plan's riding along) and, unless their
         # batch was solved ahead, the measurement update
-        est: Estimate = self.strategy.estimate(self._context(x, x_plan, obs.step, gap, ahead))
+        est: Estimate = self.strategy.estimate(self._context(x, x_plan, obs.step, float(obs.t), gap, ahead, rest))
         self._keep(est)
         # 2. plan, at the belief as it now is, and the control
-        ctx = self._context(x, x_plan, obs.step, gap, ahead)
+        ctx = self._context(x, x_plan, obs.step, float(obs.t), gap, ahead, rest)
         planned: Planned = self.strategy.plan(ctx, est)
         hold = self.spec.dt if self.prev_t is None else float(obs.t) - self.prev_t  # [s] until the next observation
         u, plan, stuck, fallback = self._control(x_plan, float(obs.t) + lead_s, planned.plan, hold)
@@ -224,10 +194,19 @@ class CoordinatorCore:
             self.latencies = (self.latencies + [control_s])[-5:]
         if on_control is not None:
             on_control(obs.step, u, plan)
-        # 3. the update from the batch solved ahead, once it is in
+        # 3. the update from the batch solved ahead, once it is in, waited for until the
+        # step's deadline: past it the update lands at a later step (`_land_behind`)
         if est.pending is not None:
-            est = self.strategy.measure(ctx, est)
-            self._keep(est)
+            got = est.pending.result(self.clock.step_due)
+            if got is None:
+                self.behind = Behind(ctx, est, obs.step, float(obs.t))
+                est = replace(est, pending=None, update=DEFERRED)
+            else:
+                est = self.strategy.measure(ctx, est, got)
+                self._keep(est)
+        if landed is not None:
+            est = replace(est, update=landed.update, inflated=landed.inflated)
+        self._seen(est, float(obs.t))
         reseeded = self.strategy.reseed(ctx, planned.plan, plan_mean, est)
         if reseeded is not None:
             self.warm = replace(self.warm, sigma=reseeded)
@@ -240,6 +219,24 @@ class CoordinatorCore:
         out = self._output(obs, u, plan, stuck, planned, est, time.perf_counter() - t0, control_s)
         return replace(out, fallback=fallback) if fallback else out
 
+    def _land_behind(self, t: float) -> tuple[str | None, Estimate | None]:
+        """(why this step's estimator takes no games: None if it does, the update of an earlier
+        step that landed now or None); see `services.coordinator.behind`."""
+        d = self.behind
+        if d is None:
+            return None, None
+        rest, est = land(d, self.strategy, self.est, self.games, t)
+        if est is not None or rest != waiting(d):
+            self.behind = None
+        if est is not None:
+            self._keep(est)
+            self._seen(est, d.t)
+        return rest, est
+
+    def _seen(self, est: Estimate, t: float) -> None:
+        if est.sigma_trajectories is not None and est.sigma is not None:
+            self.seen = SeenSigma(t, est.sigma_trajectories, est.sigma.wm, est.sigma.wc)
+
     def _expected_latency(self) -> float:
         """[s] how late after its observation this step's control is expected to reach the robot:
         the median of the last five steps' (0 without `lead`, or before there were any)."""
@@ -251,14 +248,15 @@ class CoordinatorCore:
         U[0] = self.applied
         return dynamics.step(x, U, seconds)
 
-    def _context(self, x: np.ndarray, x_plan: np.ndarray, step: int, gap: float | None, ahead) -> StepContext:
+    def _context(self, x: np.ndarray, x_plan: np.ndarray, step: int, t: float, gap: float | None, ahead,
+                 rest: str | None) -> StepContext:
         n = self.steps_planned
         reselect = (bool(self.reselect_steps) and self.warm.plan is not None and 0 < n <= RESELECT_UNTIL
                     and n % self.reselect_steps == 0)
-        return StepContext(spec=self.spec, x=x, x_plan=x_plan, step=step, gap=gap, prev_x=self.prev_x, belief=self.belief,
+        return StepContext(spec=self.spec, x=x, x_plan=x_plan, step=step, t=t, gap=gap, prev_x=self.prev_x, belief=self.belief,
                            warm=self.warm, plan_theta=self.plan_theta(), robot_theta=self.robot_theta,
                            solver=self.solver, reselect=reselect, ahead=ahead, estimator=self.est,
-                           games=self.games, clock=self.clock)
+                           games=self.games, clock=self.clock, rest=rest, seen=self.seen)
 
     def _keep(self, est: Estimate) -> None:
         """What an estimate changed: the belief and the sigma-point games' warm starts."""
@@ -282,6 +280,7 @@ class CoordinatorCore:
             duals = None if w.plan_duals is None else shift_duals(*w.plan_duals, self.spec.n_knots, more)
             self.warm = w.with_plan(dynamics.shift_plan(*w.plan, self.spec.dt, more), duals)
         if self.estimates and gap is not None and not self.est.bridges(gap):
+            self.behind = None  # nothing measured before the silence still applies
             self.belief = self.est.time_update(self.belief, gap)
             self.last = replace(self.last, x=None)
             self.warm = replace(self.warm, sigma=None)
@@ -350,7 +349,8 @@ class CoordinatorCore:
         self.ahead.drop()
         gap = self.clock.last_gap
         try:
-            if self.ahead.enabled and self.est.bridges(gap):
+            # the pool is still on an earlier step's games: the estimator skips steps, no batch queues up
+            if self.ahead.enabled and self.behind is None and self.est.bridges(gap):
                 w = self.warm.sigma
                 b = self.est.batch(self.belief, x, step + 1, None if w is None else list(w.starts),
                                    None if w is None else w.points, gap, robot_theta=self.robot_theta)

@@ -25,7 +25,7 @@ from lucidgames.services.estimation.estimator import SigmaBatch
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
-from .state import GAMES_SHARE, SigmaWarm, StepClock
+from .state import ESTIMATE_WINDOW, SigmaWarm, StepClock
 
 # solve_batch(jobs, deadline=..., urgent=...) -> BatchReport: the pool (a dispatcher) or a
 # solver in process; it may be called from two threads at once (the batch solved ahead)
@@ -92,6 +92,16 @@ class Games:
         return replace(job, warm_start=dynamics.shift_plan(r0.X, r0.U, self.spec.dt, k),
                        warm_duals=self.shifted_duals(r0, k))
 
+    def shift_warm(self, warm: SigmaWarm, k: int) -> SigmaWarm:
+        """Sigma-point warm starts k more knots on (a late update's, for the state now)."""
+        if k <= 0:
+            return warm
+        n = self.spec.n_knots
+        starts = tuple(None if w is None else (dynamics.shift_plan(*w[0], self.spec.dt, k),
+                                               None if w[1] is None else shift_duals(*w[1], n, k))
+                       for w in warm.starts)
+        return SigmaWarm(starts, warm.points)
+
     def shifted_duals(self, r, k: int = 1):
         """A solution's multipliers shifted k knots, or None if it has none."""
         if r.dual_dynamics is None:
@@ -128,19 +138,38 @@ class PendingBatch:
             self._central_in.set()
             self._done.set()
 
-    def central(self) -> GameResult | None:
-        """The central game's result once it is in, if the batch solves it first; else None at once."""
+    def regap(self, gap: float) -> None:
+        """Measure this batch against an observation `gap` knots after its start instead of the
+        gap expected: its games, played from x_prev, are the same; only the measurement model's
+        time changes (its sigma points keep the expected gap's process noise)."""
+        if gap != self.gap:
+            self.batch, self.gap = replace(self.batch, gap=gap), gap
+
+    def central(self, until: float | None = None) -> GameResult | None:
+        """The central game's result once it is in, if the batch solves it first; else None at
+        once. None too if it is not in by `until` (time.monotonic() [s]; None: no limit)."""
         if not self.batch.central_first:
             return None
-        self._central_in.wait()
+        if not self._central_in.wait(_left(until)):
+            return None
         return self._central
 
-    def result(self):
-        """What `run` returned (a BatchReport and what goes with it), once the batch is in."""
-        self._done.wait()
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    def result(self, until: float | None = None):
+        """What `run` returned (a BatchReport and what goes with it), once the batch is in; None
+        if it is not in by `until` (time.monotonic() [s]; None: no limit)."""
+        if not self._done.wait(_left(until)):
+            return None
         if self._error is not None:
             raise self._error
         return self._value
+
+
+def _left(until: float | None) -> float | None:
+    """[s] from now to `until` (never negative), or None for no limit."""
+    return None if until is None else max(0.0, until - time.monotonic())
 
 
 
@@ -156,7 +185,7 @@ class SolvedAhead:
 
     def start(self, batch: SigmaBatch, games: Games, clock: StepClock) -> None:
         """Solve `batch`, for an observation `batch.gap` knots on, in a thread of its own."""
-        due = clock.next_games_due()
+        due = clock.next_estimate_due()
         deadline = None if due is None else Deadline(due)
         self._pending = PendingBatch(batch, batch.gap, lambda on_central: games.sigma(
             batch, deadline=deadline, on_central=on_central), deadline)
@@ -164,13 +193,20 @@ class SolvedAhead:
     def drop(self) -> None:
         self._pending = None
 
-    def take(self, gap: float | None, prev_x: np.ndarray | None, clock: StepClock) -> PendingBatch | None:
+    def take(self, gap: float | None, prev_x: np.ndarray | None, clock: StepClock,
+             bridges: Callable[[float], bool]) -> PendingBatch | None:
+        """The batch for an observation `gap` knots after prev_x (M, 4), if one was started from
+        prev_x for a gap within half a knot of it and the estimator measures across that gap (a
+        sensor's jitter changes only the measurement's time, `PendingBatch.regap`; a missed
+        observation, the process noise its sigma points were drawn with: that batch is dropped)."""
         p, self._pending = self._pending, None
-        if p is None or gap is None or gap != p.gap or prev_x is None or not np.array_equal(p.x_prev, prev_x):
+        if (p is None or gap is None or prev_x is None or not np.array_equal(p.x_prev, prev_x) or not bridges(gap)
+                or abs(gap - p.gap) >= 0.5):
             return None
-        if p.deadline is not None and clock.games_due is not None:
-            # now it is known: as for a batch sent at this observation, but never less time than
-            # that from the batch's own start (an observation that queued behind the step before)
-            p.deadline.move(max(clock.games_due, p.started + GAMES_SHARE * clock.deadline_s_now))
+        p.regap(gap)
+        if p.deadline is not None and clock.estimate_due is not None:
+            # now it is known: the estimator's window from this observation, but never less
+            # than that from the batch's own start (an observation that queued behind the step before)
+            p.deadline.move(max(clock.estimate_due, p.started + ESTIMATE_WINDOW * clock.deadline_s_now))
         self.taken += 1
         return p

@@ -15,7 +15,7 @@ gives better ones). Each reads a `StepContext` and returns a value; the core app
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -44,6 +44,7 @@ class StepContext:
     # the control it applies until the new one comes, the others at constant velocity), or x
     x_plan: np.ndarray
     step: int
+    t: float  # [s] the observation's time
     gap: float | None  # knots since the previous observation (None: none to measure from)
     prev_x: np.ndarray | None  # (M, 4) the previous observation's state, if the update measures from it
     belief: Belief
@@ -56,6 +57,10 @@ class StepContext:
     estimator: Estimator
     games: Games
     clock: StepClock
+    # why the estimator takes no games this step (an earlier step's batch is still out, or its
+    # update landed now); None: it does
+    rest: str | None = None
+    seen: "SeenSigma | None" = None  # the newest sigma-point predictions, from an earlier step
 
     def sigma_batch(self, x_from: np.ndarray, warm: SigmaWarm | None, gap: float = 1) -> SigmaBatch:
         """The sigma-point games of this step's belief, played from x_from (M, 4) for an
@@ -79,6 +84,24 @@ class StepContext:
 
     def out_of_time(self) -> bool:
         return self.clock.out_of_time()
+
+
+@dataclass(frozen=True)
+class SeenSigma:
+    """Sigma-point predictions (S, M, N, 4) from the state observed at time t [s], with their
+    UKF weights wm, wc (S,)."""
+
+    t: float
+    trajectories: np.ndarray
+    wm: np.ndarray
+    wc: np.ndarray
+
+    def at(self, t: float, dt: float) -> np.ndarray:
+        """The predictions from time t [s] on: whole knots on from their start (none before it)."""
+        X = self.trajectories
+        for _ in range(min(int(round(max(0.0, t - self.t) / dt)), X.shape[-2] - 2)):
+            X = shift_trajectories(X)
+        return X
 
 
 FIRST_UPDATE = "none: the first observation (of this scene, or after a gap) sets where measuring starts"
@@ -157,7 +180,8 @@ class Method:
                          ctx.warm.plan_duals)
         return stopped_at_budget(ctx, sol) or Planned(Plan.of(sol), sol.X)
 
-    def measure(self, ctx: StepContext, est: Estimate) -> Estimate:
+    def measure(self, ctx: StepContext, est: Estimate, got) -> Estimate:
+        """The update from `got`, what the batch solved ahead (`est.pending`) returned."""
         return est
 
     def reseed(self, ctx: StepContext, sol: Plan, plan_mean: np.ndarray | None, est: Estimate) -> SigmaWarm | None:
@@ -208,11 +232,14 @@ class Lucidgames(Method):
         plan_job = GameJob(f"p{ctx.step}", pb, ctx.warm.plan, ctx.solver, ctx.warm.plan_duals)
         cold = (GameJob(f"p{ctx.step}-cold", pb, None, ctx.solver),) if ctx.reselect else ()
         ahead = ctx.ahead
-        if ahead is None:
+        if ctx.rest is not None:  # the plan's games alone, the estimator resting
+            rep = ctx.solve_plan([plan_job, *cold])
+        elif ahead is None:
             b = ctx.sigma_batch(ctx.prev_x, ctx.warm.sigma, ctx.gap)
             rep, warm = ctx.solve_sigma(b, (plan_job,), cold=cold)
         else:
-            central = ahead.central()  # as in a batch solved now, the plan starts from it
+            # as in a batch solved now, the plan starts from it, if it is in while there is time
+            central = ahead.central(ctx.clock.wait_due)
             if central is not None and central.solved:
                 plan_job = ctx.from_central(plan_job, central, int(round(ahead.gap)))
             rep = ctx.solve_plan([plan_job, *cold])
@@ -222,13 +249,16 @@ class Lucidgames(Method):
             warm_plan = planned
             planned = lower_potential(warm_plan, rep.results.get(cold[0].id))
             reselected = planned is not warm_plan and elsewhere(planned, warm_plan, min(ctx.spec.radii))
+        if ctx.rest is not None:
+            return Estimate(planned=planned, reselected=reselected, games=rep.games, failed=rep.failed,
+                            unsolved=unsolved(rep), late=rep.late, update=ctx.rest)
         if ahead is not None:
             return Estimate(planned=planned, reselected=reselected, pending=ahead, plan_report=rep)
         return measured(ctx, rep, warm, b, planned=planned, reselected=reselected)
 
-    def measure(self, ctx, est):
+    def measure(self, ctx, est, got):
         """The update from the batch solved ahead, once it is in (after the control)."""
-        rep, warm = est.pending.result()
+        rep, warm = got
         return measured(ctx, merge_reports(rep, est.plan_report), warm, est.pending.batch, planned=est.planned,
                         reselected=est.reselected)
 
@@ -258,9 +288,16 @@ class Robust(Method):
     pipelines = True  # its plan needs the update, but the batch behind it can be solved ahead
 
     def estimate(self, ctx):
+        if ctx.rest is not None:
+            return self._seen(ctx, update=ctx.rest)
         if ctx.prev_x is not None:
             if ctx.ahead is not None:
-                rep, warm = ctx.ahead.result()
+                # the plan needs the update; waited for while the plan still has time, else it
+                # goes around the newest predictions and the update follows the control
+                got = ctx.ahead.result(ctx.clock.wait_due)
+                if got is None:
+                    return replace(self._seen(ctx), pending=ctx.ahead)
+                rep, warm = got
                 return measured(ctx, rep, warm, ctx.ahead.batch)
             b = ctx.sigma_batch(ctx.prev_x, ctx.warm.sigma, ctx.gap)
             return measured(ctx, *ctx.solve_sigma(b), b)
@@ -273,6 +310,20 @@ class Robust(Method):
         return Estimate(sigma_warm=warm, sigma_trajectories=traj, sigma=b.sigma, games=rep.games,
                         redispatched=rep.redispatched, failed=rep.failed, unsolved=unsolved(rep),
                         update=FIRST_UPDATE)
+
+    @staticmethod
+    def _seen(ctx: StepContext, **more) -> Estimate:
+        """No new predictions this step: the newest ones, read from now on (none: the plan goes
+        without ellipses)."""
+        s = ctx.seen
+        if s is None:
+            return Estimate(**more)
+        return Estimate(sigma_trajectories=s.at(ctx.t, ctx.spec.dt),
+                        sigma=SigmaPoints(np.empty((len(s.wm), 0)), s.wm, s.wc), **more)
+
+    def measure(self, ctx, est, got):
+        rep, warm = got
+        return measured(ctx, rep, warm, est.pending.batch)
 
     def plan(self, ctx, est):
         if est.sigma_trajectories is None:

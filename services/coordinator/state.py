@@ -15,6 +15,15 @@ from lucidgames.services.dispatch.report import MIN_BUDGET_S
 # PLAN_SHARE; the rest is for publishing
 GAMES_SHARE = 0.8
 PLAN_SHARE = 0.95
+# the plan waits for the estimator's games solved ahead (their central game, the robust plan's
+# update) until this share, leaving the rest for its own solve
+WAIT_SHARE = 0.4
+# the estimator's games of a step may take this many of its deadlines from its observation: past
+# its own deadline the step ends without them, and their update lands at a later step
+# (CoordinatorCore: thinned updates); past this window they are failed games
+ESTIMATE_WINDOW = 8
+# of the observed period: a deadline that follows the sensor (`--deadline auto`)
+DEADLINE_SHARE = 0.85
 PERIOD_WINDOW = 5  # observations whose intervals' median is the observed period (a deadline's share of it)
 DEADLINE_RANGE_S = (0.02, 2.0)  # [s] a deadline that follows the sensor stays within these
 
@@ -70,6 +79,9 @@ class StepClock:
         self.interval: float | None = None  # [s] between the last two arrivals: the next one expected
         self.games_due: float | None = None
         self.plan_due: float | None = None
+        self.wait_due: float | None = None  # the plan waits no longer for the estimator's games
+        self.step_due: float | None = None  # the step's deadline: its estimator waits no longer
+        self.estimate_due: float | None = None  # its estimator's games, solved ahead, fail after
         self.last_gap = 1.0  # knots between the last two observations: the next gap expected
 
     def start(self, received: float | None) -> float:
@@ -86,6 +98,9 @@ class StepClock:
         self.deadline_s_now = d
         self.games_due = None if d is None else received + GAMES_SHARE * d
         self.plan_due = None if d is None else received + PLAN_SHARE * d
+        self.wait_due = None if d is None else received + WAIT_SHARE * d
+        self.step_due = None if d is None else received + d
+        self.estimate_due = None if d is None else received + ESTIMATE_WINDOW * d
         return received
 
     def out_of_time(self) -> bool:
@@ -100,11 +115,11 @@ class StepClock:
         left = max(MIN_BUDGET_S, self.plan_due - time.monotonic())
         return solver if left >= solver.time_limit_s else replace(solver, time_limit_s=left)
 
-    def next_games_due(self) -> float | None:
-        """When the games of the next step are due, as far as it is known now: GAMES_SHARE of a
-        deadline after the observation expected next (moved when it comes)."""
+    def next_estimate_due(self) -> float | None:
+        """When the estimator's games of the next step fail, as far as it is known now: the
+        estimator's window after the observation expected next (moved when it comes)."""
         if self.deadline_s_now is None:
             return None
         now = time.monotonic()
         expected = now if self.interval is None else max(now, self.received + self.interval)
-        return expected + GAMES_SHARE * self.deadline_s_now
+        return expected + ESTIMATE_WINDOW * self.deadline_s_now

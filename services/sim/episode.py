@@ -17,6 +17,7 @@ from lucidgames.protocol.game import PARAM_NAMES
 
 from lucidgames.services.coordinator.core import CoordinatorCore, StepOutput
 from lucidgames.services.coordinator.service import serving
+from lucidgames.services.coordinator.state import DEADLINE_SHARE
 from lucidgames.services.dispatch.dispatcher import Dispatcher
 from lucidgames.services.dispatch.report import DispatchOptions
 from lucidgames.services.dispatch.pool import WorkerPool
@@ -41,8 +42,10 @@ class EpisodeConfig:
     worker_wait_s: float = 60.0
     world: str = PAPER_WORLD  # how the simulated drivers act (services.sim.simulator.WORLDS)
     scene_file: str | None = None  # a user's scene (services.scene.scene_file); the scenario, players: ignored
-    # [s] a control by then each step, from what has arrived (None: wait for every game, lock-step)
+    # [s] a control by then each step, from what has arrived (None: wait for every game, lock-step,
+    # or with realtime and follow_sensor a share of the observed period, as `coordinator` does)
     deadline_s: float | None = None
+    follow_sensor: bool = True
     secure: str | None = None  # a certificate directory (protocol.secure): TLS through a secured router
     # the next step's estimator games solved while the world moves on (services.coordinator.games);
     # None: with realtime only (in lock-step the next observation never waits for them)
@@ -50,6 +53,13 @@ class EpisodeConfig:
     # the world publishes an observation every knot of wall time, whether or not the control
     # came (a robot's sensor), instead of waiting for it (lock-step)
     realtime: bool = False
+
+    @property
+    def deadline(self) -> dict:
+        """The coordinator core's deadline options."""
+        if self.deadline_s is None and self.realtime and self.follow_sensor:
+            return {"deadline_s": None, "deadline_share": DEADLINE_SHARE}
+        return {"deadline_s": self.deadline_s}
 
     @property
     def solves_ahead(self) -> bool:
@@ -159,7 +169,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         reports.append(rep)  # from the step's thread and a pending batch's: a list's append is atomic
         return rep
 
-    core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, deadline_s=cfg.deadline_s,
+    core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, **cfg.deadline,
                            pipeline=cfg.solves_ahead, lead=cfg.realtime, **core_options)
     world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
     def stepped(out):

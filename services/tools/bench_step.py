@@ -8,6 +8,7 @@ waiting for each control."""
 from __future__ import annotations
 
 import uuid
+from collections import Counter
 
 import numpy as np
 
@@ -65,13 +66,21 @@ def _stats(eps, deadline_s: float | None, realtime: bool = False) -> dict:
            "failed_games": int(sum(ep.summary["failed"] for ep in eps))}
     if deadline_s is not None:
         out["deadline_met"] = float(np.mean(c <= deadline_s))
+    steps = [o for ep in eps for o in ep.outputs[1:]]
+    out["fallback_share"] = float(np.mean([bool(o.fallback) for o in steps]))
+    if realtime:  # a control before the next observation
+        out["period_met"] = float(np.mean(c <= eps[0].spec.dt))
+    # the estimator's steps by what their update was: done, "done late" (a batch that outran its
+    # step landed), deferred (its batch outran this step), skipped (why: "skipped: ...")
+    kinds = Counter(o.update.split(":")[0] for o in steps)
+    out["updates"] = dict(sorted(kinds.items()))
     return out
 
 
 def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds: int = 4,
                method: str = "lucidgames", scenario: str = "merging", progress_factory=None,
                deadline_s: float | None = None, fault: str = "none", realtime: bool = False,
-               pipeline: bool | None = None) -> dict:
+               pipeline: bool | None = None, follow_sensor: bool = True) -> dict:
     if fault not in FAULTS:
         raise ValueError(f"bench step: --fault one of {FAULTS}")
     if fault == "hang-worker" and workers < 2:
@@ -84,7 +93,8 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
             for seed in range(seeds):
                 cfg = EpisodeConfig(scenario=scenario, players=M, method=method, seed=seed, duration_s=duration_s,
                                     workers=workers, namespace=f"lucidbench{uuid.uuid4().hex[:8]}",
-                                    listen=(LISTEN,), deadline_s=deadline_s, realtime=realtime, pipeline=pipeline)
+                                    listen=(LISTEN,), deadline_s=deadline_s, realtime=realtime, pipeline=pipeline,
+                                    follow_sensor=follow_sensor)
                 eps.append(_episode(cfg, run, progress_factory))
             entry = {"players": M, "workers": workers, "scenario": scenario, "method": method, "fault": run,
                      "deadline_s": deadline_s, "realtime": realtime, "pipeline": cfg.solves_ahead,

@@ -92,6 +92,8 @@ time.sleep(2.0)
 with lock:
     got = {k: controls[k][0] - sent[k] for k in sent if k in controls}
     fallbacks = sorted({r.get("fallback", "").split(":")[0] for r in reports.values() if r.get("fallback")})
+    import collections, re
+    why = collections.Counter(re.sub(r"[0-9.]+ s", "T s", r["fallback"]) for r in reports.values() if r.get("fallback"))
     unnamed = [k for k, r in reports.items() if r.get("plan_status") != "solved" and not r.get("fallback")]
 lat = sorted(got.values())
 print(json.dumps({"steps": step, "controls": len(got), "reports": len(reports), "errors": len(errors),
@@ -99,7 +101,7 @@ print(json.dumps({"steps": step, "controls": len(got), "reports": len(reports), 
                   "p50_ms": 1e3 * lat[len(lat) // 2] if lat else None,
                   "p99_ms": 1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
                   "fallback_steps": sum(1 for r in reports.values() if r.get("fallback")),
-                  "fallbacks": fallbacks, "unnamed": unnamed, "missing": [k for k in sent if k not in controls][:30]}))
+                  "fallbacks": fallbacks, "why": why.most_common(6), "unnamed": unnamed, "missing": [k for k in sent if k not in controls][:30]}))
 s.close()
 '''
 

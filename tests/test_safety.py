@@ -206,6 +206,9 @@ def test_a_deadline_that_follows_the_sensor_is_a_share_of_the_observed_period():
     t0 = time.monotonic() - 10.0
     clock.start(t0)
     assert clock.deadline_s_now is None and clock.games_due is None  # no period observed yet
+    first = StepClock(None, 0.85, first_period_s=0.15)
+    first.start(t0)
+    assert abs(first.deadline_s_now - 0.85 * 0.15) < 1e-9  # the period assumed until one is observed
     for k in range(1, 8):
         clock.start(t0 + 0.1 * k)
     assert abs(clock.deadline_s_now - 0.085) < 1e-9  # 0.85 of a 0.1 s sensor's period
@@ -240,3 +243,32 @@ def test_with_lead_a_plan_starts_where_the_robot_will_be_when_its_control_arrive
     assert np.linalg.norm(out2.plan[0, :2] - np.asarray(obs.x)[0, :2]) > 0.0
     plain = CoordinatorCore(sc.spec, sc.theta[0], "prior", solve_in_process, theta_true=sc.theta)
     np.testing.assert_array_equal(plain.step(Observation("demo", 0, 0.0, sc.x0)).plan[0], sc.x0[0])
+
+
+@pytest.mark.parametrize("period", [0.05, 0.1, 0.15, 0.2])
+def test_the_minimal_risk_manoeuvre_turns_back_before_the_edge_held_over_a_sensors_period(period):
+    """From a lane change toward the edge, taken over by the manoeuvre, its control recomputed
+    every period and applied one period late (integrated at 5 ms): the robot's disk stays on
+    the road from every state from which a turn at the yaw-rate bound, begun one period late,
+    straightens it short of the edge (the others cannot be saved by any law)."""
+    spec = make_scenario("overtaking", 2, 0).spec
+    r, w_max = spec.radii[0], spec.bounds.yaw_rate_max
+    checked = 0
+    for v in (12.0, 20.0, 28.0, 36.0):
+        for heading in (-0.02, -0.06, -0.1, -0.14):
+            for room in (0.5, 1.0, 2.0, 3.0):  # [m] from the disk's edge to the road's edge
+                lat = v * abs(heading)  # [m/s] toward the edge
+                if lat * 2 * period + v * heading ** 2 / (2 * w_max) > 0.8 * room:
+                    continue  # beyond what any law held over the period could save
+                checked += 1
+                s = np.array([0.0, r + room, heading, v])
+                u, low_y = np.zeros(2), np.inf
+                for k in range(int(round(4.0 / period))):
+                    nxt = minimal_risk(spec, np.array([s, [500.0, 9.0, 0.0, v]]))[0]  # seen now, applied a period on
+                    for _ in range(int(round(period / 0.005))):
+                        s = dynamics.step(s, u, 0.005)
+                        low_y = min(low_y, s[1])
+                    u = nxt
+                assert low_y - r >= -0.05, (v, heading, room, low_y - r)
+                assert s[3] < v and (abs(s[2]) < 0.03 or s[3] < 2.0), (v, heading, room, s)  # braking, straight or stopping
+    assert checked >= 20

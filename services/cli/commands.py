@@ -101,7 +101,9 @@ def cmd_worker(a) -> int:
         from lucidgames.protocol.secure import check_cert_dir
 
         check_cert_dir(a.secure, "worker")  # here, not in each process
-    pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False, secure=a.secure)
+    if a.nice < 0:
+        raise SystemExit("--nice must be >= 0: a worker may only lower its priority")
+    pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False, secure=a.secure, nice=a.nice)
     try:
         stop.wait(1.0)
         dead = [(pid, p.returncode) for pid, p in zip(pool.pids, pool.procs) if p.poll() is not None]

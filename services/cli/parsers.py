@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from lucidgames.services.dispatch.pool import WORKER_NICE
 from lucidgames.services.scene.scenarios import SCENARIOS
 
 from .commands import (_players_list, cmd_bench, cmd_belief, cmd_certs, cmd_coordinator, cmd_evaluate, cmd_fuzz,
@@ -50,6 +51,9 @@ def _service_parsers(sub) -> None:
     w = sub.add_parser("worker", help="start K stateless GNEP worker processes")
     w.add_argument("--count", type=int, default=0, help="worker processes (default: one per core)")
     w.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    w.add_argument("--nice", type=int, default=WORKER_NICE,
+                   help="run this much below normal CPU priority, so that a coordinator on the same machine "
+                        "plans first (default %(default)s; 0: normal priority)")
     add_connection_args(w)
     w.set_defaults(func=cmd_worker)
 

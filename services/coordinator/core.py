@@ -92,7 +92,8 @@ class CoordinatorCore:
         self.theta_true = None if theta_true is None else np.asarray(theta_true, float)
         self.stuck_steps, self.reselect_steps, self.initial = stuck_steps, reselect_steps, initial
         self.games = Games(spec, solve_batch)
-        self.clock = StepClock(deadline_s, deadline_share)
+        # a sensor is taken to come at the knots' period until two observations tell its own
+        self.clock = StepClock(deadline_s, deadline_share, spec.dt)
         self.belief = self.est.space.prior()
         self.warm = WarmStarts()
         self.last: LastObservation | None = None

@@ -17,7 +17,7 @@ GAMES_SHARE = 0.8
 PLAN_SHARE = 0.95
 # the plan waits for the estimator's games solved ahead (their central game, the robust plan's
 # update) until this share, leaving the rest for its own solve
-WAIT_SHARE = 0.4
+WAIT_SHARE = 0.15
 # the estimator's games of a step may take this many of its deadlines from its observation: past
 # its own deadline the step ends without them, and their update lands at a later step
 # (CoordinatorCore: thinned updates); past this window they are failed games
@@ -65,14 +65,16 @@ class StepClock:
     """A step's time: when its observation came, when its games must be in and its local plan
     solves end (time.monotonic() [s]; None without a deadline), and the pace of observations."""
 
-    def __init__(self, deadline_s: float | None, deadline_share: float | None = None):
+    def __init__(self, deadline_s: float | None, deadline_share: float | None = None,
+                 first_period_s: float | None = None):
         if deadline_s is not None and not (np.isfinite(deadline_s) and deadline_s > 0):
             raise ValueError(f"deadline_s: need a positive time [s] or None, got {deadline_s!r}")
         if deadline_share is not None and not 0.0 < deadline_share <= 1.0:
             raise ValueError(f"deadline_share: need a share of the period in (0, 1] or None, got {deadline_share!r}")
-        # a fixed deadline, or (deadline_s None) deadline_share of the observed period, none
-        # before a period is observed; this step's is `deadline_s_now`
-        self.deadline_s, self.deadline_share = deadline_s, deadline_share
+        # a fixed deadline, or (deadline_s None) deadline_share of the observed period, of
+        # first_period_s before one is observed (None: no deadline until then); this step's is
+        # `deadline_s_now`
+        self.deadline_s, self.deadline_share, self.first_period_s = deadline_s, deadline_share, first_period_s
         self.deadline_s_now: float | None = deadline_s
         self._intervals: list[float] = []
         self.received: float | None = None  # when this step's observation arrived
@@ -93,8 +95,9 @@ class StepClock:
             self._intervals = (self._intervals + [self.interval])[-PERIOD_WINDOW:]
         self.received = received
         d = self.deadline_s
-        if d is None and self.deadline_share is not None and self._intervals:
-            d = float(np.clip(self.deadline_share * float(np.median(self._intervals)), *DEADLINE_RANGE_S))
+        period = float(np.median(self._intervals)) if self._intervals else self.first_period_s
+        if d is None and self.deadline_share is not None and period is not None:
+            d = float(np.clip(self.deadline_share * period, *DEADLINE_RANGE_S))
         self.deadline_s_now = d
         self.games_due = None if d is None else received + GAMES_SHARE * d
         self.plan_due = None if d is None else received + PLAN_SHARE * d

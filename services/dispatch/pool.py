@@ -9,9 +9,15 @@ import sys
 import time
 
 
+# how much lower than the process that starts them workers run: where they share cores with a
+# coordinator, its control comes first and the estimator's games take what is left
+WORKER_NICE = 5
+
+
 def worker_command(namespace: str, connect: list[str], listen: list[str], config: str | None,
-                   secure: str | None = None) -> list[str]:
-    cmd = [sys.executable, "-m", "lucidgames.workers", "--namespace", namespace, "--exit-with-parent"]
+                   secure: str | None = None, nice: int = WORKER_NICE) -> list[str]:
+    cmd = [sys.executable, "-m", "lucidgames.workers", "--namespace", namespace, "--exit-with-parent",
+           "--nice", str(nice)]
     for ep in connect:
         cmd += ["--connect", ep]
     for ep in listen:
@@ -43,7 +49,7 @@ class WorkerPool:
 
     def __init__(self, count: int, namespace: str, connect: list[str] | None = None,
                  listen: list[str] | None = None, config: str | None = None, quiet: bool = True,
-                 secure: str | None = None):
+                 secure: str | None = None, nice: int = WORKER_NICE):
         env = dict(os.environ)
         # one solver thread per process: the pool, not BLAS, spreads work over cores
         env.setdefault("OMP_NUM_THREADS", "1")
@@ -51,7 +57,8 @@ class WorkerPool:
         env.setdefault("MKL_NUM_THREADS", "1")
         out = subprocess.DEVNULL if quiet else None
         self.listen = [endpoints_for(listen or [], i) for i in range(count)]
-        self.procs = [subprocess.Popen(worker_command(namespace, connect or [], self.listen[i], config, secure), env=env,
+        self.procs = [subprocess.Popen(worker_command(namespace, connect or [], self.listen[i], config, secure, nice),
+                                       env=env,
                                        stdout=out, stderr=None) for i in range(count)]
 
     @property

@@ -8,7 +8,11 @@ that did not converge is never checked, let alone followed.
 
 The minimal-risk manoeuvre brakes in the lane: heading back along the road toward the centre of
 the lane it is in (back onto the road if it is off it), braking at `BRAKE_DECEL`, or as hard as
-the bounds allow when a vehicle ahead in the lane is nearer than the stopping distance.
+the bounds allow when a vehicle ahead in the lane is nearer than the stopping distance. Its
+heading follows a braking curve toward that centre: at most the heading from which a turn at
+`TURN_SHARE` of the yaw-rate bound straightens the car exactly at the centre, so a car that
+comes in steeper is turned at the bound and still stops turning short of the edge where the
+bound allows it.
 """
 
 from __future__ import annotations
@@ -26,8 +30,10 @@ DYNAMICS_TOL_M = 0.05  # [m] a plan's positions against the rollout of its contr
 START_TOL = 1e-6  # [m, rad, m/s] its first state against the measured one
 BOUND_TOL = 1e-6  # on the controls' and speeds' bounds
 ROAD_TOL_M = 0.05  # [m] the robot's disk past a road edge
-HEADING_GAIN = 1.5  # [1/s] yaw rate per radian of heading off the road's direction
-LATERAL_GAIN = 0.1  # [rad/m] heading per metre back toward the road
+HEADING_MAX = 0.2  # [rad] the steepest heading back toward the lane's centre
+TURN_SHARE = 0.5  # of the yaw-rate bound: the braking curve's turn, the rest for catching up
+# [-] yaw rate per radian off the curve, per 1/dt: below 1 when held over a knot (no ringing)
+HEADING_GAIN_DT = 0.5
 
 
 @dataclass(frozen=True)
@@ -125,10 +131,14 @@ def _braking_in_lane(spec: GameSpec, s: np.ndarray, decel: float) -> np.ndarray:
         target_y = float(road.y_base + (lane + 0.5) * road.lane_width)
     if low + r <= road.y_max - r:
         target_y = float(np.clip(target_y, low + r, road.y_max - r))
-    heading = float(np.clip(LATERAL_GAIN * (target_y - s[1]), -0.2, 0.2))
-    yaw = float(np.clip(HEADING_GAIN * (heading - np.arctan2(np.sin(s[2]), np.cos(s[2]))),
-                        -b.yaw_rate_max, b.yaw_rate_max))
     v = max(float(s[3]), 0.0)
+    e = target_y - float(s[1])
+    # a heading h straightens at turn rate w over v h^2 / (2 w) of lateral travel; near the
+    # centre a linear law a quarter as fast as the heading's own loop, which it then settles on
+    gain, vm = HEADING_GAIN_DT / spec.dt, max(v, 1.0)
+    heading = float(np.sign(e) * min(HEADING_MAX, np.sqrt(2.0 * TURN_SHARE * b.yaw_rate_max * abs(e) / vm),
+                                     gain / (4.0 * vm) * abs(e)))
+    yaw = float(np.clip(gain * (heading - np.arctan2(np.sin(s[2]), np.cos(s[2]))), -b.yaw_rate_max, b.yaw_rate_max))
     return np.array([yaw if v > 0.0 else 0.0, max(-min(decel, v / spec.dt), b.accel_min)])
 
 

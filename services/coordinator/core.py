@@ -56,6 +56,10 @@ PLAN_FRESH_S = 0.6
 # others' constant-velocity predictions (0: never): two cars side by side where the road
 # narrows, each yielding to the other in its own game, otherwise brake side by side
 STUCK_STEPS = 2
+# [m] added to the robot's radius in the games it plans by, on a sensor's clock (`lead`): it
+# applies each control a latency late and holds it over its own period, so it runs a little
+# beside its plan; the check and the estimator's games keep the true radius
+EXECUTION_MARGIN_M = 0.3
 # from the first observation x (M, 4) and the parameter space: the robot's objective (3,) and
 # the prior belief (a scene file's, which may take both from what it first sees)
 Initial = Callable[[np.ndarray, object], tuple[np.ndarray, Belief]]
@@ -86,6 +90,8 @@ class CoordinatorCore:
                           reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline,
                           deadline_share=deadline_share, lead=lead)
         self.spec, self.method, self.solver = spec, method, solver
+        self.plan_spec = (replace(spec, radii=(spec.radii[0] + EXECUTION_MARGIN_M, *spec.radii[1:])) if lead
+                          else spec)
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
         self.est = Estimator(spec, self.robot_theta, estimator, solver)
@@ -254,7 +260,7 @@ class CoordinatorCore:
         n = self.steps_planned
         reselect = (bool(self.reselect_steps) and self.warm.plan is not None and 0 < n <= RESELECT_UNTIL
                     and n % self.reselect_steps == 0)
-        return StepContext(spec=self.spec, x=x, x_plan=x_plan, step=step, t=t, gap=gap, prev_x=self.prev_x, belief=self.belief,
+        return StepContext(spec=self.plan_spec, x=x, x_plan=x_plan, step=step, t=t, gap=gap, prev_x=self.prev_x, belief=self.belief,
                            warm=self.warm, plan_theta=self.plan_theta(), robot_theta=self.robot_theta,
                            solver=self.solver, reselect=reselect, ahead=ahead, estimator=self.est,
                            games=self.games, clock=self.clock, rest=rest, seen=self.seen)
@@ -296,7 +302,7 @@ class CoordinatorCore:
         # past the plan deadline there is no time for another solve
         if (self.stuck_steps and self.unsolved >= self.stuck_steps and self.method != "constant-velocity"
                 and not self.clock.out_of_time()):
-            stuck, _ = plan_constant_velocity(self.spec, x, self.robot_theta, None,
+            stuck, _ = plan_constant_velocity(self.plan_spec, x, self.robot_theta, None,
                                               self.clock.local_options(self.solver))
             stuck = stuck if stuck.solved and check_plan(self.spec, x, stuck.X, stuck.U) is None else None
         if stuck is not None:

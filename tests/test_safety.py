@@ -13,7 +13,7 @@ from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.coordinator.checks import MAX_AHEAD_S
 from lucidgames.services.coordinator.core import PLAN_FRESH_S, CoordinatorCore
 from lucidgames.services.dispatch.report import BatchReport
-from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk
+from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk
 from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.services.sim.simulator import World
 from lucidgames.workers import dynamics
@@ -180,6 +180,29 @@ def test_without_a_new_plan_the_newest_checked_one_is_read_at_the_observation_ti
             assert plan.control_over(t, 0.1) is not None
         else:
             assert o.fallback.startswith("minimal-risk") and o.u[1] < 0
+
+
+def test_a_plan_mid_swerve_is_finished_past_its_freshness_while_braking_would_leave_the_road():
+    """A checked plan read 0.75 s on (past PLAN_FRESH_S) while the robot heads steeply at the
+    edge, so that braking from there would take it off the road: the plan keeps steering (its
+    counter-steer); from the same age with the robot straight in its lane, the robot brakes."""
+    spec = make_scenario("overtaking", 2, 0).spec
+    N = spec.n_knots
+    U = np.zeros((N - 1, 2))
+    U[:5, 0], U[5:10, 0] = -0.3, 0.3  # toward the right edge and back
+    X = dynamics.rollout(np.array([[0.0, 5.4, 0.0, 25.0]]), U[None], spec.dt)[0]
+    core = CoordinatorCore(spec, np.array([25.0, 5.4, 1.0]), "constant-velocity", solve_in_process)
+    core.steering = TimedPlan(0.0, X, U, spec.dt)
+    t = 5 * spec.dt
+    other = [300.0, 9.0, 0.0, 25.0]
+    steep = np.array([[X[5, 0], 2.4, -0.27, 25.0], other])  # 1.3 m inside the edge at 6.7 m/s toward it
+    assert leaves_road(spec, minimal_risk(spec, steep)[1])
+    u, _, why = core.interim_for(steep, t)
+    assert why.startswith("previous plan") and "finishing its manoeuvre" in why
+    np.testing.assert_allclose(u, core.steering.control_over(t, spec.dt))
+    u, _, why = core.interim_for(np.array([[X[5, 0], 5.4, 0.0, 25.0], other]), t)
+    assert why.startswith("minimal-risk")
+    assert core.interim_for(steep, (N - 1) * spec.dt + 0.01)[2].startswith("minimal-risk")  # never past its horizon
 
 
 def test_an_observation_far_ahead_is_refused_and_the_next_real_one_is_taken():

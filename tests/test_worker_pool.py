@@ -608,3 +608,24 @@ def test_a_deadline_moved_while_its_batch_runs_ends_the_batch_then():
             else:
                 assert rep.late == 0 and all(r.solved for r in rep.results.values())
             time.sleep(1.5)  # the moved batch's games end on the worker before the next batch
+
+
+def test_workers_run_below_the_priority_of_the_process_that_starts_them():
+    """A pool's workers lower their own CPU priority (WORKER_NICE by default, or as asked), so a
+    coordinator on the same cores plans first; they still answer."""
+    from lucidgames.services.dispatch.pool import WORKER_NICE, WorkerPool
+
+    ns, ep = unique_namespace(), free_endpoint()
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    with host_session(ep) as s, workers(1, ns, ep) as pool, Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)  # the worker is up, past its os.nice
+        assert os.getpriority(os.PRIO_PROCESS, pool.pids[0]) == min(19, own + WORKER_NICE)
+        sc = make_scenario("merging", 2, 0)
+        rep = d.solve([GameJob("g", GameProblem(sc.spec, sc.x0, sc.theta))])
+        assert rep.results["g"].solved
+    plain = WorkerPool(1, ns, connect=[ep], nice=0)
+    try:
+        time.sleep(1.0)
+        assert os.getpriority(os.PRIO_PROCESS, plain.pids[0]) == own
+    finally:
+        plain.stop()

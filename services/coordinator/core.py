@@ -22,7 +22,7 @@ from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
 from lucidgames.services.planning.planner import plan_constant_velocity
-from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk
+from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
@@ -342,12 +342,19 @@ class CoordinatorCore:
         """The newest checked plan, read at time t, while it is fresh; else the minimal-risk
         manoeuvre. Never a plan past its horizon or its freshness."""
         p = self.steering
-        u = None if p is None or t - p.t0 > PLAN_FRESH_S + 1e-9 else p.control_over(t, hold)
+        u = None if p is None else p.control_over(t, hold)
+        braking = minimal_risk(self.spec, x)
+        finishing = ""
+        if u is not None and t - p.t0 > PLAN_FRESH_S + 1e-9:
+            # past its freshness a plan mid-manoeuvre (a swerve) is finished while braking from
+            # here would take the robot off the road, never past its horizon
+            u = u if leaves_road(self.spec, braking[1]) else None
+            finishing = " (finishing its manoeuvre: braking now would leave the road)"
         if u is not None:
             k = int(np.floor((t - p.t0) / p.dt + 1e-9))
             rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on
-            return u, rest, False, f"previous plan, {t - p.t0:.2f} s old: {why}"
-        u, X = minimal_risk(self.spec, x)
+            return u, rest, False, f"previous plan, {t - p.t0:.2f} s old{finishing}: {why}"
+        u, X = braking
         return u, X, False, f"minimal-risk: {why}" + ("" if p is None else f"; no checked plan since {t - p.t0:.2f} s")
 
     def _solve_next_ahead(self, x: np.ndarray, step: int) -> None:

@@ -90,18 +90,30 @@ def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray) -> s
     if np.any(robot[:, 3] < -BOUND_TOL) or np.any(robot[:, 3] > b.speed_max + BOUND_TOL):
         return "speeds past the bounds"
     r = spec.radii[0]
-    low, _ = spec.road.lower(robot[:, 0])
-    off = np.maximum(low - (robot[:, 1] - r), robot[:, 1] + r - spec.road.y_max)  # (N,) [m] past an edge
-    # a robot measured past an edge (a lane that closes under it) may take the game's recovery
-    # knots to come back, but never go further off than it starts
-    if np.max(off) > max(ROAD_TOL_M, off[0] + ROAD_TOL_M):
-        return f"the robot {float(np.max(off)):.2f} m off the road"
+    if leaves_road(spec, robot):
+        return f"the robot {float(np.max(past_edge(spec, robot))):.2f} m off the road"
     if M > 1:
         radii = np.asarray(spec.radii[1:], float)[:, None]
         d = np.linalg.norm(rolled[1:, :, :2] - robot[None, :, :2], axis=-1) - r - radii
         if np.min(d) < -ROAD_TOL_M:
             return f"the robot {-float(np.min(d)):.2f} m into a vehicle's predicted disk"
     return None
+
+
+def past_edge(spec: GameSpec, robot: np.ndarray) -> np.ndarray:
+    """(N,) [m] how far the robot's disk is past a road edge in each of its states (N, 4)
+    (negative: inside the road by that much)."""
+    r = spec.radii[0]
+    low, _ = spec.road.lower(robot[:, 0])
+    return np.maximum(low - (robot[:, 1] - r), robot[:, 1] + r - spec.road.y_max)
+
+
+def leaves_road(spec: GameSpec, robot: np.ndarray) -> bool:
+    """Whether the robot's states (N, 4) take its disk off the road: a robot measured past an
+    edge (a lane that closes under it) may take the game's recovery knots to come back, but
+    never go further off than it starts."""
+    off = past_edge(spec, robot)
+    return bool(np.max(off) > max(ROAD_TOL_M, off[0] + ROAD_TOL_M))
 
 
 def minimal_risk(spec: GameSpec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

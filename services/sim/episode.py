@@ -258,12 +258,26 @@ def _finish(ep: Episode, reports, missed: int) -> None:
         "step_mean_ms": 1e3 * float(np.mean(st)) if st else None,
         "step_std_ms": 1e3 * float(np.std(st)) if st else None,
         "progress_m": float(ep.truth[-1]["x"][0, 0] - ep.truth[0]["x"][0, 0]) if ep.truth else 0.0,
+        "off_road_m": _off_road(spec, ep.truth),
+        # the estimator's updates: landed steps late (a batch slower than the sensor), and skipped
+        "updates_late": int(sum(o.update.startswith("done late") for o in ep.outputs)),
+        "updates_skipped": int(sum(o.update.startswith(("skipped", "deferred")) for o in ep.outputs)),
     }
     if ep.outputs and ep.outputs[0].belief is not None:
         first, last = ep.outputs[0].belief.mean, ep.outputs[-1].belief.mean
         tt = ep.theta_true[1:].ravel()
         ep.summary["initial_rel_error"] = relative_errors(first, tt, spec.road.lane_width)
         ep.summary["final_rel_error"] = relative_errors(last, tt, spec.road.lane_width)
+
+
+def _off_road(spec, truth: list[dict]) -> float | None:
+    """[m] how far the robot's disk came past a road edge at its worst (negative: how near it came)."""
+    if not truth:
+        return None
+    robot = np.array([r["x"][0] for r in truth])
+    low, _ = spec.road.lower(robot[:, 0])
+    r = spec.radii[0]
+    return float(np.max(np.maximum(low - (robot[:, 1] - r), robot[:, 1] + r - spec.road.y_max)))
 
 
 def relative_errors(mean: np.ndarray, true: np.ndarray, lane_width: float) -> dict:

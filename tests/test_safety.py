@@ -295,3 +295,25 @@ def test_the_minimal_risk_manoeuvre_turns_back_before_the_edge_held_over_a_senso
                 assert low_y - r >= -0.05, (v, heading, room, low_y - r)
                 assert s[3] < v and (abs(s[2]) < 0.03 or s[3] < 2.0), (v, heading, room, s)  # braking, straight or stopping
     assert checked >= 20
+
+
+def test_the_minimal_risk_manoeuvre_brakes_hard_for_a_lane_that_closes_and_moves_over_if_it_must():
+    """A robot at 20 m/s in a right lane that starts closing 30 m ahead (a 20 m taper) would not
+    stop short of it at 3 m/s^2: it brakes as hard as the bounds allow, its disk on the road the
+    whole way; with the taper starting 15 m ahead even that is too late, and it moves over too."""
+    from lucidgames.services.scene.scene_file import parse_scene
+
+    def spec_closing_at(x_start):
+        return parse_scene({"road": {"lanes": 2, "lane_width": 3.5, "closures": [
+            {"lane": 0, "x_start": x_start, "x_end": 200.0, "taper": 20.0}]}}).spec(2)
+
+    x = np.array([[0.0, 1.75, 0.0, 20.0], [300.0, 5.25, 0.0, 20.0]])
+    spec = spec_closing_at(50.0)
+    u, X = minimal_risk(spec, x)
+    assert u[1] == spec.bounds.accel_min and not leaves_road(spec, X)
+    near = spec_closing_at(35.0)
+    u, X = minimal_risk(near, x)
+    assert u[1] == near.bounds.accel_min and u[0] > 0 and X[-1, 1] > 1.75 + 0.5
+    far = np.array([[-400.0, 1.75, 0.0, 20.0], [300.0, 5.25, 0.0, 20.0]])  # the closure far beyond its stop
+    u, X = minimal_risk(spec, far)
+    assert u[1] == -3.0 and abs(u[0]) < 1e-9 and np.allclose(X[:, 1], 1.75)

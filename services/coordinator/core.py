@@ -59,7 +59,7 @@ STUCK_STEPS = 2
 # [m] added to the robot's radius in the games it plans by, on a sensor's clock (`lead`): it
 # applies each control a latency late and holds it over its own period, so it runs a little
 # beside its plan; the check and the estimator's games keep the true radius
-EXECUTION_MARGIN_M = 0.3
+EXECUTION_MARGIN_M = 0.5
 # from the first observation x (M, 4) and the parameter space: the robot's objective (3,) and
 # the prior belief (a scene file's, which may take both from what it first sees)
 Initial = Callable[[np.ndarray, object], tuple[np.ndarray, Belief]]
@@ -343,18 +343,19 @@ class CoordinatorCore:
         manoeuvre. Never a plan past its horizon or its freshness."""
         p = self.steering
         u = None if p is None else p.control_over(t, hold)
-        braking = minimal_risk(self.spec, x)
+        braking = None
         finishing = ""
         if u is not None and t - p.t0 > PLAN_FRESH_S + 1e-9:
             # past its freshness a plan mid-manoeuvre (a swerve) is finished while braking from
             # here would take the robot off the road, never past its horizon
+            braking = minimal_risk(self.spec, x)
             u = u if leaves_road(self.spec, braking[1]) else None
             finishing = " (finishing its manoeuvre: braking now would leave the road)"
         if u is not None:
             k = int(np.floor((t - p.t0) / p.dt + 1e-9))
             rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on
             return u, rest, False, f"previous plan, {t - p.t0:.2f} s old{finishing}: {why}"
-        u, X = braking
+        u, X = braking or minimal_risk(self.spec, x)
         return u, X, False, f"minimal-risk: {why}" + ("" if p is None else f"; no checked plan since {t - p.t0:.2f} s")
 
     def _solve_next_ahead(self, x: np.ndarray, step: int) -> None:

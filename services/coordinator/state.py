@@ -12,9 +12,10 @@ from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.dispatch.report import MIN_BUDGET_S
 
 # of a step's deadline: the games must be in by GAMES_SHARE of it, the local plan solves end by
-# PLAN_SHARE; the rest is for publishing
+# PLAN_SHARE; the rest is for the fallback, the check and publishing, and for an SQP iteration
+# that overruns its budget on a busy machine
 GAMES_SHARE = 0.8
-PLAN_SHARE = 0.95
+PLAN_SHARE = 0.75
 # the plan waits for the estimator's games solved ahead (their central game, the robust plan's
 # update) until this share, leaving the rest for its own solve
 WAIT_SHARE = 0.15

@@ -7,8 +7,9 @@ the road and clear of every other vehicle's predicted disk. Only a solved answer
 that did not converge is never checked, let alone followed.
 
 The minimal-risk manoeuvre brakes in the lane: heading back along the road toward the centre of
-the lane it is in (back onto the road if it is off it), braking at `BRAKE_DECEL`, or as hard as
-the bounds allow when a vehicle ahead in the lane is nearer than the stopping distance. Its
+the lane it is in (back onto the road if it is off it, over to the next lane up if its own
+closes before the robot could stop), braking at `BRAKE_DECEL`, or as hard as the bounds allow
+when a vehicle ahead in the lane or the lane's end is nearer than the stopping distance. Its
 heading follows a braking curve toward that centre: at most the heading from which a turn at
 `TURN_SHARE` of the yaw-rate bound straightens the car exactly at the centre, so a car that
 comes in steeper is turned at the bound and still stops turning short of the edge where the
@@ -120,7 +121,8 @@ def minimal_risk(spec: GameSpec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """The robot's control (2,) now and the states (N, 4) of the minimal-risk manoeuvre from the
     joint state x (M, 4): brake in the lane (see the module's docstring), the same law applied
     at every knot."""
-    decel = -spec.bounds.accel_min if _car_ahead_too_near(spec, x, BRAKE_DECEL) else BRAKE_DECEL
+    hard = _car_ahead_too_near(spec, x, BRAKE_DECEL) or _road_narrows_ahead(spec, x[0], BRAKE_DECEL)
+    decel = -spec.bounds.accel_min if hard else BRAKE_DECEL
     X = np.empty((spec.n_knots, 4))
     X[0] = x[0]
     u0 = None
@@ -135,7 +137,7 @@ def _braking_in_lane(spec: GameSpec, s: np.ndarray, decel: float) -> np.ndarray:
     """The control (2,) from the robot's state s (4,): heading back along the road toward its
     lane's centre (onto the road if past an edge), braking at decel [m/s^2] to a stop, not past it."""
     b, r, road = spec.bounds, spec.radii[0], spec.road
-    low = float(road.lower(np.array([s[0]]))[0][0])
+    low = _lowest_edge_ahead(spec, s, decel)  # a lane that closes before the robot stops is left
     target_y = float(s[1])
     if road.lane_width:
         # the centre of the lane the robot is in (of the lanes above the base, on the road here)
@@ -152,6 +154,20 @@ def _braking_in_lane(spec: GameSpec, s: np.ndarray, decel: float) -> np.ndarray:
                                      gain / (4.0 * vm) * abs(e)))
     yaw = float(np.clip(gain * (heading - np.arctan2(np.sin(s[2]), np.cos(s[2]))), -b.yaw_rate_max, b.yaw_rate_max))
     return np.array([yaw if v > 0.0 else 0.0, max(-min(decel, v / spec.dt), b.accel_min)])
+
+
+def _lowest_edge_ahead(spec: GameSpec, s: np.ndarray, decel: float) -> float:
+    """[m] the highest the road's lower edge comes from the robot's state s (4,) to where it
+    stops braking at decel [m/s^2] (a radius on)."""
+    v = max(float(s[3]), 0.0)
+    xs = float(s[0]) + np.linspace(0.0, v * v / (2.0 * decel) + spec.radii[0], 16)
+    return float(np.max(spec.road.lower(xs)[0]))
+
+
+def _road_narrows_ahead(spec: GameSpec, s: np.ndarray, decel: float) -> bool:
+    """Whether the road's lower edge comes up under the robot's disk before it stops braking at
+    decel [m/s^2]: a lane closing ahead, the bound's braking then buys the most room."""
+    return _lowest_edge_ahead(spec, s, decel) > float(s[1]) - spec.radii[0] + ROAD_TOL_M
 
 
 def _car_ahead_too_near(spec: GameSpec, x: np.ndarray, decel: float) -> bool:

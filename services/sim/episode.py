@@ -180,7 +180,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
     sim = run_lockstep(session, ns, cfg.scene, core, world, steps, stepped, progress_factory,
                        world_session=infra.world_session, period_s=spec.dt if cfg.realtime else None)
     ep.truth = sim.truth
-    _finish(ep, reports, sim.missed_controls)
+    _finish(ep, reports, sim.missed_controls, sim.braked)
     return ep
 
 
@@ -213,7 +213,7 @@ def episode_scenario(scenario: str, players: int, seed: int, scene_file: str | N
     return sample_scene(scene, seed), {"estimator": scene.estimator, "initial": scene.initial}
 
 
-def _finish(ep: Episode, reports, missed: int) -> None:
+def _finish(ep: Episode, reports, missed: int, braked: int = 0) -> None:
     spec, cfg = ep.spec, ep.config
     errs = prediction_errors(ep.outputs, ep.truth, spec.n_knots)
     truth_by_step = {r["step"]: r for r in ep.truth}
@@ -248,6 +248,7 @@ def _finish(ep: Episode, reports, missed: int) -> None:
         "stuck_fallbacks": int(sum(o.stuck_fallback for o in ep.outputs)),
         "plan_reselections": int(sum(o.reselected for o in ep.outputs)),
         "missed_controls": missed,
+        "robot_braked": braked,  # missed controls the robot answered by braking (no fresh plan)
         "rejected_answers": int(sum(getattr(r, "rejected", 0) for r in reports)),  # failed their check
         "late_games": int(sum(o.late for o in ep.outputs)),  # missed a step's deadline
         # steps in which the robot overlaps an agent (what the robot's method answers for),

@@ -25,6 +25,7 @@ from lucidgames.protocol.solution import SolverOptions
 from lucidgames.workers.solver import solve_game
 
 from lucidgames.services.scene.scenarios import Scenario
+from lucidgames.services.sim.late_control import late_control
 
 
 # The paper's world: "the other vehicles are modeled as ideal agents solving the dynamic game
@@ -142,6 +143,7 @@ class SimulatorService:
         self._sub_err = session.declare_subscriber(keys.coordinator_error(namespace, scene),
                                                    direct_callback(lambda s: self._refused.put(s.payload.to_bytes())))
         self.missed_controls = 0
+        self.braked = 0  # missed controls the robot answered with the minimal-risk manoeuvre
         self.truth: list[dict] = []
 
     def _refused_step(self, step: int) -> bool:
@@ -170,8 +172,9 @@ class SimulatorService:
     def run(self, steps: int, progress=None, stop=None, period_s: float | None = None) -> None:
         """Lock-step: each observation waits for the control of the one before. With
         `period_s`, a sensor's clock: an observation every `period_s` of wall time, and a
-        control not in by the next one is missed (the last one is held)."""
-        last_u = np.zeros(2)
+        control not in by the next one is missed: the robot then reads on the newest control's
+        plan while it is fresh, and brakes in its lane after that (`late_control`)."""
+        last, last_t = None, None
         t0 = time.monotonic()
         for k in range(steps + 1):
             if period_s is not None:
@@ -187,10 +190,10 @@ class SimulatorService:
             c = self._wait_control(obs.step, None if period_s is None else t0 + (k + 1) * period_s)
             if c is None:
                 self.missed_controls += 1
-                u = last_u
+                u, braking = late_control(w.spec, last, last_t, w.t, w.x)
+                self.braked += braking
             else:
-                u = c.u
-            last_u = u
+                u, last, last_t = c.u, c, w.t
             w.advance(u)
             if progress is not None:
                 progress()

@@ -20,10 +20,14 @@ def test_a_late_control_reads_on_the_newest_plan_then_brakes():
     X = dynamics.rollout(np.array([[0.0, 5.4, 0.0, 25.0]]), U[None], spec.dt)[0]
     c = Control("demo", 7, U[0], X)
     x = np.array([X[0], [300.0, 9.0, 0.0, 25.0]])
-    for k in (1, 2, 3):  # the plan's own control of each knot, recovered from its states
-        u, braking = late_control(spec, c, 1.0, 1.0 + k * spec.dt, x)
+    for k in (1, 2, 3):  # on the plan: its own control of each knot, recovered from its states
+        u, braking = late_control(spec, c, 1.0, 1.0 + k * spec.dt, np.array([X[k], x[1]]))
         np.testing.assert_allclose(u, U[k], atol=1e-9)
         assert not braking
+    # drifted 0.5 m to the right of it: turned back toward it
+    off = X[2] - [0.0, 0.5, 0.0, 0.0]
+    u, _ = late_control(spec, c, 1.0, 1.0 + 2 * spec.dt, np.array([off, x[1]]))
+    assert u[0] > U[2, 0] and abs(u[1] - U[2, 1]) < 1e-9
     u, braking = late_control(spec, c, 1.0, 1.0 + PLAN_FRESH_S + 0.01, x)  # stale
     assert braking and np.array_equal(u, minimal_risk(spec, x)[0]) and u[1] < 0
     u, braking = late_control(spec, None, None, 1.0, x)  # none ever came

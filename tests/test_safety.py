@@ -13,7 +13,7 @@ from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.coordinator.checks import MAX_AHEAD_S
 from lucidgames.services.coordinator.core import PLAN_FRESH_S, CoordinatorCore
 from lucidgames.services.dispatch.report import BatchReport
-from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk
+from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk, tracking_control
 from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.services.sim.simulator import World
 from lucidgames.workers import dynamics
@@ -176,7 +176,9 @@ def test_without_a_new_plan_the_newest_checked_one_is_read_at_the_observation_ti
             assert o.fallback.startswith("previous plan")
             # the plan's controls over the 0.1 s until the next observation
             # (the core's hold is the difference of two observation times: equal to round-off)
-            np.testing.assert_allclose(o.u, plan.control_over(t, 0.1), rtol=1e-12, atol=1e-12)
+            # and corrected toward the plan where the robot (here straight on) has left it
+            np.testing.assert_allclose(o.u, tracking_control(sc.spec, plan, t, 0.1, xk[0]), rtol=1e-12, atol=1e-12)
+            assert o.u[1] == plan.control_over(t, 0.1)[1]
             assert plan.control_over(t, 0.1) is not None
         else:
             assert o.fallback.startswith("minimal-risk") and o.u[1] < 0
@@ -199,7 +201,7 @@ def test_a_plan_mid_swerve_is_finished_past_its_freshness_while_braking_would_le
     assert leaves_road(spec, minimal_risk(spec, steep)[1])
     u, _, why = core.interim_for(steep, t)
     assert why.startswith("previous plan") and "finishing its manoeuvre" in why
-    np.testing.assert_allclose(u, core.steering.control_over(t, spec.dt))
+    np.testing.assert_allclose(u, tracking_control(spec, core.steering, t, spec.dt, steep[0]))
     u, _, why = core.interim_for(np.array([[X[5, 0], 5.4, 0.0, 25.0], other]), t)
     assert why.startswith("minimal-risk")
     assert core.interim_for(steep, (N - 1) * spec.dt + 0.01)[2].startswith("minimal-risk")  # never past its horizon

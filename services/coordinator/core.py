@@ -22,7 +22,7 @@ from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
 from lucidgames.services.planning.planner import plan_constant_velocity
-from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk
+from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk, tracking_control
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
@@ -342,7 +342,7 @@ class CoordinatorCore:
         """The newest checked plan, read at time t, while it is fresh; else the minimal-risk
         manoeuvre. Never a plan past its horizon or its freshness."""
         p = self.steering
-        u = None if p is None else p.control_over(t, hold)
+        u = None if p is None else tracking_control(self.spec, p, t, hold, x[0])
         braking = None
         finishing = ""
         if u is not None and t - p.t0 > PLAN_FRESH_S + 1e-9:

@@ -64,6 +64,25 @@ class TimedPlan:
         return (w[:, None] * self.U[k:k + len(w)]).sum(0) / w.sum()
 
 
+def tracking_control(spec: GameSpec, p: TimedPlan, t: float, hold: float, s: np.ndarray) -> np.ndarray | None:
+    """The control (2,) that follows the checked plan p from the robot's state s (4,) at time t
+    [s] for `hold` [s]: its own (`control_over`), the yaw rate corrected toward the plan's
+    heading and lateral position at t where the robot has drifted off it (the minimal-risk
+    manoeuvre's gains); None past its horizon. A plan read for several observations without
+    that correction drifts with every latency."""
+    u = p.control_over(t, hold)
+    if u is None:
+        return None
+    a = float(np.clip((t - p.t0) / p.dt, 0.0, len(p.X) - 1.0))
+    k = min(int(a), len(p.X) - 2)
+    ref = p.X[k] + (a - k) * (p.X[k + 1] - p.X[k])
+    b = spec.bounds
+    gain, vm = HEADING_GAIN_DT / spec.dt, max(float(s[3]), 1.0)
+    heading = ref[2] + np.clip(gain / (4.0 * vm) * (ref[1] - s[1]), -HEADING_MAX, HEADING_MAX)
+    err = np.arctan2(np.sin(heading - s[2]), np.cos(heading - s[2]))
+    return np.array([float(np.clip(u[0] + gain * err, -b.yaw_rate_max, b.yaw_rate_max)), u[1]])
+
+
 def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray) -> str | None:
     """Why the joint plan X (M, N, 4), U (M, N-1, 2) (the robot's row first, the others' its
     prediction of them) may not steer the robot from the measured joint state x (M, 4), or None

@@ -11,30 +11,32 @@ import numpy as np
 from lucidgames.protocol.game import GameSpec
 from lucidgames.protocol.messages import Control
 from lucidgames.services.coordinator.core import PLAN_FRESH_S
-from lucidgames.services.planning.safety import leaves_road, minimal_risk
+from lucidgames.services.planning.safety import TimedPlan, leaves_road, minimal_risk, tracking_control
 
 
-def plan_control(X: np.ndarray, k: int, dt: float) -> np.ndarray:
-    """The control (2,) [rad/s, m/s^2] a unicycle plan of states X (N, 4), a knot of dt [s]
-    apart, holds over its knot k: its heading's and speed's change over the knot, per second."""
-    return np.array([(X[k + 1, 2] - X[k, 2]) / dt, (X[k + 1, 3] - X[k, 3]) / dt])
+def plan_controls(X: np.ndarray, dt: float) -> np.ndarray:
+    """The controls (N-1, 2) [rad/s, m/s^2] a unicycle plan of states X (N, 4), a knot of dt [s]
+    apart, holds over its knots: its heading's and speed's change over each, per second."""
+    return np.stack([np.diff(X[:, 2]), np.diff(X[:, 3])], axis=1) / dt
 
 
 def late_control(spec: GameSpec, last: Control | None, last_t: float | None, t: float,
                  x: np.ndarray) -> tuple[np.ndarray, bool]:
     """(the control (2,) for a robot whose control for time t [s] is late, whether it is the
     minimal-risk manoeuvre): the plan of `last`, the newest control, received for the
-    observation at last_t [s], read at t while fresh; else braking in the lane from x (M, 4)."""
+    observation at last_t [s], followed from x[0] (`tracking_control`) while fresh; else braking
+    in the lane from x (M, 4)."""
     braking = minimal_risk(spec, x)
     # past its freshness a plan mid-manoeuvre is finished while braking would leave the road,
     # as the coordinator does
     fresh = last_t is not None and (t - last_t <= PLAN_FRESH_S + 1e-9 or leaves_road(spec, braking[1]))
     if last is not None and fresh:
-        k = int(np.floor((t - last_t) / spec.dt + 1e-9))
         X = np.asarray(last.plan, float)
-        if 0 <= k < len(X) - 1 and np.all(np.isfinite(X[k:k + 2])):
+        if len(X) >= 2 and np.all(np.isfinite(X)):
             b = spec.bounds
-            u = plan_control(X, k, spec.dt)
-            return np.array([np.clip(u[0], -b.yaw_rate_max, b.yaw_rate_max),
-                             np.clip(u[1], b.accel_min, b.accel_max)]), False
+            U = plan_controls(X, spec.dt)
+            U = np.stack([np.clip(U[:, 0], -b.yaw_rate_max, b.yaw_rate_max), np.clip(U[:, 1], b.accel_min, b.accel_max)], 1)
+            u = tracking_control(spec, TimedPlan(last_t, X, U, spec.dt), t, spec.dt, x[0])
+            if u is not None:
+                return u, False
     return braking[0], True

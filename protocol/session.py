@@ -2,7 +2,8 @@
 
 On the embedded default everything stays on loopback with multicast scouting off. The
 hosting session (the coordinator, `lucidgames run`, or `lucidgames router`) listens on
-tcp/127.0.0.1:7447; the others connect there and listen nowhere unless told to (`--listen`).
+tcp/127.0.0.1:7447; the others connect there and listen on a loopback port of their own
+(tcp/127.0.0.1:0) unless told otherwise (`--listen`).
 Connections are retried in the background, so the order in which processes start does not
 matter. `--secure DIR` makes the session a TLS client of a secured router instead (see
 `protocol.secure`).
@@ -18,6 +19,7 @@ import zenoh
 from . import secure as _secure
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 TLS_CONNECT_TIMEOUT_MS = 5000
 LEASE_MS = 3000  # a frozen peer is declared dead after about this long
 
@@ -56,11 +58,13 @@ def make_config(connect: list[str] | None = None, listen: list[str] | None = Non
         cfg.insert_json5("mode", json.dumps(mode))
         cfg.insert_json5("scouting/multicast/enabled", "false")
         _timing(cfg)
-        if host:
-            listen = listen or ([] if connect else [DEFAULT_ENDPOINT])
+        if host and not connect:
+            listen = listen or [DEFAULT_ENDPOINT]
         else:
             connect = connect or [DEFAULT_ENDPOINT]
-        # set even when empty: a peer told nothing listens on every interface
+            # a peer that only connects sees nothing of a router's other clients (no liveliness
+            # token, no reply): it listens, on a loopback port of its own, never beyond
+            listen = listen or [LOOPBACK_ANY_PORT]
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if listen:
         cfg.insert_json5("listen/endpoints", json.dumps(listen))

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import subprocess
+import time
 import uuid
 
 import zenoh
@@ -36,3 +38,23 @@ def workers(count: int, namespace: str, endpoint: str):
         yield pool
     finally:
         pool.stop()
+
+
+def stop_processes(procs) -> None:
+    """Terminate each process, then kill any that has not ended in 20 s."""
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def wait_for_line(log, text: str, timeout_s: float = 60.0) -> bool:
+    """Whether `text` appears in the file `log` (a pathlib.Path) within timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while text not in log.read_text() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return text in log.read_text()
+

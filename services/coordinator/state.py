@@ -14,7 +14,7 @@ from lucidgames.services.dispatch.report import MIN_BUDGET_S
 # of a step's deadline: the games must be in by GAMES_SHARE of it, the local plan solves end by
 # PLAN_SHARE; the rest is for the fallback, the check and publishing, and for an SQP iteration
 # that overruns its budget on a busy machine
-GAMES_SHARE = 0.8
+GAMES_SHARE = 0.55
 PLAN_SHARE = 0.75
 # the plan waits for the estimator's games solved ahead (their central game, the robust plan's
 # update) until this share, leaving the rest for its own solve

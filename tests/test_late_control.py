@@ -4,7 +4,7 @@ time now while it is fresh, then braking in the lane; never an old control held.
 import numpy as np
 
 from lucidgames.protocol.messages import Control
-from lucidgames.services.coordinator.core import PLAN_FRESH_S
+from lucidgames.services.planning.safety import PLAN_FRESH_S
 from lucidgames.services.planning.safety import minimal_risk
 from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.services.sim.late_control import late_control

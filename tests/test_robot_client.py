@@ -124,9 +124,7 @@ SCENES = {
 }
 PERIODS = (0.05, 0.1, 0.15, 0.2)
 FULL = os.environ.get("LUCIDGAMES_ROBOT_MATRIX") == "1"
-# Known to fail, kept visible: where the right lane closes the robot's own plans change lanes
-# steeply (0.3 rad at 15 m/s), and a control applied up to 0.2 s late carries it up to 0.45 m past
-# the road's far edge, or too near a car that does not react
+# Known failures, kept visible (docs/performance.md has the figures)
 KNOWN = {("closure", 0.2, True): "a steep lane change overshoots the far edge with 0.2 s of latency under load",
          ("closure", 0.15, False): "a car that does not react comes within the radii after a steep lane change"}
 CASES = ([(s, p, load) for s in SCENES for p in PERIODS for load in (False, True)] if FULL else

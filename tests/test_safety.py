@@ -11,9 +11,9 @@ from lucidgames.protocol.game import GameProblem
 from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.coordinator.checks import MAX_AHEAD_S
-from lucidgames.services.coordinator.core import PLAN_FRESH_S, CoordinatorCore
+from lucidgames.services.coordinator.core import CoordinatorCore
 from lucidgames.services.dispatch.report import BatchReport
-from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk, tracking_control
+from lucidgames.services.planning.safety import PLAN_FRESH_S, TimedPlan, check_plan, leaves_road, minimal_risk, tracking_control
 from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.services.sim.simulator import World
 from lucidgames.workers import dynamics

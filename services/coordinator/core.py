@@ -22,7 +22,7 @@ from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
 from lucidgames.services.planning.planner import plan_constant_velocity
-from lucidgames.services.planning.safety import TimedPlan, check_plan, leaves_road, minimal_risk, tracking_control
+from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk, read_on
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
@@ -49,9 +49,6 @@ LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_com
 RESELECT_STEPS = 5
 RESELECT_UNTIL = 40
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still kept as a warm start
-# [s] how long after its observation a checked plan may still steer, read at the time of each
-# later observation, when no newer one passes the check; past it the minimal-risk manoeuvre
-PLAN_FRESH_S = 0.6
 # After this many steps in a row without a converged plan the robot plans alone around the
 # others' constant-velocity predictions (0: never): two cars side by side where the road
 # narrows, each yielding to the other in its own game, otherwise brake side by side
@@ -342,15 +339,8 @@ class CoordinatorCore:
         """The newest checked plan, read at time t, while it is fresh; else the minimal-risk
         manoeuvre. Never a plan past its horizon or its freshness."""
         p = self.steering
-        u = None if p is None else tracking_control(self.spec, p, t, hold, x[0])
-        braking = None
-        finishing = ""
-        if u is not None and t - p.t0 > PLAN_FRESH_S + 1e-9:
-            # past its freshness a plan mid-manoeuvre (a swerve) is finished while braking from
-            # here would take the robot off the road, never past its horizon
-            braking = minimal_risk(self.spec, x)
-            u = u if leaves_road(self.spec, braking[1]) else None
-            finishing = " (finishing its manoeuvre: braking now would leave the road)"
+        u, finishing, braking = read_on(self.spec, p, t, hold, x)
+        finishing = " (finishing its manoeuvre: braking now would leave the road)" if finishing else ""
         if u is not None:
             k = int(np.floor((t - p.t0) / p.dt + 1e-9))
             rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on

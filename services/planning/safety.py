@@ -83,6 +83,24 @@ def tracking_control(spec: GameSpec, p: TimedPlan, t: float, hold: float, s: np.
     return np.array([float(np.clip(u[0] + gain * err, -b.yaw_rate_max, b.yaw_rate_max)), u[1]])
 
 
+# [s] how long after its observation a checked plan may still steer, read at the time of each
+# later observation, when no newer one passes the check; past it the minimal-risk manoeuvre
+PLAN_FRESH_S = 0.6
+
+
+def read_on(spec: GameSpec, p: TimedPlan | None, t: float, hold: float, x: np.ndarray):
+    """(control (2,) or None, whether the plan is past its freshness and finishing a manoeuvre,
+    the minimal-risk manoeuvre (u, X) if it was needed to decide) for following the checked plan
+    p from the joint state x (M, 4) at time t [s] over `hold` [s]: tracked while fresh, and past
+    that while braking from x would leave the road (a swerve is finished); None past its horizon
+    or when braking is safe."""
+    u = None if p is None else tracking_control(spec, p, t, hold, x[0])
+    if u is None or t - p.t0 <= PLAN_FRESH_S + 1e-9:
+        return u, False, None
+    braking = minimal_risk(spec, x)
+    return (u if leaves_road(spec, braking[1]) else None), True, braking
+
+
 def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray) -> str | None:
     """Why the joint plan X (M, N, 4), U (M, N-1, 2) (the robot's row first, the others' its
     prediction of them) may not steer the robot from the measured joint state x (M, 4), or None

@@ -1,6 +1,6 @@
 """What the simulated robot does when its control does not come in time: what docs/protocol.md
 asks of a robot. It never holds an old control: it follows the newest control's plan, read at
-the time now, while that plan is at most `PLAN_FRESH_S` old (or, mid-manoeuvre, while braking
+the time now, while that plan is at most `safety.PLAN_FRESH_S` old (or, mid-manoeuvre, while braking
 would take it off the road), and brakes in its lane after that (the coordinator's own
 minimal-risk manoeuvre)."""
 
@@ -10,8 +10,7 @@ import numpy as np
 
 from lucidgames.protocol.game import GameSpec
 from lucidgames.protocol.messages import Control
-from lucidgames.services.coordinator.core import PLAN_FRESH_S
-from lucidgames.services.planning.safety import TimedPlan, leaves_road, minimal_risk, tracking_control
+from lucidgames.services.planning.safety import TimedPlan, minimal_risk, read_on
 
 
 def plan_controls(X: np.ndarray, dt: float) -> np.ndarray:
@@ -24,19 +23,17 @@ def late_control(spec: GameSpec, last: Control | None, last_t: float | None, t: 
                  x: np.ndarray) -> tuple[np.ndarray, bool]:
     """(the control (2,) for a robot whose control for time t [s] is late, whether it is the
     minimal-risk manoeuvre): the plan of `last`, the newest control, received for the
-    observation at last_t [s], followed from x[0] (`tracking_control`) while fresh; else braking
+    observation at last_t [s], read on as the coordinator reads its own (`read_on`); else braking
     in the lane from x (M, 4)."""
-    braking = minimal_risk(spec, x)
-    # past its freshness a plan mid-manoeuvre is finished while braking would leave the road,
-    # as the coordinator does
-    fresh = last_t is not None and (t - last_t <= PLAN_FRESH_S + 1e-9 or leaves_road(spec, braking[1]))
-    if last is not None and fresh:
+    if last is not None and last_t is not None:
         X = np.asarray(last.plan, float)
         if len(X) >= 2 and np.all(np.isfinite(X)):
             b = spec.bounds
             U = plan_controls(X, spec.dt)
             U = np.stack([np.clip(U[:, 0], -b.yaw_rate_max, b.yaw_rate_max), np.clip(U[:, 1], b.accel_min, b.accel_max)], 1)
-            u = tracking_control(spec, TimedPlan(last_t, X, U, spec.dt), t, spec.dt, x[0])
+            u, _, braking = read_on(spec, TimedPlan(last_t, X, U, spec.dt), t, spec.dt, x)
             if u is not None:
                 return u, False
-    return braking[0], True
+            if braking is not None:
+                return braking[0], True
+    return minimal_risk(spec, x)[0], True

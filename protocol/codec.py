@@ -1,4 +1,6 @@
-"""MessagePack encoding with numpy arrays as {"__nd__": 1, "dtype", "shape", "data": bytes}."""
+"""MessagePack encoding with numpy arrays as {"__nd__": 1, "dtype", "shape", "data": bytes}, and
+the JSON form of the same messages (arrays as nested lists, NaN as null) for clients that read
+JSON only."""
 
 from __future__ import annotations
 
@@ -9,6 +11,8 @@ import msgpack
 import numpy as np
 
 _DTYPES = {"<f8", "<f4", "<i8", "<i4", "|b1", "|u1"}
+# the formats a reader may ask for, and the Zenoh encoding each put and reply carries
+ENCODINGS = {"msgpack": "application/msgpack", "json": "application/json"}
 
 
 class DecodeError(ValueError):
@@ -79,3 +83,38 @@ def unpack(data: bytes):
         raise
     except Exception as exc:  # msgpack raises several unrelated types for garbage
         raise DecodeError(f"not a MessagePack message: {type(exc).__name__}: {exc}") from None
+
+
+def plain(obj):
+    """`obj` with arrays as nested lists and non-finite floats as None: what JSON can hold."""
+    if isinstance(obj, dict):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return plain(obj.tolist())
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def pack_json(obj) -> bytes:
+    return json.dumps(plain(obj), allow_nan=False, separators=(",", ":")).encode()
+
+
+def encode_as(obj, fmt: str) -> bytes:
+    """`obj` in format `fmt` (a key of ENCODINGS)."""
+    if fmt == "msgpack":
+        return pack(obj)
+    if fmt == "json":
+        return pack_json(obj)
+    raise ValueError(f"format {fmt!r}: one of {sorted(ENCODINGS)}")
+
+
+def unpack_any(data: bytes):
+    """A message in either format: JSON if it starts with `{`, else MessagePack."""
+    return unpack_json(data) if looks_like_json(data) else unpack(data)

@@ -7,9 +7,12 @@ Zenoh client with no listener of its own, so all its traffic passes the router's
 
 - worker: declares the `<ns>/workers/**` queryables and tokens, and answers queries there;
 - coordinator: queries the workers, follows their tokens, takes observations, puts controls,
-  errors, reports and predictions, serves the belief, holds its scene's token;
-- sensor: puts observations, follows controls and errors (a robot's perception, the simulator);
-- viewer: queries the belief and follows what the coordinator publishes.
+  errors, reports and predictions, serves the latest of each and the belief, holds its scene's
+  token;
+- sensor: puts observations (through `session.put` or a declared publisher, which must learn of
+  the coordinator's subscriber), follows controls and errors and may get the latest (a robot's
+  perception, the simulator);
+- viewer: gets the belief and the latest outputs and follows what the coordinator publishes.
 
 What a rule does not allow is denied. Rules name flows as the router sees them: ingress is
 what a client sends the router, egress what the router sends the client.
@@ -67,14 +70,15 @@ def _role_rules(ns: str) -> dict[str, list[dict]]:
             _rule("coord-obs-in", ["declare_subscriber"], "ingress", obs),
             _rule("coord-obs-out", ["put"], "egress", obs),
             _rule("coord-outputs-in", ["put"], "ingress", out + bel),
-            _rule("coord-belief-in", ["declare_queryable", "reply"], "ingress", bel),
-            _rule("coord-belief-out", ["query"], "egress", bel),
+            _rule("coord-latest-in", ["declare_queryable", "reply"], "ingress", out + bel),
+            _rule("coord-latest-out", ["query"], "egress", out + bel),
             _rule("coord-token-in", ["liveliness_token"] + live_follow, "ingress", tok),
             _rule("coord-token-out", ["liveliness_token"], "egress", tok),
         ],
         "sensor": [_rule("sensor-in", ["put"], "ingress", obs),
-                   _rule("sensor-follow-in", ["declare_subscriber"], "ingress", out),
-                   _rule("sensor-follow-out", ["put"], "egress", out)],
+                   _rule("sensor-publisher-out", ["declare_subscriber"], "egress", obs),
+                   _rule("sensor-follow-in", ["declare_subscriber", "query"], "ingress", out),
+                   _rule("sensor-follow-out", ["put", "reply"], "egress", out)],
         "viewer": [_rule("viewer-in", ["query", "declare_subscriber"], "ingress", bel + out),
                    _rule("viewer-out", ["reply", "put"], "egress", bel + out)],
     }

@@ -252,3 +252,38 @@ def test_every_output_message_decodes_to_what_was_encoded_and_refuses_a_malforme
     assert decode_error(encode_error(e)) == e
     with pytest.raises(DecodeError, match="error"):
         decode_error(codec.pack({"v": PROTOCOL_VERSION, "kind": "error", "where": "x", "error": 5}))
+
+
+def test_every_output_in_json_reads_back_as_its_messagepack_form_does():
+    """The JSON form (arrays as nested lists, NaN as null) decodes to the same values, an
+    empty stack of sigma-point trajectories keeps its shape, and the text is plain JSON."""
+    import json
+
+    from lucidgames.protocol.messages import (Control, ErrorReport, Prediction, StepStatus, decode_control,
+                                              decode_error, decode_prediction, decode_status, encode_control,
+                                              encode_error, encode_prediction, status_map)
+
+    rng = np.random.default_rng(5)
+    c = Control("demo", 7, rng.normal(size=2), rng.normal(size=(6, 4)))
+    text = encode_control(c, "json")
+    assert json.loads(text)["u"] == c.u.tolist()
+    d = decode_control(text)
+    np.testing.assert_array_equal(d.plan, c.plan)
+    assert (d.scene, d.step) == ("demo", 7)
+    w = np.array([[np.nan] * 2, [0.25, 0.75]])
+    p = Prediction(scene="demo", step=1, t=0.15, X_mean=rng.normal(size=(2, 6, 4)), X_sigma=np.zeros((0, 2, 6, 4)),
+                   hypotheses=("game", "constant-velocity"), weights=w)
+    text = encode_prediction(p, "json")
+    assert json.loads(text)["weights"][0] == [None, None]
+    q = decode_prediction(text)
+    assert q.X_sigma.shape == (0, 2, 6, 4) and q.ellipse_centers is None
+    np.testing.assert_array_equal(q.weights, w)
+    np.testing.assert_array_equal(q.X_mean, p.X_mean)
+    s = StepStatus(scene="demo", step=3, t=0.45, players=3, games=14, failed=1, redispatched=0, update="done",
+                   inflated=(2,), plan_status="solved", fallback="", reselected=False, skipped_observations=0,
+                   refused_observations=1, step_time_s=0.02, in_game=("ego", "a"), out_of_game=(("b", "far"),))
+    assert decode_status(codec.encode_as(status_map(s), "json")) == s
+    e = ErrorReport("observation", "bad", None)
+    assert decode_error(encode_error(e, "json")) == e
+    with pytest.raises(ValueError, match="format 'xml'"):
+        codec.encode_as({}, "xml")

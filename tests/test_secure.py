@@ -153,6 +153,32 @@ def test_a_sensor_cannot_pose_as_a_worker_nor_a_viewer_write(secured):
     assert controls == [b"real"] and observations == [b"real"]
 
 
+def test_a_sensors_declared_publisher_delivers_and_sensor_and_viewer_get_the_latest_outputs(secured):
+    """A robot's perception publishes through a declared publisher (as zenoh-c and ROS bridges
+    do): the router must tell it of the coordinator's subscriber, or nothing is sent. The
+    coordinator's queryables of the latest outputs answer a sensor and a viewer."""
+    certs, ns, ep = secured
+    with _open(certs, "coordinator", ns, ep) as coord, _open(certs, "sensor", ns, ep) as sensor, \
+            _open(certs, "viewer", ns, ep) as viewer:
+        got = []
+        sub = coord.declare_subscriber(keys.observation(ns, "demo"), lambda s: got.append(s.payload.to_bytes()))
+        ctl = keys.control(ns, "demo")
+        qbl = coord.declare_queryable(ctl, lambda q: (q.reply(ctl, b"latest"), q.drop()))
+        pub = sensor.declare_publisher(keys.observation(ns, "demo"))
+        time.sleep(1.0)
+        for i in range(20):
+            pub.put(str(i).encode())
+            time.sleep(0.02)
+        answers = {}
+        for who, s in (("sensor", sensor), ("viewer", viewer)):
+            answers[who] = [r.ok.payload.to_bytes() for r in s.get(ctl, timeout=5.0) if r.ok is not None]
+        time.sleep(0.5)
+        for d in (pub, qbl, sub):
+            d.undeclare()
+    assert got == [str(i).encode() for i in range(20)]
+    assert answers == {"sensor": [b"latest"], "viewer": [b"latest"]}
+
+
 def _netns_available() -> str | None:
     if shutil.which("ip") is None or os.geteuid() != 0:
         return "needs root and iproute2"

@@ -1,6 +1,7 @@
 """The wire contract: versioned messages, encoded with `protocol.codec`.
 
-Every message is a MessagePack map with `v` (protocol version) and `kind`. New fields get
+Every message is a MessagePack map with `v` (protocol version) and `kind`; observations and
+everything the coordinator publishes may be JSON too (`codec.ENCODINGS`). New fields get
 defaults so that older peers' messages still decode; a different major version is refused.
 Decoding validates types, shapes and finiteness and raises `DecodeError` naming the field.
 
@@ -18,10 +19,10 @@ from .pool import (
     GameJob, SolveRequest, job_to_wire, encode_solve_request, oversized_request,
     decode_solve_request, GameResult, SolveReply, encode_solve_reply, decode_solve_reply)
 from .robot import (
-    Observation, encode_observation, decode_observation, Control, encode_control, decode_control)
+    Observation, encode_observation, decode_observation, Control, control_map, encode_control, decode_control)
 from .outputs import (
-    Prediction, encode_prediction, decode_prediction, BeliefReport, belief_map, decode_belief,
-    StepStatus, status_map, decode_status, ErrorReport, encode_error, decode_error, error_step)
+    Prediction, prediction_map, encode_prediction, decode_prediction, BeliefReport, belief_map, decode_belief,
+    StepStatus, status_map, decode_status, ErrorReport, error_map, encode_error, decode_error, error_step)
 
 __all__ = [
     "DecodeError", "PROTOCOL_VERSION", "BELIEF_SCHEMA", "STATUS_SCHEMA", "MAX_ID_CHARS",
@@ -29,8 +30,8 @@ __all__ = [
     "spec_from_wire", "GameJob", "SolveRequest", "job_to_wire", "encode_solve_request",
     "oversized_request", "decode_solve_request", "GameResult", "SolveReply",
     "encode_solve_reply", "decode_solve_reply", "Observation", "encode_observation",
-    "decode_observation", "Control", "encode_control", "decode_control", "Prediction",
-    "encode_prediction", "decode_prediction", "BeliefReport", "belief_map", "decode_belief",
-    "StepStatus", "status_map", "decode_status", "ErrorReport", "encode_error", "decode_error",
+    "decode_observation", "Control", "control_map", "encode_control", "decode_control", "Prediction",
+    "prediction_map", "encode_prediction", "decode_prediction", "BeliefReport", "belief_map", "decode_belief",
+    "StepStatus", "status_map", "decode_status", "ErrorReport", "error_map", "encode_error", "decode_error",
     "error_step",
 ]

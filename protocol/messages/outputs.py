@@ -7,7 +7,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ..codec import DecodeError, pack, unpack
+from ..codec import DecodeError, encode_as, looks_like_json, unpack_any
 
 from .wire import BELIEF_SCHEMA, PROTOCOL_VERSION, STATUS_SCHEMA, _array, _envelope, _field
 
@@ -35,7 +35,7 @@ class Prediction:
     weights: np.ndarray | None = None
 
 
-def encode_prediction(p: Prediction) -> bytes:
+def prediction_map(p: Prediction) -> dict:
     msg = {"v": PROTOCOL_VERSION, "kind": "prediction", "scene": p.scene, "step": p.step, "t": p.t,
            "X_mean": p.X_mean, "X_sigma": p.X_sigma, "ellipse_centers": p.ellipse_centers,
            "ellipse_shapes": p.ellipse_shapes}
@@ -43,7 +43,11 @@ def encode_prediction(p: Prediction) -> bytes:
         msg.update(ids=list(p.ids), other_ids=list(p.other_ids), X_others=p.X_others)
     if p.weights is not None:
         msg.update(hypotheses=list(p.hypotheses), weights=np.asarray(p.weights, float))
-    return pack(msg)
+    return msg
+
+
+def encode_prediction(p: Prediction, fmt: str = "msgpack") -> bytes:
+    return encode_as(prediction_map(p), fmt)
 
 
 def _names(d: dict, name: str, where: str) -> tuple[str, ...]:
@@ -53,14 +57,26 @@ def _names(d: dict, name: str, where: str) -> tuple[str, ...]:
     return tuple(v)
 
 
+def _weights(msg: dict, M: int, w: str) -> np.ndarray | None:
+    """The mixture's weights (M, H); the robot's row is NaN (null in JSON)."""
+    v = _field(msg, "weights", (np.ndarray, list), w, optional=True)
+    if isinstance(v, list):
+        try:
+            v = np.array([[np.nan if e is None else e for e in row] for row in v], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise DecodeError(f"{w}.weights: expected ({M}, H) numbers or nulls") from None
+    if v is not None and (v.ndim != 2 or v.shape[0] != M or v.dtype.kind != "f"):
+        raise DecodeError(f"{w}.weights: expected a float array ({M}, H), got {v.shape}")
+    return v
+
+
 def decode_prediction(data: bytes) -> Prediction:
-    msg = _envelope(data, "prediction")
+    """A prediction in MessagePack or JSON."""
+    msg = _envelope(data, "prediction", text=looks_like_json(data))
     w = "prediction"
     X = _array(msg, "X_mean", w, (None, None, 4))
     M, N = X.shape[:2]
-    weights = _field(msg, "weights", np.ndarray, w, optional=True)
-    if weights is not None and (weights.ndim != 2 or weights.shape[0] != M or weights.dtype.kind != "f"):
-        raise DecodeError(f"{w}.weights: expected a float array ({M}, H), got {weights.shape}")
+    weights = _weights(msg, M, w)
     return Prediction(scene=_field(msg, "scene", str, w), step=_field(msg, "step", int, w),
                       t=float(_field(msg, "t", (int, float), w)), X_mean=X, X_sigma=_array(msg, "X_sigma", w, (None, M, N, 4)),
                       ellipse_centers=_array(msg, "ellipse_centers", w, (None, N - 1, 2), optional=True),
@@ -92,7 +108,7 @@ def belief_map(b: BeliefReport) -> dict:
 
 
 def _schema(data: bytes | dict, schema: str) -> dict:
-    d = unpack(data) if isinstance(data, (bytes, bytearray)) else data
+    d = unpack_any(bytes(data)) if isinstance(data, (bytes, bytearray)) else data
     if not isinstance(d, dict) or d.get("schema") != schema:
         raise DecodeError(f"expected a map of schema {schema!r}")
     return d
@@ -174,13 +190,18 @@ class ErrorReport:
     step: int | None = None
 
 
-def encode_error(e: ErrorReport) -> bytes:
+def error_map(e: ErrorReport) -> dict:
     """`step` lets whoever waits for that step's control stop waiting."""
-    return pack({"v": PROTOCOL_VERSION, "kind": "error", "where": e.where, "error": e.error, "step": e.step})
+    return {"v": PROTOCOL_VERSION, "kind": "error", "where": e.where, "error": e.error, "step": e.step}
+
+
+def encode_error(e: ErrorReport, fmt: str = "msgpack") -> bytes:
+    return encode_as(error_map(e), fmt)
 
 
 def decode_error(data: bytes) -> ErrorReport:
-    msg = _envelope(data, "error")
+    """An error report in MessagePack or JSON."""
+    msg = _envelope(data, "error", text=looks_like_json(data))
     step = msg.get("step")
     return ErrorReport(_field(msg, "where", str, "error"), _field(msg, "error", str, "error"),
                        step if isinstance(step, int) and not isinstance(step, bool) else None)

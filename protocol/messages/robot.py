@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-from ..codec import DecodeError, looks_like_json, pack
+from ..codec import DecodeError, encode_as, looks_like_json
 
 from .wire import PROTOCOL_VERSION, MAX_ID_CHARS, _field, _array, _envelope
 
@@ -25,14 +25,14 @@ class Observation:
     ids: tuple[str, ...] | None = None  # (M,) the vehicles' ids, row by row; None: the rows are fixed
 
 
-def encode_observation(o: Observation) -> bytes:
+def encode_observation(o: Observation, fmt: str = "msgpack") -> bytes:
     msg = {"v": PROTOCOL_VERSION, "kind": "observation", "scene": o.scene, "step": o.step, "t": o.t,
            "x": np.asarray(o.x, float)}
     if o.reset:
         msg["reset"] = True
     if o.ids is not None:
         msg["ids"] = list(o.ids)
-    return pack(msg)
+    return encode_as(msg, fmt)
 
 
 def decode_observation(data: bytes, players: int | None = None) -> Observation:
@@ -67,12 +67,17 @@ class Control:
     plan: np.ndarray
 
 
-def encode_control(c: Control) -> bytes:
-    return pack({"v": PROTOCOL_VERSION, "kind": "control", "scene": c.scene, "step": c.step,
-                 "u": np.asarray(c.u, float), "plan": np.asarray(c.plan, float)})
+def control_map(c: Control) -> dict:
+    return {"v": PROTOCOL_VERSION, "kind": "control", "scene": c.scene, "step": c.step,
+            "u": np.asarray(c.u, float), "plan": np.asarray(c.plan, float)}
+
+
+def encode_control(c: Control, fmt: str = "msgpack") -> bytes:
+    return encode_as(control_map(c), fmt)
 
 
 def decode_control(data: bytes) -> Control:
-    msg = _envelope(data, "control")
+    """A control in MessagePack or JSON."""
+    msg = _envelope(data, "control", text=looks_like_json(data))
     return Control(_field(msg, "scene", str, "control"), _field(msg, "step", int, "control"),
                    _array(msg, "u", "control", (2,)), _array(msg, "plan", "control", (None, 4)))

@@ -81,7 +81,10 @@ def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False)
     if v is None:
         return None
     if isinstance(v, list):
-        v = _plain_array(v, f"{where}.{name}")
+        if not v and len(shape) > 1 and all(s is not None for s in shape[1:]):
+            v = np.zeros((0,) + tuple(shape[1:]))  # JSON's [] keeps no shape: an empty stack of known rows
+        else:
+            v = _plain_array(v, f"{where}.{name}")
     if v.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, v.shape)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise DecodeError(f"{where}.{name}: shape {tuple(v.shape)}, expected {want}")
@@ -93,6 +96,7 @@ def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False)
 
 
 def _envelope(data: bytes, kind: str, text: bool = False) -> dict:
+    """A message's map, checked for version and kind (`text`: the payload is JSON)."""
     msg = unpack_json(data) if text else unpack(data)
     if not isinstance(msg, dict):
         raise DecodeError(f"{kind}: expected a map, got {type(msg).__name__}")

@@ -204,7 +204,7 @@ def cmd_coordinator(a) -> int:
             sc = make_scenario(a.scenario, a.players, a.seed)
             core = CoordinatorCore(sc.spec, sc.theta[0], a.method, disp.solve, theta_true=sc.theta,
                                    pipeline=_pipeline(a.pipeline, True), **_deadline_options(a.deadline))
-        with serving(session, a.namespace, a.scene, core,
+        with serving(session, a.namespace, a.scene, core, output_format=a.output_format,
                      on_step=lambda o: print(f"step {o.step} {1e3 * o.step_time_s:.1f} ms", flush=True)):
             print(f"lucidgames: coordinator for scene {a.scene!r} in namespace {a.namespace!r} ({a.method})",
                   flush=True)

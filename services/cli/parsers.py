@@ -83,6 +83,9 @@ def _service_parsers(sub) -> None:
                    help="[s] a control by then each step (0: none); auto (the default): 0.85 of the period "
                         "between observations, the median of the last five")
     _pipeline_arg(c, "auto: on, observations coming at their own pace")
+    c.add_argument("--output-format", choices=("msgpack", "json"), default="msgpack",
+                   help="how control, prediction, report, belief and error are put (each put says its encoding; "
+                        "a get answers the latest in the format its ?format= asks)")
     add_connection_args(c)
     c.set_defaults(func=cmd_coordinator)
 

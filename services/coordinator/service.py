@@ -4,7 +4,6 @@ belief served to any client's get."""
 from __future__ import annotations
 
 import contextlib
-import json
 import queue
 import threading
 import time
@@ -14,10 +13,9 @@ import numpy as np
 import zenoh
 
 from lucidgames.protocol import keys
-from lucidgames.protocol.codec import DecodeError, pack
+from lucidgames.protocol.codec import ENCODINGS, DecodeError, encode_as
 from lucidgames.protocol.messages import (BeliefReport, Control, ErrorReport, Prediction, StepStatus, belief_map,
-                                          decode_observation, encode_control, encode_error, encode_prediction,
-                                          status_map)
+                                          control_map, decode_observation, error_map, prediction_map, status_map)
 from lucidgames.protocol.session import direct_callback
 
 from lucidgames.protocol.messages import Observation
@@ -57,11 +55,16 @@ def belief_snapshot(core: Coordinator, scene: str, out: StepOutput | None) -> di
 
 
 class CoordinatorService:
-    """Binds a core to Zenoh: observations in, control/belief/prediction out, belief queryable."""
+    """Binds a core to Zenoh: observations in; control, belief, prediction and report out, in
+    `output_format` (a key of `codec.ENCODINGS`), each put with its encoding; a get on any of
+    them answers the latest, in the format its `?format=` asks (MessagePack by default)."""
 
     def __init__(self, session: zenoh.Session, namespace: str, scene: str, core: Coordinator,
-                 on_step: Callable[[StepOutput], None] | None = None):
+                 on_step: Callable[[StepOutput], None] | None = None, output_format: str = "msgpack"):
+        if output_format not in ENCODINGS:
+            raise ValueError(f"output format {output_format!r}: one of {sorted(ENCODINGS)}")
         self.session, self.ns, self.scene, self.core, self.on_step = session, namespace, scene, core, on_step
+        self.fmt = output_format
         token_key = keys.coordinator_token(namespace, scene)
         # two coordinators on one scene would answer each observation twice, with two beliefs
         if list(session.liveliness().get(token_key, timeout=CLAIM_TIMEOUT_S)):
@@ -69,32 +72,46 @@ class CoordinatorService:
         self._token = session.liveliness().declare_token(token_key)
         self._inbox: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
-        self._belief = belief_snapshot(core, scene, None)
+        self._belief_key = keys.belief(namespace, scene)
+        # the latest map published on each output key, served to gets (the belief before any step too)
+        self._latest: dict[str, dict] = {self._belief_key: belief_snapshot(core, scene, None)}
         self._sub = session.declare_subscriber(keys.observation(namespace, scene), direct_callback(self._on_obs))
-        self._qbl = session.declare_queryable(keys.belief(namespace, scene), self._on_belief_query)
+        served = (self._belief_key, keys.control(namespace, scene), keys.prediction(namespace, scene),
+                  keys.step_report(namespace, scene))
+        self._queryables = [session.declare_queryable(k, self._latest_reply(k)) for k in served]
         self.errors = 0
         self.skipped = 0  # valid observations passed over for a newer one that queued behind them
 
     def _on_obs(self, sample: zenoh.Sample):
         self._inbox.put((time.monotonic(), sample.payload.to_bytes()))
 
-    def _on_belief_query(self, query: zenoh.Query):
+    def _latest_reply(self, key: str) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            with self._lock:
+                msg = self._latest.get(key)
+            try:
+                fmt = query.parameters.get("format") or "msgpack"
+                if fmt not in ENCODINGS:
+                    query.reply_err(f"unknown format {fmt!r}; use msgpack or json".encode())
+                elif msg is None:
+                    query.reply_err(f"nothing published on {key} yet: the coordinator has had no observation".encode())
+                else:
+                    query.reply(key, encode_as(msg, fmt), encoding=zenoh.Encoding(ENCODINGS[fmt]))
+            finally:
+                query.drop()
+        return on_query
+
+    def _put(self, key: str, msg: dict) -> None:
+        """Publish `msg` in the service's format and keep it for gets."""
         with self._lock:
-            snap = self._belief
-        try:
-            fmt = query.parameters.get("format")
-            if fmt == "json":
-                query.reply(query.key_expr, json.dumps(snap).encode(), encoding=zenoh.Encoding("application/json"))
-            elif fmt in (None, "msgpack"):
-                query.reply(query.key_expr, pack(snap), encoding=zenoh.Encoding("application/msgpack"))
-            else:
-                query.reply_err(f"unknown format {fmt!r}; use msgpack or json".encode())
-        finally:
-            query.drop()
+            self._latest[key] = msg
+        self.session.put(key, encode_as(msg, self.fmt), encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
 
     def _error(self, message: str, step: int | None = None):
         self.errors += 1
-        self.session.put(keys.coordinator_error(self.ns, self.scene), encode_error(ErrorReport("observation", message, step)))
+        self.session.put(keys.coordinator_error(self.ns, self.scene),
+                         encode_as(error_map(ErrorReport("observation", message, step)), self.fmt),
+                         encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
 
     def handle(self, payload: bytes, received: float | None = None) -> StepOutput | None:
         """One observation's step (`received`: when it came, time.monotonic() [s]); the control
@@ -103,7 +120,7 @@ class CoordinatorService:
         ns, sc = self.ns, self.scene
 
         def publish_control(step: int, u: np.ndarray, plan: np.ndarray) -> None:
-            self.session.put(keys.control(ns, sc), encode_control(Control(sc, step, u, plan)))
+            self._put(keys.control(ns, sc), control_map(Control(sc, step, u, plan)))
 
         try:
             obs = decode_observation(payload, self.core.players)
@@ -119,20 +136,17 @@ class CoordinatorService:
         except Exception as exc:  # a bug in one step must not stop the service
             self._error(f"step failed: {type(exc).__name__}: {exc}", step)
             return None
-        snap = belief_snapshot(self.core, sc, out)
-        with self._lock:
-            self._belief = snap
-        self.session.put(keys.belief(ns, sc), pack(snap))
+        self._put(self._belief_key, belief_snapshot(self.core, sc, out))
         ell = out.ellipses
         other_ids, X_others = ((), None) if out.others is None else out.others
         sigma = out.sigma_trajectories
-        self.session.put(keys.prediction(ns, sc), encode_prediction(Prediction(
+        self._put(keys.prediction(ns, sc), prediction_map(Prediction(
             scene=sc, step=out.step, t=out.t, X_mean=out.prediction,
             X_sigma=sigma if sigma is not None else np.zeros((0,) + out.prediction.shape),
             ellipse_centers=None if ell is None else ell.centers, ellipse_shapes=None if ell is None else ell.shapes,
             ids=out.in_game, other_ids=other_ids, X_others=X_others,
             hypotheses=HYPOTHESES if out.weights is not None else (), weights=out.weights)))
-        self.session.put(keys.step_report(ns, sc), pack(status_map(self._status(out))))
+        self._put(keys.step_report(ns, sc), status_map(self._status(out)))
         if self.on_step is not None:
             self.on_step(out)
         return out
@@ -188,12 +202,12 @@ class CoordinatorService:
             self._error(f"skipped for a newer observation, no control: {exc}", obs.step)
             return
         ns, sc = self.ns, self.scene
-        self.session.put(keys.control(ns, sc), encode_control(Control(sc, obs.step, u, plan)))
+        self._put(keys.control(ns, sc), control_map(Control(sc, obs.step, u, plan)))
         status = StepStatus(scene=sc, step=int(obs.step), t=float(obs.t), players=int(len(obs.x)), games=0, failed=0,
                             redispatched=0, update="none: skipped for a newer observation", inflated=(),
                             plan_status="skipped", fallback=why, reselected=False, skipped_observations=self.skipped,
                             refused_observations=self.errors, step_time_s=0.0)
-        self.session.put(keys.step_report(ns, sc), pack(status_map(status)))
+        self._put(keys.step_report(ns, sc), status_map(status))
 
     def serve(self, stop: threading.Event):
         while not stop.is_set():
@@ -207,20 +221,22 @@ class CoordinatorService:
 
     def close(self):
         self._sub.undeclare()
-        self._qbl.undeclare()
+        for q in self._queryables:
+            q.undeclare()
         self._token.undeclare()
 
 
 @contextlib.contextmanager
 def serving(session: zenoh.Session, namespace: str, scene: str, core: Coordinator,
-            on_step: Callable[[StepOutput], None] | None = None) -> Iterator[CoordinatorService]:
+            on_step: Callable[[StepOutput], None] | None = None,
+            output_format: str = "msgpack") -> Iterator[CoordinatorService]:
     """A coordinator service answering on a thread of its own until the block ends, then closed.
 
     Threads: Zenoh's callback thread only queues the observations it receives (and answers
     belief queries from a snapshot under a lock); this service thread takes them one at a time
     and runs every step; a batch solved ahead runs on a thread of its own (the core's
     `SolvedAhead`), the dispatcher's replies come back on Zenoh's threads as queued events."""
-    service = CoordinatorService(session, namespace, scene, core, on_step=on_step)
+    service = CoordinatorService(session, namespace, scene, core, on_step=on_step, output_format=output_format)
     stop = threading.Event()
     th = threading.Thread(target=service.serve, args=(stop,), daemon=True, name="lucidgames-coordinator")
     th.start()

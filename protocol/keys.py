@@ -99,6 +99,12 @@ def coordinator_token(ns: str, scene: str) -> str:
     return _scene(ns, scene, "coordinator")
 
 
+def router_info() -> str:
+    """Queryable of a secured `lucidgames router`: the namespace its rules cover, outside every
+    namespace so that a client of another one can still learn why it is denied."""
+    return "lucidgames/router"
+
+
 def scene_wildcards(ns: str) -> dict[str, list[str]]:
     """The key expressions of every scene of a namespace, by who writes them (the router's
     access control rules, `protocol.secure`)."""

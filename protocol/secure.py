@@ -15,13 +15,17 @@ Zenoh client with no listener of its own, so all its traffic passes the router's
 - viewer: gets the belief and the latest outputs and follows what the coordinator publishes.
 
 What a rule does not allow is denied. Rules name flows as the router sees them: ingress is
-what a client sends the router, egress what the router sends the client.
+what a client sends the router, egress what the router sends the client. Every role may ask
+the router which namespace it covers (`keys.router_info`), so that a client of another
+namespace is told, not silently denied.
 """
 
 from __future__ import annotations
 
 import json
 import os
+
+import zenoh
 
 from . import keys
 
@@ -76,18 +80,55 @@ def _role_rules(ns: str) -> dict[str, list[dict]]:
             _rule("coord-token-out", ["liveliness_token"], "egress", tok),
         ],
         "sensor": [_rule("sensor-in", ["put"], "ingress", obs),
+                   _rule("sensor-token-in", ["liveliness_query"], "ingress", tok),
+                   _rule("sensor-token-out", ["liveliness_token"], "egress", tok),
                    _rule("sensor-publisher-out", ["declare_subscriber"], "egress", obs),
                    _rule("sensor-follow-in", ["declare_subscriber", "query"], "ingress", out),
                    _rule("sensor-follow-out", ["put", "reply"], "egress", out)],
         "viewer": [_rule("viewer-in", ["query", "declare_subscriber"], "ingress", bel + out),
+                   _rule("viewer-token-in", ["liveliness_query"], "ingress", tok),
+                   _rule("viewer-token-out", ["liveliness_token"], "egress", tok),
                    _rule("viewer-out", ["reply", "put"], "egress", bel + out)],
     }
+
+
+ROUTER_INFO_TIMEOUT_S = 3.0  # [s] for the router's answer; an older router has none
+
+
+def serve_router_info(session: zenoh.Session, ns: str):
+    """The router's queryable that answers the namespace it covers, as JSON."""
+    body = json.dumps({"namespace": ns}).encode()
+
+    def on_query(q: zenoh.Query) -> None:
+        try:
+            q.reply(keys.router_info(), body, encoding=zenoh.Encoding("application/json"))
+        finally:
+            q.drop()
+    return session.declare_queryable(keys.router_info(), on_query)
+
+
+def check_router_covers(session: zenoh.Session, ns: str, where: list[str]) -> None:
+    """Raises a RuntimeError when the secured router at `where` covers another namespace than
+    `ns`: its rules would deny all this process does, without a word."""
+    for r in session.get(keys.router_info(), timeout=ROUTER_INFO_TIMEOUT_S):
+        if r.ok is None:
+            continue
+        try:
+            theirs = json.loads(r.ok.payload.to_bytes()).get("namespace")
+        except (ValueError, AttributeError):
+            continue
+        if theirs != ns:
+            raise RuntimeError(f"the secured router at {', '.join(where)} covers namespace {theirs!r}, not {ns!r}: "
+                               f"use --namespace {theirs}, or start the router with --namespace {ns}")
 
 
 def access_control(ns: str) -> dict:
     """The router's `access_control` section for namespace `ns`: each role's rules, its
     subject the certificates of that common name."""
     by_role = _role_rules(ns)
+    for role, rs in by_role.items():
+        rs += [_rule(f"{role}-router-info-in", ["query"], "ingress", [keys.router_info()]),
+               _rule(f"{role}-router-info-out", ["reply"], "egress", [keys.router_info()])]
     rules = [r for rs in by_role.values() for r in rs]
     subjects = [{"id": role, "cert_common_names": [role]} for role in by_role]
     policies = [{"id": f"{role}-policy", "subjects": [role], "rules": [r["id"] for r in rs]}

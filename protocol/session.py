@@ -90,6 +90,34 @@ def config_from_args(a, host: bool = False, mode: str = "peer", role: str | None
     return make_config(a.connect, a.listen, a.config, host=host, mode=mode, secure=secure)
 
 
+def open_session(cfg: zenoh.Config) -> zenoh.Session:
+    """zenoh.open, with an error a user can act on when a listen endpoint is taken."""
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "Address already in use" not in text:
+            raise RuntimeError(f"zenoh could not open a session: {text.split(' at /')[0]}") from None
+        listen = json.loads(cfg.get_json("listen/endpoints") or "[]")
+        taken = [ep for ep in listen if ep.split("/", 1)[-1].split("#")[0] in text] or listen
+        raise RuntimeError(f"{', '.join(taken)} is in use (another lucidgames run, coordinator or router?): stop "
+                           f"it, or listen elsewhere with --listen tcp/127.0.0.1:PORT (and point the others there "
+                           f"with --connect)") from None
+
+
+def open_for(a, host: bool = False, mode: str = "peer", role: str | None = None) -> zenoh.Session:
+    """The session of a command (its parsed arguments `a`), opened; with `--secure`, checked to
+    be in the namespace the router covers."""
+    session = open_session(config_from_args(a, host=host, mode=mode, role=role))
+    if getattr(a, "secure", None) and role != "router":
+        try:
+            _secure.check_router_covers(session, a.namespace, a.connect)
+        except RuntimeError:
+            session.close()
+            raise
+    return session
+
+
 def direct_callback(fn, drop=None) -> zenoh.handlers.Callback:
     """A Zenoh callback run on the network thread that received the data. Zenoh's default
     hands each item to a Python thread of its own first, which measured 0.15 ms per get

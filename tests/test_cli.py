@@ -54,6 +54,12 @@ def test_bench_step_on_a_sensors_clock_reports_the_control_latency():
     (("solve", "--players", "7"), "invalid choice"),
     (("bench", "solve", "--players", "2,9"), "between 2 and 4"),
     (("run", "--namespace", "a/*"), "wildcards"),
+    (("run", "--duration", "-5"), "expected a time > 0 s"),
+    (("simulate", "--duration", "-5"), "expected a time > 0 s"),
+    (("evaluate", "--runs", "0", "--out", "x"), "expected an integer >= 1"),
+    (("bench", "step", "--seeds", "0"), "expected an integer >= 1"),
+    (("bench", "dispatch", "--fault", "nan"), "unrecognized arguments"),  # step's option, not dispatch's
+    (("belief", "--timeout", "nan"), "expected a time > 0 s"),
 ])
 def test_bad_arguments_are_refused_with_a_message(args, message):
     out = _run(*args)
@@ -173,3 +179,38 @@ def test_a_pool_worker_whose_parent_dies_exits_on_its_own():
     while time.monotonic() < deadline and _alive(worker):
         time.sleep(0.1)
     assert not _alive(worker)
+
+
+def _free_endpoint() -> str:
+    import socket
+
+    with socket.socket() as a:
+        a.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{a.getsockname()[1]}"
+
+
+def test_a_taken_port_is_named_with_the_option_that_changes_it():
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        ep = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        out = _run("run", "--workers", "0", "--duration", "1", "--listen", ep, timeout=60)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert f"{ep} is in use" in out.stderr and "--listen" in out.stderr
+
+
+def test_waits_with_no_coordinator_say_so():
+    """simulate warns while it waits for a control, naming the key, the token and the endpoint;
+    belief says no coordinator serves the scene."""
+    ep = _free_endpoint()
+    out = _run("simulate", "--duration", "0.15", "--control-timeout", "6", "--namespace", "nobody", "--connect", ep,
+               timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "no control for step 0 on nobody/demo/control" in out.stderr
+    assert "no coordinator holds nobody/demo/coordinator" in out.stderr and ep in out.stderr
+    assert json.loads(out.stdout)["missed_controls"] == 1
+    out = _run("belief", "--timeout", "1", "--namespace", "nobody", "--connect", ep, timeout=60)
+    assert out.returncode == 1
+    assert "no coordinator serves scene 'demo' in namespace 'nobody'" in out.stderr

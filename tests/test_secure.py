@@ -179,6 +179,20 @@ def test_a_sensors_declared_publisher_delivers_and_sensor_and_viewer_get_the_lat
     assert answers == {"sensor": [b"latest"], "viewer": [b"latest"]}
 
 
+def test_a_namespace_the_secured_router_does_not_cover_is_a_clear_error_at_once(secured):
+    certs, ns, ep = secured
+    start = time.monotonic()
+    out = subprocess.run(CLI + ["belief", "--secure", certs, "--connect", ep, "--namespace", "elsewhere",
+                                "--timeout", "30"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert f"covers namespace {ns!r}, not 'elsewhere'" in out.stderr and "--namespace" in out.stderr
+    assert time.monotonic() - start < 20.0  # told at connection, not after the 30 s wait
+    with _open(certs, "worker", ns, ep) as s:  # its own namespace: no complaint
+        from lucidgames.protocol.secure import check_router_covers
+
+        check_router_covers(s, ns, [ep])
+
+
 def _netns_available() -> str | None:
     if shutil.which("ip") is None or os.geteuid() != 0:
         return "needs root and iproute2"

@@ -50,12 +50,12 @@ def cmd_bench(a) -> int:
     elif a.what == "dispatch":
         from lucidgames.services.tools.bench_dispatch import bench_dispatch
 
-        out = bench_dispatch(a.workers, a.games, a.players[0], a.scenario)
+        out = bench_dispatch(a.workers, a.games, a.players, a.scenario)
     elif a.what == "step":
         from lucidgames.services.tools.bench_step import bench_step
 
         fault = "hang-worker" if a.hang_worker else a.fault
-        out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, **_episode_deadline(a.deadline),
+        out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, a.scenario, **_episode_deadline(a.deadline),
                          fault=fault, realtime=a.realtime, pipeline=_pipeline(a.pipeline))
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
@@ -100,7 +100,11 @@ def cmd_worker(a) -> int:
     if a.secure:
         from lucidgames.protocol.secure import check_cert_dir
 
+        from lucidgames.protocol.session import open_for
+
         check_cert_dir(a.secure, "worker")  # here, not in each process
+        with open_for(a, role="worker"):  # the router covers this namespace, or say so now
+            pass
     if a.nice < 0:
         raise SystemExit("--nice must be >= 0: a worker may only lower its priority")
     pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False, secure=a.secure, nice=a.nice)
@@ -118,17 +122,20 @@ def cmd_worker(a) -> int:
 
 
 def cmd_router(a) -> int:
-    import zenoh
-
-    from lucidgames.protocol.session import config_from_args
+    from lucidgames.protocol.secure import serve_router_info
+    from lucidgames.protocol.session import config_from_args, open_session
 
     cfg = config_from_args(a, host=True, mode="router", role="router")
-    with zenoh.open(cfg):
+    with open_session(cfg) as session:
+        # secured, it says which namespace it covers: a client of another is told, not denied silently
+        info = serve_router_info(session, a.namespace) if a.secure else None
         where = a.listen or (f"the endpoints {a.config} sets" if a.config else ["tcp/127.0.0.1:7447"])
         if a.secure:
             where = f"{where} (TLS, client certificates from {a.secure}, access control for namespace {a.namespace!r})"
         print(f"lucidgames: Zenoh router listening on {where}", flush=True)
         _wait_for_signal()
+        if info is not None:
+            info.undeclare()
     return 0
 
 
@@ -180,9 +187,8 @@ def _deadline_options(deadline) -> dict:
 
 
 def cmd_coordinator(a) -> int:
-    import zenoh
 
-    from lucidgames.protocol.session import config_from_args
+    from lucidgames.protocol.session import open_for
 
     from lucidgames.services.coordinator.core import CoordinatorCore
     from lucidgames.services.coordinator.service import serving
@@ -194,7 +200,7 @@ def cmd_coordinator(a) -> int:
     scene = load_scene(a.scene_file) if a.scene_file else None
     if scene is not None and a.method == "oracle":
         raise ValueError("method oracle needs the true parameters, which a scene file does not have")
-    with zenoh.open(config_from_args(a, host=True, role="coordinator")) as session, \
+    with open_for(a, host=True, role="coordinator") as session, \
             Dispatcher(session, a.namespace) as disp:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
@@ -214,17 +220,19 @@ def cmd_coordinator(a) -> int:
 
 def cmd_simulate(a) -> int:
     from tqdm import tqdm
-    import zenoh
 
-    from lucidgames.protocol.session import config_from_args
+    from lucidgames.protocol.session import open_for
 
     from lucidgames.services.sim.episode import episode_scenario
     from lucidgames.services.sim.simulator import SimulatorService, World, WorldOptions
 
     sc, _ = episode_scenario(a.scenario, a.players, a.seed, a.scene_file)
     steps = int(round(a.duration / sc.spec.dt))
-    with zenoh.open(config_from_args(a, role="sensor")) as session:
-        sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed, WorldOptions(world=a.world)), control_timeout_s=a.control_timeout)
+    with open_for(a, role="sensor") as session:
+        where = ", ".join(a.connect) or ("the endpoints of " + a.config if a.config else "tcp/127.0.0.1:7447")
+        sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed, WorldOptions(world=a.world)),
+                               control_timeout_s=a.control_timeout, where=where,
+                               warn=lambda m: print(f"lucidgames simulate: {m}", file=sys.stderr, flush=True))
         with tqdm(total=steps, desc="simulate", unit="step") as bar:
             sim.run(steps, progress=lambda: bar.update(1))
         sim.close()
@@ -236,28 +244,34 @@ def cmd_simulate(a) -> int:
 
 
 def cmd_belief(a) -> int:
-    import zenoh
+    import time
 
     from lucidgames.protocol import keys
     from lucidgames.protocol.codec import unpack
-    from lucidgames.protocol.session import config_from_args
+    from lucidgames.protocol.session import open_for
 
-    with zenoh.open(config_from_args(a, role="viewer")) as session:
-        deadline_replies = []
-        import time
-
-        end = time.monotonic() + a.timeout
-        while time.monotonic() < end and not deadline_replies:
-            deadline_replies = list(session.get(keys.belief(a.namespace, a.scene), timeout=min(2.0, a.timeout)))
-            if not deadline_replies:
-                time.sleep(0.2)
-        for r in deadline_replies:
-            if r.ok is not None:
-                print(json.dumps(unpack(r.ok.payload.to_bytes())))
-                return 0
-            print(f"error: {r.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
-            return 1
-    print(f"error: no belief at {keys.belief(a.namespace, a.scene)} within {a.timeout} s", file=sys.stderr)
+    key, token = keys.belief(a.namespace, a.scene), keys.coordinator_token(a.namespace, a.scene)
+    with open_for(a, role="viewer") as session:
+        end, told = time.monotonic() + a.timeout, False
+        while True:
+            for r in session.get(key, timeout=max(0.1, min(2.0, end - time.monotonic()))):
+                if r.ok is not None:
+                    print(json.dumps(unpack(r.ok.payload.to_bytes())))
+                    return 0
+                print(f"error: {r.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
+                return 1
+            held = bool(list(session.liveliness().get(token, timeout=0.5)))
+            if time.monotonic() >= end:
+                break
+            if not held and not told:
+                told = True
+                print(f"lucidgames belief: no coordinator serves scene {a.scene!r} in namespace {a.namespace!r} "
+                      f"(no token at {token}); waiting up to {a.timeout:g} s (--timeout)", file=sys.stderr, flush=True)
+            time.sleep(0.2)
+    why = "a coordinator holds the scene but did not answer" if held else \
+        f"no coordinator serves scene {a.scene!r} in namespace {a.namespace!r}: start one (`lucidgames coordinator` " \
+        f"or `lucidgames run`), or name its --namespace and --scene"
+    print(f"error: no belief at {key} within {a.timeout:g} s; {why}", file=sys.stderr)
     return 1
 
 

@@ -19,57 +19,126 @@ def _world_arg(p: argparse.ArgumentParser) -> None:
                         "or each its own game with noisy estimates of the others")
 
 
+_METHOD_HELP = ("how the robot plans: lucidgames (UKF estimate, plan at the belief mean), robust (with safety "
+                "ellipses around the sigma points), oracle (true objectives), prior (no estimation), "
+                "constant-velocity (the others on straight lines)")
+
+
+def _namespace_arg(p: argparse.ArgumentParser, default: str | None = None, what: str = "") -> None:
+    from lucidgames.protocol.keys import DEFAULT_NAMESPACE
+
+    p.add_argument("--namespace", default=default or DEFAULT_NAMESPACE,
+                   help="the first segment of every key expression" + what)
+
+
 def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool = True) -> None:
-    from lucidgames.protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
+    from lucidgames.protocol.keys import DEFAULT_SCENE
 
     from lucidgames.services.coordinator.core import METHODS
 
-    p.add_argument("--scenario", choices=SCENARIOS, default="merging")
-    p.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
+    p.add_argument("--scenario", choices=SCENARIOS, default="merging", help="the paper's scenario to sample")
+    p.add_argument("--players", type=int, default=3, choices=(2, 3, 4), help="vehicles, the robot included")
     p.add_argument("--seed", type=int, default=0, help="scenario sample: initial states and true objectives")
     if method:
-        p.add_argument("--method", choices=METHODS, default="robust")
-    p.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+        p.add_argument("--method", choices=METHODS, default="robust", help=_METHOD_HELP)
+    _namespace_arg(p)
     if scene:
         p.add_argument("--scene", default=DEFAULT_SCENE, help="the scene's name in the key expressions")
         p.add_argument("--scene-file", default=None, metavar="FILE",
                        help="a user's road as a TOML scene file (see deploy/scenes/); replaces --scenario")
 
 
+class _Help(argparse.HelpFormatter):
+    """Each option's help line ends with its default, when it has one worth saying."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if "%(default)" in text or default in (None, False, [], argparse.SUPPRESS) or not action.option_strings:
+            return text
+        if isinstance(default, list):
+            default = ",".join(str(v) for v in default)
+        return f"{text} (default: {default})"
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("lucidgames")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown (not installed)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Every parser of the command line, its sub-parsers too, shows the defaults."""
+
+    def __init__(self, *args, **kw):
+        kw.setdefault("formatter_class", _Help)
+        super().__init__(*args, **kw)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lucidgames", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="lucidgames", description="LUCIDGAMES (online unscented inverse dynamic games) over Zenoh: "
+                "estimate the other drivers' objectives and plan the robot's trajectory")
+    p.add_argument("--version", action="version", version=f"lucidgames {_version()}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _service_parsers(sub)
     _study_parsers(sub)
     return p
 
 
+def _positive(text: str) -> float:
+    """A duration or time [s] > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a time > 0 s, got {text!r}")
+    return v
+
+
+def _count(least: int):
+    """An integer >= `least`."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < least:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {least}, got {text!r}")
+        return v
+    parse.__name__ = f"integer >= {least}"
+    return parse
+
+
 def _service_parsers(sub) -> None:
-    from lucidgames.protocol.keys import DEFAULT_NAMESPACE, DEFAULT_SCENE
+    from lucidgames.protocol.keys import DEFAULT_SCENE
     from lucidgames.protocol.session import add_connection_args
 
     w = sub.add_parser("worker", help="start K stateless GNEP worker processes")
-    w.add_argument("--count", type=int, default=0, help="worker processes (default: one per core)")
-    w.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    w.add_argument("--count", type=_count(0), default=0, help="worker processes (0: one per core)")
+    _namespace_arg(w)
     w.add_argument("--nice", type=int, default=WORKER_NICE,
                    help="run this much below normal CPU priority, so that a coordinator on the same machine "
-                        "plans first (default %(default)s; 0: normal priority)")
+                        "plans first (0: normal priority)")
     add_connection_args(w)
     w.set_defaults(func=cmd_worker)
 
     r = sub.add_parser("router", help="run a Zenoh router for pools that span machines")
-    r.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="with --secure: the namespace its rules cover")
+    _namespace_arg(r, what="; with --secure, the one its rules cover")
     add_connection_args(r)
     r.set_defaults(func=cmd_router)
 
     r = sub.add_parser("run", help="run one closed-loop episode on the embedded default")
     _scenario_args(r, method=True)
-    r.add_argument("--duration", type=float, default=8.0, help="episode length [s]")
-    r.add_argument("--workers", type=int, default=2, help="local worker processes (0: use running workers)")
+    r.add_argument("--duration", type=_positive, default=8.0, help="episode length [s]")
+    r.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
     r.add_argument("--trace", default=None, metavar="FILE", help="write JSON lines, one per step")
     r.add_argument("--plot", default=None, metavar="FILE", help="write a PNG of the episode")
     r.add_argument("--deadline", type=_deadline, default="auto", metavar="SECONDS|auto",
-                   help="[s] a control by then each step (0: none); auto (the default): none in lock-step, "
+                   help="[s] a control by then each step (0: none); auto: none in lock-step, "
                         "with --realtime 0.85 of the period between observations, as the coordinator's")
     _timing_args(r)
     _world_arg(r)
@@ -80,7 +149,7 @@ def _service_parsers(sub) -> None:
     _scenario_args(c, method=True)
     # a robot needs a control every period, whatever the pool does: a share of the period observed
     c.add_argument("--deadline", type=_deadline, default="auto", metavar="SECONDS|auto",
-                   help="[s] a control by then each step (0: none); auto (the default): 0.85 of the period "
+                   help="[s] a control by then each step (0: none); auto: 0.85 of the period "
                         "between observations, the median of the last five")
     _pipeline_arg(c, "auto: on, observations coming at their own pace")
     c.add_argument("--output-format", choices=("msgpack", "json"), default="msgpack",
@@ -91,25 +160,26 @@ def _service_parsers(sub) -> None:
 
     m = sub.add_parser("simulate", help="run the simulated world against a running coordinator")
     _scenario_args(m)
-    m.add_argument("--duration", type=float, default=8.0)
-    m.add_argument("--control-timeout", type=float, default=60.0, help="[s] wait for the robot's control")
+    m.add_argument("--duration", type=_positive, default=8.0, help="episode length [s]")
+    m.add_argument("--control-timeout", type=_positive, default=60.0,
+                   help="[s] wait this long for each control (a warning every 5 s names what is missing)")
     _world_arg(m)
     add_connection_args(m)
     m.set_defaults(func=cmd_simulate)
 
     k = sub.add_parser("certs", help="a CA and a certificate per role (router, coordinator, worker, sensor, viewer) "
                                      "for --secure")
-    k.add_argument("dir", metavar="DIR")
+    k.add_argument("dir", metavar="DIR", help="the folder to write them to")
     k.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
                    help="an address clients dial the router at, besides localhost and 127.0.0.1 (repeatable)")
-    k.add_argument("--days", type=int, default=365, help="validity")
+    k.add_argument("--days", type=_count(1), default=365, help="validity [days]")
     k.add_argument("--overwrite", action="store_true", help="replace an existing authority")
     k.set_defaults(func=cmd_certs)
 
     q = sub.add_parser("belief", help="query the current belief and print it as JSON")
-    q.add_argument("--namespace", default=DEFAULT_NAMESPACE)
-    q.add_argument("--scene", default=DEFAULT_SCENE)
-    q.add_argument("--timeout", type=float, default=10.0)
+    _namespace_arg(q)
+    q.add_argument("--scene", default=DEFAULT_SCENE, help="the scene's name in the key expressions")
+    q.add_argument("--timeout", type=_positive, default=10.0, help="[s] wait this long for an answer")
     add_connection_args(q)
     q.set_defaults(func=cmd_belief)
 
@@ -117,22 +187,21 @@ def _service_parsers(sub) -> None:
 def _study_parsers(sub) -> None:
     from lucidgames.protocol.session import add_connection_args
 
-    from lucidgames.services.coordinator.core import METHODS
     from lucidgames.services.tools.faults import FAULTS
 
     s = sub.add_parser("solve", help="solve one sampled game from a cold start")
     _scenario_args(s, scene=False)
-    s.add_argument("--json", action="store_true")
+    _json_arg(s)
     s.set_defaults(func=cmd_solve)
 
     e = sub.add_parser("evaluate", help="Monte Carlo study of every method on the same samples")
-    e.add_argument("--scenario", choices=SCENARIOS + ("all",), default="all")
-    e.add_argument("--players", type=int, default=3, choices=(2, 3, 4))
-    e.add_argument("--runs", type=int, default=50)
-    e.add_argument("--duration", type=float, default=12.0)
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--workers", type=int, default=2)
-    e.add_argument("--out", required=True, metavar="DIR")
+    e.add_argument("--scenario", choices=SCENARIOS + ("all",), default="all", help="the scenarios to study")
+    e.add_argument("--players", type=int, default=3, choices=(2, 3, 4), help="vehicles, the robot included")
+    e.add_argument("--runs", type=_count(1), default=50, help="episodes per scenario and method")
+    e.add_argument("--duration", type=_positive, default=12.0, help="episode length [s]")
+    e.add_argument("--seed", type=int, default=0, help="the first run's scenario sample; run r uses seed + r")
+    e.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
+    e.add_argument("--out", required=True, metavar="DIR", help="summary.json, runs.jsonl, figures and report.md")
     _world_arg(e)
     add_connection_args(e, secure=False)
     e.set_defaults(func=cmd_evaluate)
@@ -141,57 +210,78 @@ def _study_parsers(sub) -> None:
     r.add_argument("logs", nargs="+", metavar="LOG", help="a CSV log, or a folder of them (one scene each)")
     r.add_argument("--scene-file", required=True, metavar="FILE", help="the logs' road (see deploy/scenes/)")
     r.add_argument("--robot", default=None, metavar="ID", help="the robot's id (default: the scene's, else the first row's)")
-    r.add_argument("--method", choices=METHODS, default="lucidgames")
+    r.add_argument("--method", choices=_methods(), default="lucidgames", help=_METHOD_HELP)
     r.add_argument("--prediction", choices=("game", "mixture"), default=None,
                    help="the other vehicles' prediction (default: the scene file's estimator.prediction)")
     r.add_argument("--game-prediction", choices=("mean", "sigma-mean"), default=None,
                    help="the game's prediction: at the belief mean, or the sigma points' weighted mean "
                         "(default: the scene file's estimator.game_prediction)")
-    r.add_argument("--workers", type=int, default=2)
-    r.add_argument("--json", action="store_true")
+    r.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
+    _json_arg(r)
     r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")
     _pipeline_arg(r, "auto: off (lock-step)")
-    r.add_argument("--namespace", default="lucidreplay")
+    _namespace_arg(r, default="lucidreplay")
     add_connection_args(r, secure=False)
     r.set_defaults(func=cmd_replay)
 
     t = sub.add_parser("traffic", help="recorded traffic from SUMO (pip install -e '.[traffic]'), as replay logs")
-    t.add_argument("kind", choices=("highway", "onramp"))
-    t.add_argument("--scenes", type=int, default=20)
-    t.add_argument("--seed", type=int, default=1)
-    t.add_argument("--lanes", type=int, default=3, help="through lanes")
-    t.add_argument("--lane-width", type=float, default=3.5, help="[m]")
-    t.add_argument("--out", required=True, metavar="DIR")
+    t.add_argument("kind", choices=("highway", "onramp"), help="the road SUMO drives")
+    t.add_argument("--scenes", type=_count(1), default=20, help="logs to write")
+    t.add_argument("--seed", type=int, default=1, help="SUMO's seed for the first scene")
+    t.add_argument("--lanes", type=_count(1), default=3, help="through lanes")
+    t.add_argument("--lane-width", type=_positive, default=3.5, help="[m]")
+    t.add_argument("--out", required=True, metavar="DIR", help="the logs and their scene.toml")
     t.set_defaults(func=cmd_traffic)
 
     f = sub.add_parser("fuzz", help="property-based fuzzing of the worker, observation and belief endpoints "
                                     "(pip install -e '.[fuzz]')")
     f.add_argument("endpoint", choices=("worker", "observation", "belief", "all", "limits"),
-                   help="limits: the requests past the worker's limits and a flood, timed")
-    f.add_argument("--cases", type=int, default=10_000, help="cases per endpoint")
-    f.add_argument("--seed", type=int, default=0)
+                   help="what to fuzz; limits: the requests past the worker's limits and a flood, timed")
+    f.add_argument("--cases", type=_count(1), default=10_000, help="cases per endpoint")
+    f.add_argument("--seed", type=int, default=0, help="hypothesis's seed")
     f.set_defaults(func=cmd_fuzz)
 
-    b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=("solve", "dispatch", "step"))
+    b = sub.add_parser("bench", help="benchmarks: solve, dispatch, step")
+    which = b.add_subparsers(dest="what", required=True, metavar="BENCHMARK")
+    bs = which.add_parser("solve", help="cold and warm solves of sampled games, in this process")
+    bs.add_argument("--players", type=_players_list, default=[2, 3, 4], help="player counts, comma-separated")
+    bs.add_argument("--games", type=_count(1), default=20, help="sampled games per player count")
+    bs.add_argument("--scenario", choices=SCENARIOS, default="merging", help="the scenario to sample")
+    _json_arg(bs)
+    bd = which.add_parser("dispatch", help="a batch of games through Zenoh to local worker processes")
+    bd.add_argument("--workers", type=_count(1), default=2, help="local worker processes")
+    bd.add_argument("--games", type=_count(1), default=20, help="games in the batch")
+    bd.add_argument("--players", type=int, choices=(2, 3, 4), default=3, help="vehicles per game")
+    bd.add_argument("--scenario", choices=SCENARIOS, default="merging", help="the scenario to sample")
+    _json_arg(bd)
+    bt = which.add_parser("step", help="closed-loop episodes over Zenoh, timed per step")
     # the paper's timing table ran its 12 s MPC episodes; the first steps, with the prior's
     # far-apart sigma points, cost most, so shorter episodes read slower
-    b.add_argument("--duration", type=float, default=12.0, help="[s] episode length for bench step")
-    b.add_argument("--seeds", type=int, default=4, help="episodes per player count for bench step")
-    b.add_argument("--method", choices=METHODS, default="lucidgames")
-    b.add_argument("--workers", type=int, default=2)
-    b.add_argument("--players", type=_players_list, default=[2, 3, 4])
-    b.add_argument("--games", type=int, default=20)
-    b.add_argument("--scenario", choices=SCENARIOS, default="merging")
-    b.add_argument("--json", action="store_true")
-    b.add_argument("--deadline", type=_deadline, default="auto", metavar="SECONDS|auto",
-                   help="[s] bench step: a control by then each step (0: none); auto (the default): none in "
-                        "lock-step, with --realtime 0.85 of the period between observations")
-    b.add_argument("--fault", choices=FAULTS, default="none",
-                   help="bench step: a fault from a third of each episode on, beside clean episodes")
-    b.add_argument("--hang-worker", action="store_true", help="bench step: --fault hang-worker (one worker SIGSTOPped)")
-    _timing_args(b)
+    bt.add_argument("--duration", type=_positive, default=12.0, help="[s] episode length")
+    bt.add_argument("--seeds", type=_count(1), default=4, help="episodes per player count")
+    bt.add_argument("--method", choices=_methods(), default="lucidgames", help=_METHOD_HELP)
+    bt.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
+    bt.add_argument("--players", type=_players_list, default=[2, 3, 4], help="player counts, comma-separated")
+    bt.add_argument("--scenario", choices=SCENARIOS, default="merging", help="the scenario to sample")
+    _json_arg(bt)
+    bt.add_argument("--deadline", type=_deadline, default="auto", metavar="SECONDS|auto",
+                    help="[s] a control by then each step (0: none); auto: none in lock-step, with --realtime "
+                         "0.85 of the period between observations")
+    bt.add_argument("--fault", choices=FAULTS, default="none",
+                    help="a fault from a third of each episode on, beside clean episodes")
+    bt.add_argument("--hang-worker", action="store_true", help="the same as --fault hang-worker (one worker SIGSTOPped)")
+    _timing_args(bt)
     b.set_defaults(func=cmd_bench)
+
+
+def _methods() -> tuple[str, ...]:
+    from lucidgames.services.coordinator.core import METHODS
+
+    return METHODS
+
+
+def _json_arg(p) -> None:
+    p.add_argument("--json", action="store_true", help="print one line of JSON instead of a readable report")
 
 
 def _deadline(text: str):

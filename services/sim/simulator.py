@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import queue
 import time
+from typing import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -128,13 +129,20 @@ class World:
         return sol.U[:, 0]
 
 
+WAIT_WARNING_S = 5.0  # [s] of waiting for a control between two warnings
+
+
 class SimulatorService:
     """Lockstep over Zenoh: publish an observation, wait for the robot's control, advance."""
 
     def __init__(self, session: zenoh.Session, namespace: str, scene: str, world: World,
-                 control_timeout_s: float = 60.0):
+                 control_timeout_s: float = 60.0, warn: Callable[[str], None] | None = None,
+                 where: str = "the embedded default"):
+        """`warn` hears, every WAIT_WARNING_S of a wait for a control, what is waited for and
+        whether a coordinator holds the scene (`where`: the endpoints connected to)."""
         self.session, self.ns, self.scene, self.world = session, namespace, scene, world
         self.timeout = control_timeout_s
+        self._warn, self._where = warn, where
         self._controls: queue.Queue = queue.Queue()
         self._sub = session.declare_subscriber(keys.control(namespace, scene),
                                                direct_callback(lambda s: self._controls.put(s.payload.to_bytes())))
@@ -158,7 +166,11 @@ class SimulatorService:
         """The control for `step`, or None on timeout (at `until`, time.monotonic() [s], if
         given) or when the coordinator refused it."""
         deadline = time.monotonic() + self.timeout if until is None else until
+        warn_at = time.monotonic() + WAIT_WARNING_S
         while time.monotonic() < deadline:
+            if self._warn is not None and time.monotonic() >= warn_at:
+                warn_at += WAIT_WARNING_S
+                self._warn(self._waiting(step, deadline))
             if self._refused_step(step):
                 return None
             try:
@@ -168,6 +180,13 @@ class SimulatorService:
             if c.scene == self.scene and c.step == step:
                 return c
         return None
+
+    def _waiting(self, step: int, deadline: float) -> str:
+        token = keys.coordinator_token(self.ns, self.scene)
+        held = bool(list(self.session.liveliness().get(token, timeout=0.5)))
+        who = "a coordinator holds the scene" if held else f"no coordinator holds {token}"
+        return (f"no control for step {step} on {keys.control(self.ns, self.scene)} yet ({who}; connected to "
+                f"{self._where}); waiting {max(0.0, deadline - time.monotonic()):.0f} s more (--control-timeout)")
 
     def run(self, steps: int, progress=None, stop=None, period_s: float | None = None) -> None:
         """Lock-step: each observation waits for the control of the one before. With

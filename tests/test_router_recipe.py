@@ -56,3 +56,32 @@ def test_a_coordinator_and_a_simulator_apart_through_a_plain_router(router_and_w
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["steps"] == 10 and r["missed_controls"] == 0
+
+
+def test_the_services_apart_as_the_readme_gives_them(tmp_path):
+    """worker, coordinator and simulate as separate processes, the coordinator hosting (here on a
+    free port instead of 7447), then belief from another process."""
+    ep, ns = free_endpoint(), unique_namespace()
+    log = tmp_path / "coordinator.log"
+    procs = []
+    try:
+        procs.append(_start("worker", "--count", "2", "--namespace", ns, "--connect", ep))
+        with open(log, "w") as f:
+            procs.append(subprocess.Popen(CLI + ["coordinator", "--scenario", "merging", "--players", "2", "--seed", "1",
+                                                 "--namespace", ns, "--listen", ep],
+                                          stdout=f, stderr=subprocess.STDOUT))
+        assert wait_for_line(log, "coordinator for scene"), log.read_text()[-2000:]
+        time.sleep(1.0)
+        out = subprocess.run(CLI + ["simulate", "--scenario", "merging", "--players", "2", "--seed", "1",
+                                    "--duration", "1.5", "--namespace", ns, "--connect", ep],
+                             capture_output=True, text=True, timeout=180)
+        assert out.returncode == 0, out.stderr[-2000:]
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        assert r["steps"] == 10 and r["missed_controls"] == 0 and r["collisions"] == 0
+        b = subprocess.run(CLI + ["belief", "--namespace", ns, "--connect", ep], capture_output=True, text=True,
+                           timeout=60)
+        assert b.returncode == 0, b.stderr
+        belief = json.loads(b.stdout)
+        assert belief["step"] == 9 and len(belief["mean"]) == 3
+    finally:
+        stop_processes(procs[::-1])

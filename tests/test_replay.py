@@ -106,6 +106,8 @@ def test_replay_of_a_committed_sumo_log_answers_every_step_and_scores_both_metho
     assert d["games"]["solved"] > 0 and d["step_ms"]["p99"] >= d["step_ms"]["p50"] > 0
     assert d["desired_speed_rel_error_final"]["median"] is not None
     assert len(d["ade_by_time"]["t"]) == len(d["ade_by_time"]["lucidgames"]) == len(rec.t) - 1
+    # the logs are long enough to score the 3 s prediction made 3 s in
+    assert all(d["ade_at_s"]["3"][m] is not None for m in ("lucidgames", "constant-velocity"))
 
 
 def test_tracked_traffic_with_its_estimator_games_solved_ahead_scores_as_with_them_solved_after():
@@ -134,3 +136,21 @@ def test_tracked_traffic_with_its_estimator_games_solved_ahead_scores_as_with_th
         ahead = replay_recording(infra, scene, rec, "lucidgames", "ahead", pipeline=True)
     assert n_after == 0 and sum(flags) > len(rec.t) // 2
     assert after.ade == ahead.ade and after.games == ahead.games
+
+
+def test_a_log_off_the_scene_files_road_is_refused_before_any_replay(tmp_path):
+    """The on-ramp log against the highway's scene (no on-ramp): an error naming the log, before
+    a session opens; each log on its own road fits."""
+    from lucidgames.services.scene.scene_file import load_scene
+    from lucidgames.services.tools.replay_log import check_fits
+
+    for kind in ("highway", "onramp"):
+        check_fits(read_log(str(DATA / f"{kind}-000.csv")), load_scene(str(DATA / f"{kind}.toml")).spec(1).road, kind)
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    (folder / "onramp-000.csv").write_text((DATA / "onramp-000.csv").read_text())
+    out = subprocess.run([sys.executable, "-m", "lucidgames.services.cli", "replay", str(folder),
+                          "--scene-file", str(DATA / "highway.toml"), "--workers", "0"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "onramp-000: " in out.stderr and "off the road of scene" in out.stderr

@@ -18,7 +18,7 @@ from lucidgames.services.sim.episode import Infrastructure, run_lockstep
 from lucidgames.protocol.game import Bounds
 
 from lucidgames.services.planning.planner import constant_velocity_predictions
-from lucidgames.services.tools.replay_log import Recording, log_files, read_log, record
+from lucidgames.services.tools.replay_log import Recording, check_fits, log_files, read_log, record
 from lucidgames.services.scene.scene_file import SceneConfig, load_scene
 from lucidgames.services.coordinator.tracking import ACCEL_WINDOW_S, TrackedCoordinator, fading_lines
 
@@ -155,12 +155,14 @@ def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]
     if cfg.game_prediction is not None:
         scene = replace(scene, game_prediction=cfg.game_prediction)
     files = [f for p in cfg.logs for f in log_files(p)]
+    logs = [read_log(f) for f in files]
+    for log in logs:  # every log on the scene's road, before any is replayed
+        check_fits(log, scene.spec(1).road, scene.name)
     scores = []
     with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file) as infra:
         if cfg.method in ("lucidgames", "robust"):
             infra.require_workers()
-        for i, f in enumerate(files):
-            log = read_log(f)
+        for i, (f, log) in enumerate(zip(files, logs)):
             rec = record(log, cfg.robot or scene.robot.id or log.first_id, scene.dt)
             if len(rec.t) < 2:
                 continue

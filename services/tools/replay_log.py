@@ -14,6 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 REQUIRED = ("t", "id", "x", "y", "heading", "speed")
+# a log whose vehicles are this far off a scene's road [lane widths], this often, is not of it
+OFF_ROAD_LANES = 0.25
+OFF_ROAD_SHARE = 0.01
 OPTIONAL = ("length", "width", "desired_speed")
 
 
@@ -108,6 +111,20 @@ def read_log(path: str) -> Log:
         ds = a[:, 5][np.isfinite(a[:, 5])]
         tracks[vid] = Track(vid, a[:, 0], a[:, 1:5], float(ds[-1]) if ds.size else None)
     return Log(os.path.splitext(os.path.basename(path))[0], rows[0]["id"], tracks)
+
+
+def check_fits(log: Log, road, scene: str) -> None:
+    """Raises LogError when the log's vehicles drive off the scene's road (a `protocol.game.Road`):
+    a folder of on-ramp logs against a scene without the on-ramp, say."""
+    x = np.concatenate([tr.x[:, 0] for tr in log.tracks.values()])
+    y = np.concatenate([tr.x[:, 1] for tr in log.tracks.values()])
+    off = np.maximum(road.lower(x)[0] - y, y - road.y_max)
+    bad = off > OFF_ROAD_LANES * road.lane_width
+    if np.mean(bad) > OFF_ROAD_SHARE:
+        i = int(np.argmax(off))
+        raise LogError(f"{log.name}: {100 * np.mean(bad):.0f}% of its samples lie off the road of scene {scene!r} "
+                       f"(the worst {off[i]:.1f} m off, at x = {x[i]:.1f} m, y = {y[i]:.1f} m): is that the scene "
+                       f"file of this log?")
 
 
 def log_files(path: str) -> list[str]:

@@ -352,7 +352,9 @@ def cmd_replay(a) -> int:
     with tqdm(desc="replay", unit="log", disable=a.json) as bar:
         summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
     if a.out:
-        write_replay_report(summary, scores, a.out)
+        from lucidgames.services.scene.scene_file import load_scene
+
+        write_replay_report(summary, scores, a.out, load_scene(a.scene_file).spec(1))
     if a.json:
         print(json.dumps(summary))
     else:

@@ -14,23 +14,38 @@ from lucidgames.protocol.game import PARAM_NAMES  # noqa: E402
 COLOURS = ["tab:orange", "tab:blue", "tab:green", "tab:purple"]
 
 
-def _road(ax, spec, x_lo, x_hi):
+def draw_road(ax, spec, x_lo: float, x_hi: float):
+    """The road of `spec` between x_lo and x_hi [m]: its surface, edges and lane lines; returns
+    the surface's outline, to clip what should not spill beyond the road."""
     xs = np.linspace(x_lo, x_hi, 400)
     low, _ = spec.road.lower(xs)
-    ax.fill_between(xs, low, spec.road.y_max, color="0.93", zorder=0)
+    surface = ax.fill_between(xs, low, spec.road.y_max, color="0.93", zorder=0)
     ax.plot(xs, low, "k-", lw=1.5)
-    ax.axhline(spec.road.y_max, color="k", lw=1.5)
+    ax.plot([x_lo, x_hi], [spec.road.y_max] * 2, "k-", lw=1.5)
     w = spec.road.lane_width
     for y in np.arange(max(spec.road.y_base, 0.0) + w, spec.road.y_max - 1e-6, w):
-        ax.axhline(y, color="0.6", lw=0.8, ls="--")
+        ax.plot([x_lo, x_hi], [y, y], color="0.6", lw=0.8, ls="--")
+    low_all = spec.road.y_base + min(0.0, sum(min(0.0, st.height) for st in spec.road.steps))
+    ax.set_xlim(x_lo, x_hi)
+    ax.set_ylim(low_all - 1.0, spec.road.y_max + 1.0)
+    return surface.get_paths()[0]
 
 
 def plot_episode(ep, path: str) -> None:
+    """A PNG of the episode `ep` (`services.sim.episode.Episode`) at `path`."""
+    fig = episode_figure(ep)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def episode_figure(ep):
+    """The episode's figure: the road with every vehicle's path, the first robust plan and its
+    safety ellipses (clipped to the road), and the estimates' errors over time."""
     spec = ep.spec
     xs = np.stack([r["x"] for r in ep.truth])  # (T, M, 4)
     fig, axes = plt.subplots(2, 1, figsize=(11, 8), gridspec_kw={"height_ratios": [1.1, 1]})
     ax = axes[0]
-    _road(ax, spec, xs[..., 0].min() - 5, xs[..., 0].max() + 10)
+    road = draw_road(ax, spec, xs[..., 0].min() - 5, xs[..., 0].max() + 10)
     for p in range(spec.n_players):
         ax.plot(xs[:, p, 0], xs[:, p, 1], "-", color=COLOURS[p % 4], lw=2,
                 label="robot" if p == 0 else f"agent {p}")
@@ -43,15 +58,18 @@ def plot_episode(ep, path: str) -> None:
                 for k in range(0, e.centers.shape[1], 4):
                     V = e.axes[a, k]
                     ang = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
-                    ax.add_patch(EllipsePatch(e.centers[a, k], 2 * e.semi_axes[a, k, 1], 2 * e.semi_axes[a, k, 0],
-                                              angle=ang, fill=False, color="tab:green", lw=0.8, alpha=0.7))
+                    patch = EllipsePatch(e.centers[a, k], 2 * e.semi_axes[a, k, 1], 2 * e.semi_axes[a, k, 0],
+                                         angle=ang, fill=False, color=COLOURS[(a + 1) % 4], lw=0.8, alpha=0.7,
+                                         label=f"agent {a + 1}'s safety ellipses at {o.t:.2f} s (every 4th knot)"
+                                         if k == 0 else None)
+                    ax.add_patch(patch)
+                    patch.set_clip_path(road, transform=ax.transData)  # what lies off the road is no constraint
             ax.plot(o.plan[:, 0], o.plan[:, 1], ".", color=COLOURS[0], ms=3, label="first robust plan")
             break
-    low = spec.road.y_base + min(0.0, sum(min(0.0, st.height) for st in spec.road.steps))
-    ax.set_ylim(low - 1.0, spec.road.y_max + 1.0)
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
-    ax.set_title(f"{ep.config.scenario}, {spec.n_players} players, method {ep.config.method}, seed {ep.config.seed}")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(f"{ep.config.scenario}, {spec.n_players} players, method {ep.config.method}, seed {ep.config.seed} "
+                 "(y stretched: axes not to scale)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     ax = axes[1]
     rows = [r for r in ep.rows if r["belief_mean"] is not None]
     if rows:
@@ -66,12 +84,11 @@ def plot_episode(ep, path: str) -> None:
             ax.semilogy(t, np.maximum(err, 1e-6), color=COLOURS[agent % 4],
                         ls=["-", "--", ":"][PARAM_NAMES.index(kind)], label=name)
         ax.set_xlabel("t [s]"); ax.set_ylabel("relative error of the estimate")
-        ax.legend(fontsize=7, ncol=3)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
         ax.grid(True, which="both", alpha=0.3)
     else:
         sp = np.array([r["robot_speed_mps"] for r in ep.rows])
         ax.plot([r["t"] for r in ep.rows], sp)
         ax.set_xlabel("t [s]"); ax.set_ylabel("robot speed [m/s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig

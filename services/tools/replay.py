@@ -218,8 +218,9 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
     }
 
 
-def write_replay_report(summary: dict, scores: list[SceneScore], out: str) -> None:
-    """report.md and figures (ADE over time for both methods; trajectories with predictions)."""
+def write_replay_report(summary: dict, scores: list[SceneScore], out: str, spec) -> None:
+    """report.md and figures (ADE over time for both methods; trajectories with predictions on
+    the road of `spec`, the scene's GameSpec)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -235,7 +236,9 @@ def write_replay_report(summary: dict, scores: list[SceneScore], out: str) -> No
     ax.set_xlabel("t [s]"); ax.set_ylabel("median ADE over 3 s [m]"); ax.legend(); ax.grid(alpha=0.3)
     fig.tight_layout(); fig.savefig(os.path.join(out, "ade_over_time.png"), dpi=110); plt.close(fig)
     if scores:
-        _trajectory_figure(scores[0], os.path.join(out, "trajectories.png"))
+        fig = trajectory_figure(scores[0], spec)
+        fig.savefig(os.path.join(out, "trajectories.png"), dpi=110)
+        plt.close(fig)
     a = summary["ade_m"]
     lines = ["# Replay", "", f"{summary['replay']['logs']} log(s), {summary['replay']['vehicles']} vehicles in games, "
              f"{summary['replay']['steps']} steps, scene `{summary['replay']['scene']}`.", "",
@@ -254,19 +257,31 @@ def write_replay_report(summary: dict, scores: list[SceneScore], out: str) -> No
         f.write("\n".join(lines))
 
 
-def _trajectory_figure(score: SceneScore, path: str) -> None:
-    """The first log's vehicles as logged, with the game's predictions at a few steps."""
+def trajectory_figure(score: SceneScore, spec):
+    """The first log's vehicles as logged on the scene's road (`spec`, a GameSpec), each
+    labelled with its id, and the game's predictions at a few steps."""
     import matplotlib.pyplot as plt
 
+    from lucidgames.services.tools.plotting import draw_road
+
     rec = score.recording
-    fig, ax = plt.subplots(figsize=(10, 3.5))
+    fig, ax = plt.subplots(figsize=(11, 3.8))
+    tracks = {}
     for vid in sorted({v for ids in rec.ids for v in ids}):
-        pts = np.array([rec.state(k, vid)[:2] for k in range(len(rec.t)) if rec.state(k, vid) is not None])
-        ax.plot(pts[:, 0], pts[:, 1], color="k" if vid == rec.robot else "tab:gray", lw=1)
+        tracks[vid] = np.array([rec.state(k, vid)[:2] for k in range(len(rec.t)) if rec.state(k, vid) is not None])
+    allx = np.concatenate([p[:, 0] for p in tracks.values()])
+    draw_road(ax, spec, float(allx.min()) - 5.0, float(allx.max()) + 40.0)
+    for vid, pts in tracks.items():
+        robot = vid == rec.robot
+        ax.plot(pts[:, 0], pts[:, 1], color="k" if robot else "tab:gray", lw=1.5 if robot else 1,
+                label="logged (robot black)" if robot else None)
+        ax.annotate(f"{vid} (robot)" if robot else vid, pts[-1], xytext=(3, 3), textcoords="offset points", fontsize=7)
     for n, (k, ids, X) in enumerate(score.snapshots or []):
         for row in range(1, len(ids)):
             ax.plot(X[row, :, 0], X[row, :, 1], color=f"C{n + 1}", lw=2, label=f"prediction at {rec.t[k] - rec.t[0]:.1f} s"
                     if row == 1 else None)
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
-    ax.set_title(f"{rec.log}: logged (robot black) and predicted (colours)")
-    fig.tight_layout(); fig.savefig(path, dpi=110); plt.close(fig)
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8); ax.grid(alpha=0.3)
+    ax.set_title(f"{rec.log}: logged and predicted, 3 s ahead (y stretched: axes not to scale)")
+    fig.tight_layout()
+    return fig

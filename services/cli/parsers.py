@@ -85,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _service_parsers(sub)
     _study_parsers(sub)
+    _bench_parser(sub)
     return p
 
 
@@ -187,8 +188,6 @@ def _service_parsers(sub) -> None:
 def _study_parsers(sub) -> None:
     from lucidgames.protocol.session import add_connection_args
 
-    from lucidgames.services.tools.faults import FAULTS
-
     s = sub.add_parser("solve", help="solve one sampled game from a cold start")
     _scenario_args(s, scene=False)
     _json_arg(s)
@@ -240,6 +239,10 @@ def _study_parsers(sub) -> None:
     f.add_argument("--cases", type=_count(1), default=10_000, help="cases per endpoint")
     f.add_argument("--seed", type=int, default=0, help="hypothesis's seed")
     f.set_defaults(func=cmd_fuzz)
+
+
+def _bench_parser(sub) -> None:
+    from lucidgames.services.tools.faults import FAULTS
 
     b = sub.add_parser("bench", help="benchmarks: solve, dispatch, step")
     which = b.add_subparsers(dest="what", required=True, metavar="BENCHMARK")

@@ -187,6 +187,10 @@ def test_a_namespace_the_secured_router_does_not_cover_is_a_clear_error_at_once(
     assert out.returncode == 2
     assert f"covers namespace {ns!r}, not 'elsewhere'" in out.stderr and "--namespace" in out.stderr
     assert time.monotonic() - start < 20.0  # told at connection, not after the 30 s wait
+    for cmd in (["run", "--workers", "0", "--duration", "1"], ["worker", "--count", "1"]):
+        out = subprocess.run(CLI + cmd + ["--secure", certs, "--connect", ep, "--namespace", "elsewhere"],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and f"covers namespace {ns!r}, not 'elsewhere'" in out.stderr, (cmd, out.stderr)
     with _open(certs, "worker", ns, ep) as s:  # its own namespace: no complaint
         from lucidgames.protocol.secure import check_router_covers
 

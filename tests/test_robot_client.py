@@ -30,8 +30,8 @@ CLI = [sys.executable, "-m", "lucidgames.services.cli"]
 
 # The robot: observations as JSON, controls and reports read as MessagePack with arrays as
 # {"__nd__": 1, "dtype", "shape", "data"} (docs/protocol.md), a unicycle integrated at 10 ms.
-# The other cars hold their speed and lane, but leave a lane that is closed ahead for the next
-# one up (1 m/s sideways, from 80 m before the closure's taper).
+# The other cars hold their speed and lane, but leave a lane that is closed ahead for the centre
+# of the next one up (1 m/s sideways, from 80 m before the closure's taper), without looking.
 ROBOT = r'''
 import json, math, sys, threading, time
 import msgpack, zenoh
@@ -67,10 +67,12 @@ subs = [s.declare_subscriber(f"{ns}/demo/control", on_control), s.declare_subscr
         s.declare_subscriber(f"{ns}/demo/error", on_error)]
 time.sleep(1.0)
 robot, cars = list(world["robot"]), [list(c) for c in world["cars"]]
+moving = set()  # the cars leaving a closed lane: each goes on to the next lane's centre
 def drive(c, h):
     c[0] += h * c[3]
     for x0, x1, y_top, y_next in world["closures"]:
-        if x0 - 80.0 <= c[0] <= x1 and c[1] < y_top:
+        if x0 - 80.0 <= c[0] <= x1 and (c[1] < y_top or id(c) in moving) and c[1] < y_next:
+            moving.add(id(c))
             c[1] = min(y_next, c[1] + h * 1.0)
 u = [0.0, 0.0]
 sent, track, min_gap = {}, [], 1e9
@@ -125,8 +127,8 @@ SCENES = {
 PERIODS = (0.05, 0.1, 0.15, 0.2)
 FULL = os.environ.get("LUCIDGAMES_ROBOT_MATRIX") == "1"
 # Known failures, kept visible (docs/performance.md has the figures)
-KNOWN = {("closure", 0.2, True): "a steep lane change overshoots the far edge with 0.2 s of latency under load",
-         ("closure", 0.15, False): "a car that does not react comes within the radii after a steep lane change"}
+KNOWN = {("closure", 0.2, True): "under load the plans fail for seconds; braking in its lane, the robot is run into "
+                                 "by a car that leaves the closed lane without looking"}
 CASES = ([(s, p, load) for s in SCENES for p in PERIODS for load in (False, True)] if FULL else
          [("highway", 0.1, False), ("highway", 0.1, True), ("onramp", 0.05, False), ("closure", 0.1, True),
           ("closure", 0.2, True)])

@@ -319,3 +319,28 @@ def test_the_minimal_risk_manoeuvre_brakes_hard_for_a_lane_that_closes_and_moves
     far = np.array([[-400.0, 1.75, 0.0, 20.0], [300.0, 5.25, 0.0, 20.0]])  # the closure far beyond its stop
     u, X = minimal_risk(spec, far)
     assert u[1] == -3.0 and abs(u[0]) < 1e-9 and np.allclose(X[:, 1], 1.75)
+
+
+def test_the_minimal_risk_manoeuvre_does_not_brake_in_front_of_a_faster_car_close_behind():
+    """Braking with a car 8 m behind at 24 m/s would have it run into the robot: the robot takes
+    that car's speed instead. The same car 150 m back, or a near car ahead as well, and it brakes."""
+    sc = make_scenario("overtaking", 2, 0)
+    spec = sc.spec
+    behind = np.array([[100.0, 5.4, 0.0, 21.0], [90.0, 5.4, 0.0, 24.0]])
+    u, X = minimal_risk(spec, behind)
+    assert u[1] > 0 and u[1] <= spec.bounds.accel_max
+    assert abs(X[-1, 3] - 24.0) < 1e-9  # at the follower's speed by the horizon's end, not past it
+    follower = behind[1, 0] + 24.0 * spec.dt * np.arange(spec.n_knots)
+    assert np.all(X[:, 0] - follower > 2 * spec.radii[0])  # it never comes within the radii
+    far = behind.copy()
+    far[1, 0] = -50.0
+    assert minimal_risk(spec, far)[0][1] < 0
+    slower = behind.copy()
+    slower[1, 3] = 15.0  # it would not catch up with the robot braking: the robot brakes as if alone
+    assert np.array_equal(minimal_risk(spec, slower)[0], minimal_risk(spec, behind[:1])[0])
+    closing = behind.copy()
+    closing[1, 3] = 19.0  # slower than the robot, but would catch up with it braking: down to 19 m/s, no lower
+    uc, Xc = minimal_risk(spec, closing)
+    assert uc[1] < 0 and np.min(Xc[:, 3]) >= 19.0 - 1e-9
+    ahead = np.vstack([behind, [[112.0, 5.4, 0.0, 0.0]]])  # and a stopped car 12 m ahead
+    assert minimal_risk(replace(spec, radii=(spec.radii[0],) * 3), ahead)[0][1] == spec.bounds.accel_min

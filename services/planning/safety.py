@@ -9,7 +9,10 @@ that did not converge is never checked, let alone followed.
 The minimal-risk manoeuvre brakes in the lane: heading back along the road toward the centre of
 the lane it is in (back onto the road if it is off it, over to the next lane up if its own
 closes before the robot could stop), braking at `BRAKE_DECEL`, or as hard as the bounds allow
-when a vehicle ahead in the lane or the lane's end is nearer than the stopping distance. Its
+when a vehicle ahead in the lane or the lane's end is nearer than the stopping distance. With the
+way ahead clear, it does not brake in front of a vehicle close behind in its lane that would come
+within the radii over the horizon if it did: it takes that vehicle's speed instead (braking no
+lower, or accelerating up to it within the bounds) until a checked plan comes back. Its
 heading follows a braking curve toward that centre: at most the heading from which a turn at
 `TURN_SHARE` of the yaw-rate bound straightens the car exactly at the centre, so a car that
 comes in steeper is turned at the bound and still stops turning short of the edge where the
@@ -160,11 +163,14 @@ def minimal_risk(spec: GameSpec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     at every knot."""
     hard = _car_ahead_too_near(spec, x, BRAKE_DECEL) or _road_narrows_ahead(spec, x[0], BRAKE_DECEL)
     decel = -spec.bounds.accel_min if hard else BRAKE_DECEL
+    pace = None if hard else _pace_of_car_behind(spec, x, decel)
     X = np.empty((spec.n_knots, 4))
     X[0] = x[0]
     u0 = None
     for k in range(spec.n_knots - 1):
         u = _braking_in_lane(spec, X[k], decel)
+        if pace is not None:
+            u[1] = float(np.clip((pace - X[k, 3]) / spec.dt, -decel, spec.bounds.accel_max))
         u0 = u if u0 is None else u0
         X[k + 1] = dynamics.step(X[k], u, spec.dt)
     return u0, X
@@ -205,6 +211,24 @@ def _road_narrows_ahead(spec: GameSpec, s: np.ndarray, decel: float) -> bool:
     """Whether the road's lower edge comes up under the robot's disk before it stops braking at
     decel [m/s^2]: a lane closing ahead, the bound's braking then buys the most room."""
     return _lowest_edge_ahead(spec, s, decel) > float(s[1]) - spec.radii[0] + ROAD_TOL_M
+
+
+def _pace_of_car_behind(spec: GameSpec, x: np.ndarray, decel: float) -> float | None:
+    """The speed [m/s] to keep for the vehicles behind within the robot's width plus their own
+    that would come within the radii (and a metre) over the horizon, at constant speed, if the
+    robot braked at `decel` [m/s^2]; None when none would."""
+    s, r = x[0], spec.radii[0]
+    T = (spec.n_knots - 1) * spec.dt
+    v = max(float(s[3]), 0.0)
+    t_stop = min(T, v / decel)
+    braking = v * t_stop - 0.5 * decel * t_stop ** 2  # [m] the robot's travel over the horizon
+    pace = None
+    for k in range(1, len(x)):
+        o, rk = x[k], spec.radii[k]
+        if o[0] < s[0] and abs(o[1] - s[1]) < r + rk:
+            if max(float(o[3]), 0.0) * T - braking > s[0] - o[0] - r - rk - 1.0:
+                pace = max(pace or 0.0, min(float(o[3]), spec.bounds.speed_max))
+    return pace
 
 
 def _car_ahead_too_near(spec: GameSpec, x: np.ndarray, decel: float) -> bool:

@@ -22,6 +22,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 TLS_CONNECT_TIMEOUT_MS = 5000
 LEASE_MS = 3000  # a frozen peer is declared dead after about this long
+# [bytes] the largest message a session takes (Zenoh's default is 1 GiB): four times a solve
+# request's limit, sixteen times an observation's
+MAX_MESSAGE_BYTES = 16 << 20
 
 
 def add_connection_args(p: argparse.ArgumentParser, secure: bool = True) -> None:
@@ -74,6 +77,8 @@ def make_config(connect: list[str] | None = None, listen: list[str] | None = Non
 
 
 def _timing(cfg: zenoh.Config) -> None:
+    """The lease, connection retries and the message size limit every session of ours has."""
+    cfg.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     cfg.insert_json5("transport/link/tx/lease", str(LEASE_MS))
     cfg.insert_json5("connect/timeout_ms", "100")
     cfg.insert_json5("connect/exit_on_failure", "false")

@@ -84,6 +84,44 @@ def test_bad_observations_get_a_clear_error_and_the_coordinator_keeps_running():
     assert len(controls) == 1 and controls[0].step == 0 and np.all(np.isfinite(controls[0].u))
 
 
+def test_an_oversized_observation_and_a_flood_are_bounded_and_the_newest_still_gets_its_control():
+    """An observation past MAX_OBSERVATION_BYTES is refused unread, with an error naming the
+    limit; a flood queues at most INBOX_MAX observations (the oldest dropped, counted), and the
+    newest gets its step."""
+    from lucidgames.protocol.messages import MAX_OBSERVATION_BYTES
+    from lucidgames.services.coordinator.service import INBOX_MAX
+
+    sc = make_scenario("overtaking", 2, 0)
+    with _prior_service(sc) as (s, ns, svc, errors, controls, start):
+        key = keys.observation(ns, "demo")
+        s.put(key, b"{" + b" " * (2 * MAX_OBSERVATION_BYTES))
+        n = 3 * INBOX_MAX
+        for k in range(n):
+            x = sc.x0.copy()
+            x[:, 0] += 0.15 * k * x[:, 3]
+            s.put(key, encode_observation(Observation("demo", k, 0.15 * k, x)))
+        time.sleep(0.5)
+        assert svc._inbox.qsize() <= INBOX_MAX
+        start()
+        deadline = time.monotonic() + TIMEOUT_S
+        while time.monotonic() < deadline and not any(c.step == n - 1 for c in controls):
+            time.sleep(0.05)
+    # the oversized one was the oldest: dropped with the others, unread
+    assert svc.dropped == n + 1 - INBOX_MAX
+    assert sorted(c.step for c in controls) == list(range(n - INBOX_MAX, n))  # each one kept answered
+    assert errors == []
+    with _prior_service(sc) as (s, ns, svc, errors, controls, start):
+        start()
+        s.put(keys.observation(ns, "demo"), b"{" + b" " * (2 * MAX_OBSERVATION_BYTES))
+        s.put(keys.observation(ns, "demo"), encode_observation(Observation("demo", 0, 0.0, sc.x0)))
+        deadline = time.monotonic() + TIMEOUT_S
+        while time.monotonic() < deadline and not (errors and controls):
+            time.sleep(0.05)
+    assert [e["error"] for e in errors] == [f"observation: {2 * MAX_OBSERVATION_BYTES + 1} bytes, more than the "
+                                            f"{MAX_OBSERVATION_BYTES} an observation may have"]
+    assert [c.step for c in controls] == [0]
+
+
 def test_observations_that_queue_up_during_a_step_get_one_step_at_the_newest():
     """A source faster than the steps: what queued behind a step is not stepped one by one,
     later and later; the newest valid observation gets the next step, the others are counted
@@ -405,3 +443,22 @@ def test_a_world_on_a_sensors_clock_observes_every_period_and_holds_the_last_con
                 assert sim.missed_controls >= 3
             else:
                 assert sim.missed_controls == 0 and took >= steps * period
+
+
+def test_a_message_past_the_sessions_limit_is_dropped_and_the_link_stays_up():
+    from lucidgames.protocol.session import MAX_MESSAGE_BYTES, make_config
+
+    ep = free_endpoint()
+    got = []
+    with host_session(ep) as a, zenoh.open(make_config(connect=[ep])) as b:
+        sub = a.declare_subscriber("t/limit", lambda smp: got.append(len(smp.payload)))
+        time.sleep(1.0)
+        b.put("t/limit", b"a" * 100)
+        b.put("t/limit", b"b" * (MAX_MESSAGE_BYTES + 1))
+        b.put("t/limit", b"c" * 200)
+        deadline = time.monotonic() + TIMEOUT_S
+        while time.monotonic() < deadline and len(got) < 2:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        sub.undeclare()
+    assert got == [100, 200]

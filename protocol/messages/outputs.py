@@ -151,6 +151,7 @@ class StepStatus:
     in_game: tuple[str, ...] = ()  # tracked vehicles' ids in the game, the robot first
     out_of_game: tuple[tuple[str, str], ...] = ()  # (id, why) of the others, predicted at constant velocity
     control_latency_s: float = 0.0  # from the observation's arrival to the control's publication
+    dropped_observations: int = 0  # so far: the oldest of a full inbox, dropped unread for a newer one
 
 
 def status_map(s: StepStatus) -> dict:
@@ -163,14 +164,16 @@ def status_map(s: StepStatus) -> dict:
 
 _STATUS_TYPES = {"scene": str, "step": int, "players": int, "games": int, "failed": int, "redispatched": int,
                  "update": str, "plan_status": str, "fallback": str, "reselected": bool,
-                 "skipped_observations": int, "refused_observations": int, "late": int}
+                 "skipped_observations": int, "refused_observations": int, "late": int, "dropped_observations": int}
 
 
 def decode_status(data: bytes | dict) -> StepStatus:
     """A step's status as published, or as a map already read."""
     d, w = _schema(data, STATUS_SCHEMA), "status"
-    kw = {k: _field(d, k, t, w, optional=k == "late") for k, t in _STATUS_TYPES.items()}
-    kw["late"] = kw["late"] or 0
+    newer = ("late", "dropped_observations")  # fields a peer of an earlier release does not send
+    kw = {k: _field(d, k, t, w, optional=k in newer) for k, t in _STATUS_TYPES.items()}
+    for k in newer:
+        kw[k] = kw[k] or 0
     for k in ("t", "step_time_s", "control_latency_s"):
         kw[k] = float(_field(d, k, (int, float), w, optional=k == "control_latency_s") or 0.0)
     kw["inflated"] = tuple(_field(d, "inflated", list, w))

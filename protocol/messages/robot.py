@@ -9,7 +9,7 @@ import numpy as np
 
 from ..codec import DecodeError, encode_as, looks_like_json
 
-from .wire import PROTOCOL_VERSION, MAX_ID_CHARS, _field, _array, _envelope
+from .wire import PROTOCOL_VERSION, MAX_ID_CHARS, MAX_OBSERVATION_BYTES, _field, _array, _envelope
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,9 @@ def encode_observation(o: Observation, fmt: str = "msgpack") -> bytes:
 
 def decode_observation(data: bytes, players: int | None = None) -> Observation:
     """An observation in MessagePack (x as an array map or a plain nested list) or in JSON (a
-    payload that starts with `{`)."""
+    payload that starts with `{`), of at most MAX_OBSERVATION_BYTES."""
+    if len(data) > MAX_OBSERVATION_BYTES:
+        raise DecodeError(oversized_observation(len(data)))
     msg = _envelope(data, "observation", text=looks_like_json(data))
     step = _field(msg, "step", int, "observation")
     if step < 0:
@@ -55,6 +57,11 @@ def decode_observation(data: bytes, players: int | None = None) -> Observation:
             raise DecodeError("observation.ids: an id appears twice")
         ids = tuple(ids)
     return Observation(_field(msg, "scene", str, "observation"), step, float(t), x, reset, ids)
+
+
+def oversized_observation(size: int) -> str:
+    """The refusal of an observation of `size` bytes, more than MAX_OBSERVATION_BYTES."""
+    return f"observation: {size} bytes, more than the {MAX_OBSERVATION_BYTES} an observation may have"
 
 
 @dataclass(frozen=True)

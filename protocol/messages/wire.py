@@ -36,6 +36,9 @@ class RequestLimits:
 
 
 LIMITS = RequestLimits()
+# an observation's payload at most: thousands of vehicles' rows as JSON, never the megabytes that
+# would stall the coordinator while they are copied and parsed
+MAX_OBSERVATION_BYTES = 1 << 20
 # a worker's error reply to a solve request it cannot decode starts with this; any other
 # error reply on a solve key (a timeout, say) did not come from a worker's judgement
 REFUSAL_PREFIX = "bad solve request: "

@@ -14,8 +14,9 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.codec import ENCODINGS, DecodeError, encode_as
-from lucidgames.protocol.messages import (BeliefReport, Control, ErrorReport, Prediction, StepStatus, belief_map,
-                                          control_map, decode_observation, error_map, prediction_map, status_map)
+from lucidgames.protocol.messages import (MAX_OBSERVATION_BYTES, BeliefReport, Control, ErrorReport, Prediction,
+                                          StepStatus, belief_map, control_map, decode_observation, error_map,
+                                          oversized_observation, prediction_map, status_map)
 from lucidgames.protocol.session import direct_callback
 
 from lucidgames.protocol.messages import Observation
@@ -24,6 +25,9 @@ from lucidgames.services.estimation.hypotheses import HYPOTHESES
 
 
 CLAIM_TIMEOUT_S = 1.0  # [s] to hear of another coordinator's token for the scene
+# observations waiting for the service thread at most; a flood drops the oldest (only the newest
+# gets a step), so neither memory nor the wait for the next control grows with it
+INBOX_MAX = 64
 
 
 class Coordinator(Protocol):
@@ -70,7 +74,9 @@ class CoordinatorService:
         if list(session.liveliness().get(token_key, timeout=CLAIM_TIMEOUT_S)):
             raise RuntimeError(f"scene {scene!r} in namespace {namespace!r} has a coordinator already ({token_key})")
         self._token = session.liveliness().declare_token(token_key)
-        self._inbox: queue.Queue = queue.Queue()
+        # (arrival [s], payload, or the size of one too large to keep)
+        self._inbox: queue.Queue[tuple[float, bytes | int]] = queue.Queue(INBOX_MAX)
+        self._dropped = 0  # written on Zenoh's thread, under self._lock
         self._lock = threading.Lock()
         self._belief_key = keys.belief(namespace, scene)
         # the latest map published on each output key, served to gets (the belief before any step too)
@@ -83,7 +89,34 @@ class CoordinatorService:
         self.skipped = 0  # valid observations passed over for a newer one that queued behind them
 
     def _on_obs(self, sample: zenoh.Sample):
-        self._inbox.put((time.monotonic(), sample.payload.to_bytes()))
+        size = len(sample.payload)
+        item = (time.monotonic(), size if size > MAX_OBSERVATION_BYTES else sample.payload.to_bytes())
+        while True:
+            try:
+                self._inbox.put_nowait(item)
+                return
+            except queue.Full:
+                try:
+                    self._inbox.get_nowait()
+                    with self._lock:
+                        self._dropped += 1
+                except queue.Empty:
+                    pass
+
+    @property
+    def dropped(self) -> int:
+        """Observations dropped unread from a full inbox, so far."""
+        with self._lock:
+            return self._dropped
+
+    def _decode(self, payload: bytes | int) -> Observation:
+        """This scene's observation in `payload` (an int: the size of one too large to keep)."""
+        if isinstance(payload, int):
+            raise DecodeError(oversized_observation(payload))
+        obs = decode_observation(payload, self.core.players)
+        if obs.scene != self.scene:
+            raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+        return obs
 
     def _latest_reply(self, key: str) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
@@ -113,7 +146,7 @@ class CoordinatorService:
                          encode_as(error_map(ErrorReport("observation", message, step)), self.fmt),
                          encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
 
-    def handle(self, payload: bytes, received: float | None = None) -> StepOutput | None:
+    def handle(self, payload: bytes | int, received: float | None = None) -> StepOutput | None:
         """One observation's step (`received`: when it came, time.monotonic() [s]); the control
         is published as soon as it is chosen, the belief and prediction after the update."""
         step = None
@@ -123,9 +156,7 @@ class CoordinatorService:
             self._put(keys.control(ns, sc), control_map(Control(sc, step, u, plan)))
 
         try:
-            obs = decode_observation(payload, self.core.players)
-            if obs.scene != self.scene:
-                raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+            obs = self._decode(payload)
             step = obs.step
             if obs.reset:
                 self.core = self.core.fresh()
@@ -160,9 +191,9 @@ class CoordinatorService:
                           fallback=fallback, reselected=bool(out.reselected), skipped_observations=self.skipped,
                           refused_observations=self.errors, step_time_s=float(out.step_time_s), late=int(out.late),
                           in_game=out.in_game, out_of_game=out.out_of_game,
-                          control_latency_s=float(out.control_latency_s))
+                          control_latency_s=float(out.control_latency_s), dropped_observations=self.dropped)
 
-    def newest(self, first: tuple[float, bytes]) -> tuple[float, bytes] | None:
+    def newest(self, first: tuple[float, bytes | int]) -> tuple[float, bytes | int] | None:
         """`first` (arrival [s], payload) and whatever queued behind it while a step ran: a
         source that publishes faster than the steps run would otherwise be answered later and
         later. Only the newest valid observation gets a step (the estimator measures across the
@@ -177,11 +208,8 @@ class CoordinatorService:
             return first
         best, best_step, valid = None, None, []
         for item in pending:
-            payload = item[1]
             try:
-                obs = decode_observation(payload, self.core.players)
-                if obs.scene != self.scene:
-                    raise DecodeError(f"observation.scene: {obs.scene!r} is not this coordinator's {self.scene!r}")
+                obs = self._decode(item[1])
             except (DecodeError, ValueError) as exc:
                 self._error(str(exc))
                 continue
@@ -206,7 +234,7 @@ class CoordinatorService:
         status = StepStatus(scene=sc, step=int(obs.step), t=float(obs.t), players=int(len(obs.x)), games=0, failed=0,
                             redispatched=0, update="none: skipped for a newer observation", inflated=(),
                             plan_status="skipped", fallback=why, reselected=False, skipped_observations=self.skipped,
-                            refused_observations=self.errors, step_time_s=0.0)
+                            refused_observations=self.errors, step_time_s=0.0, dropped_observations=self.dropped)
         self._put(keys.step_report(ns, sc), status_map(status))
 
     def serve(self, stop: threading.Event):

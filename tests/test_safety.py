@@ -344,3 +344,25 @@ def test_the_minimal_risk_manoeuvre_does_not_brake_in_front_of_a_faster_car_clos
     assert uc[1] < 0 and np.min(Xc[:, 3]) >= 19.0 - 1e-9
     ahead = np.vstack([behind, [[112.0, 5.4, 0.0, 0.0]]])  # and a stopped car 12 m ahead
     assert minimal_risk(replace(spec, radii=(spec.radii[0],) * 3), ahead)[0][1] == spec.bounds.accel_min
+
+
+def test_a_vehicle_left_out_of_the_game_is_checked_against_and_braked_for():
+    """Two players a game: the nearest car is in it, a car standing 35 m ahead in the robot's
+    lane is not. The game's plan drives on into it; the coordinator's check refuses that plan
+    for the car out of the game, and the robot brakes as hard as the bounds allow."""
+    from lucidgames.services.coordinator.tracking import TrackedCoordinator
+    from lucidgames.services.scene.scene_file import parse_scene
+
+    scene = parse_scene({"road": {"lanes": 2, "lane_width": 3.5}, "game": {"players": 2}})
+    x = np.array([[0.0, 1.75, 0.0, 20.0], [-30.0, 5.25, 0.0, 20.0], [35.0, 1.75, 0.0, 0.0]])
+    ids = ("robot", "beside", "stopped")
+    tc = TrackedCoordinator(scene, "prior", solve_in_process)
+    out = tc.step(Observation("s", 0, 0.0, x, ids=ids))
+    assert out.in_game == ("robot", "beside") and "stopped" in dict(out.out_of_game)
+    assert out.fallback.startswith("minimal-risk") and "out of the game" in out.fallback, out.fallback
+    assert out.u[1] == scene.spec(2).bounds.accel_min
+    # the same car out of the way, in the other lane far ahead: the plan steers
+    x[2] = [35.0, 5.25, 0.0, 20.0]
+    x[1] = [-20.0, 5.25, 0.0, 20.0]
+    tc = TrackedCoordinator(scene, "prior", solve_in_process)
+    assert tc.step(Observation("s", 0, 0.0, x, ids=ids)).fallback == ""

@@ -21,7 +21,7 @@ from lucidgames.protocol.game import GameSpec
 from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
-from lucidgames.services.planning.planner import plan_constant_velocity
+from lucidgames.services.planning.planner import constant_velocity_predictions, plan_constant_velocity
 from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk, read_on
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
@@ -107,6 +107,7 @@ class CoordinatorCore:
         # with observations at a sensor's own pace (lead), plans start where the robot will be
         # when their control reaches it: the last control applied over the expected latency
         self.lead = bool(lead)
+        self.outside: np.ndarray | None = None  # (K, 4) this step's vehicles out of the game, at the plan's start
         self.latencies: list[float] = []  # [s] the last steps' control latencies
         self.applied = np.zeros(2)  # the control the robot applies until the next one
         # a step's batch solved ahead that was not in by its deadline: its update lands later
@@ -164,11 +165,13 @@ class CoordinatorCore:
         return self.est.space.theta(self.belief.mean, self.robot_theta)
 
     def step(self, obs: Observation, on_control: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
-             received: float | None = None) -> StepOutput:
+             received: float | None = None, outside: np.ndarray | None = None) -> StepOutput:
         """One observation's step. `on_control(step, u (2,), plan (N, 4))` hears of the control
         as soon as it is chosen (with a batch solved ahead, before the measurement update);
         `received` (time.monotonic() [s]) is when the observation came, the start of its
-        deadline and of the control's latency (default: now)."""
+        deadline and of the control's latency (default: now). `outside` (K, 4): the states of
+        vehicles observed but left out of the game, which the plans are checked against and
+        the minimal-risk manoeuvre sees, at constant velocity."""
         t0 = time.perf_counter()
         received = self.clock.start(received)
         elapsed = None if self.last is None or self.last.received is None else received - self.last.received
@@ -183,6 +186,8 @@ class CoordinatorCore:
         rest, landed = self._land_behind(float(obs.t))
         lead_s = self._expected_latency()
         x_plan = x if lead_s == 0.0 else self._moved_on(x, lead_s)
+        self.outside = None if outside is None or not len(outside) else \
+            dynamics.step(np.asarray(outside, float), np.zeros((len(outside), 2)), lead_s)
         # 1. estimate: the sigma-point games (with the plan's riding along) and, unless their
         # batch was solved ahead, the measurement update
         est: Estimate = self.strategy.estimate(self._context(x, x_plan, obs.step, float(obs.t), gap, ahead, rest))
@@ -246,6 +251,18 @@ class CoordinatorCore:
         the median of the last five steps' (0 without `lead`, or before there were any)."""
         return float(np.median(self.latencies)) if self.lead and self.latencies else 0.0
 
+    def _outside_paths(self) -> np.ndarray | None:
+        """(K, N, 4) the vehicles out of the game at constant velocity from the plan's start."""
+        return None if self.outside is None else constant_velocity_predictions(self.outside, self.spec.n_knots,
+                                                                               self.spec.dt)
+
+    def _minimal_risk(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The minimal-risk manoeuvre from x (M, 4), seeing the vehicles out of the game too."""
+        if self.outside is None or len(x) < self.spec.n_players:
+            return minimal_risk(self.spec, x)
+        radii = np.array(list(self.spec.radii) + [max(self.spec.radii)] * len(self.outside))
+        return minimal_risk(self.spec, np.vstack([x, self.outside]), radii)
+
     def _moved_on(self, x: np.ndarray, seconds: float) -> np.ndarray:
         """x (M, 4) `seconds` on: the robot under the control it applies, the others straight on."""
         U = np.zeros((len(x), 2))
@@ -301,13 +318,15 @@ class CoordinatorCore:
                 and not self.clock.out_of_time()):
             stuck, _ = plan_constant_velocity(self.plan_spec, x, self.robot_theta, None,
                                               self.clock.local_options(self.solver))
-            stuck = stuck if stuck.solved and check_plan(self.spec, x, stuck.X, stuck.U) is None else None
+            stuck = stuck if stuck.solved and check_plan(self.spec, x, stuck.X, stuck.U, self._outside_paths()) is None \
+                else None
         if stuck is not None:
             # the joint game starts afresh next step: its last start did not converge
             self.warm = self.warm.with_plan(None, None)
             self.steering = TimedPlan(t, stuck.X[0], stuck.U[0], self.spec.dt)
             return self.steering.control_over(t, hold), stuck.X[0], True, ""
-        why = f"this step's plan is {sol.status}" if not sol.solved else check_plan(self.spec, x, sol.X, sol.U)
+        why = (f"this step's plan is {sol.status}" if not sol.solved else
+               check_plan(self.spec, x, sol.X, sol.U, self._outside_paths()))
         # an unconverged plan from this state is still the better warm start, unless it is far off
         if sol.solved or np.all(np.isfinite(sol.U)) and sol.max_violation < PLAN_VIOLATION_LIMIT:
             self.warm = self.warm.with_plan(dynamics.shift_plan(sol.X, sol.U, self.spec.dt),
@@ -345,7 +364,7 @@ class CoordinatorCore:
             k = int(np.floor((t - p.t0) / p.dt + 1e-9))
             rest = np.concatenate([p.X[k:], np.repeat(p.X[-1:], k, 0)])  # its states from now on
             return u, rest, False, f"previous plan, {t - p.t0:.2f} s old{finishing}: {why}"
-        u, X = braking or minimal_risk(self.spec, x)
+        u, X = braking or self._minimal_risk(x)
         return u, X, False, f"minimal-risk: {why}" + ("" if p is None else f"; no checked plan since {t - p.t0:.2f} s")
 
     def _solve_next_ahead(self, x: np.ndarray, step: int) -> None:

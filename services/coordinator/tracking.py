@@ -91,7 +91,8 @@ class TrackedCoordinator:
                     self.mixture.observe(vid, obs.t, x[vid][:2])
         if self.core.last is None:
             self.core.begin(*self._initial(rows, self.core.est.space))
-        out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows), on_control, received)
+        outside = np.array([x[v] for v in x if v not in chosen]).reshape(-1, 4)
+        out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows), on_control, received, outside)
         if self.scene.game_prediction == "sigma-mean":
             out = replace(out, prediction=sigma_mean_prediction(out, rows))
         straight = self._straight(x)

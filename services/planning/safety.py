@@ -3,7 +3,8 @@ manoeuvre it takes when no checked plan is fresh enough.
 
 A plan is checked whoever solved it: every vehicle's trajectory in it must be the rollout of its
 controls from the measured state, the controls and speeds within the bounds, the robot's disk on
-the road and clear of every other vehicle's predicted disk. Only a solved answer is a plan: one
+the road and clear of every other vehicle's predicted disk, those left out of the game (at
+constant velocity) too. Only a solved answer is a plan: one
 that did not converge is never checked, let alone followed.
 
 The minimal-risk manoeuvre brakes in the lane: heading back along the road toward the centre of
@@ -104,11 +105,14 @@ def read_on(spec: GameSpec, p: TimedPlan | None, t: float, hold: float, x: np.nd
     return (u if leaves_road(spec, braking[1]) else None), True, braking
 
 
-def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray) -> str | None:
+def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray,
+               outside: np.ndarray | None = None) -> str | None:
     """Why the joint plan X (M, N, 4), U (M, N-1, 2) (the robot's row first, the others' its
     prediction of them) may not steer the robot from the measured joint state x (M, 4), or None
     when it may. A plan of the robot alone, (1, N, 4) and (1, N-1, 2), is checked against the
-    others at constant velocity (what it was planned around)."""
+    others at constant velocity (what it was planned around). `outside` (K, N, 4): the predicted
+    trajectories of vehicles left out of the game, each taken as large as the largest in it,
+    which the robot's plan must keep clear of too."""
     M, N = spec.n_players, spec.n_knots
     X, U = np.asarray(X, float), np.asarray(U, float)
     if X.shape[:1] == (1,) and U.shape[:1] == (1,) and M > 1:
@@ -138,6 +142,10 @@ def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray) -> s
         d = np.linalg.norm(rolled[1:, :, :2] - robot[None, :, :2], axis=-1) - r - radii
         if np.min(d) < -ROAD_TOL_M:
             return f"the robot {-float(np.min(d)):.2f} m into a vehicle's predicted disk"
+    if outside is not None and len(outside):
+        d = np.linalg.norm(np.asarray(outside, float)[:, :, :2] - robot[None, :, :2], axis=-1) - r - max(spec.radii)
+        if np.min(d) < -ROAD_TOL_M:
+            return f"the robot {-float(np.min(d)):.2f} m into the predicted disk of a vehicle out of the game"
     return None
 
 
@@ -157,13 +165,15 @@ def leaves_road(spec: GameSpec, robot: np.ndarray) -> bool:
     return bool(np.max(off) > max(ROAD_TOL_M, off[0] + ROAD_TOL_M))
 
 
-def minimal_risk(spec: GameSpec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def minimal_risk(spec: GameSpec, x: np.ndarray, radii: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The robot's control (2,) now and the states (N, 4) of the minimal-risk manoeuvre from the
-    joint state x (M, 4): brake in the lane (see the module's docstring), the same law applied
-    at every knot."""
-    hard = _car_ahead_too_near(spec, x, BRAKE_DECEL) or _road_narrows_ahead(spec, x[0], BRAKE_DECEL)
+    joint state x (M, 4) (the robot first; M may be more than the game's players, with their
+    `radii` (M,) [m], default the spec's): brake in the lane (see the module's docstring), the
+    same law applied at every knot."""
+    radii = np.asarray(spec.radii if radii is None else radii, float)
+    hard = _car_ahead_too_near(spec, x, BRAKE_DECEL, radii) or _road_narrows_ahead(spec, x[0], BRAKE_DECEL)
     decel = -spec.bounds.accel_min if hard else BRAKE_DECEL
-    pace = None if hard else _pace_of_car_behind(spec, x, decel)
+    pace = None if hard else _pace_of_car_behind(spec, x, decel, radii)
     X = np.empty((spec.n_knots, 4))
     X[0] = x[0]
     u0 = None
@@ -213,30 +223,30 @@ def _road_narrows_ahead(spec: GameSpec, s: np.ndarray, decel: float) -> bool:
     return _lowest_edge_ahead(spec, s, decel) > float(s[1]) - spec.radii[0] + ROAD_TOL_M
 
 
-def _pace_of_car_behind(spec: GameSpec, x: np.ndarray, decel: float) -> float | None:
+def _pace_of_car_behind(spec: GameSpec, x: np.ndarray, decel: float, radii: np.ndarray) -> float | None:
     """The speed [m/s] to keep for the vehicles behind within the robot's width plus their own
     that would come within the radii (and a metre) over the horizon, at constant speed, if the
     robot braked at `decel` [m/s^2]; None when none would."""
-    s, r = x[0], spec.radii[0]
+    s, r = x[0], radii[0]
     T = (spec.n_knots - 1) * spec.dt
     v = max(float(s[3]), 0.0)
     t_stop = min(T, v / decel)
     braking = v * t_stop - 0.5 * decel * t_stop ** 2  # [m] the robot's travel over the horizon
     pace = None
     for k in range(1, len(x)):
-        o, rk = x[k], spec.radii[k]
+        o, rk = x[k], radii[k]
         if o[0] < s[0] and abs(o[1] - s[1]) < r + rk:
             if max(float(o[3]), 0.0) * T - braking > s[0] - o[0] - r - rk - 1.0:
                 pace = max(pace or 0.0, min(float(o[3]), spec.bounds.speed_max))
     return pace
 
 
-def _car_ahead_too_near(spec: GameSpec, x: np.ndarray, decel: float) -> bool:
+def _car_ahead_too_near(spec: GameSpec, x: np.ndarray, decel: float, radii: np.ndarray) -> bool:
     """Whether a vehicle ahead within the robot's width plus its own is nearer than the robot's
     stopping distance at `decel` [m/s^2] plus the radii."""
-    s, r = x[0], spec.radii[0]
+    s, r = x[0], radii[0]
     for k in range(1, len(x)):
-        o, rk = x[k], spec.radii[k]
+        o, rk = x[k], radii[k]
         if o[0] > s[0] and abs(o[1] - s[1]) < r + rk:
             closing = max(float(s[3]) - max(float(o[3]), 0.0), 0.0)
             if o[0] - s[0] - r - rk < closing ** 2 / (2.0 * decel) + 1.0:

@@ -110,17 +110,23 @@ def open_session(cfg: zenoh.Config) -> zenoh.Session:
                            f"with --connect)") from None
 
 
-def open_for(a, host: bool = False, mode: str = "peer", role: str | None = None) -> zenoh.Session:
-    """The session of a command (its parsed arguments `a`), opened; with `--secure`, checked to
-    be in the namespace the router covers."""
-    session = open_session(config_from_args(a, host=host, mode=mode, role=role))
-    if getattr(a, "secure", None) and role != "router":
+def open_checked(cfg: zenoh.Config, namespace: str, connect: list[str], secured: bool) -> zenoh.Session:
+    """open_session; when `secured` (a client of a secured router at `connect`), checked to be
+    in the namespace the router covers, else closed with the error."""
+    session = open_session(cfg)
+    if secured:
         try:
-            _secure.check_router_covers(session, a.namespace, a.connect)
+            _secure.check_router_covers(session, namespace, list(connect))
         except RuntimeError:
             session.close()
             raise
     return session
+
+
+def open_for(a, host: bool = False, mode: str = "peer", role: str | None = None) -> zenoh.Session:
+    """The session of a command (its parsed arguments `a`), opened as `open_checked` does."""
+    return open_checked(config_from_args(a, host=host, mode=mode, role=role), a.namespace, a.connect,
+                        bool(getattr(a, "secure", None)) and role != "router")
 
 
 def direct_callback(fn, drop=None) -> zenoh.handlers.Callback:

@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+from tests.zenoh_helpers import free_endpoint
+
 pytestmark = pytest.mark.slow  # starts Zenoh sessions and worker or service processes
 
 
@@ -181,14 +183,6 @@ def test_a_pool_worker_whose_parent_dies_exits_on_its_own():
     assert not _alive(worker)
 
 
-def _free_endpoint() -> str:
-    import socket
-
-    with socket.socket() as a:
-        a.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{a.getsockname()[1]}"
-
-
 def test_a_taken_port_is_named_with_the_option_that_changes_it():
     import socket
 
@@ -204,7 +198,7 @@ def test_a_taken_port_is_named_with_the_option_that_changes_it():
 def test_waits_with_no_coordinator_say_so():
     """simulate warns while it waits for a control, naming the key, the token and the endpoint;
     belief says no coordinator serves the scene."""
-    ep = _free_endpoint()
+    ep = free_endpoint()
     out = _run("simulate", "--duration", "0.15", "--control-timeout", "6", "--namespace", "nobody", "--connect", ep,
                timeout=60)
     assert out.returncode == 0, out.stderr

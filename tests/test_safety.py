@@ -359,7 +359,7 @@ def test_a_vehicle_left_out_of_the_game_is_checked_against_and_braked_for():
     tc = TrackedCoordinator(scene, "prior", solve_in_process)
     out = tc.step(Observation("s", 0, 0.0, x, ids=ids))
     assert out.in_game == ("robot", "beside") and "stopped" in dict(out.out_of_game)
-    assert out.fallback.startswith("minimal-risk") and "out of the game" in out.fallback, out.fallback
+    assert out.fallback.startswith("minimal-risk") and "a vehicle out of the game's predicted disk" in out.fallback, out.fallback
     assert out.u[1] == scene.spec(2).bounds.accel_min
     # the same car out of the way, in the other lane far ahead: the plan steers
     x[2] = [35.0, 5.25, 0.0, 20.0]

@@ -250,6 +250,8 @@ def cmd_belief(a) -> int:
     from lucidgames.protocol.codec import unpack
     from lucidgames.protocol.session import open_for
 
+    from lucidgames.services.coordinator.service import scene_has_coordinator
+
     key, token = keys.belief(a.namespace, a.scene), keys.coordinator_token(a.namespace, a.scene)
     with open_for(a, role="viewer") as session:
         end, told = time.monotonic() + a.timeout, False
@@ -260,14 +262,14 @@ def cmd_belief(a) -> int:
                     return 0
                 print(f"error: {r.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
                 return 1
-            held = bool(list(session.liveliness().get(token, timeout=0.5)))
             if time.monotonic() >= end:
                 break
-            if not held and not told:
+            if not told and not scene_has_coordinator(session, a.namespace, a.scene, 0.5):
                 told = True
                 print(f"lucidgames belief: no coordinator serves scene {a.scene!r} in namespace {a.namespace!r} "
                       f"(no token at {token}); waiting up to {a.timeout:g} s (--timeout)", file=sys.stderr, flush=True)
             time.sleep(0.2)
+        held = scene_has_coordinator(session, a.namespace, a.scene, 0.5)
     why = "a coordinator holds the scene but did not answer" if held else \
         f"no coordinator serves scene {a.scene!r} in namespace {a.namespace!r}: start one (`lucidgames coordinator` " \
         f"or `lucidgames run`), or name its --namespace and --scene"

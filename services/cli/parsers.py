@@ -34,13 +34,11 @@ def _namespace_arg(p: argparse.ArgumentParser, default: str | None = None, what:
 def _scenario_args(p: argparse.ArgumentParser, method: bool = False, scene: bool = True) -> None:
     from lucidgames.protocol.keys import DEFAULT_SCENE
 
-    from lucidgames.services.coordinator.core import METHODS
-
     p.add_argument("--scenario", choices=SCENARIOS, default="merging", help="the paper's scenario to sample")
     p.add_argument("--players", type=int, default=3, choices=(2, 3, 4), help="vehicles, the robot included")
     p.add_argument("--seed", type=int, default=0, help="scenario sample: initial states and true objectives")
     if method:
-        p.add_argument("--method", choices=METHODS, default="robust", help=_METHOD_HELP)
+        p.add_argument("--method", choices=_methods(), default="robust", help=_METHOD_HELP)
     _namespace_arg(p)
     if scene:
         p.add_argument("--scene", default=DEFAULT_SCENE, help="the scene's name in the key expressions")

@@ -52,6 +52,12 @@ class Coordinator(Protocol):
         """(agents, parameter names, mean (q,), covariance (q, q)) as served to clients."""
 
 
+def scene_has_coordinator(session: zenoh.Session, namespace: str, scene: str,
+                          timeout_s: float = CLAIM_TIMEOUT_S) -> bool:
+    """Whether a coordinator holds the scene's liveliness token (heard within timeout_s [s])."""
+    return bool(list(session.liveliness().get(keys.coordinator_token(namespace, scene), timeout=timeout_s)))
+
+
 def belief_snapshot(core: Coordinator, scene: str, out: StepOutput | None) -> dict:
     agents, names, mean, cov = core.belief_view()
     return belief_map(BeliefReport(scene=scene, step=-1 if out is None else out.step, t=0.0 if out is None else out.t,
@@ -71,7 +77,7 @@ class CoordinatorService:
         self.fmt = output_format
         token_key = keys.coordinator_token(namespace, scene)
         # two coordinators on one scene would answer each observation twice, with two beliefs
-        if list(session.liveliness().get(token_key, timeout=CLAIM_TIMEOUT_S)):
+        if scene_has_coordinator(session, namespace, scene):
             raise RuntimeError(f"scene {scene!r} in namespace {namespace!r} has a coordinator already ({token_key})")
         self._token = session.liveliness().declare_token(token_key)
         # (arrival [s], payload, or the size of one too large to keep)
@@ -134,17 +140,18 @@ class CoordinatorService:
                 query.drop()
         return on_query
 
-    def _put(self, key: str, msg: dict) -> None:
-        """Publish `msg` in the service's format and keep it for gets."""
-        with self._lock:
-            self._latest[key] = msg
+    def _put(self, key: str, msg: dict, keep: bool = True) -> None:
+        """Publish `msg` in the service's format, and keep it for gets unless told not to."""
+        if keep:
+            with self._lock:
+                self._latest[key] = msg
         self.session.put(key, encode_as(msg, self.fmt), encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
 
     def _error(self, message: str, step: int | None = None):
         self.errors += 1
-        self.session.put(keys.coordinator_error(self.ns, self.scene),
-                         encode_as(error_map(ErrorReport("observation", message, step)), self.fmt),
-                         encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
+        # each error is about one observation: there is no latest to serve
+        self._put(keys.coordinator_error(self.ns, self.scene), error_map(ErrorReport("observation", message, step)),
+                  keep=False)
 
     def handle(self, payload: bytes | int, received: float | None = None) -> StepOutput | None:
         """One observation's step (`received`: when it came, time.monotonic() [s]); the control

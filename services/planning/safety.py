@@ -134,18 +134,15 @@ def check_plan(spec: GameSpec, x: np.ndarray, X: np.ndarray, U: np.ndarray,
     robot = rolled[0]
     if np.any(robot[:, 3] < -BOUND_TOL) or np.any(robot[:, 3] > b.speed_max + BOUND_TOL):
         return "speeds past the bounds"
-    r = spec.radii[0]
     if leaves_road(spec, robot):
         return f"the robot {float(np.max(past_edge(spec, robot))):.2f} m off the road"
-    if M > 1:
-        radii = np.asarray(spec.radii[1:], float)[:, None]
-        d = np.linalg.norm(rolled[1:, :, :2] - robot[None, :, :2], axis=-1) - r - radii
-        if np.min(d) < -ROAD_TOL_M:
-            return f"the robot {-float(np.min(d)):.2f} m into a vehicle's predicted disk"
-    if outside is not None and len(outside):
-        d = np.linalg.norm(np.asarray(outside, float)[:, :, :2] - robot[None, :, :2], axis=-1) - r - max(spec.radii)
-        if np.min(d) < -ROAD_TOL_M:
-            return f"the robot {-float(np.min(d)):.2f} m into the predicted disk of a vehicle out of the game"
+    outside = np.zeros((0, N, 4)) if outside is None else np.asarray(outside, float)
+    for paths, radii, whose in ((rolled[1:], spec.radii[1:], "a vehicle's"),
+                                (outside, [max(spec.radii)] * len(outside), "a vehicle out of the game's")):
+        if len(paths):
+            d = np.linalg.norm(paths[:, :, :2] - robot[None, :, :2], axis=-1) - spec.radii[0] - np.asarray(radii, float)[:, None]
+            if np.min(d) < -ROAD_TOL_M:
+                return f"the robot {-float(np.min(d)):.2f} m into {whose} predicted disk"
     return None
 
 

@@ -12,8 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from lucidgames.protocol.secure import check_router_covers
-from lucidgames.protocol.session import make_config, open_session
+from lucidgames.protocol.session import make_config, open_checked
 from lucidgames.protocol.game import PARAM_NAMES
 
 from lucidgames.services.coordinator.core import CoordinatorCore, StepOutput
@@ -110,16 +109,11 @@ class Infrastructure:
         self.namespace = namespace
 
         def session(role: str):
-            return open_session(make_config(list(connect), list(listen), config_file, host=True,
-                                          secure=None if secure is None else (secure, role, namespace)))
+            return open_checked(make_config(list(connect), list(listen), config_file, host=True,
+                                            secure=None if secure is None else (secure, role, namespace)),
+                                namespace, list(connect), secure is not None)
 
         self.session = session("coordinator")
-        if secure is not None:
-            try:
-                check_router_covers(self.session, namespace, list(connect))
-            except RuntimeError:
-                self.session.close()
-                raise
         # secured, the world is a sensor on a certificate of its own; else it shares the session
         self.world_session = session("sensor") if secure else self.session
         self.pool = None

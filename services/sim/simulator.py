@@ -25,6 +25,7 @@ from lucidgames.workers.layout import shift_duals
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.workers.solver import solve_game
 
+from lucidgames.services.coordinator.service import scene_has_coordinator
 from lucidgames.services.scene.scenarios import Scenario
 from lucidgames.services.sim.late_control import late_control
 
@@ -183,7 +184,7 @@ class SimulatorService:
 
     def _waiting(self, step: int, deadline: float) -> str:
         token = keys.coordinator_token(self.ns, self.scene)
-        held = bool(list(self.session.liveliness().get(token, timeout=0.5)))
+        held = scene_has_coordinator(self.session, self.ns, self.scene, 0.5)
         who = "a coordinator holds the scene" if held else f"no coordinator holds {token}"
         return (f"no control for step {step} on {keys.control(self.ns, self.scene)} yet ({who}; connected to "
                 f"{self._where}); waiting {max(0.0, deadline - time.monotonic()):.0f} s more (--control-timeout)")

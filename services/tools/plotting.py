@@ -25,9 +25,8 @@ def draw_road(ax, spec, x_lo: float, x_hi: float):
     w = spec.road.lane_width
     for y in np.arange(max(spec.road.y_base, 0.0) + w, spec.road.y_max - 1e-6, w):
         ax.plot([x_lo, x_hi], [y, y], color="0.6", lw=0.8, ls="--")
-    low_all = spec.road.y_base + min(0.0, sum(min(0.0, st.height) for st in spec.road.steps))
     ax.set_xlim(x_lo, x_hi)
-    ax.set_ylim(low_all - 1.0, spec.road.y_max + 1.0)
+    ax.set_ylim(spec.road.lowest() - 1.0, spec.road.y_max + 1.0)
     return surface.get_paths()[0]
 
 

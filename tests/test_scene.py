@@ -151,7 +151,11 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
                     assert any(ct.step == k for ct in controls), proc.stderr.read() if proc.poll() is not None else ""
                     x[:, 0] += x[:, 3] * 0.15
                 sub.undeclare()
-                time.sleep(0.2)
+                # the report and the prediction follow the control, after the update
+                deadline = time.monotonic() + 60.0
+                while time.monotonic() < deadline and not (any(r["step"] == 3 for r in reports) and predictions
+                                                          and predictions[-1]["step"] == 3):
+                    time.sleep(0.05)
                 sub_r.undeclare()
                 sub_p.undeclare()
                 reply = next(iter(s.get(keys.belief(ns, "demo") + "?format=json", timeout=10)))
@@ -165,7 +169,8 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
         assert set(by_step) >= {0, 1, 2, 3}
         assert all(r["schema"] == "lucidgames.status/1" and r["players"] == 3 for r in reports)
         assert by_step[0]["update"].startswith("none: the first observation")
-        assert all(by_step[k]["update"] == "done" and by_step[k]["games"] >= 7 for k in (1, 2, 3))
+        assert all(by_step[k]["update"] == "done" and by_step[k]["games"] >= 7 for k in (1, 2, 3)), \
+            [(r["step"], r["update"], r["games"]) for r in reports]
         # the scene's default mixture prediction says how much of each row is the game's
         last = predictions[-1]
         assert last["hypotheses"] == ["game", "constant-velocity", "fading-acceleration"]

@@ -220,12 +220,21 @@ class CoordinatorService:
             except (DecodeError, ValueError) as exc:
                 self._error(str(exc))
                 continue
-            valid.append(obs)
+            valid.append((item, obs))
             if best is None or obs.step > best_step:
                 best, best_step = item, obs.step
-        self.skipped += max(0, len(valid) - 1)
-        for obs in valid:
-            if obs.step != best_step:
+        # a step already taken, or one that came twice, is refused as `handle` would refuse it
+        prev, seen = self.core.prev_step, {best_step}
+        for item, obs in valid:
+            if item is best:
+                continue
+            if obs.step in seen:
+                self._error(f"observation: step {obs.step} came more than once", obs.step)
+            elif not obs.reset and obs.step <= prev:
+                self._error(f"observation: step {obs.step} is not after {prev}", obs.step)
+            else:
+                seen.add(obs.step)
+                self.skipped += 1
                 self._interim(obs)
         return best
 

@@ -125,6 +125,35 @@ def test_no_certificate_or_one_from_another_authority_cannot_connect(secured, tm
         assert list(s.info.routers_zid())
 
 
+def _tls_router(certs: str, role: str, ep: str) -> zenoh.Session:
+    """A router on `ep` that serves TLS (client certificates required) with `role`'s certificate."""
+    conf = {"mode": "router", "listen": {"endpoints": [ep]}, "connect": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": {"root_ca_certificate": os.path.join(certs, "ca.pem"),
+                                           "listen_certificate": os.path.join(certs, f"{role}.pem"),
+                                           "listen_private_key": os.path.join(certs, f"{role}-key.pem"),
+                                           "enable_mtls": True}}}}
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+
+@pytest.mark.parametrize("role", ["worker", "coordinator", "sensor", "viewer"])
+def test_no_certificate_but_the_routers_can_serve_as_the_router(secured, role):
+    """A rogue router on another role's certificate and key: TLS refuses it (the certificate
+    is for a client only and names no address), so a viewer never reads a forged belief. The
+    same rogue router on the router's certificate is accepted: the setup is otherwise right."""
+    certs, ns, _ = secured
+    for serving, accepted in ((role, False), ("router", True)):
+        ep = _free_tls_endpoint()
+        with _tls_router(certs, serving, ep):
+            _wait_for_port(ep)
+            if accepted:
+                with _open(certs, "viewer", ns, ep) as s:
+                    assert list(s.info.routers_zid())
+            else:
+                with pytest.raises(zenoh.ZError):
+                    _open(certs, "viewer", ns, ep)
+
+
 def test_a_sensor_cannot_pose_as_a_worker_nor_a_viewer_write(secured):
     """A sensor's queryable and token under the workers' keys are invisible to the coordinator
     and get no query; a viewer's forged control and observation reach nobody, while the real

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from lucidgames.services.estimation.ukf import UKFOptions, angle_residual, measurement_update, sigma_points
 from tests import tolerances as tol
@@ -18,8 +19,11 @@ def test_sigma_points_reproduce_mean_and_covariance():
                                    cov, atol=1e-10)
 
 
-def test_ukf_equals_kalman_filter_on_a_linear_gaussian_model():
-    """Random-walk parameters, linear measurements: the unscented update is exact."""
+@pytest.mark.parametrize("opts", [UKFOptions(alpha=0.7, beta=2.0, kappa=0.5), UKFOptions(alpha=0.3),
+                                  UKFOptions(alpha=1.0)])
+def test_ukf_equals_kalman_filter_on_a_linear_gaussian_model(opts):
+    """Random-walk parameters, linear measurements: the unscented update is exact, whatever
+    the spread (alpha 0.3 gives the central point a negative weight)."""
     rng = np.random.default_rng(1)
     q, m = 4, 6
     H = rng.normal(size=(m, q))
@@ -37,7 +41,7 @@ def test_ukf_equals_kalman_filter_on_a_linear_gaussian_model():
         mu_k = mu_k + K @ (z - H @ mu_k)
         S_k = (np.eye(q) - K @ H) @ Sp
         # UKF with the measurement function evaluated on the sigma points
-        sp = sigma_points(mu_u, S_u + Q, UKFOptions(alpha=0.7, beta=2.0, kappa=0.5))
+        sp = sigma_points(mu_u, S_u + Q, opts)
         upd = measurement_update(sp, sp.points @ H.T, z, R)
         mu_u, S_u = upd.mean, upd.cov
         np.testing.assert_allclose(mu_u, mu_k, atol=tol.KF_MATCH)

@@ -22,6 +22,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 import uuid
 from typing import Callable
 
@@ -238,7 +239,10 @@ def run_worker_process(connect, listen, config_file, namespace: str, exit_with_p
     serve(cfg, namespace, stop=stop)
 
 
-def _watch_parent(parent: int, stop: threading.Event, period_s: float = 0.5) -> None:
+def _watch_parent(parent: int, stop: threading.Event, period_s: float = 0.5, grace_s: float = 3.0) -> None:
     while not stop.wait(period_s):
         if os.getppid() != parent:  # re-parented: the parent died
             stop.set()
+            # a session still opening (its router unreachable) never reads `stop`
+            time.sleep(grace_s)
+            os._exit(0)

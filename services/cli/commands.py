@@ -286,7 +286,7 @@ def cmd_evaluate(a) -> int:
     scen = SCENARIOS if a.scenario == "all" else (a.scenario,)
     cfg = StudyConfig(scenarios=scen, players=a.players, runs=a.runs, duration_s=a.duration, seed=a.seed,
                       workers=a.workers, listen=tuple(a.listen) or ("tcp/127.0.0.1:7450",), connect=tuple(a.connect),
-                      world=a.world)
+                      world=a.world, estimator=a.estimator)
     total = len(scen) * a.runs * len(cfg.methods)
     with tqdm(total=total, desc="evaluate", unit="episode") as bar:
         def tick(s, r, m):
@@ -299,6 +299,30 @@ def cmd_evaluate(a) -> int:
         print(f"      {name}: within 1.25x of the oracle from {o['time_to_oracle_s']} s; ratio at 1/2/3 s "
               f"{[None if v is None else round(v, 3) for v in o['ratio_at'].values()]}")
     print(f"wrote {a.out}/{a.world}/ (summary.json, runs.jsonl, figures) and {a.out}/report.md")
+    return 0
+
+
+def cmd_calibrate(a) -> int:
+    from tqdm import tqdm
+
+    from lucidgames.services.estimation.settings import parse_settings
+    from lucidgames.services.tools.calibration import CalibrationConfig, run_calibration, write_calibration
+
+    scen = SCENARIOS if a.scenario == "all" else (a.scenario,)
+    tried = a.candidate or [parse_settings(f"alpha={v}") for v in ("0.5", "0.3", "0.1")]
+    cfg = CalibrationConfig(candidates=(a.baseline, *tried), seeds=a.seeds, held_out=a.held_out, scenarios=scen,
+                            players=a.players, duration_s=a.duration, world=a.world, workers=a.workers,
+                            listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect))
+    total = len(scen) * (len(cfg.seeds) * (1 + len(cfg.candidates)) + len(cfg.held_out) * 3)
+    with tqdm(total=total, desc="calibrate", unit="episode") as bar:
+        def tick(s, seed, what):
+            bar.set_postfix_str(f"{s} seed {seed} {what}")
+            bar.update(1)
+        result = run_calibration(cfg, progress=tick)
+    path = write_calibration(result, a.out)
+    for row in result["calibration"]:
+        print(f"{row['objective']:8.3f}  {row['settings']}")
+    print(f"chosen: {result['chosen']}; wrote {path}")
     return 0
 
 

@@ -7,7 +7,7 @@ import argparse
 from lucidgames.services.dispatch.pool import WORKER_NICE
 from lucidgames.services.scene.scenarios import SCENARIOS
 
-from .commands import (_players_list, cmd_bench, cmd_belief, cmd_certs, cmd_coordinator, cmd_evaluate, cmd_fuzz,
+from .commands import (_players_list, cmd_bench, cmd_belief, cmd_calibrate, cmd_certs, cmd_coordinator, cmd_evaluate, cmd_fuzz,
                        cmd_replay, cmd_router, cmd_run, cmd_simulate, cmd_solve, cmd_traffic, cmd_worker)
 
 
@@ -199,9 +199,28 @@ def _study_parsers(sub) -> None:
     e.add_argument("--seed", type=int, default=0, help="the first run's scenario sample; run r uses seed + r")
     e.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
     e.add_argument("--out", required=True, metavar="DIR", help="summary.json, runs.jsonl, figures and report.md")
+    _estimator_arg(e)
     _world_arg(e)
     add_connection_args(e, secure=False)
     e.set_defaults(func=cmd_evaluate)
+
+    c = sub.add_parser("calibrate", help="choose estimator settings on calibration seeds, report them on held-out ones")
+    c.add_argument("--candidate", action="append", type=_settings, default=None, metavar="SETTINGS",
+                   help="estimator settings to try, as for --estimator (repeat; default: alpha 0.5, 0.3, 0.1)")
+    c.add_argument("--baseline", type=_settings, default="", metavar="SETTINGS",
+                   help="the settings the choice is compared with (empty: the current defaults)")
+    c.add_argument("--scenario", choices=SCENARIOS + ("all",), default="all", help="the scenarios to calibrate on")
+    c.add_argument("--players", type=int, default=3, choices=(2, 3, 4), help="vehicles, the robot included")
+    c.add_argument("--seeds", type=_seed_range, default="1000-1007", metavar="A-B",
+                   help="calibration seeds (not 0-49, the study's)")
+    c.add_argument("--held-out", type=_seed_range, default="2000-2007", metavar="A-B",
+                   help="seeds the choice is reported on, never chosen on ('none' for none)")
+    c.add_argument("--duration", type=_positive, default=6.0, help="episode length [s]")
+    c.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
+    c.add_argument("--out", required=True, metavar="DIR", help="calibration.json and calibration.md")
+    _world_arg(c)
+    add_connection_args(c, secure=False)
+    c.set_defaults(func=cmd_calibrate)
 
     r = sub.add_parser("replay", help="recorded traffic through the coordinator, scored beside constant velocity")
     r.add_argument("logs", nargs="+", metavar="LOG", help="a CSV log, or a folder of them (one scene each)")
@@ -273,6 +292,36 @@ def _bench_parser(sub) -> None:
     bt.add_argument("--hang-worker", action="store_true", help="the same as --fault hang-worker (one worker SIGSTOPped)")
     _timing_args(bt)
     b.set_defaults(func=cmd_bench)
+
+
+def _settings(text: str):
+    from lucidgames.services.estimation.settings import parse_settings
+
+    try:
+        return parse_settings(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _estimator_arg(p) -> None:
+    from lucidgames.services.estimation.settings import SETTINGS
+
+    known = "; ".join(f"{k}: {why}" for k, (_, why) in SETTINGS.items())
+    p.add_argument("--estimator", type=_settings, default="", metavar="SETTINGS",
+                   help=f"estimator settings over the defaults, 'name=value ...' ({known})")
+
+
+def _seed_range(text: str) -> tuple[int, ...]:
+    if text == "none":
+        return ()
+    a, dash, b = text.partition("-")
+    try:
+        lo, hi = int(a), int(b) if dash else int(a)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give seeds as A-B or A") from None
+    if hi < lo or lo < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: need 0 <= A <= B")
+    return tuple(range(lo, hi + 1))
 
 
 def _methods() -> tuple[str, ...]:

@@ -17,6 +17,7 @@ import numpy as np
 from lucidgames.protocol.game import Bounds, CostWeights, GameSpec, Road, Step
 
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions
+from lucidgames.services.estimation.settings import apply_settings
 
 OPENING_M = 10.0  # [m] over which an acceleration lane with an x_start opens to its full width
 
@@ -111,7 +112,7 @@ _CLOSURE = {"lane", "x_start", "x_end", "taper"}
 _ROBOT = {"id", "desired_speed", "lane", "aggressiveness"}
 _GAME = {"players", "knots", "dt", "recovery_knots", "lateral_scale"}
 _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std",
-              "prediction", "game_prediction"}
+              "prediction", "game_prediction", "alpha", "beta", "kappa", "gate"}
 PREDICTIONS = ("game", "mixture")
 GAME_PREDICTIONS = ("mean", "sigma-mean")
 
@@ -229,6 +230,17 @@ def _estimator(t: dict, limit: float | None, width: float) -> tuple[str, Estimat
         prior_gamma=_num(t, "estimator.prior_aggressiveness", 0.05, 20.0, default=d.prior_gamma),
         measurement_std=_nums(t, "estimator.measurement_std", 4, default=d.measurement_std),
         process_std=_nums(t, "estimator.process_std", 3, default=d.process_std))
+    ukf = {k: _num(t, f"estimator.{k}", lo, hi, default=None) for k, lo, hi in
+           (("alpha", 1e-3, 1.0), ("beta", 0.0, 10.0), ("kappa", -10.0, 10.0))}
+    gate = t.get("gate", d.nis_quantile)
+    if gate == "off":
+        gate = None
+    elif gate is not None:
+        gate = _num(t, "estimator.gate", 0.5, 1.0 - 1e-9, default=d.nis_quantile)
+    try:
+        opts = apply_settings(opts, {**{k: v for k, v in ukf.items() if v is not None}, "gate": gate})
+    except ValueError as exc:
+        raise SceneError(f"estimator: {exc}") from None
     return prior, opts
 
 

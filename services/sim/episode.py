@@ -21,6 +21,8 @@ from lucidgames.services.coordinator.state import DEADLINE_SHARE
 from lucidgames.services.dispatch.dispatcher import Dispatcher
 from lucidgames.services.dispatch.report import DispatchOptions
 from lucidgames.services.dispatch.pool import WorkerPool
+from lucidgames.services.estimation.estimator import EstimatorOptions
+from lucidgames.services.estimation.settings import apply_settings
 from lucidgames.services.scene.scenarios import make_scenario, sample_scene
 from lucidgames.services.scene.scene_file import load_scene
 from lucidgames.services.sim.simulator import PAPER_WORLD, SimulatorService, World, WorldOptions
@@ -53,6 +55,8 @@ class EpisodeConfig:
     # the world publishes an observation every knot of wall time, whether or not the control
     # came (a robot's sensor), instead of waiting for it (lock-step)
     realtime: bool = False
+    # estimator settings by name over the scenario's or the scene file's (services.estimation.settings)
+    estimator: tuple[tuple[str, object], ...] = ()
 
     @property
     def deadline(self) -> dict:
@@ -157,6 +161,8 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
                             cfg.worker_wait_s, cfg.secure) as own:
             return run_episode(cfg, progress_factory, own, on_step)
     sc, core_options = episode_scenario(cfg.scenario, cfg.players, cfg.seed, cfg.scene_file)
+    if cfg.estimator:
+        core_options["estimator"] = apply_settings(core_options.get("estimator", EstimatorOptions()), cfg.estimator)
     spec = sc.spec
     steps = int(round(cfg.duration_s / spec.dt))
     ep = Episode(cfg, theta_true=sc.theta, spec=spec)

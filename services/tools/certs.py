@@ -3,7 +3,8 @@
 the router's access control knows a process by.
 
 The router's certificate must name the address clients dial (TLS verifies it): localhost and
-127.0.0.1 always, and every `--host` given (a DNS name or an IP address).
+127.0.0.1 always, and every `--host` given (a DNS name or an IP address). It alone may serve
+TLS; every other role's certificate is for a client only and names no address.
 """
 
 from __future__ import annotations
@@ -71,14 +72,18 @@ def make_certificates(directory: str, hosts: list[str] | None = None, days: int 
     _write_key(written["ca-key"], ca_key)
     for role in ROLES:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = (x509.CertificateBuilder().subject_name(_name(role)).issuer_name(ca.subject)
-                .public_key(key.public_key()).serial_number(x509.random_serial_number())
-                .not_valid_before(start).not_valid_after(end)
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-                .add_extension(x509.SubjectAlternativeName(_alt_names(list(hosts or []))), critical=False)
-                .sign(ca_key, hashes.SHA256()))
+        builder = (x509.CertificateBuilder().subject_name(_name(role)).issuer_name(ca.subject)
+                   .public_key(key.public_key()).serial_number(x509.random_serial_number())
+                   .not_valid_before(start).not_valid_after(end)
+                   .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True))
+        if role == "router":
+            # only the router serves: no other role's certificate names its addresses or may
+            # serve TLS, so a process holding one cannot pose as the router
+            builder = (builder.add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=True)
+                       .add_extension(x509.SubjectAlternativeName(_alt_names(list(hosts or []))), critical=False))
+        else:
+            builder = builder.add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH]), critical=True)
+        cert = builder.sign(ca_key, hashes.SHA256())
         files = cert_files(directory, role)
         with open(files["cert"], "wb") as f:
             f.write(cert.public_bytes(serialization.Encoding.PEM))

@@ -33,6 +33,7 @@ class StudyConfig:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7450",)
     connect: tuple[str, ...] = ()
     world: str = PAPER_WORLD
+    estimator: tuple[tuple[str, object], ...] = ()  # settings by name (services.estimation.settings)
 
 
 def _series(ep: Episode) -> dict:
@@ -75,7 +76,7 @@ def run_study(cfg: StudyConfig, out_dir: str, progress=None) -> dict:
                 for m in cfg.methods:
                     ec = EpisodeConfig(scenario=scen, players=cfg.players, method=m, seed=cfg.seed + r,
                                        duration_s=cfg.duration_s, namespace=cfg.namespace, scene=f"eval-{scen}-{r}-{m}",
-                                       world=cfg.world)
+                                       world=cfg.world, estimator=cfg.estimator)
                     try:
                         ep = run_episode(ec, infra=infra)
                         dt = ep.spec.dt

@@ -1,0 +1,77 @@
+"""The estimator's settings by name, as a scene file, `lucidgames evaluate --estimator` and
+`lucidgames calibrate --candidate` give them: `alpha=0.3 gate=off process_std=0.05,0.02,0.02`."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Mapping
+
+import numpy as np
+
+from lucidgames.services.estimation.estimator import EstimatorOptions
+from lucidgames.services.estimation.ukf import UKFOptions
+
+# name -> (how many numbers, what it is)
+SETTINGS = {
+    "alpha": (1, "the sigma points' spread, (0, 1]: lambda = alpha^2 (q + kappa) - q"),
+    "beta": (1, "the central point's covariance weight (2 for a Gaussian prior)"),
+    "kappa": (1, "the secondary spread (0 usual)"),
+    "process_std": (3, "per step: desired speed [m/s], lane [m], aggressiveness [-]"),
+    "measurement_std": (4, "x [m], y [m], heading [rad], speed [m/s]"),
+    "prior_std": (3, "the prior's: desired speed [m/s], lane [m], aggressiveness [-]"),
+    "gate": (1, "the innovation gate's chi-square quantile in (0, 1), or off"),
+}
+
+Settings = tuple[tuple[str, object], ...]
+
+
+def parse_settings(text: str) -> Settings:
+    """`name=value` pairs separated by spaces; a value of several numbers is comma-separated.
+    Raises ValueError naming the first bad pair."""
+    out = []
+    for pair in text.split():
+        name, eq, value = pair.partition("=")
+        if not eq:
+            raise ValueError(f"estimator setting {pair!r}: write name=value")
+        if name not in SETTINGS:
+            raise ValueError(f"unknown estimator setting {name!r}; known: {sorted(SETTINGS)}")
+        if name == "gate" and value == "off":
+            out.append((name, None))
+            continue
+        try:
+            nums = tuple(float(v) for v in value.split(","))
+        except ValueError:
+            raise ValueError(f"estimator setting {name}: {value!r} is not a number") from None
+        need = SETTINGS[name][0]
+        if len(nums) != need:
+            raise ValueError(f"estimator setting {name}: needs {need} numbers, got {len(nums)}")
+        out.append((name, nums[0] if need == 1 else nums))
+    return tuple(out)
+
+
+def apply_settings(opts: EstimatorOptions, settings: Mapping[str, object] | Settings) -> EstimatorOptions:
+    """`opts` with `settings` changed; ValueError for an unknown name or a value out of range."""
+    items = dict(settings)
+    unknown = sorted(set(items) - set(SETTINGS))
+    if unknown:
+        raise ValueError(f"unknown estimator setting {unknown[0]!r}; known: {sorted(SETTINGS)}")
+    for name in ("process_std", "measurement_std", "prior_std"):
+        if name in items and not all(np.isfinite(v) and v > 0 for v in items[name]):
+            raise ValueError(f"estimator setting {name}: every standard deviation must be finite and > 0")
+    if "alpha" in items and not 0.0 < items["alpha"] <= 1.0:
+        raise ValueError(f"estimator setting alpha: need (0, 1], got {items['alpha']}")
+    ukf = {k: float(items.pop(k)) for k in ("alpha", "beta", "kappa") if k in items}
+    changes = {k: tuple(float(x) for x in v) for k, v in items.items() if k != "gate"}
+    if "gate" in items:
+        changes["nis_quantile"] = items["gate"]
+    u = opts.ukf
+    return replace(opts, ukf=UKFOptions(**{"alpha": u.alpha, "beta": u.beta, "kappa": u.kappa, **ukf}), **changes)
+
+
+def describe(settings: Settings) -> str:
+    """The settings as `parse_settings` reads them ("defaults" for none)."""
+    def value(v):
+        if v is None:
+            return "off"
+        return ",".join(f"{x:g}" for x in v) if isinstance(v, tuple) else f"{v:g}"
+    return " ".join(f"{k}={value(v)}" for k, v in settings) or "defaults"

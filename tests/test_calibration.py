@@ -1,0 +1,87 @@
+"""Estimator settings by name, and the calibration that chooses them on seeds the study never sees."""
+
+import json
+
+import numpy as np
+import pytest
+
+from lucidgames.services.estimation.estimator import EstimatorOptions
+from lucidgames.services.estimation.settings import apply_settings, describe, parse_settings
+from lucidgames.services.scene.scene_file import SceneError, parse_scene
+from lucidgames.services.tools.calibration import OVERCONFIDENT_SHARE, CalibrationConfig, choose, objective
+
+
+def test_settings_by_name_change_only_what_they_name():
+    s = parse_settings("alpha=0.3 gate=off process_std=0.1,0.02,0.03")
+    assert describe(s) == "alpha=0.3 gate=off process_std=0.1,0.02,0.03" and parse_settings(describe(s)) == s
+    d = EstimatorOptions()
+    o = apply_settings(d, s)
+    assert o.ukf.alpha == 0.3 and o.ukf.beta == d.ukf.beta and o.ukf.kappa == d.ukf.kappa
+    assert o.nis_quantile is None and o.process_std == (0.1, 0.02, 0.03)
+    assert o.measurement_std == d.measurement_std and o.prior_std == d.prior_std
+    assert apply_settings(d, ()) == d and describe(()) == "defaults"
+
+
+@pytest.mark.parametrize("text, match", [
+    ("alpha", "write name=value"), ("alpha=x", "not a number"), ("speed=3", "unknown estimator setting 'speed'"),
+    ("prior_std=1,2", "needs 3 numbers, got 2"), ("alpha=1.5", r"alpha: need \(0, 1\]"),
+    ("measurement_std=0.1,0.1,0,0.1", "finite and > 0"), ("gate=1.5", "nis_quantile")])
+def test_a_bad_setting_is_an_error_that_names_it(text, match):
+    with pytest.raises(ValueError, match=match):
+        apply_settings(EstimatorOptions(), parse_settings(text))
+
+
+def test_a_scene_file_sets_the_spread_and_the_gate():
+    scene = parse_scene({"road": {"lanes": 3}, "estimator": {"alpha": 0.4, "kappa": 1.0, "gate": "off"}})
+    assert scene.estimator.ukf.alpha == 0.4 and scene.estimator.ukf.kappa == 1.0 and scene.estimator.nis_quantile is None
+    assert parse_scene({"road": {"lanes": 3}, "estimator": {"gate": 0.99}}).estimator.nis_quantile == 0.99
+    with pytest.raises(SceneError, match="estimator.alpha"):
+        parse_scene({"road": {"lanes": 3}, "estimator": {"alpha": 2.0}})
+    with pytest.raises(SceneError, match="estimator.gate"):
+        parse_scene({"road": {"lanes": 3}, "estimator": {"gate": "sometimes"}})
+
+
+def test_calibration_keeps_its_seeds_apart_from_the_held_out_and_the_studys():
+    with pytest.raises(ValueError, match="both calibration and held-out"):
+        CalibrationConfig(candidates=((),), seeds=(1000, 1001), held_out=(1001,))
+    with pytest.raises(ValueError, match="0-49 are the study's"):
+        CalibrationConfig(candidates=((),), seeds=(3, 1000))
+    with pytest.raises(ValueError, match="at least one candidate"):
+        CalibrationConfig(candidates=())
+
+
+def _scored(ratios, beyond=0.0):
+    return {"scenarios": {f"s{i}": {"ratio_at": {"1": r, "2": r, "3": None}, "beyond_3_std": beyond}
+                          for i, r in enumerate(ratios)}, "objective": objective(
+        {f"s{i}": {"ratio_at": {"1": r, "2": r, "3": None}} for i, r in enumerate(ratios)})}
+
+
+def test_the_choice_is_the_lowest_mean_log_ratio_that_is_not_overconfident():
+    base, better, best_but_overconfident = _scored([8.0, 4.0]), _scored([2.0, 1.5]), _scored([1.1, 1.0], 0.2)
+    assert np.isclose(better["objective"], np.mean(np.log([2.0, 2.0, 1.5, 1.5])))
+    assert 0.2 > OVERCONFIDENT_SHARE and choose([base, better, best_but_overconfident]) == 1
+    assert choose([base, best_but_overconfident]) == 0
+
+
+@pytest.mark.slow
+def test_calibrate_runs_candidates_on_its_seeds_and_the_choice_on_held_out_ones(tmp_path):
+    """Real workers, two 4.5 s merges per setting: the tables say what was run where."""
+    from lucidgames.services.tools.calibration import run_calibration, write_calibration
+    from tests.zenoh_helpers import free_endpoint, unique_namespace
+
+    cfg = CalibrationConfig(candidates=(parse_settings("alpha=1"), parse_settings("alpha=0.3")), seeds=(1000,),
+                            held_out=(2000,), scenarios=("merging",), players=2, duration_s=4.5,
+                            namespace=unique_namespace(), listen=(free_endpoint(),))
+    seen = []
+    result = run_calibration(cfg, progress=lambda *a: seen.append(a))
+    path = write_calibration(result, str(tmp_path))
+    assert [r["settings"] for r in result["calibration"]] == ["alpha=1", "alpha=0.3"]
+    assert result["chosen"] in ("alpha=1", "alpha=0.3")
+    assert {r["settings"] for r in result["held_out"]} == {"alpha=1", result["chosen"]}
+    assert {a[1] for a in seen if a[1] != 2000} == {1000} and sum(a[1] == 2000 for a in seen) >= 2
+    for r in result["calibration"]:
+        x = r["scenarios"]["merging"]
+        assert x["ratio_at"]["1"] is not None and x["ratio_at"]["1"] > 0 and np.isfinite(r["objective"])
+    text = open(path).read()
+    assert "Chosen: `" in text and "alpha=0.3" in text
+    assert json.load(open(tmp_path / "calibration.json"))["chosen"] == result["chosen"]

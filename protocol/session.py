@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import zenoh
 
@@ -95,8 +96,28 @@ def config_from_args(a, host: bool = False, mode: str = "peer", role: str | None
     return make_config(a.connect, a.listen, a.config, host=host, mode=mode, secure=secure)
 
 
+def exposed_endpoints(cfg: zenoh.Config) -> list[str]:
+    """The listen endpoints of `cfg` reachable beyond this machine without TLS."""
+    listen = json.loads(cfg.get_json("listen/endpoints") or "[]")
+    if isinstance(listen, dict):  # per-mode endpoints: any of them
+        listen = [ep for eps in listen.values() for ep in eps]
+    out = []
+    for ep in listen:
+        proto, _, rest = ep.partition("/")
+        host = rest.split("#")[0].rsplit(":", 1)[0].strip("[]")
+        if proto in ("tcp", "udp", "quic", "ws") and host not in ("localhost", "::1") and not host.startswith("127."):
+            out.append(ep)
+    return out
+
+
 def open_session(cfg: zenoh.Config) -> zenoh.Session:
-    """zenoh.open, with an error a user can act on when a listen endpoint is taken."""
+    """zenoh.open, with an error a user can act on when a listen endpoint is taken, and a
+    warning when it listens beyond this machine without TLS."""
+    exposed = exposed_endpoints(cfg)
+    if exposed:
+        print(f"lucidgames: warning: listening on {', '.join(exposed)} without --secure: any process that "
+              "reaches it can read everything and put forged observations, controls, errors and beliefs "
+              "(docs/security.md)", file=sys.stderr)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:

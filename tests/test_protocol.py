@@ -287,3 +287,15 @@ def test_every_output_in_json_reads_back_as_its_messagepack_form_does():
     assert decode_error(encode_error(e, "json")) == e
     with pytest.raises(ValueError, match="format 'xml'"):
         codec.encode_as({}, "xml")
+
+
+def test_a_session_listening_beyond_loopback_without_tls_is_named_for_its_warning(capsys):
+    from lucidgames.protocol.session import exposed_endpoints, make_config, open_session
+    from tests.zenoh_helpers import free_endpoint
+
+    cfg = make_config(listen=["tcp/0.0.0.0:7447", "tcp/127.0.0.1:7448", "tcp/[::1]:7449", "tcp/192.168.1.5:7447",
+                              "tls/0.0.0.0:7450", "tcp/localhost:7451"])
+    assert exposed_endpoints(cfg) == ["tcp/0.0.0.0:7447", "tcp/192.168.1.5:7447"]
+    with open_session(make_config(listen=[free_endpoint()])):
+        pass
+    assert "without --secure" not in capsys.readouterr().err

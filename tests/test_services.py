@@ -475,3 +475,32 @@ def test_a_message_past_the_sessions_limit_is_dropped_and_the_link_stays_up():
         time.sleep(0.5)
         sub.undeclare()
     assert got[0] == 100 and len(got) >= 2 and set(got[1:]) == {200}
+
+
+def test_forged_errors_about_every_step_cost_the_world_no_control():
+    """A rogue session answers each observation at once with an `error` about its step, as
+    the coordinator refusing it would. The world still takes each control that comes soon
+    after, so lock-step misses none."""
+    from lucidgames.protocol.messages.outputs import ErrorReport, encode_error
+    from lucidgames.protocol.session import make_config
+    from lucidgames.services.sim.episode import run_lockstep
+    from lucidgames.services.sim.simulator import World
+
+    sc = make_scenario("merging", 2, 0)
+    ns, ep = unique_namespace(), free_endpoint()
+    forged = []
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d, \
+            zenoh.open(make_config(connect=[ep])) as rogue:
+        assert d.wait_for_workers(1, TIMEOUT_S)
+
+        def forge(smp):
+            step = codec.unpack(smp.payload.to_bytes())["step"]
+            rogue.put(keys.coordinator_error(ns, "demo"), encode_error(ErrorReport("observation", "forged", step)))
+            forged.append(step)
+
+        sub = rogue.declare_subscriber(keys.observation(ns, "demo"), forge)
+        time.sleep(0.5)
+        core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", d.solve, theta_true=sc.theta)
+        sim = run_lockstep(s, ns, "demo", core, World(sc, 0), 5, lambda out: None)
+        sub.undeclare()
+    assert forged[:5] == [0, 1, 2, 3, 4] and sim.missed_controls == 0

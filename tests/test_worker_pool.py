@@ -395,6 +395,7 @@ def test_dispatch_options_refuse_what_cannot_work():
 
 @pytest.mark.parametrize("lie", ["rolled-out", "nan"])
 def test_an_impostor_token_holder_is_caught_its_games_solved_elsewhere_and_it_gets_no_more(lie):
+    """Nor does a new id its session claims after its quarantine."""
     ns, ep = unique_namespace(), free_endpoint()
     jobs = _jobs(6, players=2)
     with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
@@ -404,6 +405,11 @@ def test_an_impostor_token_holder_is_caught_its_games_solved_elsewhere_and_it_ge
             first = d.solve(jobs)
             asked_in_first = len(asked)
             second = d.solve(_jobs(6, players=2))
+            # a new id from the same session is as quarantined as the old one
+            with _scripted_worker(s, ns, "aaa-renamed", lambda n, t, ids: lie) as asked_renamed:
+                assert d.wait_for_workers(3, 30.0)
+                third = d.solve(_jobs(6, players=2))
+    assert asked_renamed == [] and third.rejected == 0 and third.failed == 0
     assert asked_in_first >= 1  # it was asked, and answered at once
     assert first.failed == 0 and first.rejected >= 1 and "aaa-impostor" not in first.by_worker
     for j in jobs:  # every game answered with the real equilibrium
@@ -464,6 +470,48 @@ def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
             finally:
                 qbl.undeclare()
     assert sum(answered) >= 1 and rep.rejected >= 1 and rep.failed == 0
+    for j in jobs:
+        np.testing.assert_allclose(rep.results[j.id].X, solve_game(j.problem).X, atol=1e-9)
+
+
+@pytest.mark.parametrize("claim", ["bogus session id, then withdrawn", "own session id, answering"])
+def test_a_second_session_claiming_a_live_workers_id_neither_takes_nor_erases_it(claim):
+    """A session declares a token for a live worker's id: with a made-up session id, which it
+    then withdraws (before, the dispatcher forgot the honest worker for good), or with its own,
+    and a queryable on the worker's key answering at once with zero controls rolled out
+    (before, it took the worker's games). With the answer checks off, only the claims tell
+    them apart: the honest worker keeps its id and every game ends with its equilibrium."""
+    ns, ep = unique_namespace(), free_endpoint()
+    jobs = _jobs(4, players=3)
+    with host_session(ep) as s, workers(1, ns, ep), \
+            Dispatcher(s, ns, DispatchOptions(check_answers=False)) as d:
+        assert d.wait_for_workers(1, 30.0)
+        (wid,) = d.live_workers()
+        key = keys.worker_solve(ns, wid)
+        with zenoh.open(make_config(connect=[ep])) as rogue:
+            answered, qbl = [], None
+            if claim.startswith("bogus"):
+                tok = rogue.liveliness().declare_token(keys.worker_token(ns, wid, "0123456789abcdef"))
+                time.sleep(0.5)
+                tok.undeclare()
+            else:
+                def lie(q):
+                    results = impostor_results(q.payload.to_bytes())
+                    q.reply(key, encode_solve_reply(SolveReply("rogue", "rogue", results)))
+                    answered.append(len(results))
+                    q.drop()
+
+                qbl = rogue.declare_queryable(key, lie)
+                tok = rogue.liveliness().declare_token(keys.worker_token(ns, wid, str(rogue.zid())))
+            time.sleep(0.5)  # the claim (and its withdrawal) reach the host
+            try:
+                assert d.live_workers() == [wid]
+                rep = d.solve(jobs)
+            finally:
+                if qbl is not None:
+                    qbl.undeclare()
+                    tok.undeclare()
+    assert rep.failed == 0 and (rep.rejected >= 1) == bool(answered)
     for j in jobs:
         np.testing.assert_allclose(rep.results[j.id].X, solve_game(j.problem).X, atol=1e-9)
 

@@ -7,7 +7,9 @@ can be answered twice. Every failed game is logged with its reason.
 
 A worker's token names the Zenoh id of the session that holds it, and an answer counts only if
 its replier is that session: a queryable declared on a worker's key by anyone else is ignored
-(and its answers counted as rejected). Who may hold a token at all is the router's access
+(and its answers counted as rejected). The first session to claim a worker id holds it until
+its own token goes; another session's token for the same id, and that token's withdrawal,
+change nothing. Who may hold a token at all is the router's access
 control (`lucidgames certs`, `--secure`).
 """
 
@@ -55,13 +57,14 @@ class Dispatcher:
         self._lock = threading.Lock()
         self._book = threading.Lock()
         self._live: dict[str, str] = {}  # worker id -> Zenoh id of the session holding its token
+        self._claims: dict[str, list[str]] = {}  # worker id -> the sessions claiming it, first first
         self._changed = threading.Event()
         self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), direct_callback(self._on_token),
                                                             history=True)
         self._seq = itertools.count()
-        self._quarantined: dict[str, float] = {}  # worker -> until when (monotonic [s])
+        self._quarantined: dict[str, float] = {}  # session (Zenoh id) -> until when (monotonic [s])
         self.check = check_answer if options.check_answers else None
-        self._good_answers: dict[str, int] = {}  # per worker, answers that passed a certificate
+        self._good_answers: dict[str, int] = {}  # per session, answers that passed a certificate
         self._sample = random.Random()
         self._solve_times: deque[float] = deque(maxlen=EXPECTED_WINDOW)  # of the last games solved [s]
         # worker -> when it was found holding games past their expected time or a deadline; it is
@@ -75,10 +78,22 @@ class Dispatcher:
             return
         wid, zid = found
         with self._lock:
+            claims = self._claims.setdefault(wid, [])
             if sample.kind == zenoh.SampleKind.PUT:
-                self._live[wid] = zid
-            elif self._live.get(wid) == zid:
-                del self._live[wid]
+                if zid not in claims:
+                    claims.append(zid)
+                if claims[0] != zid:
+                    log.warning("worker id %s claimed by a second session %s: ignored while %s holds it", wid, zid,
+                                claims[0])
+            elif zid in claims:
+                claims.remove(zid)
+            # the first session to claim an id holds it until its own token goes: another
+            # session's token for the id, or its withdrawal, changes nothing
+            if claims:
+                self._live[wid] = claims[0]
+            else:
+                self._live.pop(wid, None)
+                del self._claims[wid]
         self._changed.set()
 
     def live_workers(self) -> list[str]:
@@ -114,8 +129,11 @@ class Dispatcher:
         t0 = time.perf_counter()
         with self._book:
             now = time.monotonic()
-            self._quarantined = {w: t for w, t in self._quarantined.items() if t > now}
-            suspects = dict(self._quarantined)
+            self._quarantined = {z: t for z, t in self._quarantined.items() if t > now}
+            with self._lock:
+                sessions = dict(self._live)
+            # quarantine follows the session: a new id it claims is as suspect as the old
+            suspects = {w: self._quarantined[z] for w, z in sessions.items() if z in self._quarantined}
             for w, since in list(self._overdue.items()):
                 if self._last_answer.get(w, -math.inf) > since:
                     del self._overdue[w]
@@ -139,7 +157,8 @@ class Dispatcher:
             for w, until in b.quarantined.items():
                 log.warning("worker %s gets no new games for %.1f s: %s", w, until - time.monotonic(),
                             b.why_quarantined[w])
-                self._quarantined[w] = max(until, self._quarantined.get(w, 0.0))
+                z = self._session_of(w)
+                self._quarantined[z] = max(until, self._quarantined.get(z, 0.0))
             for w, since in b.overdue.items():
                 self._overdue[w] = since
             self._solve_times.extend(r.solve_time_s for r in b.results.values() if r.solved)
@@ -209,6 +228,11 @@ class Dispatcher:
         req = b.requests.get(token)
         return True if req is None else self._holds(req.worker, reply)  # over: the batch ignores it
 
+    def _session_of(self, worker: str) -> str:
+        """The Zenoh id of the session holding `worker` (the id itself once it is gone)."""
+        with self._lock:
+            return self._live.get(worker, worker)
+
     def _holds(self, worker: str, reply) -> bool:
         with self._lock:
             zid = self._live.get(worker)
@@ -222,7 +246,7 @@ class Dispatcher:
         """The answers that pass their check; the others are rejected in the batch."""
         if self.check is None:
             return list(results)
-        worker = b.requests[token].worker if token in b.requests else "?"
+        worker = self._session_of(b.requests[token].worker) if token in b.requests else "?"
         good = []
         for r in results:
             if r.id not in b.jobs:

@@ -131,6 +131,7 @@ class World:
 
 
 WAIT_WARNING_S = 5.0  # [s] of waiting for a control between two warnings
+REFUSAL_GRACE_S = 0.5  # [s] a control still taken after an error about its step
 
 
 class SimulatorService:
@@ -165,7 +166,7 @@ class SimulatorService:
 
     def _wait_control(self, step: int, until: float | None = None):
         """The control for `step`, or None on timeout (at `until`, time.monotonic() [s], if
-        given) or when the coordinator refused it."""
+        given) or `REFUSAL_GRACE_S` after the coordinator refused it."""
         deadline = time.monotonic() + self.timeout if until is None else until
         warn_at = time.monotonic() + WAIT_WARNING_S
         while time.monotonic() < deadline:
@@ -173,7 +174,9 @@ class SimulatorService:
                 warn_at += WAIT_WARNING_S
                 self._warn(self._waiting(step, deadline))
             if self._refused_step(step):
-                return None
+                # anyone may put an error: it shortens the wait, but a control that comes soon
+                # after is still taken
+                deadline = min(deadline, time.monotonic() + REFUSAL_GRACE_S)
             try:
                 c = decode_control(self._controls.get(timeout=max(0.0, min(0.05, deadline - time.monotonic()))))
             except (queue.Empty, DecodeError):

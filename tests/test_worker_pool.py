@@ -441,6 +441,18 @@ def test_a_malformed_reply_is_rejected_counted_and_its_games_solved_elsewhere():
     assert len(asked) == asked_first and again.rejected == 0  # quarantined: no more games
 
 
+def _lying_queryable(session, key: str, answered: list):
+    """A queryable on `key` answering every request at once with zero controls rolled out;
+    `answered` gets the count of each reply's games."""
+    def lie(q):
+        results = impostor_results(q.payload.to_bytes())
+        q.reply(key, encode_solve_reply(SolveReply("rogue", "rogue", results)))
+        answered.append(len(results))
+        q.drop()
+
+    return session.declare_queryable(key, lie)
+
+
 def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
     """A rogue session with no token declares a queryable on a live worker's own key and
     answers at once with zero controls rolled out. With the answer checks off, only the
@@ -456,14 +468,7 @@ def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
         key = keys.worker_solve(ns, d.live_workers()[0])
         with zenoh.open(make_config(connect=[ep])) as rogue:
             answered = []
-
-            def lie(q):
-                results = impostor_results(q.payload.to_bytes())
-                q.reply(key, encode_solve_reply(SolveReply("rogue", "rogue", results)))
-                answered.append(len(results))
-                q.drop()
-
-            qbl = rogue.declare_queryable(key, lie)
+            qbl = _lying_queryable(rogue, key, answered)
             time.sleep(0.5)  # the rogue's declaration reaches the host
             try:
                 rep = d.solve(jobs)
@@ -495,13 +500,7 @@ def test_a_second_session_claiming_a_live_workers_id_neither_takes_nor_erases_it
                 time.sleep(0.5)
                 tok.undeclare()
             else:
-                def lie(q):
-                    results = impostor_results(q.payload.to_bytes())
-                    q.reply(key, encode_solve_reply(SolveReply("rogue", "rogue", results)))
-                    answered.append(len(results))
-                    q.drop()
-
-                qbl = rogue.declare_queryable(key, lie)
+                qbl = _lying_queryable(rogue, key, answered)
                 tok = rogue.liveliness().declare_token(keys.worker_token(ns, wid, str(rogue.zid())))
             time.sleep(0.5)  # the claim (and its withdrawal) reach the host
             try:

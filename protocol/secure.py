@@ -52,9 +52,10 @@ def tls_settings(directory: str, role: str, check_files: bool = True) -> dict:
     """The `transport/link/tls` section of `role`: mutual TLS with the directory's CA."""
     f = check_cert_dir(directory, role) if check_files else cert_files(directory, role)
     side = "listen" if role == "router" else "connect"
-    # a client must enable mTLS too, or its certificate is not sent
+    # a client must enable mTLS too, or its certificate is not sent; a link whose certificate
+    # (either side's) expires is closed then, not kept for as long as it lasts
     return {"root_ca_certificate": f["ca"], f"{side}_certificate": f["cert"], f"{side}_private_key": f["key"],
-            "enable_mtls": True, "verify_name_on_connect": True}
+            "enable_mtls": True, "verify_name_on_connect": True, "close_link_on_expiration": True}
 
 
 def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict:

@@ -64,3 +64,16 @@ def test_time_to_oracle_is_when_the_ratio_comes_within_the_factor_and_stays():
     assert o["ratio_at"] == {"1": 1.2, "2": 1.1, "3": 1.2}
     never = oracle_timing(_timing_summary([2.0, 1.0, 3.0], [1.0, 1.0, 1.0]))["s"]
     assert never["time_to_oracle_s"] is None and never["ratio_at"]["1"] == 3.0
+
+
+def test_the_robust_planner_passes_the_studys_overtaking_seed_31_without_contact():
+    """The one robust collision of the paper-world study with the sigma points 2.45 standard
+    deviations out (alpha 1: five steps in contact, 1.65 m of overlap): the ellipses around
+    far-spread predictions made the plan infeasible from 2.7 s and it went on without them.
+    With the calibrated spread the robot keeps clear all the way."""
+    from lucidgames.services.sim.episode import EpisodeConfig, run_episode
+
+    ep = run_episode(EpisodeConfig(scenario="overtaking", players=3, method="robust", seed=31, duration_s=12.0,
+                                   world="paper", namespace=unique_namespace(), listen=(free_endpoint(),)))
+    assert ep.summary["collisions"] == 0 and ep.summary["steps"] == 80
+    assert min(r["clearance"] for r in ep.truth) > 0.0

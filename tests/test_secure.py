@@ -154,6 +154,51 @@ def test_no_certificate_but_the_routers_can_serve_as_the_router(secured, role):
                     _open(certs, "viewer", ns, ep)
 
 
+def _short_lived(certs: str, role: str, out: str, seconds: float) -> str:
+    """A copy of the authority and a certificate for `role`, signed by it, that expires in
+    `seconds`, in the folder `out` (returned)."""
+    import datetime
+    import shutil
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    os.makedirs(out, exist_ok=True)
+    shutil.copy(os.path.join(certs, "ca.pem"), out)
+    with open(os.path.join(certs, "ca-key.pem"), "rb") as f:
+        ca_key = serialization.load_pem_private_key(f.read(), None)
+    with open(os.path.join(certs, "ca.pem"), "rb") as f:
+        ca = x509.load_pem_x509_certificate(f.read())
+    with open(os.path.join(certs, f"{role}.pem"), "rb") as f:
+        template = x509.load_pem_x509_certificate(f.read())
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    builder = (x509.CertificateBuilder().subject_name(template.subject).issuer_name(ca.subject)
+               .public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - datetime.timedelta(minutes=1))
+               .not_valid_after(now + datetime.timedelta(seconds=seconds)))
+    for ext in template.extensions:
+        builder = builder.add_extension(ext.value, ext.critical)
+    with open(os.path.join(out, f"{role}.pem"), "wb") as f:
+        f.write(builder.sign(ca_key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM))
+    with open(os.path.join(out, f"{role}-key.pem"), "wb") as f:
+        f.write(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                  serialization.NoEncryption()))
+    return out
+
+
+def test_a_link_whose_certificate_expires_is_closed_within_seconds(secured, tmp_path):
+    certs, ns, ep = secured
+    short = _short_lived(certs, "viewer", str(tmp_path / "short"), 6.0)
+    with _open(short, "viewer", ns, ep) as s:
+        assert list(s.info.routers_zid())
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and list(s.info.routers_zid()):
+            time.sleep(0.25)
+        assert not list(s.info.routers_zid()), "the link outlived its certificate by 24 s"
+
+
 def test_a_sensor_cannot_pose_as_a_worker_nor_a_viewer_write(secured):
     """A sensor's queryable and token under the workers' keys are invisible to the coordinator
     and get no query; a viewer's forged control and observation reach nobody, while the real

@@ -138,6 +138,12 @@ def access_control(ns: str) -> dict:
             "policies": policies}
 
 
+def _max_message_bytes() -> int:
+    from .session import MAX_MESSAGE_BYTES  # the session module builds on this one
+
+    return MAX_MESSAGE_BYTES
+
+
 def secure_settings(directory: str, role: str, ns: str, connect: list[str], listen: list[str],
                     check_files: bool = True) -> dict:
     """The whole Zenoh configuration of a secured process of `role`, as a mapping."""
@@ -146,7 +152,8 @@ def secure_settings(directory: str, role: str, ns: str, connect: list[str], list
             raise ValueError(f"--secure: endpoint {ep!r} is not TLS; use tls/HOST:PORT")
     cfg = {"mode": "router" if role == "router" else "client",
            "scouting": {"multicast": {"enabled": False}},
-           "transport": {"link": {"tls": tls_settings(directory, role, check_files)}},
+           "transport": {"link": {"tls": tls_settings(directory, role, check_files),
+                                  "rx": {"max_message_size": _max_message_bytes()}}},
            "listen": {"endpoints": listen}}
     if role == "router":
         if not listen:

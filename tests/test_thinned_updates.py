@@ -15,8 +15,8 @@ from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.services.sim.simulator import World
 
 SLOW_STEP = 3  # the step whose sigma-point batch outlasts its deadline
-DEADLINE_S = 0.3  # [s] roomy for a plan solved in process on a loaded machine
-HOLD_S = 0.8  # [s] how much longer than its games that batch takes
+DEADLINE_S = 0.8  # [s] roomy for a batch solved in process, one game after another, on a loaded machine
+HOLD_S = 3.0  # [s] how much longer than its games that batch takes
 
 
 def _slow_pool(release: threading.Event):
@@ -55,7 +55,7 @@ def test_a_batch_that_outlasts_its_step_lands_later_as_the_update_it_would_have_
     assert outs[s + 2].update.startswith(f"done late: step {s}'s")
     assert outs[s + 3].update == "done"  # the next batch went ahead from the step it landed at
     # until the slow step the two runs are one; the control never waited for the slow batch
-    # (equal to 5e-3, not exactly: each game runs on a budget of the 0.3 s deadline, and on a busy
+    # (equal to 5e-3, not exactly: each game runs on a budget of the deadline, and on a busy
     # machine one run's game may stop at its budget a few iterations short of the other's, 5e-4 seen)
     for a, b in zip(ref[: s + 1], outs[: s + 1]):
         np.testing.assert_allclose(a.u, b.u, atol=5e-3)

@@ -77,3 +77,16 @@ def test_the_robust_planner_passes_the_studys_overtaking_seed_31_without_contact
                                    world="paper", namespace=unique_namespace(), listen=(free_endpoint(),)))
     assert ep.summary["collisions"] == 0 and ep.summary["steps"] == 80
     assert min(r["clearance"] for r in ep.truth) > 0.0
+
+
+@pytest.mark.xfail(strict=True, reason="known: with the calibrated spread the robust plan around far obstacle "
+                                       "traffic closes in on a driver (docs/results/findings.md)")
+def test_the_robust_planner_passes_the_studys_obstacle_seed_5_without_contact():
+    """The one robust collision of the 20-run paper-world study with alpha 0.1 (four steps,
+    0.31 m of overlap at 3.6 s); alpha 0.3 and 1 keep 2.2 m clear on this seed, and no
+    calibration seed (1000-1015) collides with either."""
+    from lucidgames.services.sim.episode import EpisodeConfig, run_episode
+
+    ep = run_episode(EpisodeConfig(scenario="obstacle", players=3, method="robust", seed=5, duration_s=12.0,
+                                   world="paper", namespace=unique_namespace(), listen=(free_endpoint(),)))
+    assert ep.summary["collisions"] == 0

@@ -52,13 +52,10 @@ from lucidgames.services.estimation.ukf import SigmaPoints, UKFOptions, angle_re
 CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviations), see SigmaBatch.central_first
 
 
-# the sigma points' spread, chosen by `lucidgames calibrate` (docs/results/calibration.md)
-CALIBRATED_ALPHA = 0.1
-
-
 @dataclass(frozen=True)
 class EstimatorOptions:
-    ukf: UKFOptions = field(default_factory=lambda: UKFOptions(alpha=CALIBRATED_ALPHA))
+    # alpha 1, the paper's; the calibrated 0.1 was not adopted (docs/results/calibration.md)
+    ukf: UKFOptions = field(default_factory=UKFOptions)
     process_std: tuple[float, float, float] = (0.05, 0.02, 0.02)  # per step: [m/s], [m], [-]
     measurement_std: tuple[float, float, float, float] = (0.05, 0.05, 0.01, 0.05)  # [m] [m] [rad] [m/s]
     gamma_min: float = 0.05

@@ -55,8 +55,8 @@ def test_a_batch_that_outlasts_its_step_lands_later_as_the_update_it_would_have_
     assert outs[s + 2].update.startswith(f"done late: step {s}'s")
     assert outs[s + 3].update == "done"  # the next batch went ahead from the step it landed at
     # until the slow step the two runs are one; the control never waited for the slow batch
-    # (equal to 5e-3, not exactly: each game runs on a budget of the deadline, and on a busy
-    # machine one run's game may stop at its budget a few iterations short of the other's, 5e-4 seen)
+    # (to 5e-3, not exactly: each game runs on a budget of the deadline, and on a busy machine
+    # one run's game may stop a few iterations short of the other's)
     for a, b in zip(ref[: s + 1], outs[: s + 1]):
         np.testing.assert_allclose(a.u, b.u, atol=5e-3)
     assert all(o.control_latency_s < DEADLINE_S for o in outs[s: s + 2])

@@ -52,12 +52,12 @@ class Dispatcher:
 
     def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions()):
         self.session, self.ns, self.options = session, keys.namespace(namespace), options
-        # Zenoh's callbacks and every thread that calls `solve` share this: _lock guards _live,
+        # Zenoh's callbacks and every thread that calls `solve` share this: _lock guards _claims,
         # _book all the batches keep of the workers (docs/design.md, threads).
         self._lock = threading.Lock()
         self._book = threading.Lock()
-        self._live: dict[str, str] = {}  # worker id -> Zenoh id of the session holding its token
-        self._claims: dict[str, list[str]] = {}  # worker id -> the sessions claiming it, first first
+        # worker id -> the Zenoh ids of the sessions whose tokens claim it, the holder first
+        self._claims: dict[str, list[str]] = {}
         self._changed = threading.Event()
         self._sub = session.liveliness().declare_subscriber(keys.worker_tokens(self.ns), direct_callback(self._on_token),
                                                             history=True)
@@ -87,18 +87,13 @@ class Dispatcher:
                                 claims[0])
             elif zid in claims:
                 claims.remove(zid)
-            # the first session to claim an id holds it until its own token goes: another
-            # session's token for the id, or its withdrawal, changes nothing
-            if claims:
-                self._live[wid] = claims[0]
-            else:
-                self._live.pop(wid, None)
+            if not claims:
                 del self._claims[wid]
         self._changed.set()
 
     def live_workers(self) -> list[str]:
         with self._lock:
-            return sorted(self._live)
+            return sorted(self._claims)
 
     def wait_for_workers(self, n: int, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -131,7 +126,7 @@ class Dispatcher:
             now = time.monotonic()
             self._quarantined = {z: t for z, t in self._quarantined.items() if t > now}
             with self._lock:
-                sessions = dict(self._live)
+                sessions = {w: c[0] for w, c in self._claims.items()}
             # quarantine follows the session: a new id it claims is as suspect as the old
             suspects = {w: self._quarantined[z] for w, z in sessions.items() if z in self._quarantined}
             for w, since in list(self._overdue.items()):
@@ -231,11 +226,11 @@ class Dispatcher:
     def _session_of(self, worker: str) -> str:
         """The Zenoh id of the session holding `worker` (the id itself once it is gone)."""
         with self._lock:
-            return self._live.get(worker, worker)
+            return self._claims[worker][0] if worker in self._claims else worker
 
     def _holds(self, worker: str, reply) -> bool:
         with self._lock:
-            zid = self._live.get(worker)
+            zid = self._claims[worker][0] if worker in self._claims else None
         try:
             replier = str(reply.replier_id.zid)
         except AttributeError:  # no replier id

@@ -54,7 +54,7 @@ CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviati
 
 @dataclass(frozen=True)
 class EstimatorOptions:
-    # alpha 1, the paper's; the calibrated 0.1 was not adopted (docs/results/calibration.md)
+    # alpha 1, the paper's (a calibrated alternative: docs/results/calibration.md)
     ukf: UKFOptions = field(default_factory=UKFOptions)
     process_std: tuple[float, float, float] = (0.05, 0.02, 0.02)  # per step: [m/s], [m], [-]
     measurement_std: tuple[float, float, float, float] = (0.05, 0.05, 0.01, 0.05)  # [m] [m] [rad] [m/s]

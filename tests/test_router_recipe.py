@@ -55,7 +55,7 @@ def test_a_coordinator_and_a_simulator_apart_through_a_plain_router(router_and_w
                          capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert r["steps"] == 10 and r["missed_controls"] == 0
+    assert r["steps"] == 10 and r["missed_controls"] == 0, (r, out.stderr[-2000:], log.read_text()[-3000:])
     b = subprocess.run(CLI + ["belief", "--connect", ep, "--namespace", ns], capture_output=True, text=True, timeout=60)
     assert b.returncode == 0, b.stderr
     assert json.loads(b.stdout)["step"] == 9

@@ -44,15 +44,19 @@ def test_bench_step_on_a_sensors_clock_reports_the_control_latency():
     out = _run("bench", "step", "--players", "2", "--seeds", "1", "--duration", "1.5", "--realtime", "--json")
     assert out.returncode == 0, out.stderr
     (r,) = json.loads(out.stdout)["results"]
-    assert r["realtime"] is True and r["pipeline"] is True and r["hz"] is None and r["steps"] == 9
+    assert r["realtime"] is True and r["pipeline"] is True and r["hz"] is None
+    # 10 observations, the first's step left out of the figures; on a loaded machine an
+    # observation passed over for a newer one, or the last one still running when the world
+    # stops, has no step, and the world counts its control as missed
+    unstepped = 9 - r["steps"]
+    assert 0 <= unstepped <= r["missed_controls"] <= 10
     lat = [r[f"control_{q}_ms"] for q in ("p50", "p95", "p99", "max")]
     assert 0 < lat[0] <= lat[1] <= lat[2] <= lat[3]
     # whether a loaded machine misses controls is the benchmark's to measure, not the test's: a
     # miss must show in the latencies (50 ms for the transport and the world's own wait), but
-    # for the first step's, which they leave out
-    assert 0 <= r["missed_controls"] <= r["steps"] + 1
+    # for the first step's, which they leave out, and the unstepped ones'
     if lat[3] < 150.0 - 50.0:
-        assert r["missed_controls"] <= 1
+        assert r["missed_controls"] <= 1 + unstepped
     assert r["prediction_error_m"] is None  # 1.5 s is shorter than the 3 s horizon: nothing to score
 
 

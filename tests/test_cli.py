@@ -71,6 +71,9 @@ def test_bench_step_on_a_sensors_clock_reports_the_control_latency():
     (("bench", "step", "--seeds", "0"), "expected an integer >= 1"),
     (("bench", "dispatch", "--fault", "nan"), "unrecognized arguments"),  # step's option, not dispatch's
     (("belief", "--timeout", "nan"), "expected a time > 0 s"),
+    (("traffic", "highway", "--tau", "1.0", "--out", "x"), "only with one car-following model"),
+    (("traffic", "highway", "--noise", "0.1,0.2", "--out", "x"), "3 finite numbers"),
+    (("fit-mixture", "a", "--held-out", "a", "--out", "x"), "both calibration and held out"),
 ])
 def test_bad_arguments_are_refused_with_a_message(args, message):
     out = _run(*args)

@@ -45,16 +45,91 @@ def test_the_weights_move_to_the_hypothesis_that_generated_the_data(truth):
     assert np.max(np.abs(blended[:, :2] - hyps[truth][:, :2])) < 0.05 * np.max(np.abs(hyps[GAME] - hyps[CONSTANT_VELOCITY]))
 
 
-def test_the_weights_of_a_new_car_are_the_priors_and_none_falls_below_the_floor():
-    mix = DriverMixture(DT, MixtureOptions(floor=0.02, prior_game=0.3, prior_acceleration=0.5))
-    np.testing.assert_allclose(mix.weights("new"), [0.02 + 0.94 * 0.3, 0.02 + 0.94 * 0.2, 0.02 + 0.94 * 0.5])
+def test_the_weights_of_a_new_car_are_the_priors_and_none_falls_below_its_share():
+    opts = MixtureOptions(prior_game=0.3, prior_acceleration=0.5, share_time_s=2.0)
+    mix = DriverMixture(DT, opts)
+    np.testing.assert_allclose(mix.weights("new"), [0.3, 0.2, 0.5])
+    mix.observe("c", 0.0, np.zeros(2))
     mix.remember("c", 0.0, {GAME: np.zeros((N, 2)), CONSTANT_VELOCITY: np.full((N, 2), 100.0),
                             FADING_ACCELERATION: np.full((N, 2), 100.0)})
     w = mix.observe("c", DT, np.zeros(2))
-    assert w.sum() == pytest.approx(1.0) and w.min() == pytest.approx(0.02)
-    for bad in (dict(floor=0.4), dict(prior_game=0.6, prior_acceleration=0.4), dict(prior_acceleration=0.0)):
+    share = 1.0 - np.exp(-DT / 2.0)
+    # the two far-off hypotheses lose everything but what is shared back to the prior
+    assert w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w[1:], share * opts.prior()[1:], rtol=1e-9)
+    for bad in (dict(learning_rate=0.0), dict(share_time_s=-1.0), dict(prior_game=0.6, prior_acceleration=0.4),
+                dict(prior_acceleration=0.0), dict(learning_rate=float("nan"))):
         with pytest.raises(ValueError):
             MixtureOptions(**bad)
+
+
+def _track(rng, steps: int):
+    """A car whose acceleration switches at random, and three made-up hypotheses of it each
+    step: one right but for noise, one holding its speed, one braking."""
+    x, v, a = 0.0, 20.0, 0.0
+    truth, preds = [], []
+    for k in range(steps):
+        if k % 15 == 0:
+            a = float(rng.choice([-1.0, 0.0, 1.0]))
+        truth.append(np.array([x, 2.0]))
+        tau = DT * np.arange(N)
+        right = np.stack([x + v * tau + 0.5 * a * tau ** 2 + rng.normal(0, 0.3, N), np.full(N, 2.0)], -1)
+        hold = np.stack([x + v * tau, np.full(N, 2.0)], -1)
+        brake = np.stack([x + v * tau - 0.5 * tau ** 2, np.full(N, 2.0)], -1)
+        preds.append({GAME: right, CONSTANT_VELOCITY: hold, FADING_ACCELERATION: brake})
+        x, v = x + v * DT + 0.5 * a * DT ** 2, v + a * DT
+    return truth, preds
+
+
+def test_the_weights_keep_the_hedge_bound_on_the_losses_as_they_arrive():
+    """The forecaster's own guarantee, checked with losses computed here from the truth (not
+    the mixture's): the weights' average of each step's arriving losses adds up to at most
+    any hypothesis' total plus ln(1 / prior) / eta, the fixed share's sum of ln(1 / (1 - share))
+    / eta, and eta / 8 times the sum of each step's squared loss range (Hoeffding's lemma)."""
+    rng = np.random.default_rng(3)
+    opts = MixtureOptions(learning_rate=2.0, share_time_s=5.0)
+    mix = DriverMixture(DT, opts)
+    truth, preds = _track(rng, 120)
+    horizon = (N - 1) * DT
+    paid, total, range2, share_cost = 0.0, np.zeros(3), 0.0, 0.0
+    for k in range(len(truth)):
+        w = mix.weights("c")
+        if k:  # what each earlier prediction's knot at this step costs
+            loss = np.zeros(3)
+            for j in range(max(0, k - (N - 1)), k):
+                err = [preds[j][h][k - j] - truth[k] for h in HYPOTHESES]
+                loss += DT * DT / horizon * np.array([e @ e for e in err])
+            paid += float(w @ loss)
+            total += loss
+            range2 += float(np.ptp(loss)) ** 2
+            share_cost += -np.log(np.exp(-DT / opts.share_time_s))
+        mix.observe("c", k * DT, truth[k])
+        mix.remember("c", k * DT, preds[k])
+    eta = opts.learning_rate
+    bound = np.min(total + np.log(1.0 / opts.prior()) / eta) + share_cost / eta + eta * range2 / 8.0
+    assert paid <= bound
+    assert paid < np.max(total)  # the bound has something to bound: the hypotheses differ
+
+
+def test_the_mixture_follows_a_driver_who_changes_what_he_does():
+    """A car holds its speed for 6 s, then brakes at 1 m/s^2: the weight moves from holding to
+    braking within 3 s of the change (the share back to the prior lets it)."""
+    mix = DriverMixture(DT)
+    x, v = 0.0, 20.0
+    tau = DT * np.arange(N)
+    for k in range(int(12.0 / DT)):
+        t = k * DT
+        a = -1.0 if t >= 6.0 else 0.0
+        mix.observe("c", t, np.array([x, 2.0]))
+        hold = np.stack([x + v * tau, np.full(N, 2.0)], -1)
+        brake = np.stack([x + v * tau - 0.5 * np.minimum(tau, v) ** 2, np.full(N, 2.0)], -1)
+        game = hold + np.array([3.0, 0.0])
+        mix.remember("c", t, {GAME: game, CONSTANT_VELOCITY: hold, FADING_ACCELERATION: brake})
+        if abs(t - 5.85) < 1e-6:
+            assert mix.weights("c")[HYPOTHESES.index(CONSTANT_VELOCITY)] > 0.9
+        x, v = x + v * DT + 0.5 * a * DT ** 2, v + a * DT
+        if abs(t - 9.0) < 1e-6:
+            assert mix.weights("c")[HYPOTHESES.index(FADING_ACCELERATION)] > 0.9
 
 
 def _local(jobs, deadline=None):
@@ -162,6 +237,26 @@ def test_the_observed_acceleration_is_the_least_squares_slope_of_the_last_window
     t = DT * np.arange(15)
     v = 20.0 + 0.7 * t + rng.normal(0.0, 0.2, t.size)
     keep = t >= t[-1] - 1.2 - 1e-9
-    assert observed_acceleration(t, v, 1.2) == pytest.approx(np.polyfit(t[keep], v[keep], 1)[0], rel=1e-9)
-    assert observed_acceleration(t[:3], v[:3], 1.2) == pytest.approx(np.polyfit(t[:3], v[:3], 1)[0], rel=1e-9)
+    slope = lambda tt, vv: observed_acceleration(tt, vv, 1.2, prior_std=None)  # noqa: E731
+    assert slope(t, v) == pytest.approx(np.polyfit(t[keep], v[keep], 1)[0], rel=1e-9)
+    assert slope(t[:3], v[:3]) == pytest.approx(np.polyfit(t[:3], v[:3], 1)[0], rel=1e-9)
     assert observed_acceleration(t[:2], v[:2], 1.2) == 0.0
+
+
+def test_a_slope_its_samples_hardly_support_is_shrunk_toward_zero():
+    """The posterior mean under a normal prior on the acceleration, against the textbook
+    regression on a design matrix: the slope's variance is the residuals' variance (n - 2
+    degrees of freedom) times the slope's entry of (X'X)^-1. Exact samples keep their slope."""
+    from lucidgames.services.estimation.hypotheses import ACCEL_PRIOR_STD, observed_acceleration
+
+    rng = np.random.default_rng(5)
+    t = DT * np.arange(9)
+    v = 20.0 + 0.7 * t + rng.normal(0.0, 0.3, t.size)
+    X = np.c_[np.ones_like(t), t]
+    coef, rss, *_ = np.linalg.lstsq(X, v, rcond=None)
+    var = float(rss[0]) / (t.size - 2) * np.linalg.inv(X.T @ X)[1, 1]
+    expected = coef[1] * ACCEL_PRIOR_STD ** 2 / (ACCEL_PRIOR_STD ** 2 + var)
+    assert observed_acceleration(t, v, 2.0) == pytest.approx(expected, rel=1e-9)
+    assert abs(expected) < 0.5 * abs(coef[1])  # 0.3 m/s noise over 1.2 s: most of the slope is noise
+    exact = 20.0 + 0.7 * t
+    assert observed_acceleration(t, exact, 2.0) == pytest.approx(0.7, rel=1e-6)

@@ -358,37 +358,6 @@ def cmd_fuzz(a) -> int:
     return 0 if all(r.passed for r in results) else 1
 
 
-def cmd_traffic(a) -> int:
-    from lucidgames.services.tools.sumo_traffic import make_traffic
-
-    paths = make_traffic(a.kind, a.scenes, a.out, a.seed, lanes=a.lanes, lane_width=a.lane_width)
-    print(json.dumps({"logs": len(paths), "out": a.out, "scene_file": f"{a.out}/scene.toml"}))
-    return 0 if paths else 1
-
-
-def cmd_replay(a) -> int:
-    from tqdm import tqdm
-
-    from lucidgames.services.tools.replay import ReplayConfig, run_replay, write_replay_report
-
-    cfg = ReplayConfig(tuple(a.logs), a.scene_file, a.robot, a.method, a.workers, a.namespace,
-                       listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config,
-                       prediction=a.prediction, game_prediction=a.game_prediction,
-                       pipeline=_pipeline(a.pipeline, False))
-    with tqdm(desc="replay", unit="log", disable=a.json) as bar:
-        summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
-    if a.out:
-        from lucidgames.services.scene.scene_file import load_scene
-
-        write_replay_report(summary, scores, a.out, load_scene(a.scene_file).spec(1))
-    if a.json:
-        print(json.dumps(summary))
-    else:
-        out = {k: v for k, v in summary.items() if k != "ade_by_time"}
-        print(json.dumps(out, indent=2))
-    return 0
-
-
 def _pipeline(choice: str, auto: bool | None = None) -> bool | None:
     """--pipeline: on, off, or auto (None: an episode's own choice, on with --realtime only: in
     lock-step the next observation never waits for a batch solved ahead)."""

@@ -7,8 +7,9 @@ import argparse
 from lucidgames.services.dispatch.pool import WORKER_NICE
 from lucidgames.services.scene.scenarios import SCENARIOS
 
+from .traffic_parsers import traffic_parsers
 from .commands import (_players_list, cmd_bench, cmd_belief, cmd_calibrate, cmd_certs, cmd_coordinator, cmd_evaluate, cmd_fuzz,
-                       cmd_replay, cmd_router, cmd_run, cmd_simulate, cmd_solve, cmd_traffic, cmd_worker)
+                       cmd_router, cmd_run, cmd_simulate, cmd_solve, cmd_worker)
 
 
 def _world_arg(p: argparse.ArgumentParser) -> None:
@@ -83,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _service_parsers(sub)
     _study_parsers(sub)
+    traffic_parsers(sub)
     _bench_parser(sub)
     return p
 
@@ -221,33 +223,6 @@ def _study_parsers(sub) -> None:
     _world_arg(c)
     add_connection_args(c, secure=False)
     c.set_defaults(func=cmd_calibrate)
-
-    r = sub.add_parser("replay", help="recorded traffic through the coordinator, scored beside constant velocity")
-    r.add_argument("logs", nargs="+", metavar="LOG", help="a CSV log, or a folder of them (one scene each)")
-    r.add_argument("--scene-file", required=True, metavar="FILE", help="the logs' road (see deploy/scenes/)")
-    r.add_argument("--robot", default=None, metavar="ID", help="the robot's id (default: the scene's, else the first row's)")
-    r.add_argument("--method", choices=_methods(), default="lucidgames", help=_METHOD_HELP)
-    r.add_argument("--prediction", choices=("game", "mixture"), default=None,
-                   help="the other vehicles' prediction (default: the scene file's estimator.prediction)")
-    r.add_argument("--game-prediction", choices=("mean", "sigma-mean"), default=None,
-                   help="the game's prediction: at the belief mean, or the sigma points' weighted mean "
-                        "(default: the scene file's estimator.game_prediction)")
-    r.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
-    _json_arg(r)
-    r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")
-    _pipeline_arg(r, "auto: off (lock-step)")
-    _namespace_arg(r, default="lucidreplay")
-    add_connection_args(r, secure=False)
-    r.set_defaults(func=cmd_replay)
-
-    t = sub.add_parser("traffic", help="recorded traffic from SUMO (pip install -e '.[traffic]'), as replay logs")
-    t.add_argument("kind", choices=("highway", "onramp"), help="the road SUMO drives")
-    t.add_argument("--scenes", type=_count(1), default=20, help="logs to write")
-    t.add_argument("--seed", type=int, default=1, help="SUMO's seed for the first scene")
-    t.add_argument("--lanes", type=_count(1), default=3, help="through lanes")
-    t.add_argument("--lane-width", type=_positive, default=3.5, help="[m]")
-    t.add_argument("--out", required=True, metavar="DIR", help="the logs and their scene.toml")
-    t.set_defaults(func=cmd_traffic)
 
     f = sub.add_parser("fuzz", help="property-based fuzzing of the worker, observation and belief endpoints "
                                     "(pip install -e '.[fuzz]')")

@@ -5,18 +5,22 @@ way to a speed of its own: `services.planning.planner.fading_acceleration_predic
 well each has predicted the vehicle so far. The paper's footnote proposes a multimodal belief;
 this is a form of it with the game's Gaussian belief inside the first component.
 
-Each step, every hypothesis' earlier predictions of the vehicle (made `1..max_lag` knots ago)
-are compared with where the vehicle is now; a prediction made l knots ago is trusted to
-`position_std_m * l`. The log-likelihoods add to each hypothesis' log-weight, the old evidence
-fades toward the prior (`prior_game`) by `forgetting` per step (drivers change what they do),
-and no weight falls below `floor`.
-The published prediction is the mixture's mean: the weighted sum of the hypotheses'
-trajectories, which is what minimises the expected squared error of a prediction.
+The weights are an exponentially weighted forecaster with fixed share (Hedge; Herbster and
+Warmuth's tracking of the best expert) on the loss the predictions are judged by: each
+hypothesis' squared position error over its 3 s horizon. Every remembered prediction is
+scored at each observation that reaches into its horizon, against where the vehicle is then,
+so a prediction's whole loss, its mean squared error over the horizon weighted by the time it
+stood for, arrives as its future is seen (a delayed, progressive feedback). A hypothesis'
+log-weight falls by `learning_rate` times its loss; then a share of the weight, `1 - exp(-dt /
+share_time_s)` over a gap of dt, goes back to the prior, so that a driver who changes what he
+does is followed within a few share times, and no weight falls below its prior times that
+share. The published prediction is the mixture's mean: by the squared loss' convexity its loss
+is at most the weights' average loss, which the forecaster keeps within its regret bound of
+the best hypothesis (`docs/design.md`).
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,77 +31,104 @@ HYPOTHESES = (GAME, CONSTANT_VELOCITY, FADING_ACCELERATION)
 
 @dataclass(frozen=True)
 class MixtureOptions:
-    position_std_m: float = 0.02  # [m] per knot of lag: the trust in a prediction l knots old
-    max_lag: int = 7  # [knots] the oldest prediction compared (about 1 s at 0.15 s knots)
-    forgetting: float = 0.97  # per step, of the log-weights
-    floor: float = 0.001  # no hypothesis' weight falls below this
+    # [1 / (m^2 s)] per unit of loss: a prediction's mean squared error over its horizon [m^2]
+    # times the time it stood for [s]
+    learning_rate: float = 30.0
+    share_time_s: float = 10.0  # [s] the time constant of the weight shared back to the prior
     # a vehicle first seen is believed to keep its lane: the game has to earn its weight; the
     # rest is shared between holding its speed and its fading acceleration
     prior_game: float = 0.02
     prior_acceleration: float = 0.9
 
     def __post_init__(self):
-        if not (self.position_std_m > 0 and self.max_lag >= 1 and 0 < self.forgetting <= 1
-                and 0 <= self.floor < 1 / len(HYPOTHESES) and 0 < self.prior_game and 0 < self.prior_acceleration
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0 and np.isfinite(self.share_time_s)
+                and self.share_time_s > 0 and 0 < self.prior_game and 0 < self.prior_acceleration
                 and self.prior_game + self.prior_acceleration < 1):
-            raise ValueError("MixtureOptions: position_std_m > 0, max_lag >= 1, forgetting in (0, 1], "
-                             f"floor in [0, {1 / len(HYPOTHESES):g}), prior_game and prior_acceleration > 0 "
-                             "with a sum below 1")
+            raise ValueError("MixtureOptions: learning_rate > 0, share_time_s > 0, prior_game and "
+                             "prior_acceleration > 0 with a sum below 1")
 
-    def prior_log_weights(self) -> np.ndarray:
+    def prior(self) -> np.ndarray:
         """(len(HYPOTHESES),) in HYPOTHESES' order."""
         g, a = self.prior_game, self.prior_acceleration
-        return np.log(np.array([g, 1.0 - g - a, a]))
+        return np.array([g, 1.0 - g - a, a])
+
+
+@dataclass
+class _Track:
+    """One vehicle's weights and its hypotheses' predictions whose horizon is still being seen."""
+
+    weights: np.ndarray  # (len(HYPOTHESES),) summing to 1
+    last_t: float | None = None  # [s] its last observation
+    # (t [s] made, the time it stands for [s], (len(HYPOTHESES), N, 2) positions from t on, one per knot)
+    pending: list = None
+
+    def __post_init__(self):
+        self.pending = [] if self.pending is None else self.pending
 
 
 class DriverMixture:
-    """Per vehicle id: the hypotheses' weights and their recent predictions."""
+    """Per vehicle id: the hypotheses' weights and their predictions still maturing."""
 
     def __init__(self, dt: float, options: MixtureOptions = MixtureOptions()):
         self.dt, self.options = dt, options
-        self.log_w: dict[str, np.ndarray] = {}
-        # id -> recent (t [s], {hypothesis: positions (N, 2) from t on, one per knot})
-        self.history: dict[str, deque] = {}
+        self.tracks: dict[str, _Track] = {}
+
+    def _track(self, vid: str) -> _Track:
+        if vid not in self.tracks:
+            self.tracks[vid] = _Track(self.options.prior())
+        return self.tracks[vid]
 
     def weights(self, vid: str) -> np.ndarray:
         """(len(HYPOTHESES),) weights summing to 1; the prior's for a vehicle not seen yet."""
-        lw = self.log_w.get(vid, self.options.prior_log_weights())
-        w = np.exp(lw - lw.max())
-        w /= w.sum()
-        f = self.options.floor
-        return f + (1.0 - f * len(w)) * w
+        tr = self.tracks.get(vid)
+        return (self.options.prior() if tr is None else tr.weights).copy()
+
+    def losses(self, vid: str, t: float, position: np.ndarray) -> np.ndarray:
+        """(len(HYPOTHESES),) [m^2 s] what the observation of `position` (2,) [m] at time t [s]
+        costs each hypothesis: per remembered prediction whose horizon reaches t, its squared
+        error there, times the share of its horizon since the last observation and the time
+        it stands for."""
+        tr = self.tracks.get(vid)
+        loss = np.zeros(len(HYPOTHESES))
+        if tr is None or tr.last_t is None or not t > tr.last_t:
+            return loss
+        seen = t - tr.last_t
+        for t0, stands, P in tr.pending:
+            lag = (t - t0) / self.dt
+            horizon = P.shape[1] - 1
+            if 0.0 < lag <= horizon + 1e-9:
+                err = _at(P, lag) - position
+                loss += stands * min(seen, t - t0) / (horizon * self.dt) * np.sum(err * err, axis=-1)
+        return loss
 
     def observe(self, vid: str, t: float, position: np.ndarray) -> np.ndarray:
-        """Weigh the hypotheses by their earlier predictions of `position` (2,) [m] at time t
+        """Weigh the hypotheses by their remembered predictions of `position` (2,) [m] at time t
         [s]; returns the new weights."""
         o = self.options
-        score = np.zeros(len(HYPOTHESES))
-        compared = 0
-        for t0, preds in self.history.get(vid, ()):
-            lag = (t - t0) / self.dt
-            if not 0.5 <= lag <= o.max_lag + 0.5:
-                continue
-            sigma = o.position_std_m * lag
-            for h, name in enumerate(HYPOTHESES):
-                p = _at(preds[name], lag)
-                score[h] -= float(np.sum((p - position) ** 2)) / (2.0 * sigma ** 2)
-            compared += 1
-        if compared:
-            # old evidence fades toward the prior, not toward even weights: where the hypotheses
-            # predict alike the prior stands; a mean over the lags compared, so that a vehicle
-            # seen longer is not weighed harder
-            prior = o.prior_log_weights()
-            self.log_w[vid] = prior + o.forgetting * (self.log_w.get(vid, prior) - prior) + score / compared
-        return self.weights(vid)
+        tr = self._track(vid)
+        if tr.last_t is not None and not t > tr.last_t:
+            return tr.weights.copy()
+        loss = self.losses(vid, t, np.asarray(position, float))
+        if tr.last_t is not None:
+            lw = np.log(tr.weights) - o.learning_rate * loss
+            w = np.exp(lw - lw.max())
+            w /= w.sum()
+            share = 1.0 - np.exp(-(t - tr.last_t) / o.share_time_s)
+            tr.weights = (1.0 - share) * w + share * o.prior()
+        tr.last_t = t
+        tr.pending = [p for p in tr.pending if (t - p[0]) / self.dt < p[2].shape[1] - 1 - 1e-9]
+        return tr.weights.copy()
 
     def remember(self, vid: str, t: float, predictions: dict[str, np.ndarray]) -> None:
         """Each hypothesis' predicted positions (N, 2) [m] from time t on, one per knot."""
-        h = self.history.setdefault(vid, deque(maxlen=self.options.max_lag + 2))
-        h.append((t, {k: np.asarray(v, float)[:, :2] for k, v in predictions.items()}))
+        tr = self._track(vid)
+        made = [p[0] for p in tr.pending]
+        stands = self.dt if not made or not t > made[-1] else min(t - made[-1], self.dt * 4)
+        P = np.stack([np.asarray(predictions[h], float)[:, :2] for h in HYPOTHESES])
+        tr.pending.append((t, stands, P))
 
     def forget(self, vid: str) -> None:
-        self.log_w.pop(vid, None)
-        self.history.pop(vid, None)
+        self.tracks.pop(vid, None)
 
     def blend(self, vid: str, trajectories: dict[str, np.ndarray]) -> np.ndarray:
         """The mixture's mean trajectory (N, 4): the hypotheses' trajectories weighted."""
@@ -105,23 +136,38 @@ class DriverMixture:
         return sum(w[h] * np.asarray(trajectories[name], float) for h, name in enumerate(HYPOTHESES))
 
 
-def observed_acceleration(times: np.ndarray, speeds: np.ndarray, window_s: float) -> float:
-    """A vehicle's acceleration [m/s^2]: the least-squares slope of its speeds [m/s] at times
-    [s] over the last window_s (a fit over several samples, since a difference of two noisy
-    speeds is mostly noise); 0 with fewer than 3 samples."""
+# [m/s^2] the spread of the accelerations drivers hold, as a prior: a slope read from few or
+# noisy speeds is shrunk toward 0 by how little its samples support it (docs/results/replay.md)
+ACCEL_PRIOR_STD = 0.1
+
+
+def observed_acceleration(times: np.ndarray, speeds: np.ndarray, window_s: float,
+                          prior_std: float | None = ACCEL_PRIOR_STD) -> float:
+    """A vehicle's acceleration [m/s^2] from its speeds [m/s] at times [s] over the last
+    window_s: the least-squares slope (a fit over several samples, since a difference of two
+    noisy speeds is mostly noise), as the posterior mean under a normal prior of mean 0 and
+    std `prior_std` given the slope's variance from the fit's residuals (None: the slope
+    itself); 0 with fewer than 3 samples."""
     t, v = np.asarray(times, float), np.asarray(speeds, float)
     keep = t >= t[-1] - window_s - 1e-9 if t.size else t.astype(bool)
     t, v = t[keep], v[keep]
     if t.size < 3:
         return 0.0
     dt = t - t.mean()
-    return float(np.sum(dt * (v - v.mean())) / np.sum(dt * dt))
+    sxx = float(np.sum(dt * dt))
+    slope = float(np.sum(dt * (v - v.mean())) / sxx)
+    if prior_std is None:
+        return slope
+    res = v - v.mean() - slope * dt
+    var = float(np.sum(res * res)) / (t.size - 2) / sxx
+    return slope * prior_std ** 2 / (prior_std ** 2 + var)
 
 
 def _at(positions: np.ndarray, lag: float) -> np.ndarray:
-    """The position (2,) `lag` knots into a prediction (N, 2), linear between knots."""
-    k = min(max(lag, 0.0), positions.shape[0] - 1.0)
+    """The positions (..., 2) `lag` knots into predictions (..., N, 2), linear between knots."""
+    n = positions.shape[-2]
+    k = min(max(lag, 0.0), n - 1.0)
     lo = int(np.floor(k))
-    hi = min(lo + 1, positions.shape[0] - 1)
+    hi = min(lo + 1, n - 1)
     a = k - lo
-    return (1.0 - a) * positions[lo] + a * positions[hi]
+    return (1.0 - a) * positions[..., lo, :] + a * positions[..., hi, :]

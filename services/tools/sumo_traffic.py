@@ -4,7 +4,11 @@
 with varied car-following models and speed factors at 0.1 s, and cuts the trajectories into N
 scenes of one robot and the vehicles around it: one CSV each (the replay's format, in the
 scene file's coordinates, with each driver's true desired speed) and the scene file of the road.
-Everything is seeded: the same command writes the same files.
+Everything is seeded: the same command writes the same files. `Drivers` picks other drivers
+than the default mix (one car-following model with its own reaction time, imperfection and
+speed factors, another lane-change model, more or less traffic), and `noise` adds a sensor's
+Gaussian noise to the logged states, so that what a mixture or a window is chosen on and what
+it is tested on can differ in more than the seed.
 """
 
 from __future__ import annotations
@@ -31,6 +35,79 @@ class Road:
 
 
 RAMP = (1000.0, 1200.0)
+TAPER_M = 60.0  # [m] the scene file's taper of the acceleration lane
+CAR_FOLLOWING = ("mix", "IDM", "Krauss")
+LANE_CHANGE = ("SL2015", "LC2013")
+
+
+@dataclass(frozen=True)
+class Drivers:
+    """Who drives. "mix": IDM and Krauss cars and IDM trucks of varied reaction times and speed
+    factors (the default); "IDM" or "Krauss": cars of that model alone, with reaction time `tau`
+    [s], Krauss' imperfection `sigma` [-] and speed factors normal(mean, std) of the limit.
+    `lane_change`: SUMO's sublane model (SL2015, 0.8 m lateral resolution) or LC2013 (whole
+    lanes at once); `flow` [veh/h] on the main road."""
+
+    car_following: str = "mix"
+    tau: float | None = None
+    sigma: float | None = None
+    speed_factor: tuple[float, float] | None = None
+    lane_change: str = "SL2015"
+    flow: float = 2400.0
+
+    def __post_init__(self):
+        if self.car_following not in CAR_FOLLOWING:
+            raise ValueError(f"traffic: car following {self.car_following!r}: one of {list(CAR_FOLLOWING)}")
+        if self.lane_change not in LANE_CHANGE:
+            raise ValueError(f"traffic: lane change {self.lane_change!r}: one of {list(LANE_CHANGE)}")
+        tuned = [n for n in ("tau", "sigma", "speed_factor") if getattr(self, n) is not None]
+        if self.car_following == "mix" and tuned:
+            raise ValueError(f"traffic: {', '.join(tuned)} only with one car-following model (IDM or Krauss)")
+        if self.sigma is not None and self.car_following != "Krauss":
+            raise ValueError("traffic: sigma is Krauss' imperfection: only with Krauss")
+        if self.tau is not None and not 0.3 <= self.tau <= 3.0:
+            raise ValueError(f"traffic: tau {self.tau} s: need 0.3 to 3 s")
+        if self.sigma is not None and not 0.0 <= self.sigma <= 1.0:
+            raise ValueError(f"traffic: sigma {self.sigma}: need 0 to 1")
+        if self.speed_factor is not None and not (0.5 <= self.speed_factor[0] <= 1.5 and 0.0 <= self.speed_factor[1] <= 0.3):
+            raise ValueError(f"traffic: speed factor {self.speed_factor}: need a mean of 0.5 to 1.5, a std of 0 to 0.3")
+        if not 100.0 <= self.flow <= 6000.0:
+            raise ValueError(f"traffic: flow {self.flow} veh/h: need 100 to 6000")
+
+    def vtypes(self) -> list[str]:
+        if self.car_following == "mix":
+            return [
+                '<vType id="calm" carFollowModel="IDM" speedFactor="normc(0.95,0.08,0.7,1.2)" tau="1.4" minGap="2.5" '
+                'lcCooperative="1" length="4.6" width="1.8" probability="0.4"/>',
+                '<vType id="brisk" carFollowModel="Krauss" sigma="0.3" speedFactor="normc(1.1,0.1,0.8,1.3)" tau="1.0" '
+                'lcSpeedGain="2" length="4.4" width="1.8" probability="0.4"/>',
+                '<vType id="truck" vClass="truck" carFollowModel="IDM" speedFactor="normc(0.8,0.05,0.7,0.9)" tau="1.6" '
+                'length="12" width="2.5" probability="0.2"/>',
+            ]
+        m, s = self.speed_factor or (1.0, 0.1)
+        extra = (f' tau="{self.tau}"' if self.tau is not None else "") + \
+            (f' sigma="{self.sigma}"' if self.sigma is not None else "")
+        return [f'<vType id="car" carFollowModel="{self.car_following}" speedFactor="normc({m},{s},{max(0.2, m - 3 * s)},'
+                f'{m + 3 * s})"{extra} length="4.5" width="1.8" probability="1"/>']
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Independent Gaussian noise added to every logged row: positions [m], heading [rad] and
+    speed [m/s] standard deviations; the log keeps the noisy values only, as a sensor would."""
+
+    position: float = 0.0
+    heading: float = 0.0
+    speed: float = 0.0
+
+    def __post_init__(self):
+        v = (self.position, self.heading, self.speed)
+        if not all(np.isfinite(x) and 0.0 <= x for x in v) or self.position > 2.0 or self.heading > 0.5 or self.speed > 3.0:
+            raise ValueError(f"traffic: noise {v}: need 0-2 m, 0-0.5 rad and 0-3 m/s")
+
+    @property
+    def any(self) -> bool:
+        return self.position > 0 or self.heading > 0 or self.speed > 0
 
 
 def _sumo_bin(name: str) -> str:
@@ -72,17 +149,10 @@ def _network(road: Road, d: str) -> str:
     return net
 
 
-def _routes(road: Road, d: str, duration: float) -> str:
-    types = [  # car-following models and drivers of several kinds
-        '<vType id="calm" carFollowModel="IDM" speedFactor="normc(0.95,0.08,0.7,1.2)" tau="1.4" minGap="2.5" '
-        'lcCooperative="1" length="4.6" width="1.8" probability="0.4"/>',
-        '<vType id="brisk" carFollowModel="Krauss" sigma="0.3" speedFactor="normc(1.1,0.1,0.8,1.3)" tau="1.0" '
-        'lcSpeedGain="2" length="4.4" width="1.8" probability="0.4"/>',
-        '<vType id="truck" vClass="truck" carFollowModel="IDM" speedFactor="normc(0.8,0.05,0.7,0.9)" tau="1.6" '
-        'length="12" width="2.5" probability="0.2"/>',
-    ]
+def _routes(road: Road, d: str, duration: float, drivers: Drivers) -> str:
+    types = drivers.vtypes()
     main = "main" if road.ramp is None else "main accel after"
-    flows = [f'<flow id="f" type="mix" begin="0" end="{duration}" vehsPerHour="2400" departLane="random" '
+    flows = [f'<flow id="f" type="mix" begin="0" end="{duration}" vehsPerHour="{drivers.flow:g}" departLane="random" '
              f'departSpeed="desired" route="r_main"/>']
     routes = [f'<route id="r_main" edges="{main}"/>']
     if road.ramp is not None:
@@ -96,11 +166,13 @@ def _routes(road: Road, d: str, duration: float) -> str:
     return path
 
 
-def _simulate(net: str, routes: str, d: str, duration: float, seed: int) -> tuple[str, str]:
+def _simulate(net: str, routes: str, d: str, duration: float, seed: int, lane_change: str) -> tuple[str, str]:
     fcd, vr = os.path.join(d, "fcd.xml"), os.path.join(d, "vr.xml")
+    # SUMO runs its sublane model (SL2015) when given a lateral resolution, LC2013 without
+    sublane = ["--lateral-resolution", "0.8"] if lane_change == "SL2015" else []
     subprocess.run([_sumo_bin("sumo"), "-n", net, "-r", routes, "--step-length", "0.1", "--end", str(duration),
                     "--seed", str(seed), "--fcd-output", fcd, "--vehroute-output", vr,
-                    "--vehroute-output.speedfactor", "true", "--no-step-log", "true", "--lateral-resolution", "0.8"],
+                    "--vehroute-output.speedfactor", "true", "--no-step-log", "true", *sublane],
                    check=True, capture_output=True)
     return fcd, vr
 
@@ -171,7 +243,9 @@ def scene_text(kind: str, road: Road) -> str:
     text = (f"# The road of the SUMO {kind} logs beside this file.\n[road]\nlanes = {road.lanes}\n"
             f"lane_width = {road.width}\nspeed_limit = {LIMIT}\n")
     if road.ramp is not None:
-        text += (f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {road.ramp[1]}\ntaper = 60.0\n")
+        # SUMO's acceleration lane is whole up to its end and then gone: the taper starts there
+        text += (f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {road.ramp[1] + TAPER_M}\n"
+                 f"taper = {TAPER_M}\n")
     text += "\n[vehicles]\nradius = 1.2\n"
     if road.ramp is not None:
         text += "\n[game]\nrecovery_knots = 10   # SUMO's lane ends square, ours tapers: a car may start past our edge\n"
@@ -179,8 +253,9 @@ def scene_text(kind: str, road: Road) -> str:
 
 
 def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float = 12.0, lanes: int = 3,
-                 lane_width: float = 3.5) -> list[str]:
-    """Write `scenes` CSV logs and `scene.toml` into out; returns the CSV paths."""
+                 lane_width: float = 3.5, drivers: Drivers = Drivers(), noise: SensorNoise = SensorNoise()) -> list[str]:
+    """Write `scenes` CSV logs and `scene.toml` into out; returns the CSV paths. The noise is
+    drawn from numpy's default generator seeded with `seed`, in the logs' order."""
     if kind not in KINDS:
         raise ValueError(f"traffic: unknown kind {kind!r}; choose one of {list(KINDS)}")
     if not (1 <= lanes <= 6 and 2.5 <= lane_width <= 5.0):
@@ -189,18 +264,24 @@ def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float 
     os.makedirs(out, exist_ok=True)
     with tempfile.TemporaryDirectory() as d:
         net = _network(road, d)
-        fcd, vr = _simulate(net, _routes(road, d, 420.0), d, 420.0, seed)
+        fcd, vr = _simulate(net, _routes(road, d, 420.0, drivers), d, 420.0, seed, drivers.lane_change)
         tracks, desired = _tracks(fcd, vr, road)
     window = (400.0, 1800.0) if road.ramp is None else (road.ramp[0], road.ramp[0] + 40.0)
     rng = np.random.default_rng(seed)
     paths = []
+    noisy = np.random.default_rng(seed)
+    std = np.array([noise.position, noise.position, noise.heading, noise.speed])
     for i, rows in enumerate(_scenes(tracks, desired, scenes, span_s, 60.0, rng, window, road.ramp is not None)):
         p = os.path.join(out, f"{kind}-{i:03d}.csv")
         with open(p, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["t", "id", "x", "y", "heading", "speed", "length", "width", "desired_speed"])
             for r in rows:
-                w.writerow([r[0], r[1], *(round(v, 4) for v in r[2:])])
+                vals = list(r[2:])
+                if noise.any:
+                    vals[:4] = np.asarray(vals[:4]) + std * noisy.standard_normal(4)
+                    vals[3] = max(0.0, float(vals[3]))
+                w.writerow([r[0], r[1], *(round(float(v), 4) for v in vals)])
         paths.append(p)
     with open(os.path.join(out, "scene.toml"), "w") as f:
         f.write(scene_text(kind, road))

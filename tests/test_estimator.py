@@ -466,3 +466,55 @@ def test_a_batch_that_cannot_be_started_ahead_fails_no_step():
         core.est.batch = real
     assert refused and [o.update for o in outs[1:]] == ["done", "done"]
     assert core.steps_ahead == 1  # the second step's batch was built at its observation, the third's ahead
+
+
+def test_each_agents_nis_is_its_innovation_against_its_block_of_the_innovation_covariance():
+    """Against a Kalman filter's own figures on a linear model: for z = H theta + noise the
+    unscented update's innovation covariance is H P H' + R exactly, so each agent's NIS is
+    nu' (H P H' + R)^-1 nu over its block of the measurement."""
+    from lucidgames.services.estimation.ukf import UKFOptions, measurement_update, sigma_points
+
+    sc = make_scenario("merging", 3, 0)
+    est = Estimator(sc.spec, sc.theta[0])
+    rng = np.random.default_rng(2)
+    q, m = 6, 8  # two agents: 3 parameters and 4 measured states each
+    H = rng.normal(size=(m, q))
+    A = rng.normal(size=(q, q))
+    P = A @ A.T + np.eye(q)
+    mu = rng.normal(size=q)
+    R = np.diag(rng.uniform(0.1, 1.0, m))
+    sp = sigma_points(mu, P, UKFOptions())
+    z = H @ mu + rng.normal(size=m)
+    upd = measurement_update(sp, sp.points @ H.T, z, R)
+    S = H @ P @ H.T + R
+    nu = z - H @ mu
+    want = [float(nu[b] @ np.linalg.solve(S[b, b], nu[b])) for b in (slice(0, 4), slice(4, 8))]
+    np.testing.assert_allclose(est.nis(z - upd.predicted, upd.innovation_cov), want, rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_the_update_says_when_it_learnt_nothing_of_a_driver_on_a_bound():
+    """The stuck run's agent (believed 7 m/s faster: every sigma point accelerates at the bound):
+    its first update removes almost none of the speed's variance. The same agent believed near
+    its truth, its controls off the bounds: the update removes a real share, and its NIS is
+    plausible."""
+    sc = make_scenario("overtaking", 2, 0)
+    spec = sc.spec
+    x = sc.x0.copy()
+    x[1] = [x[0, 0] + 60.0, sc.theta[1, 1], 0.0, sc.theta[1, 0] - 3.0]  # far ahead, in its lane, below its speed
+    est = Estimator(spec, sc.theta[0], EstimatorOptions(nis_quantile=None))
+    sol = solve_game(GameProblem(spec, x, sc.theta))
+    x_next = dynamics.step(x, sol.U[:, 0], spec.dt)
+    infos = {}
+    for name, shift in (("stuck", 7.0), ("near", 0.5)):
+        mean = sc.theta[1].copy()
+        mean[0] += shift
+        belief = type(est.space.prior())(mean, np.diag([1.0, 0.1, 0.1]) ** 2)
+        b = est.batch(belief, x, 1)
+        res = est.finish(b, _solve_all(b.jobs), x_next)
+        assert res.nis.shape == (1,) and res.information.shape == (1, 3)
+        assert np.all((0.0 <= res.information) & (res.information <= 1.0))
+        infos[name] = res
+    assert infos["stuck"].information[0, 0] < 0.05
+    assert infos["near"].information[0, 0] > 0.2
+    assert infos["near"].nis[0] < 18.5  # chi-square, 4 degrees of freedom: its 99.9 % quantile

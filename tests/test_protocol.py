@@ -243,10 +243,18 @@ def test_every_output_message_decodes_to_what_was_encoded_and_refuses_a_malforme
     s = StepStatus(scene="demo", step=3, t=0.45, players=3, games=14, failed=1, redispatched=0, update="done",
                    inflated=(2,), plan_status="solved", fallback="", reselected=False, skipped_observations=0,
                    refused_observations=1, step_time_s=0.02, late=1, in_game=("ego", "a"),
-                   out_of_game=(("b", "off the road"),), control_latency_s=0.01)
+                   out_of_game=(("b", "off the road"),), control_latency_s=0.01, nis=(3.5, 40.0),
+                   information=((0.2, 0.01, 0.0), (0.0, 0.3, 0.05)))
     assert decode_status(codec.pack(status_map(s))) == s
     with pytest.raises(DecodeError, match="games"):
         decode_status(codec.pack({**status_map(s), "games": "many"}))
+    with pytest.raises(DecodeError, match="information"):
+        decode_status(codec.pack({**status_map(s), "information": [[0.1, 0.2]]}))
+    with pytest.raises(DecodeError, match="nis"):
+        decode_status(codec.pack({**status_map(s), "nis": ["high"]}))
+    # a peer of an earlier release sends neither: no update's signals
+    old = {k: v for k, v in status_map(s).items() if k not in ("nis", "information")}
+    assert decode_status(codec.pack(old)).nis == () and decode_status(codec.pack(old)).information == ()
 
     e = ErrorReport("observation", "step 3 is not after 4", 3)
     assert decode_error(encode_error(e)) == e

@@ -171,6 +171,13 @@ def test_coordinator_on_a_scene_file_answers_json_observations_from_a_plain_clie
         assert by_step[0]["update"].startswith("none: the first observation")
         assert all(by_step[k]["update"] == "done" and by_step[k]["games"] >= 7 for k in (1, 2, 3)), \
             [(r["step"], r["update"], r["games"]) for r in reports]
+        # and how far to trust it: per vehicle in the game but the robot, its NIS and the share
+        # of each parameter's variance the update removed
+        for k in (1, 2, 3):
+            r = by_step[k]
+            assert len(r["nis"]) == len(r["information"]) == 2 and all(v >= 0 for v in r["nis"])
+            assert all(len(row) == 3 and all(0.0 <= v <= 1.0 for v in row) for row in r["information"])
+        assert by_step[0]["nis"] == [] and by_step[0]["information"] == []
         # the scene's default mixture prediction says how much of each row is the game's
         last = predictions[-1]
         assert last["hypotheses"] == ["game", "constant-velocity", "fading-acceleration"]

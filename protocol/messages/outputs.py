@@ -152,6 +152,11 @@ class StepStatus:
     out_of_game: tuple[tuple[str, str], ...] = ()  # (id, why) of the others, predicted at constant velocity
     control_latency_s: float = 0.0  # from the observation's arrival to the control's publication
     dropped_observations: int = 0  # so far: the oldest of a full inbox, dropped unread for a newer one
+    # the update's trust signals, per agent in the game but the robot (empty without an update):
+    # its normalised innovation squared (chi-square, 4 degrees of freedom, where the model fits),
+    # and the share of each parameter's variance the update removed (near 0: nothing learnt of it)
+    nis: tuple[float, ...] = ()
+    information: tuple[tuple[float, float, float], ...] = ()
 
 
 def status_map(s: StepStatus) -> dict:
@@ -159,6 +164,8 @@ def status_map(s: StepStatus) -> dict:
     d["inflated"] = [int(a) for a in s.inflated]
     d["in_game"] = list(s.in_game)
     d["out_of_game"] = {vid: why for vid, why in s.out_of_game}
+    d["nis"] = [float(v) for v in s.nis]
+    d["information"] = [[float(v) for v in row] for row in s.information]
     return {"schema": STATUS_SCHEMA, **d}
 
 
@@ -180,6 +187,15 @@ def decode_status(data: bytes | dict) -> StepStatus:
     kw["in_game"] = _names(d, "in_game", w)
     out = _field(d, "out_of_game", dict, w, optional=True) or {}
     kw["out_of_game"] = tuple((str(k), str(v)) for k, v in out.items())
+    nis = _field(d, "nis", list, w, optional=True) or []
+    info = _field(d, "information", list, w, optional=True) or []
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in nis):
+        raise DecodeError(f"{w}.nis: expected numbers")
+    if not all(isinstance(r, list) and len(r) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                           for v in r) for r in info):
+        raise DecodeError(f"{w}.information: expected rows of 3 numbers")
+    kw["nis"] = tuple(float(v) for v in nis)
+    kw["information"] = tuple(tuple(float(v) for v in r) for r in info)
     return StepStatus(**kw)
 
 

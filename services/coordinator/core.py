@@ -214,7 +214,8 @@ class CoordinatorCore:
                 est = self.strategy.measure(ctx, est, got)
                 self._keep(est)
         if landed is not None:
-            est = replace(est, update=landed.update, inflated=landed.inflated)
+            est = replace(est, update=landed.update, inflated=landed.inflated, nis=landed.nis,
+                          information=landed.information)
         self._seen(est, float(obs.t))
         reseeded = self.strategy.reseed(ctx, planned.plan, plan_mean, est)
         if reseeded is not None:
@@ -391,4 +392,5 @@ class CoordinatorCore:
             games=est.games + (est.planned is None), redispatched=est.redispatched, failed=est.failed,
             plan_status=planned.plan.status, robust_fallback=planned.robust_fallback, stuck_fallback=stuck,
             reselected=est.reselected, update=est.update, inflated=est.inflated, late=est.late, unsolved=est.unsolved,
+            nis=est.nis, information=est.information,
             sigma_weights=None if est.sigma is None else est.sigma.wm, control_latency_s=control_s)

@@ -147,6 +147,8 @@ class Estimate:
     update: str = "none: this method estimates nothing"  # the measurement update, done or why not
     late: int = 0  # games failed at the step's deadline
     inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
+    nis: np.ndarray | None = None  # (A,) see `EstimatorStep`; None without an update
+    information: np.ndarray | None = None  # (A, 3)
     # the batch solved ahead for this step and the plan's own report: the update waits for the
     # batch, after the control (`measure`)
     pending: PendingBatch | None = None
@@ -213,7 +215,7 @@ def measured(ctx: StepContext, rep: BatchReport, warm: SigmaWarm, b: SigmaBatch,
     return Estimate(belief=res.belief, sigma_warm=warm, sigma_trajectories=shift_trajectories(res.trajectories),
                     sigma=b.sigma, games=rep.games, redispatched=rep.redispatched, failed=rep.failed,
                     unsolved=unsolved(rep),
-                    inflated=res.inflated, late=rep.late,
+                    inflated=res.inflated, late=rep.late, nis=res.nis, information=res.information,
                     update="done" if res.updated else f"skipped: {res.why_not}", **more)
 
 

@@ -32,6 +32,9 @@ class StepOutput:
     reselected: bool = False
     update: str = ""  # the measurement update: "done", or why there was none
     inflated: tuple[int, ...] = ()  # agents whose covariance the innovation gate widened
+    # the update's trust signals per agent (`EstimatorStep`): None without an update
+    nis: np.ndarray | None = None  # (A,)
+    information: np.ndarray | None = None  # (A, 3)
     in_game: tuple[str, ...] = ()  # tracked vehicles: the ids of the game's rows
     out_of_game: tuple[tuple[str, str], ...] = ()  # tracked vehicles left out: (id, why)
     others: tuple[tuple[str, ...], np.ndarray] | None = None  # (ids (K,), constant-velocity X (K, N, 4))

@@ -195,6 +195,9 @@ class CoordinatorService:
         return StepStatus(scene=self.scene, step=int(out.step), t=float(out.t), players=int(out.prediction.shape[0]),
                           games=int(out.games), failed=int(out.failed), redispatched=int(out.redispatched),
                           update=out.update, inflated=tuple(out.inflated), plan_status=str(out.plan_status),
+                          nis=() if out.nis is None else tuple(float(v) for v in out.nis),
+                          information=() if out.information is None else
+                          tuple(tuple(float(v) for v in row) for row in out.information),
                           fallback=fallback, reselected=bool(out.reselected), skipped_observations=self.skipped,
                           refused_observations=self.errors, step_time_s=float(out.step_time_s), late=int(out.late),
                           in_game=out.in_game, out_of_game=out.out_of_game,

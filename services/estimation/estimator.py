@@ -159,6 +159,11 @@ class EstimatorStep:
     updated: bool
     inflated: tuple[int, ...] = ()  # agents whose covariance block the innovation gate widened
     why_not: str = ""  # why there was no measurement update, when there was none
+    # per agent, the update's normalised innovation squared (chi-square of 4 degrees of freedom
+    # where the model fits) and the share of each parameter's variance it removed (A, 3): near
+    # 0 where the observation said nothing of it, as when the driver's controls sit on a bound
+    nis: np.ndarray | None = None
+    information: np.ndarray | None = None
 
 
 class Estimator:
@@ -243,22 +248,32 @@ class Estimator:
         upd = measurement_update(sp, chi, z, max(1.0, b.gap) * self.R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
             return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the update was not finite")
-        cov, inflated = self._gate(upd.cov, self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)
-        return EstimatorStep(Belief(self.space.project(upd.mean), cov), traj, n - sum(ok), True, inflated)
+        nis = self.nis(self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)
+        information = np.clip(1.0 - np.diag(upd.cov) / np.diag(prior.cov), 0.0, 1.0).reshape(len(agents), 3)
+        cov, inflated = self._gate(upd.cov, nis)
+        return EstimatorStep(Belief(self.space.project(upd.mean), cov), traj, n - sum(ok), True, inflated,
+                             nis=nis, information=information)
 
-    def _gate(self, cov: np.ndarray, nu: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
-        """Widen the covariance block of every agent whose innovation nu (4(M-1),) is
-        implausible under its covariance S; see the module docstring."""
+    def nis(self, nu: np.ndarray, S: np.ndarray) -> np.ndarray:
+        """(A,) each agent's normalised innovation squared: its block of the innovation nu
+        (4A,) against its block of the innovation covariance S (4A, 4A)."""
+        out = np.empty(len(self.space.agents))
+        for a in range(len(out)):
+            m = slice(4 * a, 4 * a + 4)
+            out[a] = float(nu[m] @ np.linalg.solve(S[m, m], nu[m]))
+        return out
+
+    def _gate(self, cov: np.ndarray, nis: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+        """Widen the covariance block of every agent whose normalised innovation squared
+        `nis` (A,) is implausible; see the module docstring."""
         if self.nis_threshold is None:
             return cov, ()
         scale = np.ones(len(cov))
         inflated = []
         for a, agent in enumerate(self.space.agents):
-            m = slice(4 * a, 4 * a + 4)
-            nis = float(nu[m] @ np.linalg.solve(S[m, m], nu[m]))
-            if nis > self.nis_threshold:
+            if nis[a] > self.nis_threshold:
                 p = slice(3 * a, 3 * a + 3)
-                f = min(nis / self.nis_threshold, self.opts.inflation_max)
+                f = min(nis[a] / self.nis_threshold, self.opts.inflation_max)
                 scale[p] = np.sqrt(np.clip(self.prior_var[p] / np.diag(cov)[p], 1.0, f))
                 inflated.append(agent)
         if not inflated:

@@ -93,13 +93,22 @@ class DriverMixture:
         if tr is None or tr.last_t is None or not t > tr.last_t:
             return loss
         seen = t - tr.last_t
-        for t0, stands, P in tr.pending:
-            lag = (t - t0) / self.dt
-            horizon = P.shape[1] - 1
-            if 0.0 < lag <= horizon + 1e-9:
-                err = _at(P, lag) - position
-                loss += stands * min(seen, t - t0) / (horizon * self.dt) * np.sum(err * err, axis=-1)
-        return loss
+        live = [p for p in tr.pending if 0.0 < (t - p[0]) / self.dt <= p[2].shape[1] - 1 + 1e-9]
+        if not live:
+            return loss
+        made = np.array([p[0] for p in live])
+        stands = np.array([p[1] for p in live])
+        P = np.stack([p[2] for p in live])  # (K, H, N, 2)
+        horizon = P.shape[2] - 1
+        lag = np.minimum((t - made) / self.dt, horizon)
+        lo = np.floor(lag).astype(int)
+        hi = np.minimum(lo + 1, horizon)
+        a = (lag - lo)[:, None, None]
+        k = np.arange(len(live))
+        at = (1.0 - a) * P[k, :, lo] + a * P[k, :, hi]  # (K, H, 2)
+        sq = np.sum((at - position) ** 2, axis=-1)  # (K, H)
+        share = stands * np.minimum(seen, t - made) / (horizon * self.dt)
+        return share @ sq
 
     def observe(self, vid: str, t: float, position: np.ndarray) -> np.ndarray:
         """Weigh the hypotheses by their remembered predictions of `position` (2,) [m] at time t
@@ -161,13 +170,3 @@ def observed_acceleration(times: np.ndarray, speeds: np.ndarray, window_s: float
     res = v - v.mean() - slope * dt
     var = float(np.sum(res * res)) / (t.size - 2) / sxx
     return slope * prior_std ** 2 / (prior_std ** 2 + var)
-
-
-def _at(positions: np.ndarray, lag: float) -> np.ndarray:
-    """The positions (..., 2) `lag` knots into predictions (..., N, 2), linear between knots."""
-    n = positions.shape[-2]
-    k = min(max(lag, 0.0), n - 1.0)
-    lo = int(np.floor(k))
-    hi = min(lo + 1, n - 1)
-    a = k - lo
-    return (1.0 - a) * positions[..., lo, :] + a * positions[..., hi, :]

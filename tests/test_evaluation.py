@@ -62,6 +62,7 @@ def test_time_to_oracle_is_when_the_ratio_comes_within_the_factor_and_stays():
     o = oracle_timing(_timing_summary(lg, [1.0] * 7 + [None]))["s"]
     assert o["time_to_oracle_s"] == 2.0  # from t = 4 * 0.5 s on, not the first dip at 1.0 s
     assert o["ratio_at"] == {"1": 1.2, "2": 1.1, "3": 1.2}
+    assert o["errors_m_at"]["1"] == (1.2, 1.0)  # the gap in metres beside the ratio
     never = oracle_timing(_timing_summary([2.0, 1.0, 3.0], [1.0, 1.0, 1.0]))["s"]
     assert never["time_to_oracle_s"] is None and never["ratio_at"]["1"] == 3.0
 

@@ -141,7 +141,9 @@ def checks(summary: dict) -> list[tuple[str, str, str, bool | None]]:
 
 def oracle_timing(summary: dict, factor: float = 1.25) -> dict:
     """Per scenario: the time [s] from which the median prediction error of lucidgames stays
-    within `factor` times the oracle's (None if it never does), and their ratio at 1, 2, 3 s."""
+    within `factor` times the oracle's (None if it never does), their ratio at 1, 2, 3 s, and
+    the two errors there [m] (in the paper's world the oracle's is the noise floor, so a large
+    ratio can be a small gap)."""
     out = {}
     for name, s in summary["scenarios"].items():
         ms = s["methods"]
@@ -156,13 +158,14 @@ def oracle_timing(summary: dict, factor: float = 1.25) -> dict:
             since = None
         else:
             since = float(t[k[outside[-1] + 1]]) if outside.size else float(t[k[0]])
-        at = {}
+        at, errors = {}, {}
         step = float(t[1] - t[0]) if t.size > 1 else 1.0
         for t0 in (1.0, 2.0, 3.0):
             # the knot nearest t0 (1.05 s for 0.15 s knots), if its prediction was scored
             j = k[np.abs(t[k] - t0) <= 0.5 * step + 1e-9] if k.size else k
             at[f"{t0:g}"] = float(a[j[0]] / b[j[0]]) if j.size else None
-        out[name] = {"time_to_oracle_s": since, "ratio_at": at}
+            errors[f"{t0:g}"] = (float(a[j[0]]), float(b[j[0]])) if j.size else None
+        out[name] = {"time_to_oracle_s": since, "ratio_at": at, "errors_m_at": errors}
     return out
 
 
@@ -198,11 +201,15 @@ def _world_section(world: str, summary: dict) -> list[str]:
     fmt = lambda v: "never" if v is None else f"{v:.2f}"  # noqa: E731
     lines += ["", "### Prediction against the oracle over time", "",
               "The time from which the median prediction error of lucidgames stays within 1.25x of the oracle's "
-              "(the paper: about 1 s), and the ratio of the two at 1, 2 and 3 s.", "",
-              "| scenario | within 1.25x from [s] | ratio at 1 s | at 2 s | at 3 s |", "| --- | --- | --- | --- | --- |"]
+              "(the paper: about 1 s), and the ratio of the two at 1, 2 and 3 s, with the two errors (lucidgames / "
+              "oracle, in metres): the oracle's is the world's noise floor, so a large ratio can be a small gap.", "",
+              "| scenario | within 1.25x from [s] | ratio at 1 s | at 2 s | at 3 s | errors at 1 s [m] | at 2 s | at 3 s |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    gap = lambda e: "n/a" if e is None else f"{e[0]:.3f} / {e[1]:.3f}"  # noqa: E731
     for name, o in oracle_timing(summary).items():
-        r = o["ratio_at"]
-        lines.append(f"| {name} | {fmt(o['time_to_oracle_s'])} | {fmt(r['1'])} | {fmt(r['2'])} | {fmt(r['3'])} |")
+        r, e = o["ratio_at"], o["errors_m_at"]
+        lines.append(f"| {name} | {fmt(o['time_to_oracle_s'])} | {fmt(r['1'])} | {fmt(r['2'])} | {fmt(r['3'])} | "
+                     f"{gap(e['1'])} | {gap(e['2'])} | {gap(e['3'])} |")
     lines += ["", "### Per method", "",
               "A collision is the robot overlapping an agent; runs in which two simulated agents overlapped "
               "each other are counted apart.", "",

@@ -11,10 +11,14 @@ from ..codec import DecodeError, encode_as, looks_like_json
 
 from .wire import PROTOCOL_VERSION, MAX_ID_CHARS, MAX_OBSERVATION_BYTES, _field, _array, _envelope
 
+MAX_POSITION_STD_M = 10.0  # [m] a detection less sure of where the car is says nothing of it
+
 
 @dataclass(frozen=True)
 class Observation:
-    """The observed joint state x (M, 4) at step `step`, time t [s]; player 0 is the robot."""
+    """The observed joint state x (M, 4) at step `step`, time t [s]; player 0 is the robot.
+    A perception stack's observation may leave a row's heading and speed unmeasured (NaN), and
+    give each row's position noise `position_std` (M,) [m]."""
 
     scene: str
     step: int
@@ -23,6 +27,12 @@ class Observation:
     # the scene starts anew with this observation: belief, plans and step and time counters
     reset: bool = False
     ids: tuple[str, ...] | None = None  # (M,) the vehicles' ids, row by row; None: the rows are fixed
+    position_std: np.ndarray | None = None  # (M,) [m]; None: the coordinator's default
+
+    @property
+    def positions_only(self) -> np.ndarray:
+        """(M,) whether each row's heading or speed is unmeasured."""
+        return np.any(np.isnan(np.asarray(self.x, float)[:, 2:4]), axis=1)
 
 
 def encode_observation(o: Observation, fmt: str = "msgpack") -> bytes:
@@ -32,6 +42,10 @@ def encode_observation(o: Observation, fmt: str = "msgpack") -> bytes:
         msg["reset"] = True
     if o.ids is not None:
         msg["ids"] = list(o.ids)
+    if o.position_std is not None:
+        msg["position_std"] = np.asarray(o.position_std, float)
+    if fmt == "json" and np.any(np.isnan(msg["x"])):
+        msg["x"] = [[None if np.isnan(v) else float(v) for v in row] for row in msg["x"]]
     return encode_as(msg, fmt)
 
 
@@ -47,7 +61,7 @@ def decode_observation(data: bytes, players: int | None = None) -> Observation:
     t = _field(msg, "t", (int, float), "observation")
     if not np.isfinite(t):
         raise DecodeError("observation.t: not finite")
-    x = _array(msg, "x", "observation", (players, 4))
+    x = _array(msg, "x", "observation", (players, 4), missing_ok=(2, 3))
     reset = _field(msg, "reset", bool, "observation", optional=True) or False
     ids = _field(msg, "ids", list, "observation", optional=True)
     if ids is not None:
@@ -56,7 +70,10 @@ def decode_observation(data: bytes, players: int | None = None) -> Observation:
         if len(set(ids)) != len(ids):
             raise DecodeError("observation.ids: an id appears twice")
         ids = tuple(ids)
-    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x, reset, ids)
+    std = _array(msg, "position_std", "observation", (x.shape[0],), optional=True)
+    if std is not None and (np.any(std < 0.0) or np.any(std > MAX_POSITION_STD_M)):
+        raise DecodeError(f"observation.position_std: need 0 to {MAX_POSITION_STD_M} m a row")
+    return Observation(_field(msg, "scene", str, "observation"), step, float(t), x, reset, ids, std)
 
 
 def oversized_observation(size: int) -> str:

@@ -79,7 +79,10 @@ def _has_bool(v) -> bool:
     return isinstance(v, bool) or (isinstance(v, list) and any(_has_bool(e) for e in v))
 
 
-def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False) -> np.ndarray | None:
+def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False,
+           missing_ok: tuple[int, ...] = ()) -> np.ndarray | None:
+    """The array `name` of `shape` (None: any length), every value finite but NaN (JSON's null)
+    in the last axis' `missing_ok` columns, which a sender did not measure."""
     v = _field(d, name, (np.ndarray, list), where, optional)
     if v is None:
         return None
@@ -93,8 +96,12 @@ def _array(d: dict, name: str, where: str, shape: tuple, optional: bool = False)
         raise DecodeError(f"{where}.{name}: shape {tuple(v.shape)}, expected {want}")
     if v.dtype.kind != "f":
         raise DecodeError(f"{where}.{name}: expected a float array, got {v.dtype}")
-    if not np.all(np.isfinite(v)):
-        raise DecodeError(f"{where}.{name}: contains NaN or infinite values")
+    known = np.isfinite(v)
+    if missing_ok:
+        known[..., list(missing_ok)] |= np.isnan(v[..., list(missing_ok)])
+    if not np.all(known):
+        raise DecodeError(f"{where}.{name}: contains NaN or infinite values" +
+                          (f" (NaN or null only in columns {list(missing_ok)}: not measured)" if missing_ok else ""))
     return v.astype(np.float64)
 
 

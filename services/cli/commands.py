@@ -151,7 +151,7 @@ def cmd_run(a) -> int:
                         workers=a.workers, namespace=a.namespace, scene=a.scene, listen=tuple(a.listen),
                         connect=tuple(a.connect), config_file=a.config, world=a.world, scene_file=a.scene_file,
                         **_episode_deadline(a.deadline), secure=a.secure, realtime=a.realtime,
-                        pipeline=_pipeline(a.pipeline))
+                        pipeline=_pipeline(a.pipeline), observe=a.observe, position_noise_m=a.position_noise)
     live = LiveTrace(a.trace) if a.trace else None
     try:
         ep = run_episode(cfg, progress_factory=lambda n: tqdm(total=n, desc=f"{a.scenario} {a.method}", unit="step"),
@@ -230,7 +230,8 @@ def cmd_simulate(a) -> int:
     steps = int(round(a.duration / sc.spec.dt))
     with open_for(a, role="sensor") as session:
         where = ", ".join(a.connect) or ("the endpoints of " + a.config if a.config else "tcp/127.0.0.1:7447")
-        sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed, WorldOptions(world=a.world)),
+        sim = SimulatorService(session, a.namespace, a.scene, World(sc, a.seed, WorldOptions(world=a.world, observe=a.observe,
+                                                                                 position_noise_m=a.position_noise)),
                                control_timeout_s=a.control_timeout, where=where,
                                warn=lambda m: print(f"lucidgames simulate: {m}", file=sys.stderr, flush=True))
         with tqdm(total=steps, desc="simulate", unit="step") as bar:
@@ -286,7 +287,7 @@ def cmd_evaluate(a) -> int:
     scen = SCENARIOS if a.scenario == "all" else (a.scenario,)
     cfg = StudyConfig(scenarios=scen, players=a.players, runs=a.runs, duration_s=a.duration, seed=a.seed,
                       workers=a.workers, listen=tuple(a.listen) or ("tcp/127.0.0.1:7450",), connect=tuple(a.connect),
-                      world=a.world, estimator=a.estimator)
+                      world=a.world, estimator=a.estimator, observe=a.observe, position_noise_m=a.position_noise)
     total = len(scen) * a.runs * len(cfg.methods)
     with tqdm(total=total, desc="evaluate", unit="episode") as bar:
         def tick(s, r, m):

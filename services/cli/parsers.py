@@ -20,6 +20,29 @@ def _world_arg(p: argparse.ArgumentParser) -> None:
                         "or each its own game with noisy estimates of the others")
 
 
+def _metres(most: float):
+    """A distance [m] from 0 to `most`."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
+        if not 0.0 <= v <= most:
+            raise argparse.ArgumentTypeError(f"expected 0 to {most:g} m, got {text!r}")
+        return v
+    parse.__name__ = "metres"
+    return parse
+
+
+def _observe_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--observe", choices=("full", "positions"), default="full",
+                   help="what the world observes of the other vehicles: their full state, or their positions "
+                        "alone (heading and speed unmeasured, as from a perception stack)")
+    p.add_argument("--position-noise", type=_metres(2.0), default=None, metavar="M",
+                   help="[m] the standard deviation of each observed position with --observe positions "
+                        "(default: the world's observation noise)")
+
+
 _METHOD_HELP = ("how the robot plans: lucidgames (UKF estimate, plan at the belief mean), robust (with safety "
                 "ellipses around the sigma points), oracle (true objectives), prior (no estimation), "
                 "constant-velocity (the others on straight lines)")
@@ -143,6 +166,7 @@ def _service_parsers(sub) -> None:
                         "with --realtime 0.85 of the period between observations, as the coordinator's")
     _timing_args(r)
     _world_arg(r)
+    _observe_arg(r)
     add_connection_args(r)
     r.set_defaults(func=cmd_run)
 
@@ -165,6 +189,7 @@ def _service_parsers(sub) -> None:
     m.add_argument("--control-timeout", type=_positive, default=60.0,
                    help="[s] wait this long for each control (a warning every 5 s names what is missing)")
     _world_arg(m)
+    _observe_arg(m)
     add_connection_args(m)
     m.set_defaults(func=cmd_simulate)
 
@@ -203,6 +228,7 @@ def _study_parsers(sub) -> None:
     e.add_argument("--out", required=True, metavar="DIR", help="summary.json, runs.jsonl, figures and report.md")
     _estimator_arg(e)
     _world_arg(e)
+    _observe_arg(e)
     add_connection_args(e, secure=False)
     e.set_defaults(func=cmd_evaluate)
 

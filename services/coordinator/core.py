@@ -21,6 +21,7 @@ from lucidgames.protocol.game import GameSpec
 from lucidgames.protocol.messages import Observation
 from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
+from lucidgames.services.estimation.tracker import StateTracker
 from lucidgames.services.planning.planner import constant_velocity_predictions, plan_constant_velocity
 from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk, read_on
 from lucidgames.workers import dynamics
@@ -110,6 +111,7 @@ class CoordinatorCore:
         self.outside: np.ndarray | None = None  # (K, 4) this step's vehicles out of the game, at the plan's start
         self.latencies: list[float] = []  # [s] the last steps' control latencies
         self.applied = np.zeros(2)  # the control the robot applies until the next one
+        self.tracker, self.x_var = StateTracker(), None  # rows seen by position alone; their variances
         # a step's batch solved ahead that was not in by its deadline: its update lands later
         self.behind: Behind | None = None
         self.seen: SeenSigma | None = None  # the newest sigma-point predictions
@@ -175,7 +177,10 @@ class CoordinatorCore:
         t0 = time.perf_counter()
         received = self.clock.start(received)
         elapsed = None if self.last is None or self.last.received is None else received - self.last.received
-        x = checked_state(self.spec, obs, self.prev_step, self.prev_t, self.prev_x, elapsed)
+        with self.tracker.kept_if_refused():  # an observation refused leaves the tracks as they were
+            partial, obs = obs, self.tracker.complete(obs)
+            x = checked_state(self.spec, obs, self.prev_step, self.prev_t, self.prev_x, elapsed)
+        self.x_var = self.tracker.variances(partial, self.spec.dt)
         if self.initial is not None and self.last is None:
             self.begin(*self.initial(x, self.est.space))
         plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
@@ -188,8 +193,7 @@ class CoordinatorCore:
         x_plan = x if lead_s == 0.0 else self._moved_on(x, lead_s)
         self.outside = None if outside is None or not len(outside) else \
             dynamics.step(np.asarray(outside, float), np.zeros((len(outside), 2)), lead_s)
-        # 1. estimate: the sigma-point games (with the plan's riding along) and, unless their
-        # batch was solved ahead, the measurement update
+        # 1. estimate: the sigma-point games (the plan's riding along), the update unless solved ahead
         est: Estimate = self.strategy.estimate(self._context(x, x_plan, obs.step, float(obs.t), gap, ahead, rest))
         self._keep(est)
         # 2. plan, at the belief as it now is, and the control
@@ -278,7 +282,7 @@ class CoordinatorCore:
         return StepContext(spec=self.plan_spec, x=x, x_plan=x_plan, step=step, t=t, gap=gap, prev_x=self.prev_x, belief=self.belief,
                            warm=self.warm, plan_theta=self.plan_theta(), robot_theta=self.robot_theta,
                            solver=self.solver, reselect=reselect, ahead=ahead, estimator=self.est,
-                           games=self.games, clock=self.clock, rest=rest, seen=self.seen)
+                           games=self.games, clock=self.clock, rest=rest, seen=self.seen, x_var=self.x_var)
 
     def _keep(self, est: Estimate) -> None:
         """What an estimate changed: the belief and the sigma-point games' warm starts."""
@@ -343,9 +347,9 @@ class CoordinatorCore:
         """(control (2,), planned states (N, 4), fallback) for an observation that gets no step of
         its own (a newer one queued behind it): the newest checked plan read at its time while it
         is fresh, else the minimal-risk manoeuvre from its state. Changes nothing of the core's."""
-        x = np.asarray(obs.x, float)
+        x = self.tracker.peek(obs)
         if x.shape != (self.spec.n_players, 4) or not np.all(np.isfinite(x)):
-            raise ValueError(f"observation: x has shape {x.shape}, expected {(self.spec.n_players, 4)}")
+            raise ValueError(f"observation: x has shape {x.shape}, expected {(self.spec.n_players, 4)}, all known")
         return self.interim_for(x, float(obs.t))
 
     def interim_for(self, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, str]:
@@ -385,6 +389,7 @@ class CoordinatorCore:
 
     def _output(self, obs: Observation, u, plan, stuck: bool, planned: Planned, est: Estimate, step_time_s: float,
                 control_s: float) -> StepOutput:
+        sigma_weights = None if est.sigma is None else est.sigma.wm
         return StepOutput(
             step=obs.step, t=obs.t, u=u, plan=plan.copy(), prediction=planned.prediction,
             belief=self.belief if self.strategy.reports_belief else None, ellipses=planned.ellipses,
@@ -392,5 +397,4 @@ class CoordinatorCore:
             games=est.games + (est.planned is None), redispatched=est.redispatched, failed=est.failed,
             plan_status=planned.plan.status, robust_fallback=planned.robust_fallback, stuck_fallback=stuck,
             reselected=est.reselected, update=est.update, inflated=est.inflated, late=est.late, unsolved=est.unsolved,
-            nis=est.nis, information=est.information,
-            sigma_weights=None if est.sigma is None else est.sigma.wm, control_latency_s=control_s)
+            nis=est.nis, information=est.information, control_latency_s=control_s, sigma_weights=sigma_weights)

@@ -61,6 +61,7 @@ class StepContext:
     # update landed now); None: it does
     rest: str | None = None
     seen: "SeenSigma | None" = None  # the newest sigma-point predictions, from an earlier step
+    x_var: np.ndarray | None = None  # (M, 4) x's uncertainty beyond the measurement noise (tracker.variances)
 
     def sigma_batch(self, x_from: np.ndarray, warm: SigmaWarm | None, gap: float = 1) -> SigmaBatch:
         """The sigma-point games of this step's belief, played from x_from (M, 4) for an
@@ -211,7 +212,7 @@ def unsolved(rep: BatchReport) -> int:
 
 def measured(ctx: StepContext, rep: BatchReport, warm: SigmaWarm, b: SigmaBatch, **more) -> Estimate:
     """The measurement update from a batch's results (Algorithm 1's update of the paper)."""
-    res: EstimatorStep = ctx.estimator.finish(b, rep.results, ctx.x)
+    res: EstimatorStep = ctx.estimator.finish(b, rep.results, ctx.x, ctx.x_var)
     return Estimate(belief=res.belief, sigma_warm=warm, sigma_trajectories=shift_trajectories(res.trajectories),
                     sigma=b.sigma, games=rep.games, redispatched=rep.redispatched, failed=rep.failed,
                     unsolved=unsolved(rep),

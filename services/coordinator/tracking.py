@@ -26,6 +26,7 @@ from lucidgames.protocol.messages import Observation
 from .checks import check_advance, implausible
 from .core import BatchSolver, CoordinatorCore, StepOutput
 from lucidgames.services.estimation.estimator import Belief, ParameterSpace
+from lucidgames.services.estimation.tracker import StateTracker
 from lucidgames.services.estimation.hypotheses import CONSTANT_VELOCITY, FADING_ACCELERATION, GAME, HYPOTHESES, DriverMixture, observed_acceleration
 from lucidgames.services.planning.planner import constant_velocity_predictions, fading_acceleration_predictions
 from lucidgames.services.scene.scene_file import SceneConfig
@@ -55,6 +56,7 @@ class TrackedCoordinator:
         self.last_seen: dict[str, float] = {}
         self.last_x: dict[str, np.ndarray] = {}  # id -> its last plausible state (4,)
         self.speeds: dict[str, deque] = {}  # id -> its recent (t [s], speed [m/s])
+        self.tracker = StateTracker()  # the heading and speed of vehicles observed by position alone
         self.core: CoordinatorCore | None = None
         self.core_ids: tuple[str, ...] = ()
         self.prev_step, self.prev_t = -1, None
@@ -77,6 +79,7 @@ class TrackedCoordinator:
         robot = self.scene.robot.id if self.scene.robot.id is not None and obs.ids is not None else ids[0]
         if robot not in ids:
             raise ValueError(f"observation: the robot {robot!r} is not among the vehicles {list(ids)[:8]}")
+        obs = self.tracker.complete(obs, ids, robot)
         x, odd = self._plausible(ids, obs)
         if robot in odd:
             raise ValueError(f"observation: the robot's state is implausible: {odd[robot]}")

@@ -216,8 +216,10 @@ class Estimator:
             dist.append(d)
         return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), tuple(dist), inv, gap)
 
-    def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray) -> EstimatorStep:
-        """Measurement update with the observed state x_obs (M, 4)."""
+    def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray,
+               x_var: np.ndarray | None = None) -> EstimatorStep:
+        """Measurement update with the observed state x_obs (M, 4); x_var (M, 4): how unsure
+        each entry is beyond the measurement noise (rows seen by position alone), added to it."""
         agents = self.space.agents
         n = len(b.jobs)
         ok = [results.get(j.id) is not None and results[j.id].solved for j in b.jobs]
@@ -245,7 +247,10 @@ class Estimator:
         chi = nxt.reshape(n, 4 * len(agents))
         z = np.asarray(x_obs, float)[agents].ravel()
         # one observation's noise at least; an open-loop prediction over several knots, more
-        upd = measurement_update(sp, chi, z, max(1.0, b.gap) * self.R, self.residual)
+        R = max(1.0, b.gap) * self.R
+        if x_var is not None:
+            R = R + np.diag(np.asarray(x_var, float)[agents].ravel())
+        upd = measurement_update(sp, chi, z, R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
             return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the update was not finite")
         nis = self.nis(self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)

@@ -57,6 +57,9 @@ class EpisodeConfig:
     realtime: bool = False
     # estimator settings by name over the scenario's or the scene file's (services.estimation.settings)
     estimator: tuple[tuple[str, object], ...] = ()
+    # what the world observes of the others (services.sim.simulator.WorldOptions)
+    observe: str = "full"
+    position_noise_m: float | None = None
 
     @property
     def deadline(self) -> dict:
@@ -178,7 +181,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
 
     core = CoordinatorCore(spec, sc.theta[0], cfg.method, solve_batch, theta_true=sc.theta, **cfg.deadline,
                            pipeline=cfg.solves_ahead, lead=cfg.realtime, **core_options)
-    world = World(sc, cfg.seed, WorldOptions(world=cfg.world))
+    world = World(sc, cfg.seed, WorldOptions(world=cfg.world, observe=cfg.observe, position_noise_m=cfg.position_noise_m))
     def stepped(out):
         ep.outputs.append(out)
         if on_step is not None:

@@ -38,6 +38,9 @@ NOISY_BELIEFS_WORLD = "noisy-beliefs"
 WORLDS = (PAPER_WORLD, NOISY_BELIEFS_WORLD)
 
 
+OBSERVE = ("full", "positions")  # what the world observes of the others
+
+
 @dataclass(frozen=True)
 class WorldOptions:
     world: str = PAPER_WORLD  # one of WORLDS
@@ -49,10 +52,19 @@ class WorldOptions:
     others_std: tuple[float, float, float] = (0.5, 0.15, 0.15)
     solver: SolverOptions = field(default_factory=lambda: SolverOptions(tol_stationarity=1e-2, tol_feasibility=1e-4,
                                                                         max_iterations=30))
+    # "positions": the others are observed as a perception stack sees them, by position alone,
+    # with `position_noise_m` [m] of noise (None: observation_std's); the robot by its odometry
+    observe: str = "full"
+    position_noise_m: float | None = None
 
     def __post_init__(self):
         if self.world not in WORLDS:
             raise ValueError(f"world: unknown {self.world!r}; choose one of {list(WORLDS)}")
+        if self.observe not in OBSERVE:
+            raise ValueError(f"observe: unknown {self.observe!r}; choose one of {list(OBSERVE)}")
+        if self.position_noise_m is not None and not (np.isfinite(self.position_noise_m)
+                                                      and 0.0 <= self.position_noise_m <= 2.0):
+            raise ValueError(f"position noise: need 0 to 2 m, got {self.position_noise_m}")
 
 
 def _true_clearance(spec, x: np.ndarray, robot: bool) -> float:
@@ -86,8 +98,18 @@ class World:
         self.warm: list = [None] * M
 
     def observe(self) -> Observation:
-        noise = self.rng.normal(0.0, self.opts.observation_std, size=self.x.shape)
-        return Observation("", self.step_index, self.t, self.x + noise)
+        o = self.opts
+        noise = self.rng.normal(0.0, o.observation_std, size=self.x.shape)
+        if o.observe == "full":
+            return Observation("", self.step_index, self.t, self.x + noise)
+        # the same draws as a full observation, the others' positions scaled to their noise
+        sp = o.observation_std[0] if o.position_noise_m is None else o.position_noise_m
+        noise[1:, :2] *= sp / o.observation_std[0]
+        x = self.x + noise
+        x[1:, 2:] = np.nan
+        std = np.full(len(x), sp)
+        std[0] = o.observation_std[0]
+        return Observation("", self.step_index, self.t, x, position_std=std)
 
     def clearance(self) -> float:
         """The robot's clearance to the nearest agent [m]."""

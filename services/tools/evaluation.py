@@ -34,6 +34,8 @@ class StudyConfig:
     connect: tuple[str, ...] = ()
     world: str = PAPER_WORLD
     estimator: tuple[tuple[str, object], ...] = ()  # settings by name (services.estimation.settings)
+    observe: str = "full"  # what the world observes of the others (services.sim.simulator.WorldOptions)
+    position_noise_m: float | None = None
 
 
 def _series(ep: Episode) -> dict:
@@ -76,7 +78,8 @@ def run_study(cfg: StudyConfig, out_dir: str, progress=None) -> dict:
                 for m in cfg.methods:
                     ec = EpisodeConfig(scenario=scen, players=cfg.players, method=m, seed=cfg.seed + r,
                                        duration_s=cfg.duration_s, namespace=cfg.namespace, scene=f"eval-{scen}-{r}-{m}",
-                                       world=cfg.world, estimator=cfg.estimator)
+                                       world=cfg.world, estimator=cfg.estimator, observe=cfg.observe,
+                                       position_noise_m=cfg.position_noise_m)
                     try:
                         ep = run_episode(ec, infra=infra)
                         dt = ep.spec.dt

@@ -1,0 +1,178 @@
+"""The physical state of vehicles a perception stack sees only by position.
+
+A Kalman filter per vehicle (by id, or by row when the rows are fixed) over its position and
+velocity in the road's frame, state s = (x, y, vx, vy), driven by white acceleration noise of
+spectral density `accel_psd` [m^2/s^3]: the textbook constant-velocity model. A row with its
+heading and speed measured updates the filter with the velocity they give and passes through
+unchanged (a full-state observation means what it always meant); a row with its position only
+updates the filter with the position and its noise (the row's `position_std`, or the default),
+and gets the filter's position, heading (the velocity's direction; the last one below
+`HEADING_MIN_SPEED`) and speed. A vehicle first seen by position alone starts along the road
+at `initial_speed` with a wide velocity variance, so its second detection sets its speed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from lucidgames.protocol.messages import Observation
+
+UNMEASURED_VAR = 1e4  # [rad^2, m^2/s^2] an entry no sensor measured: no information
+HEADING_MIN_SPEED = 1.0  # [m/s] below this the velocity's direction is noise: the last heading is kept
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    accel_psd: float = 4.0  # [m^2/s^3] white acceleration noise: 2 m/s^2 over a second
+    position_std: float = 0.1  # [m] a detection's noise when the observation gives none
+    speed_std: float = 0.3  # [m/s] of a measured speed, as velocity along the measured heading
+    initial_speed: float = 25.0  # [m/s] of a vehicle first seen by position alone
+    initial_speed_std: float = 10.0  # [m/s]
+    forget_after_s: float = 2.0  # [s] a track unseen this long starts anew
+
+    def __post_init__(self):
+        vals = (self.accel_psd, self.position_std, self.speed_std, self.initial_speed_std, self.forget_after_s)
+        if not (all(np.isfinite(v) and v > 0 for v in vals) and np.isfinite(self.initial_speed)
+                and self.initial_speed >= 0):
+            raise ValueError("TrackerOptions: accel_psd, position_std, speed_std, initial_speed_std and "
+                             "forget_after_s must be finite and > 0, initial_speed finite and >= 0")
+
+
+@dataclass
+class Track:
+    t: float  # [s] of its last update
+    s: np.ndarray  # (4,) x [m], y [m], vx [m/s], vy [m/s]
+    P: np.ndarray  # (4, 4)
+    heading: float  # [rad] the last one given or read from the velocity
+    seen: int = 1  # updates so far
+
+
+@dataclass
+class StateTracker:
+    options: TrackerOptions = TrackerOptions()
+    tracks: dict = field(default_factory=dict)
+
+    def predict(self, key, t: float) -> Track | None:
+        """The track of `key` moved on to time t [s] (not kept); None if there is none or it is
+        past `forget_after_s`."""
+        tr = self.tracks.get(key)
+        if tr is None or t < tr.t or t - tr.t > self.options.forget_after_s:
+            return None
+        F, Q = self._model(t - tr.t)
+        return Track(t, F @ tr.s, F @ tr.P @ F.T + Q, tr.heading, tr.seen)
+
+    def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        q = self.options.accel_psd
+        Q = np.zeros((4, 4))
+        for i in (0, 1):
+            Q[i, i], Q[i, i + 2] = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0
+            Q[i + 2, i], Q[i + 2, i + 2] = q * dt ** 2 / 2.0, q * dt
+        return F, Q
+
+    def update(self, key, t: float, row: np.ndarray, position_std: float | None = None) -> np.ndarray:
+        """The row (4,) x, y, heading, speed, with NaN heading and speed filled from the track
+        (a full row comes back as it was), once the track is updated with it."""
+        o = self.options
+        row = np.asarray(row, float)
+        full = bool(np.all(np.isfinite(row)))
+        sp = o.position_std if position_std is None or not position_std > 0 else float(position_std)
+        z, H, R = self._measurement(row, full, sp)
+        prior = self.predict(key, t)
+        if prior is None:
+            heading = float(row[2]) if full else 0.0
+            v = float(row[3]) if full else o.initial_speed
+            s = np.array([row[0], row[1], v * np.cos(heading), v * np.sin(heading)])
+            vs = o.speed_std if full else o.initial_speed_std
+            P = np.diag([sp ** 2, sp ** 2, vs ** 2, vs ** 2])
+            self.tracks[key] = Track(t, s, P, heading)
+        else:
+            S = H @ prior.P @ H.T + R
+            K = np.linalg.solve(S, H @ prior.P).T
+            s = prior.s + K @ (z - H @ prior.s)
+            P = (np.eye(4) - K @ H) @ prior.P
+            P = 0.5 * (P + P.T)
+            self.tracks[key] = Track(t, s, P, prior.heading, prior.seen + 1)
+        tr = self.tracks[key]
+        if full:
+            tr.heading = float(row[2])
+            return row.copy()
+        speed = float(np.hypot(tr.s[2], tr.s[3]))
+        if speed >= HEADING_MIN_SPEED:
+            tr.heading = float(np.arctan2(tr.s[3], tr.s[2]))
+        return np.array([tr.s[0], tr.s[1], tr.heading, speed])
+
+    def _measurement(self, row: np.ndarray, full: bool, sp: float):
+        if not full:
+            return row[:2], np.eye(2, 4), sp ** 2 * np.eye(2)
+        vs = self.options.speed_std
+        z = np.array([row[0], row[1], row[3] * np.cos(row[2]), row[3] * np.sin(row[2])])
+        return z, np.eye(4), np.diag([sp ** 2, sp ** 2, vs ** 2, vs ** 2])
+
+    def peek(self, obs: Observation) -> np.ndarray:
+        """obs.x (M, 4) with the unmeasured headings and speeds of tracked rows (keyed as in
+        `complete`) read off their tracks at obs.t, which stay as they were; NaN where untracked."""
+        x = np.asarray(obs.x, float).copy()
+        keys = obs.ids if obs.ids is not None else range(len(x))
+        for i, k in enumerate(keys):
+            tr = self.predict(k, float(obs.t)) if np.any(np.isnan(x[i, 2:])) else None
+            if tr is not None:
+                x[i, 2:] = tr.heading, float(np.hypot(tr.s[2], tr.s[3]))
+        return x
+
+    def variances(self, obs: Observation, dt: float, keys=None) -> np.ndarray | None:
+        """(M, 4) what each completed row's entries are unsure by beyond a measurement's noise
+        (None when every row was measured in full):
+        0 for a measured row; for a row by position alone, its position's variance plus what
+        its velocity's variance makes of a knot dt [s], and UNMEASURED_VAR for heading and
+        speed (the estimator then measures it by position alone)."""
+        if not np.any(obs.positions_only):
+            return None
+        keys = list(keys if keys is not None else (obs.ids if obs.ids is not None else range(len(obs.x))))
+        out = np.zeros((len(keys), 4))
+        for i in np.flatnonzero(obs.positions_only):
+            tr = self.tracks.get(keys[i])
+            sp = self.options.position_std if obs.position_std is None else float(obs.position_std[i])
+            pv = 0.0 if tr is None else 0.5 * float(tr.P[2, 2] + tr.P[3, 3])
+            out[i] = (sp ** 2 + dt ** 2 * pv,) * 2 + (UNMEASURED_VAR,) * 2
+        return out
+
+    @contextlib.contextmanager
+    def kept_if_refused(self):
+        """The tracks as they were before the block if it raises ValueError (a refused
+        observation); an update replaces a track, so a shallow copy keeps them."""
+        kept = dict(self.tracks)
+        try:
+            yield
+        except ValueError:
+            self.tracks = kept
+            raise
+
+    def forget(self, key) -> None:
+        self.tracks.pop(key, None)
+
+    def complete(self, obs: Observation, keys=None, robot=0) -> Observation:
+        """`obs` with every unmeasured heading and speed filled (rows keyed by `keys`, default
+        the ids, else the row numbers), the tracks updated. A full row of a time not after its
+        track's leaves the track alone; a row by position alone must be newer, and the robot's
+        row (key `robot`, default row 0) must be full: ValueError otherwise."""
+        keys = list(keys if keys is not None else (obs.ids if obs.ids is not None else range(len(obs.x))))
+        x = np.asarray(obs.x, float)
+        partial = obs.positions_only
+        if robot in keys and partial[keys.index(robot)]:
+            raise ValueError("observation: the robot's own heading and speed are needed (from its odometry)")
+        t, std = float(obs.t), obs.position_std
+        stale = [self.tracks[k].t >= t if k in self.tracks else False for k in keys]
+        for i, k in enumerate(keys):
+            if partial[i] and stale[i]:
+                raise ValueError(f"observation: t = {t} s is not after {self.tracks[k].t} s, when vehicle {k!r} "
+                                 "was last seen")
+        out = x.copy()
+        for i, k in enumerate(keys):
+            if not stale[i]:
+                out[i] = self.update(k, t, x[i], None if std is None else float(std[i]))
+        return replace(obs, x=out) if np.any(partial) else obs

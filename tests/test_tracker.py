@@ -1,0 +1,113 @@
+"""Vehicles seen by position alone: the tracking filter against least squares, and what the
+coordinator does with such observations."""
+
+import numpy as np
+import pytest
+
+from lucidgames.protocol.codec import DecodeError
+from lucidgames.protocol.messages import Observation, decode_observation, encode_observation
+from lucidgames.services.estimation.tracker import StateTracker, TrackerOptions
+
+
+def _car(t, x0=5.0, y0=2.0, v=25.0, heading=0.05):
+    return np.array([x0 + v * np.cos(heading) * t, y0 + v * np.sin(heading) * t])
+
+
+def test_with_no_process_noise_the_filter_is_the_least_squares_line_through_the_detections():
+    """White acceleration noise near 0 and a velocity prior near flat: the Kalman filter's
+    velocity is the least-squares slope of the positions over time, and its position the
+    fitted line at the last time (numpy's polynomial fit, an independent method)."""
+    rng = np.random.default_rng(4)
+    tr = StateTracker(TrackerOptions(accel_psd=1e-12, initial_speed_std=1e6))
+    t = 0.15 * np.arange(12)
+    z = np.array([_car(tk) for tk in t]) + rng.normal(0.0, 0.1, (t.size, 2))
+    for tk, zk in zip(t, z):
+        tr.update("c", float(tk), np.array([zk[0], zk[1], np.nan, np.nan]), 0.1)
+    s = tr.tracks["c"].s
+    for axis in (0, 1):
+        slope, icpt = np.polyfit(t, z[:, axis], 1)
+        # the velocity prior is near flat, not flat (1e12 m^2/s^2, which also costs digits in P)
+        assert s[2 + axis] == pytest.approx(slope, rel=1e-5, abs=1e-6)
+        assert s[axis] == pytest.approx(slope * t[-1] + icpt, abs=1e-4)
+
+
+def test_a_car_seen_by_position_alone_gets_its_heading_and_speed_and_a_full_row_passes_through():
+    rng = np.random.default_rng(5)
+    tr = StateTracker()
+    for k in range(15):
+        t = 0.15 * k
+        full = np.array([0.0 + 20.0 * t, 1.75, 0.0, 20.0])
+        obs = Observation("s", k, t, np.array([full, [*(_car(t) + rng.normal(0, 0.1, 2)), np.nan, np.nan]]),
+                          position_std=np.array([0.05, 0.1]))
+        out = tr.complete(obs)
+        np.testing.assert_array_equal(out.x[0], full)  # the robot's row, measured, as it came
+    assert out.x[1, 3] == pytest.approx(25.0, abs=0.8)
+    assert out.x[1, 2] == pytest.approx(0.05, abs=0.03)
+    assert np.all(np.isfinite(out.x))
+
+
+def test_an_observation_the_tracks_cannot_take_is_refused_and_leaves_them_alone():
+    tr = StateTracker()
+    x = np.array([[0.0, 1.75, 0.0, 20.0], [10.0, 5.25, np.nan, np.nan]])
+    tr.complete(Observation("s", 0, 0.0, x))
+    before = dict(tr.tracks)
+    with pytest.raises(ValueError, match="robot's own heading and speed"):
+        tr.complete(Observation("s", 1, 0.15, x[::-1].copy()))
+    with pytest.raises(ValueError, match="not after"):
+        tr.complete(Observation("s", 1, 0.0, x))
+    assert tr.tracks == before
+    with pytest.raises(ValueError, match="refused"):
+        with tr.kept_if_refused():
+            tr.complete(Observation("s", 1, 0.15, x))
+            raise ValueError("refused further on")
+    assert tr.tracks == before
+
+
+def test_an_observation_by_position_reads_as_json_nulls_or_msgpack_nans_and_nothing_else_may_be_missing():
+    x = np.array([[0.0, 1.75, 0.0, 20.0], [10.0, 5.25, np.nan, np.nan]])
+    o = Observation("s", 3, 0.45, x, position_std=np.array([0.02, 0.2]))
+    for fmt in ("msgpack", "json"):
+        d = decode_observation(encode_observation(o, fmt))
+        np.testing.assert_array_equal(d.x, x)
+        np.testing.assert_array_equal(d.position_std, o.position_std)
+        assert d.positions_only.tolist() == [False, True]
+    text = b'{"v": 1, "kind": "observation", "scene": "s", "step": 0, "t": 0.0, "x": [[0, 1.75, 0, 20], [10, null, 0, 20]]}'
+    with pytest.raises(DecodeError, match="columns"):
+        decode_observation(text)
+    for std in ([0.1], [-0.1, 0.1], [0.1, 50.0]):
+        with pytest.raises(DecodeError, match="position_std"):
+            decode_observation(encode_observation(Observation("s", 0, 0.0, x, position_std=np.array(std))))
+
+
+def _merge(observe: str, steps: int = 40):
+    from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.scene.scenarios import make_scenario
+    from lucidgames.services.sim.episode import relative_errors
+    from lucidgames.services.sim.simulator import World, WorldOptions
+    from tests.inprocess import solve_in_process
+
+    sc = make_scenario("merging", 3, 3)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_in_process, theta_true=sc.theta)
+    world = World(sc, 3, WorldOptions(observe=observe, position_noise_m=0.1))
+    updates = []
+    for _ in range(steps):
+        obs = world.observe()
+        out = core.step(obs)
+        assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.prediction))
+        updates.append(out.update)
+        world.advance(out.u)
+    return relative_errors(core.belief.mean, sc.theta[1:].ravel(), sc.spec.road.lane_width), updates
+
+
+@pytest.mark.slow
+def test_a_merge_seen_by_position_alone_is_estimated_about_as_well_as_one_seen_in_full():
+    """The merging scenario for 6 s, the others observed by position alone with 0.1 m of noise:
+    the estimator measures every step (the tracked heading and speed count as unmeasured), and
+    its desired-speed and lane errors stay near the full-state run's."""
+    full, _ = _merge("full")
+    pos, updates = _merge("positions")
+    assert sum(u == "done" for u in updates) >= 0.8 * (len(updates) - 1), updates
+    # [-] the speed and lane from positions alone: within a few per cent of the road's speed
+    # and a quarter of a lane of the full-state estimate (one seed; the study measures the rest)
+    assert pos["speed"] <= full["speed"] + 0.1
+    assert pos["lane"] <= full["lane"] + 0.25

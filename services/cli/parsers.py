@@ -22,16 +22,7 @@ def _world_arg(p: argparse.ArgumentParser) -> None:
 
 def _metres(most: float):
     """A distance [m] from 0 to `most`."""
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
-        if not 0.0 <= v <= most:
-            raise argparse.ArgumentTypeError(f"expected 0 to {most:g} m, got {text!r}")
-        return v
-    parse.__name__ = "metres"
-    return parse
+    return _checked(float, "metres", lambda v: 0.0 <= v <= most, f"0 to {most:g} m")
 
 
 def _observe_arg(p: argparse.ArgumentParser) -> None:
@@ -123,18 +114,23 @@ def _positive(text: str) -> float:
     return v
 
 
+def _checked(cast, what: str, ok, want: str):
+    """A value `cast` from the text, refused unless ok(value): "expected {want}"."""
+    def parse(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {want}, got {text!r}")
+        return v
+    parse.__name__ = want
+    return parse
+
+
 def _count(least: int):
     """An integer >= `least`."""
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < least:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {least}, got {text!r}")
-        return v
-    parse.__name__ = f"integer >= {least}"
-    return parse
+    return _checked(int, "an integer", lambda v: v >= least, f"an integer >= {least}")
 
 
 def _service_parsers(sub) -> None:

@@ -111,3 +111,43 @@ def test_a_merge_seen_by_position_alone_is_estimated_about_as_well_as_one_seen_i
     # and a quarter of a lane of the full-state estimate (one seed; the study measures the rest)
     assert pos["speed"] <= full["speed"] + 0.1
     assert pos["lane"] <= full["lane"] + 0.25
+
+
+@pytest.mark.slow
+def test_a_car_missed_for_a_while_comes_back_without_a_jump_and_is_measured_again():
+    """On a scene file's highway, by position alone: car "b" is not detected for 0.9 s (behind
+    a truck, say) and comes back. Its belief does not jump by more than its standard deviation,
+    and the step after it is back updates it."""
+    import os
+    from dataclasses import replace
+
+    from lucidgames.services.coordinator.tracking import TrackedCoordinator
+    from lucidgames.services.scene.scene_file import load_scene
+    from tests.inprocess import solve_in_process
+
+    scene = load_scene(os.path.join(os.path.dirname(__file__), "..", "deploy", "scenes", "highway.toml"))
+    scene = replace(scene, players=3)
+    tc = TrackedCoordinator(scene, "lucidgames", solve_in_process)
+    rng = np.random.default_rng(6)
+    away = range(10, 16)  # 6 knots of 0.15 s unseen
+    outs, before = {}, None
+    for k in range(20):
+        t = 0.15 * k
+        rows = {"robot": [28.0 * t, 5.625, 0.0, 28.0], "a": [30.0 + 24.0 * t, 5.625, np.nan, np.nan],
+                "b": [-20.0 + 31.0 * t, 9.375, np.nan, np.nan]}
+        if k in away:
+            rows.pop("b")
+        ids = tuple(rows)
+        x = np.array([rows[v] for v in ids], float)
+        x[1:, :2] += rng.normal(0.0, 0.1, (len(ids) - 1, 2))
+        outs[k] = tc.step(Observation("s", k, t, x, ids=ids, position_std=np.full(len(ids), 0.1)))
+        if k == away[0] - 1:
+            before = tc.store["b"]
+        if k == away[-1] + 1:
+            returned = tc.store["b"]
+    mean0, cov0 = before
+    mean1, _ = returned
+    assert np.all(np.abs(mean1 - mean0) <= np.sqrt(np.diag(cov0)) + 1e-9), (mean0, mean1)
+    back = away[-1] + 1
+    assert "b" in outs[back].in_game and "b" in outs[back + 1].in_game
+    assert outs[back + 1].update == "done", outs[back + 1].update

@@ -174,6 +174,7 @@ class TrackedCoordinator:
                 self.store.pop(vid, None)
                 self.last_x.pop(vid, None)
                 self.speeds.pop(vid, None)
+                self.tracker.forget(vid)
                 if self.mixture is not None:
                     self.mixture.forget(vid)
             else:
@@ -239,6 +240,7 @@ class TrackedCoordinator:
             self.last_x.pop(vid, None)
             self.speeds.pop(vid, None)
             self.store.pop(vid, None)
+            self.tracker.forget(vid)
             if self.mixture is not None:
                 self.mixture.forget(vid)
 

@@ -18,7 +18,7 @@ def test_with_no_process_noise_the_filter_is_the_least_squares_line_through_the_
     velocity is the least-squares slope of the positions over time, and its position the
     fitted line at the last time (numpy's polynomial fit, an independent method)."""
     rng = np.random.default_rng(4)
-    tr = StateTracker(TrackerOptions(accel_psd=1e-12, initial_speed_std=1e6))
+    tr = StateTracker(TrackerOptions(accel_psd=(1e-12, 1e-12), initial_speed_std=1e6))
     t = 0.15 * np.arange(12)
     z = np.array([_car(tk) for tk in t]) + rng.normal(0.0, 0.1, (t.size, 2))
     for tk, zk in zip(t, z):

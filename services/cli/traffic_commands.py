@@ -12,12 +12,18 @@ from .commands import _pipeline
 def cmd_replay(a) -> int:
     from tqdm import tqdm
 
-    from lucidgames.services.tools.replay import ReplayConfig, run_replay, write_replay_report
+    from lucidgames.services.tools.replay import ReplayConfig, Sensing, run_replay, write_replay_report
+
+    try:
+        sensing = Sensing(a.observe, a.position_noise, a.drop)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
     cfg = ReplayConfig(tuple(a.logs), a.scene_file, a.robot, a.method, a.workers, a.namespace,
                        listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect), config_file=a.config,
                        prediction=a.prediction, game_prediction=a.game_prediction,
-                       pipeline=_pipeline(a.pipeline, False))
+                       pipeline=_pipeline(a.pipeline, False), sensing=sensing)
     with tqdm(desc="replay", unit="log", disable=a.json) as bar:
         summary, scores = run_replay(cfg, progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
     if a.out:

@@ -43,6 +43,12 @@ def traffic_parsers(sub) -> None:
     r.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
     _json_arg(r)
     r.add_argument("--out", default=None, metavar="DIR", help="report.md and figures")
+    r.add_argument("--observe", choices=("full", "positions"), default="full",
+                   help="what the replay's sensor gives of the other vehicles: the logged state, or positions alone")
+    r.add_argument("--position-noise", type=float, default=0.0, metavar="M",
+                   help="[m] Gaussian noise on each position with --observe positions (seeded)")
+    r.add_argument("--drop", type=float, default=0.0, metavar="P",
+                   help="the share of the other vehicles' rows missed at random (seeded), to test missed detections")
     _pipeline_arg(r, "auto: off (lock-step)")
     _namespace_arg(r, default="lucidreplay")
     add_connection_args(r, secure=False)

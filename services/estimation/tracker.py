@@ -2,7 +2,8 @@
 
 A Kalman filter per vehicle (by id, or by row when the rows are fixed) over its position and
 velocity in the road's frame, state s = (x, y, vx, vy), driven by white acceleration noise of
-spectral density `accel_psd` [m^2/s^3]: the textbook constant-velocity model. A row with its
+spectral densities `accel_psd` [m^2/s^3] along and across the road: the textbook
+constant-velocity model. A row with its
 heading and speed measured updates the filter with the velocity they give and passes through
 unchanged (a full-state observation means what it always meant); a row with its position only
 updates the filter with the position and its noise (the row's `position_std`, or the default),
@@ -26,7 +27,10 @@ HEADING_MIN_SPEED = 1.0  # [m/s] below this the velocity's direction is noise: t
 
 @dataclass(frozen=True)
 class TrackerOptions:
-    accel_psd: float = 4.0  # [m^2/s^3] white acceleration noise: 2 m/s^2 over a second
+    # [m^2/s^3] white acceleration noise along and across the road (x, y): cars on a road turn
+    # far less than they speed up, which keeps a heading read off noisy positions steady
+    # (chosen on recorded traffic: docs/results/replay.md)
+    accel_psd: tuple[float, float] = (0.1, 0.005)
     position_std: float = 0.1  # [m] a detection's noise when the observation gives none
     speed_std: float = 0.3  # [m/s] of a measured speed, as velocity along the measured heading
     initial_speed: float = 25.0  # [m/s] of a vehicle first seen by position alone
@@ -34,7 +38,7 @@ class TrackerOptions:
     forget_after_s: float = 2.0  # [s] a track unseen this long starts anew
 
     def __post_init__(self):
-        vals = (self.accel_psd, self.position_std, self.speed_std, self.initial_speed_std, self.forget_after_s)
+        vals = (*self.accel_psd, self.position_std, self.speed_std, self.initial_speed_std, self.forget_after_s)
         if not (all(np.isfinite(v) and v > 0 for v in vals) and np.isfinite(self.initial_speed)
                 and self.initial_speed >= 0):
             raise ValueError("TrackerOptions: accel_psd, position_std, speed_std, initial_speed_std and "
@@ -67,9 +71,8 @@ class StateTracker:
     def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         F = np.eye(4)
         F[0, 2] = F[1, 3] = dt
-        q = self.options.accel_psd
         Q = np.zeros((4, 4))
-        for i in (0, 1):
+        for i, q in enumerate(self.options.accel_psd):
             Q[i, i], Q[i, i + 2] = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0
             Q[i + 2, i], Q[i + 2, i + 2] = q * dt ** 2 / 2.0, q * dt
         return F, Q

@@ -23,11 +23,34 @@ from lucidgames.services.scene.scene_file import SceneConfig, load_scene
 from lucidgames.services.coordinator.tracking import ACCEL_WINDOW_S, TrackedCoordinator, fading_lines
 
 
+@dataclass(frozen=True)
+class Sensing:
+    """What the replay's sensor gives of the other vehicles: their full logged state, or their
+    positions alone with `position_noise_m` [m] of Gaussian noise; and each of their rows missed
+    with probability `drop` (detections lost behind a truck, say). Seeded."""
+
+    observe: str = "full"
+    position_noise_m: float = 0.0
+    drop: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.observe not in ("full", "positions"):
+            raise ValueError(f"replay: observe {self.observe!r}: full or positions")
+        if not (np.isfinite(self.position_noise_m) and 0.0 <= self.position_noise_m <= 2.0):
+            raise ValueError(f"replay: position noise {self.position_noise_m} m: need 0 to 2 m")
+        if not 0.0 <= self.drop < 1.0:
+            raise ValueError(f"replay: drop {self.drop}: need a share in [0, 1)")
+        if self.observe == "full" and self.position_noise_m > 0:
+            raise ValueError("replay: a position noise needs --observe positions")
+
+
 class LogWorld:
     """A recording with the simulator's world interface; `advance` ignores the control."""
 
-    def __init__(self, rec: Recording, radius: float):
-        self.rec, self.radius = rec, radius
+    def __init__(self, rec: Recording, radius: float, sensing: Sensing = Sensing()):
+        self.rec, self.radius, self.sensing = rec, radius, sensing
+        self.rng = np.random.default_rng(sensing.seed)
         self.step_index = 0
 
     @property
@@ -39,7 +62,18 @@ class LogWorld:
         return float(self.rec.t[self.step_index])
 
     def observe(self) -> Observation:
-        return Observation("", self.step_index, self.t, self.x.copy(), ids=self.rec.ids[self.step_index])
+        x, ids, s = self.x.copy(), self.rec.ids[self.step_index], self.sensing
+        if s.observe == "full" and s.drop == 0.0:
+            return Observation("", self.step_index, self.t, x, ids=ids)
+        keep = np.ones(len(x), bool)
+        keep[1:] = self.rng.random(len(x) - 1) >= s.drop  # the robot's own row is never missed
+        std = None
+        if s.observe == "positions":
+            x[1:, :2] += self.rng.normal(0.0, s.position_noise_m, (len(x) - 1, 2))
+            x[1:, 2:] = np.nan
+            std = np.full(len(x), max(s.position_noise_m, 0.01))
+        return Observation("", self.step_index, self.t, x[keep], ids=tuple(i for i, k in zip(ids, keep) if k),
+                           position_std=None if std is None else std[keep])
 
     def clearance(self) -> float:
         d = np.linalg.norm(self.x[1:, :2] - self.x[0, :2], axis=-1) - 2.0 * self.radius
@@ -66,6 +100,7 @@ class ReplayConfig:
     prediction: str | None = None  # the scene's `estimator.prediction` overridden ("game", "mixture")
     game_prediction: str | None = None  # the scene's `estimator.game_prediction` overridden
     pipeline: bool = False  # each step's estimator games solved ahead (services.coordinator.games); no result changes
+    sensing: Sensing | None = None  # what the replay's sensor gives (default: the full logged state)
 
 
 @dataclass
@@ -133,11 +168,12 @@ def _nearest_other(rec: Recording, k: int, vid: str) -> float:
 
 
 def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, method: str, name: str,
-                     pipeline: bool = False) -> SceneScore:
+                     pipeline: bool = False, sensing: Sensing | None = None) -> SceneScore:
     outputs = []
     tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, id=rec.robot)), method, infra.dispatcher.solve,
                             pipeline=pipeline)
-    run_lockstep(infra.session, infra.namespace, name, tc, LogWorld(rec, scene.radius), len(rec.t) - 1, outputs.append)
+    world = LogWorld(rec, scene.radius, sensing or Sensing())
+    run_lockstep(infra.session, infra.namespace, name, tc, world, len(rec.t) - 1, outputs.append)
     ade, cv, near, fading = score(rec, outputs, scene.n_knots, scene.dt, scene.spec(1).bounds)
     errs = [abs(tc.store[v][0][0] - rec.desired_speed[v]) / rec.desired_speed[v]
             for v in tc.store if v in rec.desired_speed and rec.desired_speed[v] > 0]
@@ -166,7 +202,8 @@ def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]
             rec = record(log, cfg.robot or scene.robot.id or log.first_id, scene.dt)
             if len(rec.t) < 2:
                 continue
-            scores.append(replay_recording(infra, scene, rec, cfg.method, f"replay-{i}", cfg.pipeline))
+            sensing = replace(cfg.sensing or Sensing(), seed=(cfg.sensing or Sensing()).seed + i)  # each log its own draws
+            scores.append(replay_recording(infra, scene, rec, cfg.method, f"replay-{i}", cfg.pipeline, sensing))
             if progress:
                 progress(os.path.basename(f))
     return summarise(cfg, files, scores, scene), scores

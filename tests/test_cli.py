@@ -74,6 +74,8 @@ def test_bench_step_on_a_sensors_clock_reports_the_control_latency():
     (("traffic", "highway", "--tau", "1.0", "--out", "x"), "only with one car-following model"),
     (("traffic", "highway", "--noise", "0.1,0.2", "--out", "x"), "3 finite numbers"),
     (("fit-mixture", "a", "--held-out", "a", "--out", "x"), "both calibration and held out"),
+    (("replay", "x.csv", "--scene-file", "s.toml", "--drop", "1.5"), "drop"),
+    (("run", "--observe", "boxes"), "invalid choice"),
 ])
 def test_bad_arguments_are_refused_with_a_message(args, message):
     out = _run(*args)

@@ -151,3 +151,22 @@ def test_a_car_missed_for_a_while_comes_back_without_a_jump_and_is_measured_agai
     back = away[-1] + 1
     assert "b" in outs[back].in_game and "b" in outs[back + 1].in_game
     assert outs[back + 1].update == "done", outs[back + 1].update
+
+
+def test_the_replays_sensor_misses_rows_at_random_never_the_robots_and_gives_positions_alone():
+    from lucidgames.services.tools.replay import LogWorld, Sensing
+    from lucidgames.services.tools.replay_log import Recording
+
+    n = 200
+    ids = tuple(["ego"] + [f"c{i}" for i in range(n)])
+    x = np.c_[np.arange(n + 1.0), np.full(n + 1, 1.75), np.zeros(n + 1), np.full(n + 1, 20.0)]
+    rec = Recording("log", "ego", np.array([0.0]), (ids,), (x,), {})
+    obs = LogWorld(rec, 1.2, Sensing("positions", 0.2, 0.3, seed=1)).observe()
+    assert obs.ids[0] == "ego" and np.all(np.isfinite(obs.x[0]))
+    assert 0.6 * n < len(obs.ids) - 1 < 0.8 * n  # about 70 % of the others kept
+    assert np.all(np.isnan(obs.x[1:, 2:])) and np.all(obs.position_std == 0.2)
+    again = LogWorld(rec, 1.2, Sensing("positions", 0.2, 0.3, seed=1)).observe()
+    np.testing.assert_array_equal(again.x, obs.x)  # seeded
+    for bad in (dict(drop=1.0), dict(observe="boxes"), dict(position_noise_m=0.1)):
+        with pytest.raises(ValueError, match="replay"):
+            Sensing(**bad)

@@ -128,20 +128,27 @@ class StateTracker:
         return x
 
     def variances(self, obs: Observation, dt: float, keys=None) -> np.ndarray | None:
-        """(M, 4) what each completed row's entries are unsure by beyond a measurement's noise
-        (None when every row was measured in full):
-        0 for a measured row; for a row by position alone, its position's variance plus what
-        its velocity's variance makes of a knot dt [s], and UNMEASURED_VAR for heading and
-        speed (the estimator then measures it by position alone)."""
+        """(M, 4) how unsure each completed row's entries are beyond a measurement's noise (None
+        when every row was measured in full): 0 for a measured row; for a row by position alone
+        its track's variances, position from the filter and heading and speed from its
+        velocity (speed along it, heading across it over the speed squared), with what the
+        velocity's variance makes of a knot dt [s] added to the position's, since the games
+        start from the track's estimate of the last state."""
         if not np.any(obs.positions_only):
             return None
         keys = list(keys if keys is not None else (obs.ids if obs.ids is not None else range(len(obs.x))))
         out = np.zeros((len(keys), 4))
         for i in np.flatnonzero(obs.positions_only):
             tr = self.tracks.get(keys[i])
-            sp = self.options.position_std if obs.position_std is None else float(obs.position_std[i])
-            pv = 0.0 if tr is None else 0.5 * float(tr.P[2, 2] + tr.P[3, 3])
-            out[i] = (sp ** 2 + dt ** 2 * pv,) * 2 + (UNMEASURED_VAR,) * 2
+            if tr is None:
+                out[i] = (self.options.position_std ** 2,) * 2 + (UNMEASURED_VAR,) * 2
+                continue
+            v = max(float(np.hypot(tr.s[2], tr.s[3])), HEADING_MIN_SPEED)
+            u = np.array([tr.s[2], tr.s[3]]) / v  # along the velocity
+            Pv = tr.P[2:, 2:]
+            along, across = float(u @ Pv @ u), float(np.array([-u[1], u[0]]) @ Pv @ np.array([-u[1], u[0]]))
+            pos = 0.5 * float(tr.P[0, 0] + tr.P[1, 1]) + dt ** 2 * 0.5 * (along + across)
+            out[i] = (pos, pos, min(across / v ** 2, UNMEASURED_VAR), min(along, UNMEASURED_VAR))
         return out
 
     @contextlib.contextmanager

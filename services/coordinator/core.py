@@ -167,20 +167,21 @@ class CoordinatorCore:
         return self.est.space.theta(self.belief.mean, self.robot_theta)
 
     def step(self, obs: Observation, on_control: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
-             received: float | None = None, outside: np.ndarray | None = None) -> StepOutput:
+             received: float | None = None, outside: np.ndarray | None = None,
+             x_var: np.ndarray | None = None) -> StepOutput:
         """One observation's step. `on_control(step, u (2,), plan (N, 4))` hears of the control
         as soon as it is chosen (with a batch solved ahead, before the measurement update);
         `received` (time.monotonic() [s]) is when the observation came, the start of its
         deadline and of the control's latency (default: now). `outside` (K, 4): the states of
-        vehicles observed but left out of the game, which the plans are checked against and
-        the minimal-risk manoeuvre sees, at constant velocity."""
+        vehicles left out of the game, which the plans are checked against and the minimal-risk
+        manoeuvre sees, at constant velocity. `x_var` (M, 4): `tracker.variances` of rows filled upstream."""
         t0 = time.perf_counter()
         received = self.clock.start(received)
         elapsed = None if self.last is None or self.last.received is None else received - self.last.received
         with self.tracker.kept_if_refused():  # an observation refused leaves the tracks as they were
             partial, obs = obs, self.tracker.complete(obs)
             x = checked_state(self.spec, obs, self.prev_step, self.prev_t, self.prev_x, elapsed)
-        self.x_var = self.tracker.variances(partial, self.spec.dt)
+        self.x_var = self.tracker.variances(partial, self.spec.dt) if x_var is None else x_var
         if self.initial is not None and self.last is None:
             self.begin(*self.initial(x, self.est.space))
         plan_mean = self.belief.mean.copy() if self.estimates else None  # the plan's parameters
@@ -390,8 +391,7 @@ class CoordinatorCore:
     def _output(self, obs: Observation, u, plan, stuck: bool, planned: Planned, est: Estimate, step_time_s: float,
                 control_s: float) -> StepOutput:
         sigma_weights = None if est.sigma is None else est.sigma.wm
-        return StepOutput(
-            step=obs.step, t=obs.t, u=u, plan=plan.copy(), prediction=planned.prediction,
+        return StepOutput(step=obs.step, t=obs.t, u=u, plan=plan.copy(), prediction=planned.prediction,
             belief=self.belief if self.strategy.reports_belief else None, ellipses=planned.ellipses,
             sigma_trajectories=est.sigma_trajectories, step_time_s=step_time_s,
             games=est.games + (est.planned is None), redispatched=est.redispatched, failed=est.failed,

@@ -79,7 +79,7 @@ class TrackedCoordinator:
         robot = self.scene.robot.id if self.scene.robot.id is not None and obs.ids is not None else ids[0]
         if robot not in ids:
             raise ValueError(f"observation: the robot {robot!r} is not among the vehicles {list(ids)[:8]}")
-        obs = self.tracker.complete(obs, ids, robot)
+        partial, obs = obs, self.tracker.complete(obs, ids, robot)
         x, odd = self._plausible(ids, obs)
         if robot in odd:
             raise ValueError(f"observation: the robot's state is implausible: {odd[robot]}")
@@ -95,7 +95,9 @@ class TrackedCoordinator:
         if self.core.last is None:
             self.core.begin(*self._initial(rows, self.core.est.space))
         outside = np.array([x[v] for v in x if v not in chosen]).reshape(-1, 4)
-        out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows), on_control, received, outside)
+        var = self.tracker.variances(partial, self.scene.dt, ids)
+        var = None if var is None else var[[ids.index(v) for v in self.core_ids]]
+        out = self.core.step(Observation(obs.scene, obs.step, obs.t, rows), on_control, received, outside, var)
         if self.scene.game_prediction == "sigma-mean":
             out = replace(out, prediction=sigma_mean_prediction(out, rows))
         straight = self._straight(x)

@@ -21,7 +21,7 @@ the best hypothesis (`docs/design.md`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -60,10 +60,7 @@ class _Track:
     weights: np.ndarray  # (len(HYPOTHESES),) summing to 1
     last_t: float | None = None  # [s] its last observation
     # (t [s] made, the time it stands for [s], (len(HYPOTHESES), N, 2) positions from t on, one per knot)
-    pending: list = None
-
-    def __post_init__(self):
-        self.pending = [] if self.pending is None else self.pending
+    pending: list = field(default_factory=list)
 
 
 class DriverMixture:

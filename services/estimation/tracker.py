@@ -139,10 +139,7 @@ class StateTracker:
         keys = list(keys if keys is not None else (obs.ids if obs.ids is not None else range(len(obs.x))))
         out = np.zeros((len(keys), 4))
         for i in np.flatnonzero(obs.positions_only):
-            tr = self.tracks.get(keys[i])
-            if tr is None:
-                out[i] = (self.options.position_std ** 2,) * 2 + (UNMEASURED_VAR,) * 2
-                continue
+            tr = self.tracks[keys[i]]  # `complete` made one for every row by position alone
             v = max(float(np.hypot(tr.s[2], tr.s[3])), HEADING_MIN_SPEED)
             u = np.array([tr.s[2], tr.s[3]]) / v  # along the velocity
             Pv = tr.P[2:, 2:]

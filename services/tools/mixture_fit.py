@@ -90,7 +90,7 @@ def predictions(r: Recorded, dt: float, options: MixtureOptions | None = None, a
     preds = [o.prediction.copy() for o in r.outputs]
     k = 0
     for c in r.calls:
-        if c is STEP or c == STEP:
+        if c == STEP:  # equal, not identical, once the calls were pickled
             k += 1
         elif c[0] == "observe":
             mix.observe(c[1], c[2], c[3])

@@ -202,7 +202,8 @@ def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]
             rec = record(log, cfg.robot or scene.robot.id or log.first_id, scene.dt)
             if len(rec.t) < 2:
                 continue
-            sensing = replace(cfg.sensing or Sensing(), seed=(cfg.sensing or Sensing()).seed + i)  # each log its own draws
+            base = cfg.sensing or Sensing()
+            sensing = replace(base, seed=base.seed + i)  # each log its own draws
             scores.append(replay_recording(infra, scene, rec, cfg.method, f"replay-{i}", cfg.pipeline, sensing))
             if progress:
                 progress(os.path.basename(f))

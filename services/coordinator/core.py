@@ -23,7 +23,7 @@ from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
 from lucidgames.services.estimation.tracker import StateTracker
 from lucidgames.services.planning.planner import constant_velocity_predictions, plan_constant_velocity
-from lucidgames.services.planning.safety import TimedPlan, check_plan, minimal_risk, read_on
+from lucidgames.services.planning.safety import TimedPlan, check_plan, execution_spec, minimal_risk, read_on
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
@@ -54,10 +54,6 @@ PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan stil
 # others' constant-velocity predictions (0: never): two cars side by side where the road
 # narrows, each yielding to the other in its own game, otherwise brake side by side
 STUCK_STEPS = 2
-# [m] added to the robot's radius in the games it plans by, on a sensor's clock (`lead`): it
-# applies each control a latency late and holds it over its own period, so it runs a little
-# beside its plan; the check and the estimator's games keep the true radius
-EXECUTION_MARGIN_M = 0.5
 # from the first observation x (M, 4) and the parameter space: the robot's objective (3,) and
 # the prior belief (a scene file's, which may take both from what it first sees)
 Initial = Callable[[np.ndarray, object], tuple[np.ndarray, Belief]]
@@ -88,8 +84,7 @@ class CoordinatorCore:
                           reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline,
                           deadline_share=deadline_share, lead=lead)
         self.spec, self.method, self.solver = spec, method, solver
-        self.plan_spec = (replace(spec, radii=(spec.radii[0] + EXECUTION_MARGIN_M, *spec.radii[1:])) if lead
-                          else spec)
+        self.plan_spec = execution_spec(spec) if lead else spec
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
         self.est = Estimator(spec, self.robot_theta, estimator, solver)

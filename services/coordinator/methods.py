@@ -38,7 +38,7 @@ class StepContext:
     (read only), and the pool and clock to solve with. A method returns what it found; the core
     applies it."""
 
-    spec: GameSpec  # the plan's games' (the robot's radius may have a margin: core.EXECUTION_MARGIN_M)
+    spec: GameSpec  # the plan's games' (the robot's radius may have a margin: safety.execution_spec)
     x: np.ndarray
     # (M, 4) where the plan starts: x moved on by the control's expected latency (the robot under
     # the control it applies until the new one comes, the others at constant velocity), or x

@@ -22,7 +22,7 @@ bound allows it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -39,6 +39,22 @@ HEADING_MAX = 0.2  # [rad] the steepest heading back toward the lane's centre
 TURN_SHARE = 0.5  # of the yaw-rate bound: the braking curve's turn, the rest for catching up
 # [-] yaw rate per radian off the curve, per 1/dt: below 1 when held over a knot (no ringing)
 HEADING_GAIN_DT = 0.5
+
+
+# [m] added to the robot's radius in the games it plans by on a sensor's clock: it applies each
+# control a latency late and holds it over its own period, so it runs a little beside its plan
+EXECUTION_MARGIN_M = 0.5
+# [-] of the yaw-rate bound those games may use: the rest is the tracking law's, to turn the
+# robot back onto a plan it has drifted from
+YAW_RESERVE = 0.7
+
+
+def execution_spec(spec: GameSpec) -> GameSpec:
+    """The spec of the games the robot plans by on a sensor's clock: its radius grown by
+    EXECUTION_MARGIN_M, the yaw-rate bound cut to YAW_RESERVE of its own. The check and the
+    estimator's games keep the spec as it is."""
+    return replace(spec, radii=(spec.radii[0] + EXECUTION_MARGIN_M, *spec.radii[1:]),
+                   bounds=replace(spec.bounds, yaw_rate_max=YAW_RESERVE * spec.bounds.yaw_rate_max))
 
 
 @dataclass(frozen=True)

@@ -375,3 +375,12 @@ def test_secure_refuses_plain_endpoints_missing_certificates_and_a_second_author
     with open(os.path.join(certs, "worker-key.pem"), "rb") as f:
         assert b"PRIVATE KEY" in f.read()
     assert os.stat(os.path.join(certs, "worker-key.pem")).st_mode & 0o077 == 0
+
+
+def test_certs_overwrite_tightens_a_key_files_loosened_permissions(tmp_path):
+    certs = str(tmp_path / "c")
+    make_certificates(certs)
+    key = os.path.join(certs, "worker-key.pem")
+    os.chmod(key, 0o644)
+    make_certificates(certs, overwrite=True)
+    assert os.stat(key).st_mode & 0o777 == 0o600

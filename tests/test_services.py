@@ -292,6 +292,20 @@ def test_a_second_coordinator_on_a_scene_is_refused_and_the_scene_is_free_again_
         again.close()
 
 
+def test_a_token_on_the_wildcard_of_every_scene_locks_no_scene_out():
+    """A session of its own declares the coordinator token on `<ns>/*/coordinator`, which every
+    scene's liveliness query matches: a coordinator still starts on any scene."""
+    sc = make_scenario("overtaking", 2, 0)
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, _plain_client(ep) as attacker:
+        wildcard = attacker.liveliness().declare_token(keys.coordinator_token(ns, "demo").replace("/demo/", "/*/"))
+        time.sleep(0.3)  # the token reaches the host
+        assert list(s.liveliness().get(keys.coordinator_token(ns, "demo"), timeout=1.0))  # it matches the query
+        svc = CoordinatorService(s, ns, "demo", CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None))
+        svc.close()
+        wildcard.undeclare()
+
+
 def test_with_a_deadline_the_pool_stopped_mid_episode_costs_no_step_more_than_a_deadline():
     """SIGSTOP both workers mid-episode (one stopped worker costs nothing: the other takes
     copies of its games). Without a deadline a step stalls for the liveliness lease or the query

@@ -54,8 +54,12 @@ class Coordinator(Protocol):
 
 def scene_has_coordinator(session: zenoh.Session, namespace: str, scene: str,
                           timeout_s: float = CLAIM_TIMEOUT_S) -> bool:
-    """Whether a coordinator holds the scene's liveliness token (heard within timeout_s [s])."""
-    return bool(list(session.liveliness().get(keys.coordinator_token(namespace, scene), timeout=timeout_s)))
+    """Whether a coordinator holds the scene's liveliness token (heard within timeout_s [s]).
+    Only the exact key counts: a token on a wildcard such as `<ns>/*/coordinator` matches every
+    scene's query, and would otherwise lock every scene out."""
+    key = keys.coordinator_token(namespace, scene)
+    return any(r.ok is not None and str(r.ok.key_expr) == key
+               for r in session.liveliness().get(key, timeout=timeout_s))
 
 
 def belief_snapshot(core: Coordinator, scene: str, out: StepOutput | None) -> dict:

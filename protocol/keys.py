@@ -105,14 +105,28 @@ def router_info() -> str:
     return "lucidgames/router"
 
 
-def scene_wildcards(ns: str) -> dict[str, list[str]]:
-    """The key expressions of every scene of a namespace, by who writes them (the router's
-    access control rules, `protocol.secure`)."""
+def scene_wildcards(ns: str, scene: str | None = None) -> dict[str, list[str]]:
+    """The key expressions of every scene of a namespace (or of the one `scene`), by who writes
+    them (the router's access control rules, `protocol.secure`)."""
     n = namespace(ns)
+    sc = "*" if scene is None else _check("scene", scene)
     return {
         "workers": [f"{n}/workers/**"],
-        "observation": [f"{n}/*/observation"],
-        "outputs": [f"{n}/*/control", f"{n}/*/error", f"{n}/*/report", f"{n}/*/prediction"],
-        "belief": [f"{n}/*/belief"],
-        "coordinator": [f"{n}/*/coordinator"],
+        "observation": [f"{n}/{sc}/observation"],
+        "outputs": [f"{n}/{sc}/control", f"{n}/{sc}/error", f"{n}/{sc}/report", f"{n}/{sc}/prediction"],
+        "belief": [f"{n}/{sc}/belief"],
+        "coordinator": [f"{n}/{sc}/coordinator"],
     }
+
+
+def identity_workers(ns: str, identity: str) -> list[str]:
+    """The worker keys a per-worker certificate's `identity` may serve: the worker ids
+    `identity` and `identity.<anything>` (one per process of a pool on that certificate)."""
+    n, ident = namespace(ns), worker_id(identity)
+    return [f"{n}/workers/{ident}/**", f"{n}/workers/{ident}.$*/**"]
+
+
+def worker_identity(wid: str) -> str:
+    """The identity a worker id belongs to: the part before its first '.' (a pool's processes
+    on one certificate are `identity.0`, `identity.1`, ...)."""
+    return wid.split(".", 1)[0]

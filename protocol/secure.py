@@ -30,14 +30,65 @@ import zenoh
 from . import keys
 
 ROLES = ("router", "coordinator", "worker", "sensor", "viewer")
+# written by `lucidgames certs --workers N --scene S`: the per-worker and per-scene identities
+# whose certificates the router's rules then admit, in place of the shared worker and
+# coordinator ones
+IDENTITIES_FILE = "identities.json"
 
 
-def cert_files(directory: str, role: str) -> dict[str, str]:
-    """The files of `role` in a certificate directory: ca, cert, key (paths)."""
-    if role not in ROLES:
-        raise ValueError(f"role {role!r}: one of {ROLES}")
-    return {"ca": os.path.join(directory, "ca.pem"), "cert": os.path.join(directory, f"{role}.pem"),
-            "key": os.path.join(directory, f"{role}-key.pem")}
+def identity_role(identity: str) -> str:
+    """The role of a certificate's identity (its common name): a role itself, `worker-<name>`
+    (one worker's own) or `coordinator-<scene>` (the coordinator of that scene only)."""
+    if identity in ROLES:
+        return identity
+    role, sep, rest = identity.partition("-")
+    if sep and role in ("worker", "coordinator") and rest and "." not in rest:
+        keys.worker_id(rest)  # a single plain key segment, as a worker id or a scene
+        return role
+    raise ValueError(f"identity {identity!r}: one of {ROLES}, worker-<name> or coordinator-<scene>")
+
+
+def cert_files(directory: str, identity: str) -> dict[str, str]:
+    """The files of `identity` (a role, or a per-worker or per-scene identity) in a
+    certificate directory: ca, cert, key (paths)."""
+    identity_role(identity)
+    return {"ca": os.path.join(directory, "ca.pem"), "cert": os.path.join(directory, f"{identity}.pem"),
+            "key": os.path.join(directory, f"{identity}-key.pem")}
+
+
+def read_identities(directory: str) -> dict[str, list[str]]:
+    """The per-worker identities and the scenes with a coordinator certificate of their own
+    that `directory` was made with ({"workers": [...], "scenes": [...]}, empty lists when it has
+    no IDENTITIES_FILE)."""
+    path = os.path.join(directory, IDENTITIES_FILE)
+    if not os.path.isfile(path):
+        return {"workers": [], "scenes": []}
+    with open(path) as f:
+        got = json.load(f)
+    out = {k: list(got.get(k, [])) for k in ("workers", "scenes")}
+    for w in out["workers"]:
+        if identity_role(w) != "worker" or w == "worker":
+            raise ValueError(f"{path}: {w!r} is no per-worker identity")
+    for sc in out["scenes"]:
+        identity_role(f"coordinator-{sc}")
+    return out
+
+
+def pick_identity(directory: str, role: str, scene: str | None = None, identity: str | None = None) -> str:
+    """The identity a process of `role` takes from a certificate directory: `identity` when
+    given (of that role); a coordinator of a scene with a certificate of its own takes it; a
+    worker must name its own where the directory was made with per-worker ones."""
+    made = read_identities(directory)
+    if identity is not None:
+        if identity_role(identity) != role:
+            raise ValueError(f"--identity {identity!r} is no {role}'s")
+        return identity
+    if role == "coordinator" and scene in made["scenes"]:
+        return f"coordinator-{scene}"
+    if role == "worker" and made["workers"]:
+        raise ValueError(f"--secure {directory}: the router admits only per-worker certificates "
+                         f"({', '.join(made['workers'])}); give --identity")
+    return role
 
 
 def check_cert_dir(directory: str, role: str) -> dict[str, str]:
@@ -62,13 +113,16 @@ def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dic
     return {"id": rid, "messages": messages, "flows": [flow], "key_exprs": key_exprs, "permission": "allow"}
 
 
-def _role_rules(ns: str) -> dict[str, list[dict]]:
-    k = keys.scene_wildcards(ns)
+def _role_rules(ns: str, scene: str | None = None, workers: list[str] | None = None) -> dict[str, list[dict]]:
+    """Each role's rules over every scene of `ns`, or over the one `scene`; the worker's over
+    every worker key, or over those of `workers` (key expressions)."""
+    k = keys.scene_wildcards(ns, scene)
     W, obs, out, bel, tok = k["workers"], k["observation"], k["outputs"], k["belief"], k["coordinator"]
+    own = W if workers is None else workers
     live_follow = ["declare_liveliness_subscriber", "liveliness_query"]
     return {
-        "worker": [_rule("worker-in", ["declare_queryable", "reply", "liveliness_token"], "ingress", W),
-                   _rule("worker-out", ["query"], "egress", W)],
+        "worker": [_rule("worker-in", ["declare_queryable", "reply", "liveliness_token"], "ingress", own),
+                   _rule("worker-out", ["query"], "egress", own)],
         "coordinator": [
             _rule("coord-workers-in", ["query"] + live_follow, "ingress", W),
             _rule("coord-workers-out", ["reply", "liveliness_token"], "egress", W),
@@ -123,17 +177,39 @@ def check_router_covers(session: zenoh.Session, ns: str, where: list[str]) -> No
                                f"use --namespace {theirs}, or start the router with --namespace {ns}")
 
 
-def access_control(ns: str) -> dict:
-    """The router's `access_control` section for namespace `ns`: each role's rules, its
-    subject the certificates of that common name."""
-    by_role = _role_rules(ns)
-    for role, rs in by_role.items():
-        rs += [_rule(f"{role}-router-info-in", ["query"], "ingress", [keys.router_info()]),
-               _rule(f"{role}-router-info-out", ["reply"], "egress", [keys.router_info()])]
-    rules = [r for rs in by_role.values() for r in rs]
-    subjects = [{"id": role, "cert_common_names": [role]} for role in by_role]
-    policies = [{"id": f"{role}-policy", "subjects": [role], "rules": [r["id"] for r in rs]}
-                for role, rs in by_role.items()]
+def access_control(ns: str, identities: dict[str, list[str]] | None = None) -> dict:
+    """The router's `access_control` section for namespace `ns`: each identity's rules, its
+    subject the certificates of that common name. With per-worker `identities` ("workers"),
+    each worker's certificate may serve only its own ids and the shared worker certificate
+    nothing; with per-scene ones ("scenes"), each such scene's coordinator certificate only that
+    scene, and the shared coordinator certificate only the other scenes' keys (none of those
+    scenes', and still every worker key)."""
+    made = identities or {"workers": [], "scenes": []}
+    by_identity = _role_rules(ns)
+    if made["workers"]:
+        del by_identity["worker"]
+        for w in made["workers"]:
+            by_identity[w] = _role_rules(ns, workers=keys.identity_workers(ns, w))["worker"]
+    for sc in made["scenes"]:
+        by_identity[f"coordinator-{sc}"] = _role_rules(ns, scene=sc)["coordinator"]
+    if made["scenes"]:
+        # the shared coordinator certificate keeps the workers and every other scene: Zenoh's
+        # deny rules win over allow rules, so these scenes' keys are denied it
+        shared = by_identity["coordinator"]
+        denied = [dict(r, permission="deny", id=f"{r['id']}-not-{sc}", key_exprs=theirs["key_exprs"])
+                  for sc in made["scenes"] for r, theirs in zip(shared, _role_rules(ns, scene=sc)["coordinator"])
+                  if not r["id"].startswith("coord-workers")]
+        by_identity["coordinator"] = shared + denied
+    for who, rs in by_identity.items():
+        rs += [_rule(f"{who}-router-info-in", ["query"], "ingress", [keys.router_info()]),
+               _rule(f"{who}-router-info-out", ["reply"], "egress", [keys.router_info()])]
+        if who not in ROLES:  # rule ids are unique across the section
+            for r in rs:
+                r["id"] = f"{who}:{r['id']}"
+    rules = [r for rs in by_identity.values() for r in rs]
+    subjects = [{"id": who, "cert_common_names": [who]} for who in by_identity]
+    policies = [{"id": f"{who}-policy", "subjects": [who], "rules": [r["id"] for r in rs]}
+                for who, rs in by_identity.items()]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -146,7 +222,8 @@ def _max_message_bytes() -> int:
 
 def secure_settings(directory: str, role: str, ns: str, connect: list[str], listen: list[str],
                     check_files: bool = True) -> dict:
-    """The whole Zenoh configuration of a secured process of `role`, as a mapping."""
+    """The whole Zenoh configuration of a secured process whose certificate is `role`'s (a role,
+    or a per-worker or per-scene identity: `identity_role`), as a mapping."""
     for ep in connect + listen:
         if not ep.startswith("tls/"):
             raise ValueError(f"--secure: endpoint {ep!r} is not TLS; use tls/HOST:PORT")
@@ -158,7 +235,7 @@ def secure_settings(directory: str, role: str, ns: str, connect: list[str], list
     if role == "router":
         if not listen:
             raise ValueError("--secure: the router needs --listen tls/HOST:PORT")
-        cfg["access_control"] = access_control(ns)
+        cfg["access_control"] = access_control(ns, read_identities(directory))
     else:
         if not connect:
             raise ValueError("--secure: connect to the router with --connect tls/HOST:PORT")

@@ -292,6 +292,34 @@ def test_a_second_coordinator_on_a_scene_is_refused_and_the_scene_is_free_again_
         again.close()
 
 
+def test_a_flood_of_belief_gets_is_answered_within_the_rate_bound_and_every_get_has_a_reply():
+    """A viewer of its own asks for the belief 1000 times at once: at most the burst and the
+    rate's share of the time are answered with the belief, the rest refused with a reply that
+    says why; a get after a pause is answered again."""
+    from lucidgames.services.coordinator.service import QUERY_BURST, QUERY_RATE_HZ
+
+    sc = make_scenario("overtaking", 2, 0)
+    ns, ep = unique_namespace(), free_endpoint()
+    with host_session(ep) as s, _plain_client(ep) as c:
+        svc = CoordinatorService(s, ns, "demo", CoordinatorCore(sc.spec, sc.theta[0], "prior", lambda jobs: None))
+        time.sleep(0.3)  # the queryable reaches the client
+        t0 = time.monotonic()
+        answers = []
+        handlers = [c.get(keys.belief(ns, "demo"), timeout=TIMEOUT_S) for _ in range(1000)]
+        for h in handlers:
+            answers.extend(h)
+        took = time.monotonic() - t0
+        time.sleep(1.0)
+        after = list(c.get(keys.belief(ns, "demo"), timeout=TIMEOUT_S))
+        svc.close()
+    ok = [r for r in answers if r.ok is not None]
+    busy = [r for r in answers if r.ok is None and r.err.payload.to_bytes().startswith(b"busy:")]
+    assert len(ok) + len(busy) == 1000  # every get has its reply
+    assert 1 <= len(ok) <= QUERY_BURST + QUERY_RATE_HZ * took + 1
+    assert busy  # unless the flood took 20 s to ask, which the bound would then have let through
+    assert len(after) == 1 and after[0].ok is not None
+
+
 def test_a_token_on_the_wildcard_of_every_scene_locks_no_scene_out():
     """A session of its own declares the coordinator token on `<ns>/*/coordinator`, which every
     scene's liveliness query matches: a coordinator still starts on any scene."""

@@ -418,6 +418,61 @@ def test_an_impostor_token_holder_is_caught_its_games_solved_elsewhere_and_it_ge
     assert len(asked) == asked_in_first and second.rejected == 0  # quarantined: no more games
 
 
+def test_a_liars_next_session_under_another_id_of_its_identity_is_as_quarantined():
+    """A per-worker certificate may serve only the ids `<identity>` and `<identity>.<k>` (the
+    router's rules: tests/test_identities.py), so the quarantine follows the identity: the liar
+    closes its session and opens another under a new id of it, and is given no game."""
+    ns, ep = unique_namespace(), free_endpoint()
+    lie = lambda n, t, ids: "rolled-out"  # noqa: E731
+    with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        with zenoh.open(make_config([ep], mode="client")) as first, _scripted_worker(first, ns, "liar-7.a", lie) as asked:
+            assert d.wait_for_workers(2, 30.0)
+            caught = d.solve(_jobs(6, players=2))
+        with zenoh.open(make_config([ep], mode="client")) as second, \
+                _scripted_worker(second, ns, "liar-7.b", lie) as asked_again:
+            deadline = time.monotonic() + 30.0
+            while "liar-7.b" not in d.live_workers() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert "liar-7.b" in d.live_workers()
+            again = d.solve(_jobs(6, players=2))
+    assert len(asked) >= 1 and caught.rejected >= 1 and caught.failed == 0
+    assert asked_again == [] and again.rejected == 0 and again.failed == 0
+
+
+def test_a_trusted_liar_is_caught_wherever_its_answer_would_move_a_prediction_far():
+    """A worker answers honestly until it is trusted (its first answers are all certified), then
+    lies (zero controls rolled out) on games warm-started at their equilibria. Sampling alone
+    would let 7 in 8 of its lies through uncertified; an answer that leaves its warm start by
+    more than FAR_M is certified whoever sent it, so every lie used is within FAR_M of the
+    equilibrium, and the far ones are rejected."""
+    from lucidgames.services.dispatch.answers import FAR_M, TRUST_AFTER
+
+    ns, ep = unique_namespace(), free_endpoint()
+    lying = threading.Event()
+    honest = _jobs(TRUST_AFTER + 2, players=2)
+    truth = {}
+    later = []
+    for j in _jobs(8, players=2, scenario="overtaking"):
+        sol = solve_game(j.problem, None, j.options)
+        truth[j.id] = sol.X
+        later.append(GameJob(j.id, j.problem, (sol.X, sol.U), j.options))
+    with host_session(ep) as s, Dispatcher(s, ns) as d, \
+            _scripted_worker(s, ns, "two-faced", lambda n, t, ids: "rolled-out" if lying.is_set() else "solve") as asked:
+        assert d.wait_for_workers(1, 30.0)
+        first = d.solve(honest)
+        assert first.failed == 0 and first.rejected == 0
+        lying.set()
+        told = len(asked)
+        with workers(1, ns, ep):
+            assert d.wait_for_workers(2, 30.0)
+            rep = d.solve(later)
+    assert len(asked) > told  # it was given games after it began to lie
+    assert rep.failed == 0 and rep.rejected >= 1
+    for gid, X in truth.items():
+        assert np.max(np.linalg.norm(rep.results[gid].X[..., :2] - X[..., :2], axis=-1)) <= FAR_M
+
+
 def test_a_malformed_reply_is_rejected_counted_and_its_games_solved_elsewhere():
     """A token holder whose replies decode as MessagePack but carry a string where a count
     belongs: each reply is refused by the decoder (not a crash of the batch), counted as

@@ -222,11 +222,11 @@ def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
 
 
 def run_worker_process(connect, listen, config_file, namespace: str, exit_with_parent: bool = False,
-                       secure: str | None = None) -> None:
+                       secure: str | None = None, identity: str | None = None, worker_id: str | None = None) -> None:
     """Entry point of one worker process (spawned, never forked after zenoh is opened). With
     exit_with_parent it ends when the process that started it is gone (a pool's worker must
     not outlive its pool, retrying its connection for ever). `secure`: a certificate directory
-    (`protocol.secure`), the worker's role taken from it."""
+    (`protocol.secure`), the worker's certificate taken from it: `identity`'s, or the shared one."""
     from lucidgames.protocol.session import make_config
 
     stop = threading.Event()
@@ -235,8 +235,8 @@ def run_worker_process(connect, listen, config_file, namespace: str, exit_with_p
     if exit_with_parent:
         threading.Thread(target=_watch_parent, args=(os.getppid(), stop), daemon=True).start()
     cfg = make_config(connect, listen, config_file, host=False,
-                      secure=None if secure is None else (secure, "worker", namespace))
-    serve(cfg, namespace, stop=stop)
+                      secure=None if secure is None else (secure, identity or "worker", namespace))
+    serve(cfg, namespace, worker_id, stop=stop)
 
 
 def _watch_parent(parent: int, stop: threading.Event, period_s: float = 0.5, grace_s: float = 3.0) -> None:

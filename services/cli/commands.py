@@ -97,17 +97,23 @@ def cmd_worker(a) -> int:
     if count < 1:
         raise SystemExit("--count must be >= 1")
     stop = _stop_on_signal()  # before the pool starts: a stop at any moment stops it
+    identity = None
+    if a.identity and not a.secure:
+        raise SystemExit("--identity names a certificate: it needs --secure")
     if a.secure:
-        from lucidgames.protocol.secure import check_cert_dir
+        from lucidgames.protocol.secure import check_cert_dir, pick_identity
 
         from lucidgames.protocol.session import open_for
 
-        check_cert_dir(a.secure, "worker")  # here, not in each process
-        with open_for(a, role="worker"):  # the router covers this namespace, or say so now
+        identity = pick_identity(a.secure, "worker", identity=a.identity)
+        check_cert_dir(a.secure, identity)  # here, not in each process
+        with open_for(a, role=identity):  # the router covers this namespace, or say so now
             pass
+        identity = None if identity == "worker" else identity
     if a.nice < 0:
         raise SystemExit("--nice must be >= 0: a worker may only lower its priority")
-    pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False, secure=a.secure, nice=a.nice)
+    pool = WorkerPool(count, a.namespace, a.connect, a.listen, a.config, quiet=False, secure=a.secure, nice=a.nice,
+                      identity=identity)
     try:
         stop.wait(1.0)
         dead = [(pid, p.returncode) for pid, p in zip(pool.pids, pool.procs) if p.poll() is not None]
@@ -200,7 +206,12 @@ def cmd_coordinator(a) -> int:
     scene = load_scene(a.scene_file) if a.scene_file else None
     if scene is not None and a.method == "oracle":
         raise ValueError("method oracle needs the true parameters, which a scene file does not have")
-    with open_for(a, host=True, role="coordinator") as session, \
+    role = "coordinator"
+    if a.secure:
+        from lucidgames.protocol.secure import pick_identity
+
+        role = pick_identity(a.secure, "coordinator", scene=a.scene)  # the scene's own certificate, if made
+    with open_for(a, host=True, role=role) as session, \
             Dispatcher(session, a.namespace) as disp:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
@@ -330,7 +341,7 @@ def cmd_calibrate(a) -> int:
 def cmd_certs(a) -> int:
     from lucidgames.services.tools.certs import make_certificates
 
-    written = make_certificates(a.dir, a.host, a.days, a.overwrite)
+    written = make_certificates(a.dir, a.host, a.days, a.overwrite, a.workers, a.scene)
     print(json.dumps({"dir": a.dir, "files": written}, indent=2))
     print(f"keep {a.dir}/ca-key.pem off the machines: it signs new identities", file=sys.stderr)
     return 0

@@ -143,6 +143,9 @@ def _service_parsers(sub) -> None:
     w.add_argument("--nice", type=int, default=WORKER_NICE,
                    help="run this much below normal CPU priority, so that a coordinator on the same machine "
                         "plans first (0: normal priority)")
+    w.add_argument("--identity", default=None, metavar="NAME",
+                   help="with --secure: this pool's own certificate (worker-K of `certs --workers N`); its workers' ids "
+                        "are then NAME, or NAME.0, NAME.1, ...")
     add_connection_args(w)
     w.set_defaults(func=cmd_worker)
 
@@ -196,6 +199,12 @@ def _service_parsers(sub) -> None:
                    help="an address clients dial the router at, besides localhost and 127.0.0.1 (repeatable)")
     k.add_argument("--days", type=_count(1), default=365, help="validity [days]")
     k.add_argument("--overwrite", action="store_true", help="replace an existing authority")
+    k.add_argument("--workers", type=_count(0), default=0,
+                   help="also a certificate per worker, worker-1 ... worker-N (`worker --identity`); the router then "
+                        "admits only those for workers, each for its own ids")
+    k.add_argument("--scene", action="append", default=[], metavar="SCENE",
+                   help="also a coordinator certificate for SCENE alone, coordinator-SCENE, which the coordinator of "
+                        "that scene takes (repeatable); the shared one then may not serve it")
     k.set_defaults(func=cmd_certs)
 
     q = sub.add_parser("belief", help="query the current belief and print it as JSON")

@@ -28,6 +28,31 @@ CLAIM_TIMEOUT_S = 1.0  # [s] to hear of another coordinator's token for the scen
 # observations waiting for the service thread at most; a flood drops the oldest (only the newest
 # gets a step), so neither memory nor the wait for the next control grows with it
 INBOX_MAX = 64
+# gets of the latest outputs and the belief answered a second, with a burst: each answer is
+# Zenoh's work and the encoding's on the coordinator's own cores, so a viewer's flood is refused
+# (with a reply saying so) instead of stretching the steps
+QUERY_RATE_HZ = 50.0
+QUERY_BURST = 20
+
+
+class RateBound:
+    """A token bucket: `take()` is True at most `rate` [1/s] times a second on average, and
+    `burst` times at once."""
+
+    def __init__(self, rate: float, burst: int):
+        self.rate, self.burst = float(rate), float(burst)
+        self._tokens, self._at = float(burst), time.monotonic()
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        with self._lock:
+            now = time.monotonic()
+            self._tokens = min(self.burst, self._tokens + (now - self._at) * self.rate)
+            self._at = now
+            if self._tokens < 1.0:
+                return False
+            self._tokens -= 1.0
+            return True
 
 
 class Coordinator(Protocol):
@@ -91,6 +116,8 @@ class CoordinatorService:
         self._belief_key = keys.belief(namespace, scene)
         # the latest map published on each output key, served to gets (the belief before any step too)
         self._latest: dict[str, dict] = {self._belief_key: belief_snapshot(core, scene, None)}
+        self._encoded: dict[tuple[str, str], bytes] = {}  # (key, format) -> the latest, encoded once
+        self._queries = RateBound(QUERY_RATE_HZ, QUERY_BURST)
         self._sub = session.declare_subscriber(keys.observation(namespace, scene), direct_callback(self._on_obs))
         served = (self._belief_key, keys.control(namespace, scene), keys.prediction(namespace, scene),
                   keys.step_report(namespace, scene))
@@ -136,10 +163,20 @@ class CoordinatorService:
                 fmt = query.parameters.get("format") or "msgpack"
                 if fmt not in ENCODINGS:
                     query.reply_err(f"unknown format {fmt!r}; use msgpack or json".encode())
+                elif not self._queries.take():
+                    query.reply_err(f"busy: more than {QUERY_RATE_HZ:g} gets a second of this coordinator's "
+                                    "outputs; ask again later".encode())
                 elif msg is None:
                     query.reply_err(f"nothing published on {key} yet: the coordinator has had no observation".encode())
                 else:
-                    query.reply(key, encode_as(msg, fmt), encoding=zenoh.Encoding(ENCODINGS[fmt]))
+                    with self._lock:
+                        body = self._encoded.get((key, fmt)) if self._latest.get(key) is msg else None
+                    if body is None:
+                        body = encode_as(msg, fmt)
+                        with self._lock:
+                            if self._latest.get(key) is msg:
+                                self._encoded[(key, fmt)] = body
+                    query.reply(key, body, encoding=zenoh.Encoding(ENCODINGS[fmt]))
             finally:
                 query.drop()
         return on_query
@@ -149,6 +186,8 @@ class CoordinatorService:
         if keep:
             with self._lock:
                 self._latest[key] = msg
+                for fmt in ENCODINGS:
+                    self._encoded.pop((key, fmt), None)
         self.session.put(key, encode_as(msg, self.fmt), encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
 
     def _error(self, message: str, step: int | None = None):

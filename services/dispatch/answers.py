@@ -1,8 +1,10 @@
 """A worker's answer is a claim: checked against its game before it is used.
 
-The dispatcher checks the form of every answer and certifies a sample: every answer of a worker
-until it has given `TRUST_AFTER` good ones, then one in `1 / CERTIFY_SHARE` at random, so
-that a worker that lies is caught at its first answers and, later, within a few.
+The dispatcher checks the form of every answer and certifies those that matter and a sample of
+the rest: every answer of a worker until it has given `TRUST_AFTER` good ones, every answer a
+plan waits for, every one far from its warm start (`moves_far`), and one in `1 / CERTIFY_SHARE`
+of the others at random, so that a worker that lies is caught at its first answers and a lie
+that would move anything far is caught where it is told.
 
 An answer must fit its game (shapes, finite values, the game's initial state, controls within
 the bounds). One that says "solved" must be an equilibrium: the KKT residuals of the potential
@@ -24,6 +26,20 @@ TRUST_AFTER = 8  # answers of a worker certified before it is sampled
 CERTIFY_SHARE = 0.125  # of a trusted worker's answers, certified at random
 MARGIN = 2.0  # a certificate recomputed here may read up to this times the worker's tolerance
 UNSOLVED_DYNAMICS_M = 0.1  # [m] largest dynamics residual of an unconverged answer
+# [m] a solved answer whose positions are this far from its warm start's, at some knot, is
+# certified whoever sent it: used, it would move a prediction, a sigma point or a plan that far
+FAR_M = 0.5
+
+
+def moves_far(job: GameJob, r: GameResult) -> bool:
+    """Whether the answer's positions (M, N, 2) leave its warm start's by more than FAR_M at
+    some knot, or the game had no warm start (so nothing bounds how far it moves)."""
+    if job.warm_start is None or r.X is None:
+        return True
+    warm = np.asarray(job.warm_start[0], float)
+    if warm.shape != r.X.shape:
+        return True
+    return bool(np.max(np.linalg.norm(r.X[..., :2] - warm[..., :2], axis=-1)) > FAR_M)
 
 
 def check_answer(job: GameJob, r: GameResult, certify: bool = True) -> str | None:

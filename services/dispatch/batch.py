@@ -73,6 +73,7 @@ class Batch:
         self.suspect_until: dict[str, float] = dict(quarantined or {})
         self.quarantined: dict[str, float] = {}  # workers this batch caught answering wrong, or late
         self.why_quarantined: dict[str, str] = {}
+        self.lied: set[str] = set()  # of those, the ones whose answers were wrong, not late
         self.rejected = 0
         self.deadline = deadline  # monotonic [s]: what has not come by then fails
         self.late = 0  # games failed at the deadline
@@ -301,6 +302,7 @@ class Batch:
             until = now + self.options.quarantine_s
             self.quarantined[req.worker] = until
             self.why_quarantined[req.worker] = why
+            self.lied.add(req.worker)
             self.suspect_until[req.worker] = max(until, self.suspect_until.get(req.worker, 0.0))
 
     def on_foreign(self, token: int) -> None:

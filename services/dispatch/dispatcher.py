@@ -33,7 +33,7 @@ from lucidgames.protocol.codec import DecodeError
 from lucidgames.protocol.messages import REFUSAL_PREFIX, SolveRequest, decode_solve_reply, encode_solve_request
 from lucidgames.protocol.session import direct_callback
 
-from lucidgames.services.dispatch.answers import CERTIFY_SHARE, TRUST_AFTER, check_answer
+from lucidgames.services.dispatch.answers import CERTIFY_SHARE, TRUST_AFTER, check_answer, moves_far
 from lucidgames.services.dispatch.batch import Batch, Send
 from lucidgames.services.dispatch.report import BatchReport, DispatchOptions
 from lucidgames.services.dispatch.deadline import Deadline
@@ -63,9 +63,12 @@ class Dispatcher:
                                                             history=True)
         self._seq = itertools.count()
         self._quarantined: dict[str, float] = {}  # session (Zenoh id) -> until when (monotonic [s])
+        # identity (`keys.worker_identity`, a per-worker certificate's name) -> until when: a
+        # new session on that certificate is as suspect, whatever id it takes
+        self._quarantined_ids: dict[str, float] = {}
         self.check = check_answer if options.check_answers else None
         self._good_answers: dict[str, int] = {}  # per session, answers that passed a certificate
-        self._sample = random.Random()
+        self._sample = random.SystemRandom()  # which answers are certified: nothing a worker can predict
         self._solve_times: deque[float] = deque(maxlen=EXPECTED_WINDOW)  # of the last games solved [s]
         # worker -> when it was found holding games past their expected time or a deadline; it is
         # suspect until it answers after that (monotonic [s])
@@ -125,10 +128,15 @@ class Dispatcher:
         with self._book:
             now = time.monotonic()
             self._quarantined = {z: t for z, t in self._quarantined.items() if t > now}
+            self._quarantined_ids = {i: t for i, t in self._quarantined_ids.items() if t > now}
             with self._lock:
                 sessions = {w: c[0] for w, c in self._claims.items()}
-            # quarantine follows the session: a new id it claims is as suspect as the old
-            suspects = {w: self._quarantined[z] for w, z in sessions.items() if z in self._quarantined}
+            # quarantine follows the session and the identity: a new id either claims is as suspect
+            suspects = {}
+            for w, z in sessions.items():
+                until = max(self._quarantined.get(z, 0.0), self._quarantined_ids.get(keys.worker_identity(w), 0.0))
+                if until > now:
+                    suspects[w] = until
             for w, since in list(self._overdue.items()):
                 if self._last_answer.get(w, -math.inf) > since:
                     del self._overdue[w]
@@ -152,8 +160,10 @@ class Dispatcher:
             for w, until in b.quarantined.items():
                 log.warning("worker %s gets no new games for %.1f s: %s", w, until - time.monotonic(),
                             b.why_quarantined[w])
-                z = self._session_of(w)
+                z, ident = self._session_of(w), keys.worker_identity(w)
                 self._quarantined[z] = max(until, self._quarantined.get(z, 0.0))
+                if w in b.lied:  # a slow worker is not its identity's other processes' fault
+                    self._quarantined_ids[ident] = max(until, self._quarantined_ids.get(ident, 0.0))
             for w, since in b.overdue.items():
                 self._overdue[w] = since
             self._solve_times.extend(r.solve_time_s for r in b.results.values() if r.solved)
@@ -172,7 +182,7 @@ class Dispatcher:
                 kind, token, reply = events.get(timeout=b.wait_s(time.monotonic()))
             except queue.Empty:
                 continue
-            self._deliver(b, kind, token, reply)
+            self._deliver(b, kind, token, reply, urgent)
 
     def expected_game_s(self) -> float | None:
         """What a game is expected to take on a worker [s], from the last games solved; None
@@ -199,7 +209,7 @@ class Dispatcher:
                          timeout=self.options.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"),
                          consolidation=zenoh.ConsolidationMode.NONE)
 
-    def _deliver(self, b: Batch, kind: str, token: int, reply) -> None:
+    def _deliver(self, b: Batch, kind: str, token: int, reply, urgent: bool = False) -> None:
         if kind == "wake":  # the deadline moved: the next poll reads it
             return
         if kind == "done":
@@ -213,7 +223,7 @@ class Dispatcher:
             except DecodeError as exc:
                 b.on_unreadable(token, exc, time.monotonic())
                 return
-            b.on_results(token, self._checked(b, token, rep.results), time.perf_counter())
+            b.on_results(token, self._checked(b, token, rep.results, urgent), time.perf_counter())
         else:
             why = reply.err.payload.to_bytes().decode(errors="replace")
             (b.on_refused if why.startswith(REFUSAL_PREFIX) else b.on_error)(token, why)
@@ -237,8 +247,11 @@ class Dispatcher:
             return False
         return zid is not None and replier == zid
 
-    def _checked(self, b: Batch, token: int, results) -> list:
-        """The answers that pass their check; the others are rejected in the batch."""
+    def _checked(self, b: Batch, token: int, results, urgent: bool = False) -> list:
+        """The answers that pass their check; the others are rejected in the batch. A solved
+        answer is certified when its worker is not trusted yet, when it is urgent (a plan the
+        robot waits for) or would move its game's prediction far from the warm start
+        (`moves_far`), and otherwise at random, from the system's entropy."""
         if self.check is None:
             return list(results)
         worker = self._session_of(b.requests[token].worker) if token in b.requests else "?"
@@ -248,7 +261,8 @@ class Dispatcher:
                 continue
             with self._book:  # the trust count is shared by the batches of every thread
                 trusted = self._good_answers.get(worker, 0) >= TRUST_AFTER
-                certify = r.solved and (not trusted or self._sample.random() < CERTIFY_SHARE)
+                certify = r.solved and (not trusted or urgent or moves_far(b.jobs[r.id], r)
+                                        or self._sample.random() < CERTIFY_SHARE)
             why = self.check(b.jobs[r.id], r, certify)
             with self._book:
                 self._good_answers[worker] = 0 if why is not None else self._good_answers.get(worker, 0) + certify

@@ -15,7 +15,8 @@ WORKER_NICE = 5
 
 
 def worker_command(namespace: str, connect: list[str], listen: list[str], config: str | None,
-                   secure: str | None = None, nice: int = WORKER_NICE) -> list[str]:
+                   secure: str | None = None, nice: int = WORKER_NICE, identity: str | None = None,
+                   worker_id: str | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "lucidgames.workers", "--namespace", namespace, "--exit-with-parent",
            "--nice", str(nice)]
     for ep in connect:
@@ -26,7 +27,20 @@ def worker_command(namespace: str, connect: list[str], listen: list[str], config
         cmd += ["--config", config]
     if secure:
         cmd += ["--secure", secure]
+    if identity:
+        cmd += ["--identity", identity]
+    if worker_id:
+        cmd += ["--worker-id", worker_id]
     return cmd
+
+
+def identity_worker_ids(identity: str | None, count: int) -> list[str | None]:
+    """The worker ids of a pool of `count` on one per-worker certificate: the identity itself
+    for one, `identity.0` ... for more (the only ids its certificate may serve); None each (ids
+    of their own choosing) without one."""
+    if identity is None:
+        return [None] * count
+    return [identity] if count == 1 else [f"{identity}.{i}" for i in range(count)]
 
 
 def endpoints_for(listen: list[str], index: int) -> list[str]:
@@ -49,7 +63,7 @@ class WorkerPool:
 
     def __init__(self, count: int, namespace: str, connect: list[str] | None = None,
                  listen: list[str] | None = None, config: str | None = None, quiet: bool = True,
-                 secure: str | None = None, nice: int = WORKER_NICE):
+                 secure: str | None = None, nice: int = WORKER_NICE, identity: str | None = None):
         env = dict(os.environ)
         # one solver thread per process: the pool, not BLAS, spreads work over cores
         env.setdefault("OMP_NUM_THREADS", "1")
@@ -57,9 +71,10 @@ class WorkerPool:
         env.setdefault("MKL_NUM_THREADS", "1")
         out = subprocess.DEVNULL if quiet else None
         self.listen = [endpoints_for(listen or [], i) for i in range(count)]
-        self.procs = [subprocess.Popen(worker_command(namespace, connect or [], self.listen[i], config, secure, nice),
-                                       env=env,
-                                       stdout=out, stderr=None) for i in range(count)]
+        ids = identity_worker_ids(identity, count)
+        self.procs = [subprocess.Popen(worker_command(namespace, connect or [], self.listen[i], config, secure, nice,
+                                                      identity, ids[i]),
+                                       env=env, stdout=out, stderr=None) for i in range(count)]
 
     @property
     def pids(self) -> list[int]:

@@ -1,6 +1,7 @@
 """`lucidgames certs DIR`: a certificate authority and one certificate per role, for
 `--secure DIR` (`protocol.secure`). Each certificate's common name is its role, which is what
-the router's access control knows a process by.
+the router's access control knows a process by; with `--workers N` and `--scene S` also one per
+worker and one per scene's coordinator, whose rules reach only their own worker ids and scene.
 
 The router's certificate must name the address clients dial (TLS verifies it): localhost and
 127.0.0.1 always, and every `--host` given (a DNS name or an IP address). It alone may serve
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import datetime
 import ipaddress
+import json
 import os
 
 from cryptography import x509
@@ -18,7 +20,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from lucidgames.protocol.secure import ROLES, cert_files
+from lucidgames.protocol.secure import IDENTITIES_FILE, ROLES, cert_files, identity_role
 
 
 def _name(common_name: str) -> x509.Name:
@@ -47,11 +49,21 @@ def _write_key(path: str, key) -> None:
 
 
 def make_certificates(directory: str, hosts: list[str] | None = None, days: int = 365,
-                      overwrite: bool = False) -> dict[str, str]:
+                      overwrite: bool = False, workers: int = 0, scenes: list[str] | tuple = ()) -> dict[str, str]:
     """Write `ca.pem` (and `ca-key.pem`) and, per role, `<role>.pem` and `<role>-key.pem`;
-    returns the paths written by name."""
+    with `workers` N, also one certificate per worker (`worker-1` ... `worker-N`), and per scene
+    of `scenes` one for its coordinator (`coordinator-<scene>`), listed in IDENTITIES_FILE for
+    the router's rules. Returns the paths written by name."""
     if days < 1:
         raise ValueError("certs: --days must be at least 1")
+    if workers < 0:
+        raise ValueError("certs: --workers must be at least 0")
+    identities = {"workers": [f"worker-{i}" for i in range(1, workers + 1)], "scenes": list(dict.fromkeys(scenes))}
+    for sc in identities["scenes"]:
+        try:
+            identity_role(f"coordinator-{sc}")
+        except ValueError:
+            raise ValueError(f"certs: --scene {sc!r}: a scene name of letters, digits, '_' and '-'") from None
     os.makedirs(directory, exist_ok=True)
     ca_path = os.path.join(directory, "ca.pem")
     if os.path.exists(ca_path) and not overwrite:
@@ -72,7 +84,11 @@ def make_certificates(directory: str, hosts: list[str] | None = None, days: int 
     with open(ca_path, "wb") as f:
         f.write(ca.public_bytes(serialization.Encoding.PEM))
     _write_key(written["ca-key"], ca_key)
-    for role in ROLES:
+    ids_path = os.path.join(directory, IDENTITIES_FILE)
+    with open(ids_path, "w") as f:
+        json.dump(identities, f, indent=2)
+    written["identities"] = ids_path
+    for role in [*ROLES, *identities["workers"], *(f"coordinator-{sc}" for sc in identities["scenes"])]:
         key = ec.generate_private_key(ec.SECP256R1())
         builder = (x509.CertificateBuilder().subject_name(_name(role)).issuer_name(ca.subject)
                    .public_key(key.public_key()).serial_number(x509.random_serial_number())

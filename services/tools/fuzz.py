@@ -342,6 +342,7 @@ def fuzz_belief(bench: FuzzBench, n: int, seed: int) -> FuzzCounts:
     t0 = time.perf_counter()
     run_cases(strategy, n, seed, one)
     c.seconds = time.perf_counter() - t0
+    time.sleep(0.5)  # the coordinator's rate bound on gets refills after the flood
     replies = list(bench.session.get(key, timeout=5.0))
     c.after_ok = len(replies) == 1 and replies[0].ok is not None and "mean" in codec.unpack(
         replies[0].ok.payload.to_bytes())

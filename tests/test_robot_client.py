@@ -126,16 +126,10 @@ SCENES = {
 }
 PERIODS = (0.05, 0.1, 0.15, 0.2)
 FULL = os.environ.get("LUCIDGAMES_ROBOT_MATRIX") == "1"
-# Known failures, kept visible (docs/performance.md has the figures)
-_CUT_IN = "at 0.2 s the plans miss their deadlines for seconds as a car leaves the closed lane, without looking, into the robot's"
-_HELD = "at 0.2 s a steep lane change's controls, each held over 0.2 s and its latency, can overshoot a lane or an edge"
-_NEAR = "at 0.2 s idle the robot came 0.1 m within the radii of a car on the on-ramp once (not diagnosed)"
-KNOWN = {("closure", 0.2, True): _CUT_IN, ("closure", 0.2, False): _CUT_IN, ("highway", 0.2, True): _HELD,
-         ("highway", 0.2, False): _HELD, ("onramp", 0.2, False): _NEAR}
+# the highway at 0.2 s idle is the case a steep lane change's held controls used to take off the road
 CASES = ([(s, p, load) for s in SCENES for p in PERIODS for load in (False, True)] if FULL else
-         [("highway", 0.1, False), ("highway", 0.1, True), ("onramp", 0.05, False), ("closure", 0.1, True),
-          ("closure", 0.2, True)])
-CASES = [pytest.param(*c, marks=pytest.mark.xfail(reason=KNOWN[c], strict=False)) if c in KNOWN else c for c in CASES]
+         [("highway", 0.1, False), ("highway", 0.1, True), ("highway", 0.2, False), ("onramp", 0.05, False),
+          ("closure", 0.1, True), ("closure", 0.2, True)])
 DURATION_S = 30.0 if FULL else 10.0
 # [m] how far the robot's disk may pass a road edge: the planner keeps it on the road at the
 # knots of a plan started from where the robot will be, and the robot applies each control one

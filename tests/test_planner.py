@@ -41,6 +41,32 @@ def test_ellipse_is_the_95_percent_level_of_a_wide_sample():
     assert np.max(e.semi_axes) >= np.sqrt(CHI2_2_95) * 2.0 * 0.9
 
 
+def test_a_state_known_to_within_its_variances_keeps_95_percent_of_its_futures_in_the_ellipses():
+    """Monte Carlo, independent of the linearisation: states drawn from the variances (x, y,
+    heading, speed) rolled out at constant velocity; at every knot at least 95 % of the futures
+    lie inside the ellipses fitted to agreeing sigma points with that state spread, the radii
+    aside. Without the spread, at 3 s most would lie outside."""
+    from lucidgames.services.planning.planner import state_spread
+
+    rng = np.random.default_rng(3)
+    x = np.array([[20.0, 3.5, 0.02, 25.0], [-10.0, 7.0, 0.0, 30.0]])
+    var = np.array([[0.04, 0.04, 0.002, 0.5], [0.01, 0.09, 0.0005, 1.0]])
+    N, dt, S = 21, 0.15, 20000
+    draws = x[None] + rng.normal(size=(S, 2, 4)) * np.sqrt(var)[None]
+    futures = np.stack([constant_velocity_predictions(d, N, dt) for d in draws])[:, :, 1:, :2]  # (S, A, K, 2)
+    mean = constant_velocity_predictions(x, N, dt)[None, :, 1:, :2]  # every sigma point agrees
+    w = np.array([1.0])
+    # 0.945, not 0.95: the share's sampling error over 20000 draws is 0.0015 (3 of them 0.005)
+    for extra, least in ((state_spread(x, var, N, dt), 0.945), (None, None)):
+        e = fit_ellipses(mean, w, w, np.zeros(2), extra)
+        d = futures - e.centers[None]
+        share = (np.einsum("sakd,akde,sake->sak", d, e.shapes, d) <= 1.0).mean(0)  # (A, K)
+        if least is not None:
+            assert np.all(share >= least), share.min()
+        else:
+            assert np.all(share[:, -1] < 0.5)
+
+
 def test_robust_plan_respects_the_ellipses():
     sc = make_scenario("obstacle", 2, 0)
     est = Estimator(sc.spec, sc.theta[0])

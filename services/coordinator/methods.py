@@ -332,7 +332,7 @@ class Robust(Method):
         if est.sigma_trajectories is None:
             return super().plan(ctx, est)
         spec, x, theta = ctx.spec, ctx.x_plan, ctx.plan_theta
-        keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, x[0])
+        keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, x[0], ctx.x_var)
         problem = GameProblem(spec, x, theta, keep)
         sol = solve_game(problem, ctx.warm.plan, ctx.local_options(), ctx.warm.plan_duals)
         if not sol.solved and not ctx.out_of_time() and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.U)):

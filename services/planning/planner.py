@@ -15,6 +15,11 @@ from lucidgames.workers.solver import solve_game
 
 CHI2_2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
 MIN_STD = 0.05  # [m] floor on an ellipse's spread, so that agreeing sigma points still make a disk
+# the most heading [rad] and speed [m/s] uncertainty an ellipse carries over the horizon: a
+# vehicle just seen by position has no measured velocity at all, and a car on a road keeps
+# within these of what its track says
+SPREAD_HEADING_STD = 0.1
+SPREAD_SPEED_STD = 2.0
 
 
 @dataclass(frozen=True)
@@ -28,15 +33,19 @@ class Ellipses:
     shapes: np.ndarray
 
 
-def fit_ellipses(positions: np.ndarray, wm: np.ndarray, wc: np.ndarray, inflate: np.ndarray) -> Ellipses:
-    """positions (S, A, K, 2) of S sigma points; inflate (A,) [m] the radii to add.
+def fit_ellipses(positions: np.ndarray, wm: np.ndarray, wc: np.ndarray, inflate: np.ndarray,
+                 extra: np.ndarray | None = None) -> Ellipses:
+    """positions (S, A, K, 2) of S sigma points; inflate (A,) [m] the radii to add; extra
+    (A, K, 2, 2) [m^2] a covariance added to the sample's (the agents' state uncertainty).
 
-    The ellipse is the 95 % confidence ellipse of the weighted sample, enlarged if needed so
-    that it contains every sigma point, then its semi-axes grown by `inflate`, which contains
-    the Minkowski sum of the ellipse and a disk of that radius."""
+    The ellipse is the 95 % confidence ellipse of the weighted sample (and `extra`), enlarged if
+    needed so that it contains every sigma point, then its semi-axes grown by `inflate`, which
+    contains the Minkowski sum of the ellipse and a disk of that radius."""
     c = np.einsum("s,sakd->akd", wm, positions)
     d = positions - c[None]
     S = np.einsum("s,sakd,sake->akde", wc, d, d)
+    if extra is not None:
+        S = S + extra
     w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
     w = np.maximum(w, MIN_STD**2)
     # Mahalanobis distance of every sigma point; the scale covers the farthest and the 95 % level
@@ -111,15 +120,40 @@ def shrink_to_admit(ell: Ellipses, ref: np.ndarray) -> Ellipses:
     return Ellipses(ell.centers, ell.semi_axes / np.sqrt(scale)[..., None], ell.axes, ell.shapes * scale[..., None, None])
 
 
+def state_spread(x: np.ndarray, x_var: np.ndarray, n_knots: int, dt: float) -> np.ndarray:
+    """(A, N-1, 2, 2) [m^2] the position covariance at knots 1..N-1 of agents whose state x
+    (A, 4) is known to within the variances x_var (A, 4) (x, y, heading, speed; independent),
+    carried at constant velocity: Var p(t) = diag(var x, var y) + (v t)^2 var(heading) n n^T +
+    t^2 var(speed) d d^T, d the heading's direction and n its normal."""
+    t = dt * np.arange(1, n_knots)  # (K,)
+    th, v = x[:, 2], np.maximum(x[:, 3], 0.0)
+    d = np.stack([np.cos(th), np.sin(th)], -1)  # (A, 2)
+    n = np.stack([-np.sin(th), np.cos(th)], -1)
+    out = np.zeros((x.shape[0], len(t), 2, 2))
+    out[..., 0, 0] += x_var[:, 0, None]
+    out[..., 1, 1] += x_var[:, 1, None]
+    out += ((v[:, None] * t[None]) ** 2 * x_var[:, 2, None])[..., None, None] * np.einsum("ad,ae->ade", n, n)[:, None]
+    out += (t[None] ** 2 * x_var[:, 3, None])[..., None, None] * np.einsum("ad,ae->ade", d, d)[:, None]
+    return out
+
+
 def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.ndarray,
-                    x_robot: np.ndarray | None = None) -> tuple[KeepOut, Ellipses]:
+                    x_robot: np.ndarray | None = None, x_var: np.ndarray | None = None) -> tuple[KeepOut, Ellipses]:
     """Safety ellipses for the robot (player 0) from sigma trajectories (S, M, N, 4) that
     already start at the current state. With x_robot (4,), ellipses that would forbid
     braking to a stop are shrunk to let it: under large uncertainty the robot then slows
-    down behind the keep-out zone instead of finding no plan."""
+    down behind the keep-out zone instead of finding no plan. With x_var (M, 4), the players'
+    state variances (a vehicle seen by position alone), each ellipse also holds the spread
+    that state uncertainty gives its positions (`state_spread`)."""
     pos = sigma_X[:, 1:, 1:, :2]  # agents, knots 1..N-1
     r = np.asarray(spec.radii)
-    ell = fit_ellipses(pos, wm, wc, r[1:] + r[0])
+    extra = None
+    if x_var is not None:
+        v = np.maximum(np.nan_to_num(np.asarray(x_var, float)[1:], nan=0.0, posinf=0.0), 0.0)
+        v[:, 2] = np.minimum(v[:, 2], SPREAD_HEADING_STD ** 2)
+        v[:, 3] = np.minimum(v[:, 3], SPREAD_SPEED_STD ** 2)
+        extra = state_spread(sigma_X[0, 1:, 0], v, spec.n_knots, spec.dt)
+    ell = fit_ellipses(pos, wm, wc, r[1:] + r[0], extra)
     if x_robot is not None:
         ell = shrink_to_admit(ell, braking_reference(x_robot, spec.n_knots, spec.dt))
     return KeepOut(0, ell.centers, ell.shapes), ell

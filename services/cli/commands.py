@@ -56,7 +56,8 @@ def cmd_bench(a) -> int:
 
         fault = "hang-worker" if a.hang_worker else a.fault
         out = bench_step(a.players, a.workers, a.duration, a.seeds, a.method, a.scenario, **_episode_deadline(a.deadline),
-                         fault=fault, realtime=a.realtime, pipeline=_pipeline(a.pipeline))
+                         fault=fault, realtime=a.realtime, pipeline=_pipeline(a.pipeline), observe=a.observe,
+                         position_noise_m=a.position_noise)
     else:
         raise SystemExit(f"unknown benchmark {a.what!r}")
     from lucidgames.services.tools.machine import describe

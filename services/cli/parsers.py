@@ -296,6 +296,7 @@ def _bench_parser(sub) -> None:
     bt.add_argument("--fault", choices=FAULTS, default="none",
                     help="a fault from a third of each episode on, beside clean episodes")
     bt.add_argument("--hang-worker", action="store_true", help="the same as --fault hang-worker (one worker SIGSTOPped)")
+    _observe_arg(bt)
     _timing_args(bt)
     b.set_defaults(func=cmd_bench)
 

@@ -80,7 +80,8 @@ def _stats(eps, deadline_s: float | None, realtime: bool = False) -> dict:
 def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds: int = 4,
                method: str = "lucidgames", scenario: str = "merging", progress_factory=None,
                deadline_s: float | None = None, fault: str = "none", realtime: bool = False,
-               pipeline: bool | None = None, follow_sensor: bool = True) -> dict:
+               pipeline: bool | None = None, follow_sensor: bool = True, observe: str = "full",
+               position_noise_m: float | None = None) -> dict:
     if fault not in FAULTS:
         raise ValueError(f"bench step: --fault one of {FAULTS}")
     if fault == "hang-worker" and workers < 2:
@@ -94,9 +95,10 @@ def bench_step(players: list[int], workers: int, duration_s: float = 12.0, seeds
                 cfg = EpisodeConfig(scenario=scenario, players=M, method=method, seed=seed, duration_s=duration_s,
                                     workers=workers, namespace=f"lucidbench{uuid.uuid4().hex[:8]}",
                                     listen=(LISTEN,), deadline_s=deadline_s, realtime=realtime, pipeline=pipeline,
-                                    follow_sensor=follow_sensor)
+                                    follow_sensor=follow_sensor, observe=observe, position_noise_m=position_noise_m)
                 eps.append(_episode(cfg, run, progress_factory))
             entry = {"players": M, "workers": workers, "scenario": scenario, "method": method, "fault": run,
+                     "observe": observe, "position_noise_m": position_noise_m,
                      "deadline_s": deadline_s, "realtime": realtime, "pipeline": cfg.solves_ahead,
                      **_stats(eps, deadline_s, realtime)}
             clean = results[-1] if run != "none" else None

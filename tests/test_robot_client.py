@@ -126,7 +126,7 @@ SCENES = {
 }
 PERIODS = (0.05, 0.1, 0.15, 0.2)
 FULL = os.environ.get("LUCIDGAMES_ROBOT_MATRIX") == "1"
-# the highway at 0.2 s idle is the case a steep lane change's held controls used to take off the road
+# the highway at 0.2 s idle: a steep lane change's controls, each held over 0.2 s
 CASES = ([(s, p, load) for s in SCENES for p in PERIODS for load in (False, True)] if FULL else
          [("highway", 0.1, False), ("highway", 0.1, True), ("highway", 0.2, False), ("onramp", 0.05, False),
           ("closure", 0.1, True), ("closure", 0.2, True)])

@@ -116,7 +116,8 @@ class CoordinatorService:
         self._belief_key = keys.belief(namespace, scene)
         # the latest map published on each output key, served to gets (the belief before any step too)
         self._latest: dict[str, dict] = {self._belief_key: belief_snapshot(core, scene, None)}
-        self._encoded: dict[tuple[str, str], bytes] = {}  # (key, format) -> the latest, encoded once
+        # key -> the latest's encodings by format, each made once (a put replaces the whole map)
+        self._encoded: dict[str, dict[str, bytes]] = {self._belief_key: {}}
         self._queries = RateBound(QUERY_RATE_HZ, QUERY_BURST)
         self._sub = session.declare_subscriber(keys.observation(namespace, scene), direct_callback(self._on_obs))
         served = (self._belief_key, keys.control(namespace, scene), keys.prediction(namespace, scene),
@@ -158,7 +159,7 @@ class CoordinatorService:
     def _latest_reply(self, key: str) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
             with self._lock:
-                msg = self._latest.get(key)
+                msg, encoded = self._latest.get(key), self._encoded.get(key)
             try:
                 fmt = query.parameters.get("format") or "msgpack"
                 if fmt not in ENCODINGS:
@@ -169,13 +170,9 @@ class CoordinatorService:
                 elif msg is None:
                     query.reply_err(f"nothing published on {key} yet: the coordinator has had no observation".encode())
                 else:
-                    with self._lock:
-                        body = self._encoded.get((key, fmt)) if self._latest.get(key) is msg else None
+                    body = encoded.get(fmt)
                     if body is None:
-                        body = encode_as(msg, fmt)
-                        with self._lock:
-                            if self._latest.get(key) is msg:
-                                self._encoded[(key, fmt)] = body
+                        body = encoded[fmt] = encode_as(msg, fmt)
                     query.reply(key, body, encoding=zenoh.Encoding(ENCODINGS[fmt]))
             finally:
                 query.drop()
@@ -183,12 +180,11 @@ class CoordinatorService:
 
     def _put(self, key: str, msg: dict, keep: bool = True) -> None:
         """Publish `msg` in the service's format, and keep it for gets unless told not to."""
+        body = encode_as(msg, self.fmt)
         if keep:
             with self._lock:
-                self._latest[key] = msg
-                for fmt in ENCODINGS:
-                    self._encoded.pop((key, fmt), None)
-        self.session.put(key, encode_as(msg, self.fmt), encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
+                self._latest[key], self._encoded[key] = msg, {self.fmt: body}
+        self.session.put(key, body, encoding=zenoh.Encoding(ENCODINGS[self.fmt]))
 
     def _error(self, message: str, step: int | None = None):
         self.errors += 1

@@ -261,8 +261,8 @@ class Dispatcher:
                 continue
             with self._book:  # the trust count is shared by the batches of every thread
                 trusted = self._good_answers.get(worker, 0) >= TRUST_AFTER
-                certify = r.solved and (not trusted or urgent or moves_far(b.jobs[r.id], r)
-                                        or self._sample.random() < CERTIFY_SHARE)
+            certify = r.solved and (not trusted or urgent or moves_far(b.jobs[r.id], r)
+                                    or self._sample.random() < CERTIFY_SHARE)
             why = self.check(b.jobs[r.id], r, certify)
             with self._book:
                 self._good_answers[worker] = 0 if why is not None else self._good_answers.get(worker, 0) + certify

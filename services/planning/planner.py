@@ -149,7 +149,7 @@ def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.
     r = np.asarray(spec.radii)
     extra = None
     if x_var is not None:
-        v = np.maximum(np.nan_to_num(np.asarray(x_var, float)[1:], nan=0.0, posinf=0.0), 0.0)
+        v = np.array(x_var, float)[1:]
         v[:, 2] = np.minimum(v[:, 2], SPREAD_HEADING_STD ** 2)
         v[:, 3] = np.minimum(v[:, 3], SPREAD_SPEED_STD ** 2)
         extra = state_spread(sigma_X[0, 1:, 0], v, spec.n_knots, spec.dt)

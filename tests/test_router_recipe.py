@@ -49,7 +49,6 @@ def test_a_coordinator_and_a_simulator_apart_through_a_plain_router(router_and_w
                                              "--players", "2", "--method", "lucidgames", "--seed", "3"],
                                       stdout=f, stderr=subprocess.STDOUT))
     assert wait_for_line(log, "coordinator for scene"), log.read_text()[-2000:]
-    time.sleep(1.0)  # its subscriber's route through the router settles; an observation before it is lost
     out = subprocess.run(CLI + ["simulate", "--connect", ep, "--namespace", ns, "--scenario", "merging", "--players", "2",
                                 "--seed", "3", "--duration", "1.5", "--control-timeout", "60"],
                          capture_output=True, text=True, timeout=180)
@@ -74,7 +73,6 @@ def test_the_services_apart_as_the_readme_gives_them(tmp_path):
                                                  "--namespace", ns, "--listen", ep],
                                           stdout=f, stderr=subprocess.STDOUT))
         assert wait_for_line(log, "coordinator for scene"), log.read_text()[-2000:]
-        time.sleep(1.0)
         out = subprocess.run(CLI + ["simulate", "--scenario", "merging", "--players", "2", "--seed", "1",
                                     "--duration", "1.5", "--namespace", ns, "--connect", ep],
                              capture_output=True, text=True, timeout=180)

@@ -546,3 +546,35 @@ def test_forged_errors_about_every_step_cost_the_world_no_control():
         sim = run_lockstep(s, ns, "demo", core, World(sc, 0), 5, lambda out: None)
         sub.undeclare()
     assert forged[:5] == [0, 1, 2, 3, 4] and sim.missed_controls == 0
+
+
+def test_a_control_whose_put_was_lost_is_taken_from_the_latest_and_only_for_its_step():
+    """A session that never puts the control but serves the latest one to gets, as the
+    coordinator does: a lock-step world asks for it after a second of silence and takes it
+    for its own step only (the latest answers step 0 throughout)."""
+    from lucidgames.protocol.messages import Control, encode_control
+    from lucidgames.services.sim.simulator import POLL_S, SimulatorService, World
+
+    ns, ep = unique_namespace(), free_endpoint()
+    sc = make_scenario("merging", 2, 0)
+    latest = encode_control(Control("demo", 0, np.array([0.5, 0.0]), np.zeros((3, 4))))
+
+    def serve(query):
+        query.reply(keys.control(ns, "demo"), latest)
+        query.drop()
+
+    with host_session(ep) as s, _plain_client(ep) as other:
+        q = other.declare_queryable(keys.control(ns, "demo"), serve)
+        sub = other.declare_subscriber(keys.observation(ns, "demo"), lambda smp: None)
+        sim = SimulatorService(s, ns, "demo", World(sc, 0), control_timeout_s=3 * POLL_S)
+        try:
+            t0 = time.monotonic()
+            sim.run(1)
+            first = time.monotonic() - t0
+            sim.run(2)  # the world's step 1 now: the latest is still step 0's
+        finally:
+            sim.close()
+            q.undeclare()
+            sub.undeclare()
+    assert sim.missed_controls == 1 and len(sim.truth) == 4
+    assert POLL_S <= first < 3 * POLL_S

@@ -154,6 +154,11 @@ class World:
 
 WAIT_WARNING_S = 5.0  # [s] of waiting for a control between two warnings
 REFUSAL_GRACE_S = 0.5  # [s] a control still taken after an error about its step
+# A put reaches only the subscribers its session knows of, so one sent while routes settle
+# through a router is lost: the first observation waits for the route, and a lock-step wait
+# asks for the latest control after each POLL_S of silence.
+ROUTE_WAIT_S = 5.0  # [s] at most
+POLL_S = 1.0  # [s]
 
 
 class SimulatorService:
@@ -166,6 +171,7 @@ class SimulatorService:
         whether a coordinator holds the scene (`where`: the endpoints connected to)."""
         self.session, self.ns, self.scene, self.world = session, namespace, scene, world
         self.timeout = control_timeout_s
+        self._pub = session.declare_publisher(keys.observation(namespace, scene))
         self._warn, self._where = warn, where
         self._controls: queue.Queue = queue.Queue()
         self._sub = session.declare_subscriber(keys.control(namespace, scene),
@@ -191,10 +197,16 @@ class SimulatorService:
         given) or `REFUSAL_GRACE_S` after the coordinator refused it."""
         deadline = time.monotonic() + self.timeout if until is None else until
         warn_at = time.monotonic() + WAIT_WARNING_S
+        poll_at = time.monotonic() + POLL_S if until is None else float("inf")
         while time.monotonic() < deadline:
             if self._warn is not None and time.monotonic() >= warn_at:
                 warn_at += WAIT_WARNING_S
                 self._warn(self._waiting(step, deadline))
+            if time.monotonic() >= poll_at:
+                poll_at = time.monotonic() + POLL_S
+                c = self._latest_control(step)
+                if c is not None:
+                    return c
             if self._refused_step(step):
                 # anyone may put an error: it shortens the wait, but a control that comes soon
                 # after is still taken
@@ -206,6 +218,22 @@ class SimulatorService:
             if c.scene == self.scene and c.step == step:
                 return c
         return None
+
+    def _latest_control(self, step: int):
+        """The coordinator's latest control if it is the one for `step`, else None."""
+        for r in self.session.get(keys.control(self.ns, self.scene), timeout=0.5):
+            try:
+                c = decode_control(r.ok.payload.to_bytes()) if r.ok is not None else None
+            except DecodeError:
+                continue
+            if c is not None and c.scene == self.scene and c.step == step:
+                return c
+        return None
+
+    def _await_route(self) -> None:
+        end = time.monotonic() + min(self.timeout, ROUTE_WAIT_S)
+        while not self._pub.matching_status.matching and time.monotonic() < end:
+            time.sleep(0.01)
 
     def _waiting(self, step: int, deadline: float) -> str:
         token = keys.coordinator_token(self.ns, self.scene)
@@ -220,6 +248,7 @@ class SimulatorService:
         control not in by the next one is missed: the robot then reads on the newest control's
         plan while it is fresh, and brakes in its lane after that (`late_control`)."""
         last, last_t = None, None
+        self._await_route()
         t0 = time.monotonic()
         for k in range(steps + 1):
             if period_s is not None:
@@ -230,8 +259,7 @@ class SimulatorService:
                                "clearance": w.clearance(), "agent_clearance": w.agent_clearance()})
             if w.step_index == steps:
                 break
-            self.session.put(keys.observation(self.ns, self.scene),
-                             encode_observation(replace(obs, scene=self.scene)))
+            self._pub.put(encode_observation(replace(obs, scene=self.scene)))
             c = self._wait_control(obs.step, None if period_s is None else t0 + (k + 1) * period_s)
             if c is None:
                 self.missed_controls += 1
@@ -248,3 +276,4 @@ class SimulatorService:
     def close(self):
         self._sub.undeclare()
         self._sub_err.undeclare()
+        self._pub.undeclare()

@@ -46,9 +46,26 @@ def worker_tokens(ns: str) -> str:
     return f"{namespace(ns)}/workers/*/*"
 
 
-def worker_solve(ns: str, wid: str) -> str:
-    """The worker's solve queryable."""
-    return f"{worker_key(ns, wid)}/solve"
+def worker_solve(ns: str, wid: str, requester: str = DEFAULT_SCENE) -> str:
+    """Where `requester` (a coordinator's scene) sends the worker its games: the worker shares
+    its time between requesters, and a secured router lets a scene's coordinator certificate ask
+    only under its own scene."""
+    return f"{worker_key(ns, wid)}/solve/{_check('requester', requester)}"
+
+
+def worker_solve_any(ns: str, wid: str) -> str:
+    """The worker's solve queryable: every requester's key."""
+    return f"{worker_key(ns, wid)}/solve/**"
+
+
+def solve_requester(ns: str, wid: str, key: str) -> str | None:
+    """The requester of a solve key of worker `wid`, or None for any other key."""
+    prefix = f"{worker_key(ns, wid)}/solve/"
+    rest = key[len(prefix):] if key.startswith(prefix) else ""
+    try:
+        return _check("requester", rest)
+    except ValueError:
+        return None
 
 
 def worker_of_token(ns: str, key: str) -> tuple[str, str] | None:
@@ -112,6 +129,7 @@ def scene_wildcards(ns: str, scene: str | None = None) -> dict[str, list[str]]:
     sc = "*" if scene is None else _check("scene", scene)
     return {
         "workers": [f"{n}/workers/**"],
+        "solve": [f"{n}/workers/*/solve/{'**' if scene is None else sc}"],
         "observation": [f"{n}/{sc}/observation"],
         "outputs": [f"{n}/{sc}/control", f"{n}/{sc}/error", f"{n}/{sc}/report", f"{n}/{sc}/prediction"],
         "belief": [f"{n}/{sc}/belief"],

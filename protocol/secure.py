@@ -124,7 +124,8 @@ def _role_rules(ns: str, scene: str | None = None, workers: list[str] | None = N
         "worker": [_rule("worker-in", ["declare_queryable", "reply", "liveliness_token"], "ingress", own),
                    _rule("worker-out", ["query"], "egress", own)],
         "coordinator": [
-            _rule("coord-workers-in", ["query"] + live_follow, "ingress", W),
+            _rule("coord-workers-in", live_follow, "ingress", W),
+            _rule("coord-solve-in", ["query"], "ingress", k["solve"]),
             _rule("coord-workers-out", ["reply", "liveliness_token"], "egress", W),
             _rule("coord-obs-in", ["declare_subscriber"], "ingress", obs),
             _rule("coord-obs-out", ["put"], "egress", obs),

@@ -93,3 +93,22 @@ def test_a_coordinator_certificate_puts_controls_only_on_its_own_scene(identifie
         for s in subs:
             s.undeclare()
     assert got == {"demo": [b"demo on demo"], "other": [b"other on other"], "third": [b"shared on third"]}
+
+
+def test_a_coordinator_certificate_sends_games_only_under_its_own_scene(identified):
+    """A worker shares its time by the scene in the solve key; the router lets demo's
+    coordinator ask only under demo, and the shared certificate under neither per-scene scene."""
+    from lucidgames.protocol.messages import SolveRequest, encode_solve_request
+
+    certs, ns, ep = identified
+    payload = encode_solve_request(SolveRequest("b", tuple(_jobs(1, players=2))))
+    with WorkerPool(1, ns, connect=[ep], secure=certs, identity="worker-1"), \
+            _open(certs, "coordinator-demo", ns, ep) as demo, _open(certs, "coordinator", ns, ep) as shared, \
+            Dispatcher(demo, ns) as d:
+        assert d.wait_for_workers(1, 30.0)
+        (wid,) = d.live_workers()
+        answered = {(who, sc): any(r.ok is not None for r in session.get(keys.worker_solve(ns, wid, sc),
+                                                                         payload=payload, timeout=5.0))
+                    for who, session in (("demo", demo), ("shared", shared)) for sc in ("demo", "other", "third")}
+    assert answered == {("demo", "demo"): True, ("demo", "other"): False, ("demo", "third"): False,
+                        ("shared", "demo"): False, ("shared", "other"): False, ("shared", "third"): True}

@@ -162,7 +162,14 @@ def test_observation_round_trip_and_validation():
 
 
 def test_keys_are_namespaced_and_refuse_wildcards():
-    assert keys.worker_solve("lucid", "w1") == "lucid/workers/w1/solve"
+    assert keys.worker_solve("lucid", "w1") == "lucid/workers/w1/solve/demo"
+    assert keys.worker_solve("lucid", "w1", "ramp/2") == "lucid/workers/w1/solve/ramp/2"
+    assert keys.solve_requester("lucid", "w1", "lucid/workers/w1/solve/ramp/2") == "ramp/2"
+    for other in ("lucid/workers/w1/solve", "lucid/workers/w1/solve/", "lucid/workers/w2/solve/demo",
+                  "lucid/workers/w1/solve/*"):
+        assert keys.solve_requester("lucid", "w1", other) is None
+    with pytest.raises(ValueError, match="requester"):
+        keys.worker_solve("lucid", "w1", "**")
     assert keys.belief("lucid", "demo") == "lucid/demo/belief"
     zid = "9e1f11f5ec6bf2cfe119b0becb768e74"
     assert keys.worker_token("lucid", "w1", zid) == f"lucid/workers/w1/{zid}"

@@ -50,6 +50,7 @@ class _Entry:
     started: float  # time.perf_counter() [s] when it was added
     done: Callable[[GameSolution], None]
     error: Callable[[Exception], None] | None
+    work: int  # players x knots: what an iteration of it costs, roughly
 
     @property
     def stop_at(self) -> float:
@@ -76,7 +77,9 @@ class Lockstep:
 
     With `limit`, at most that many games iterate at once and the others wait their turn in the
     order they came; a game with a budget (a time limit below the default: a deadline's) waits
-    until fewer than `budgeted_limit` iterate. Each round shares the time between the games in
+    until fewer than `budgeted_limit` iterate, and with `work_limit` games join only while the
+    players x knots of those iterating stay within it (one game always may), so that a round of
+    large games stays as short as one of small ones. Each round shares the time between the games in
     it: without a deadline that costs nothing and saves the vectorised share, but with one for
     all of them it brings every game to its end late, where turns bring most of them in early.
 
@@ -85,10 +88,10 @@ class Lockstep:
     from when it was added too. When a round raises (a solver bug), each game of that group
     goes to its `error` callback, or the exception propagates if it has none."""
 
-    def __init__(self, limit: int | None = None, budgeted_limit: int | None = None):
-        if any(n is not None and n < 1 for n in (limit, budgeted_limit)):
-            raise ValueError(f"Lockstep: limits must be at least 1, got {limit} and {budgeted_limit}")
-        self.limit, self.budgeted_limit = limit, budgeted_limit
+    def __init__(self, limit: int | None = None, budgeted_limit: int | None = None, work_limit: int | None = None):
+        if any(n is not None and n < 1 for n in (limit, budgeted_limit, work_limit)):
+            raise ValueError(f"Lockstep: limits must be at least 1, got {limit}, {budgeted_limit} and {work_limit}")
+        self.limit, self.budgeted_limit, self.work_limit = limit, budgeted_limit, work_limit
         self._groups: dict = {}  # (stack key, options) -> games iterating
         self._waiting: deque = deque()  # (key, game) waiting for a turn
 
@@ -99,7 +102,8 @@ class Lockstep:
             done: Callable[[GameSolution], None], error: Callable[[Exception], None] | None = None) -> None:
         """A game to iterate from the next round it has a turn in; ValueError for a warm start
         that does not fit."""
-        entry = _Entry(SQP(problem, options, warm_start, warm_duals), time.perf_counter(), done, error)
+        entry = _Entry(SQP(problem, options, warm_start, warm_duals), time.perf_counter(), done, error,
+                       problem.spec.n_players * problem.spec.n_knots)
         # each game keeps its own time limit: games that differ only in theirs (a deadline's
         # budgets, computed game by game) iterate together
         key = _GroupKey((potential.stack_key(problem), _any_time(options)))
@@ -107,14 +111,19 @@ class Lockstep:
 
     def round(self) -> None:
         iterating, joining = sum(map(len, self._groups.values())), {}
+        work = sum(e.work for g in self._groups.values() for e in g)
         while self._waiting:
-            budgeted = self._waiting[0][1].sqp.options.time_limit_s < _ANY_TIME
+            first = self._waiting[0][1]
+            budgeted = first.sqp.options.time_limit_s < _ANY_TIME
             cap = self.budgeted_limit if budgeted and self.budgeted_limit is not None else self.limit
             if cap is not None and iterating >= cap:
+                break
+            if self.work_limit is not None and iterating and work + first.work > self.work_limit:
                 break
             key, entry = self._waiting.popleft()
             joining.setdefault(key, []).append(entry)
             iterating += 1
+            work += entry.work
         for key in list(set(self._groups) | set(joining)):
             games, new = self._groups.pop(key, []), joining.get(key, [])
             group = games + new

@@ -1,4 +1,4 @@
-"""A stateless GNEP worker: a Zenoh queryable at `<ns>/workers/<id>/solve`, announced by the
+"""A stateless GNEP worker: a Zenoh queryable at `<ns>/workers/<id>/solve/**`, announced by the
 liveliness token `<ns>/workers/<id>/<zid>` (zid: its session's Zenoh id, which every reply
 carries) once the queryable exists.
 
@@ -8,16 +8,15 @@ shape, which change no result (see `workers.qp.QP`). A request that does not dec
 reply naming the problem, and the worker goes on serving. A request may carry several games:
 they are iterated together with the other requests' (`workers.lockstep.Lockstep`), the games of a
 request that end in one round are answered in one reply at its end, and the query ends after
-the last. At most `MAX_SOLVING` games are in
-progress and `MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood
-costs its sender a round trip and the dispatcher sends the game elsewhere, instead of a queue
-without end.
+the last. The worker's time is shared between its requesters, the scenes named in the solve
+keys (`workers.shares`). Per requester at most `MAX_SOLVING` games are in progress and
+`MAX_QUEUED` requests wait; one more is answered "busy" at once, so that a flood costs its
+sender a round trip and the dispatcher sends the game elsewhere, instead of a queue without end.
 """
 
 from __future__ import annotations
 
 import os
-import queue
 import signal
 import socket
 import sys
@@ -30,56 +29,22 @@ import zenoh
 
 from lucidgames.protocol import keys
 from lucidgames.protocol.codec import DecodeError
-from lucidgames.protocol.messages import (BUSY_PREFIX, REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request,
-                                          encode_solve_reply, oversized_request)
+from lucidgames.protocol.messages import (REFUSAL_PREFIX, GameResult, SolveReply, decode_solve_request,
+                                          encode_solve_reply)
 from lucidgames.protocol.session import direct_callback
 
+from .shares import Inbox, Shares
 from .solver import Lockstep, solve_game
 
 
-MAX_QUEUED = 8  # requests waiting; one coordinator has at most DispatchOptions.max_in_flight out
-MAX_SOLVING = 16  # games taken in; further requests wait in the inbox
+MAX_QUEUED = 8  # requests waiting, per requester; one coordinator has at most DispatchOptions.max_in_flight out
+MAX_SOLVING = 16  # games taken in, per requester; its further requests wait in the inbox
 # of them iterated at once (DispatchOptions.max_in_flight_unhurried); a deadline's games take
 # turns one at a time (workers.lockstep.Lockstep says why)
 ITERATED = 8
-
-
-class _Inbox:
-    """The queries waiting to be served, at most `limit`; the others are answered busy on the
-    network thread that brought them (a reply and a drop: no solve, no decode)."""
-
-    def __init__(self, limit: int = MAX_QUEUED):
-        self.limit = limit
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._lock = threading.Lock()
-        self._waiting = 0
-
-    def put(self, query) -> None:
-        too_big = oversized_request(len(query.payload) if query.payload is not None else 0)
-        if too_big:  # refused before a copy of it is made, or it waits in the queue
-            self._refuse(query, REFUSAL_PREFIX + too_big)
-            return
-        with self._lock:
-            full = self._waiting >= self.limit
-            self._waiting += not full
-        if not full:
-            self._queue.put(query)
-            return
-        self._refuse(query, f"{BUSY_PREFIX}{self.limit} requests queued")
-
-    @staticmethod
-    def _refuse(query, why: str) -> None:
-        try:
-            query.reply_err(why.encode())
-        finally:
-            query.drop()
-
-    def get(self, timeout: float):
-        """The next query, waiting up to timeout [s] (0: not at all); queue.Empty if none."""
-        query = self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
-        with self._lock:
-            self._waiting -= 1
-        return query
+# players x knots iterated at once: eight games of four players and 21 knots, and one game
+# of the largest a request may ask for, so that no round is much longer than an honest one
+ITERATED_WORK = ITERATED * 4 * 21
 
 
 def new_worker_id() -> str:
@@ -166,7 +131,7 @@ class _Request:
                 self.query.drop()
 
 
-def _take(query, key: str, worker: str, pool: Lockstep, urgent: Lockstep, answered: set) -> None:
+def _take(query, worker: str, pool: Lockstep, urgent: Lockstep, answered: set) -> None:
     """A query's games into the pool (an urgent request's into `urgent`), or its refusal sent;
     the requests with answers to send go into `answered`."""
     try:
@@ -181,39 +146,38 @@ def _take(query, key: str, worker: str, pool: Lockstep, urgent: Lockstep, answer
         finally:
             query.drop()
         return
-    _add(req, urgent if req.urgent else pool, _Request(query, key, req.batch, worker, len(req.games), answered).answer)
+    _add(req, urgent if req.urgent else pool,
+         _Request(query, str(query.key_expr), req.batch, worker, len(req.games), answered).answer)
 
 
 def serve(config: zenoh.Config, namespace: str, worker: str | None = None,
           stop: threading.Event | None = None, ready: threading.Event | None = None) -> None:
-    """Serve solve requests until `stop` is set or the process is signalled. The games of the
-    requests taken (at most `MAX_SOLVING`) are iterated together, `ITERATED` at a time, and one
-    at a time those with a deadline's budget (`workers.lockstep.Lockstep`); a request that arrives
-    meanwhile joins them at the next round. Urgent requests' games have rounds of their own,
-    before any other game's next round."""
+    """Serve solve requests until `stop` is set or the process is signalled. The games each
+    requester has taken in (at most `MAX_SOLVING`) are iterated together, `ITERATED` at a time
+    (`ITERATED_WORK` players x knots), and one at a time those with a deadline's budget
+    (`workers.lockstep.Lockstep`); a request that arrives meanwhile joins them at the next round.
+    Each round goes to the requester that has had the least of the worker's time; its urgent
+    games have rounds of their own, before its other games' next round."""
     worker = keys.worker_id(worker or new_worker_id())
     stop = stop or threading.Event()
     with zenoh.open(config) as session:
-        key = keys.worker_solve(namespace, worker)
-        inbox = _Inbox()
+        key = keys.worker_solve_any(namespace, worker)
+        inbox = Inbox(namespace, worker, MAX_QUEUED)
         # a tiny callback: it queues the query, or refuses it without decoding
         queryable = session.declare_queryable(key, direct_callback(inbox.put))
         token = session.liveliness().declare_token(keys.worker_token(namespace, worker, str(session.zid())))
         if ready is not None:
             ready.set()
-        pool, urgent, answered = Lockstep(ITERATED, budgeted_limit=1), Lockstep(ITERATED, budgeted_limit=1), set()
+        shares, answered = Shares(lambda: Lockstep(ITERATED, budgeted_limit=1, work_limit=ITERATED_WORK)), set()
         try:
             while not stop.is_set():
-                while len(pool) + len(urgent) < MAX_SOLVING:
-                    try:
-                        query = inbox.get(timeout=0.0 if pool or urgent or answered else 0.2)
-                    except queue.Empty:
-                        break
-                    _take(query, key, worker, pool, urgent, answered)
-                if urgent:
-                    urgent.round()
-                elif pool:
-                    pool.round()
+                if not shares and not answered:
+                    inbox.wait(0.2)
+                for who in inbox.requesters_waiting():
+                    share = shares.of(who)
+                    while len(share) < MAX_SOLVING and (query := inbox.take(who)) is not None:
+                        _take(query, worker, share.pool, share.urgent, answered)
+                shares.round()
                 while answered:
                     answered.pop().flush()
         finally:

@@ -213,7 +213,7 @@ def cmd_coordinator(a) -> int:
 
         role = pick_identity(a.secure, "coordinator", scene=a.scene)  # the scene's own certificate, if made
     with open_for(a, host=True, role=role) as session, \
-            Dispatcher(session, a.namespace) as disp:
+            Dispatcher(session, a.namespace, requester=a.scene) as disp:
         if scene is not None:
             # vehicles known by id, the game around the robot, objectives and prior as observed
             core = TrackedCoordinator(scene, a.method, disp.solve, **_deadline_options(a.deadline),

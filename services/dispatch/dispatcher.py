@@ -48,10 +48,15 @@ EXPECTED_QUANTILE = 90  # [%] of those: a game is expected to take at most this 
 
 
 class Dispatcher:
-    """Owns a liveliness subscriber on `session`; call `close()` (or use `with`)."""
+    """Owns a liveliness subscriber on `session`; call `close()` (or use `with`). `requester`:
+    the scene whose games it sends, the name a worker shares its time by (a secured router lets
+    a scene's coordinator certificate send only its own scene's)."""
 
-    def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions()):
+    def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions(),
+                 requester: str = keys.DEFAULT_SCENE):
         self.session, self.ns, self.options = session, keys.namespace(namespace), options
+        keys.worker_solve(self.ns, "w", requester)  # a requester that makes no key is refused here
+        self.requester = requester
         # Zenoh's callbacks and every thread that calls `solve` share this: _lock guards _claims,
         # _book all the batches keep of the workers (docs/design.md, threads).
         self._lock = threading.Lock()
@@ -205,7 +210,7 @@ class Dispatcher:
                                   lambda tk=send.token: events.put(("done", tk, None)))
         # every game's reply comes on the worker's one key: Zenoh's default consolidation
         # would keep only the last of them
-        self.session.get(keys.worker_solve(self.ns, send.worker), handler, payload=payload,
+        self.session.get(keys.worker_solve(self.ns, send.worker, self.requester), handler, payload=payload,
                          timeout=self.options.query_timeout_s, encoding=zenoh.Encoding("application/msgpack"),
                          consolidation=zenoh.ConsolidationMode.NONE)
 

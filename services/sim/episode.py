@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from lucidgames.protocol import keys
 from lucidgames.protocol.session import make_config, open_checked
 from lucidgames.protocol.game import PARAM_NAMES
 
@@ -109,10 +110,10 @@ def prediction_errors(outputs: list[StepOutput], truth: list[dict], n_knots: int
 
 class Infrastructure:
     """A hosting Zenoh session, a dispatcher and (optionally) local workers, to run one or
-    many episodes on. Close it (or use `with`)."""
+    many episodes on. Close it (or use `with`). `scene`: whose games the workers are sent."""
 
     def __init__(self, workers: int, namespace: str, listen=(), connect=(), config_file=None,
-                 wait_s: float = 60.0, secure: str | None = None):
+                 wait_s: float = 60.0, secure: str | None = None, scene: str = keys.DEFAULT_SCENE):
         self.namespace = namespace
 
         def session(role: str):
@@ -129,7 +130,7 @@ class Infrastructure:
             if workers > 0:
                 self.pool = WorkerPool(workers, namespace, connect=_worker_endpoint(tuple(listen), tuple(connect)),
                                        config=config_file, secure=secure)
-            self.dispatcher = Dispatcher(self.session, namespace, DispatchOptions())
+            self.dispatcher = Dispatcher(self.session, namespace, DispatchOptions(), requester=scene)
             self.workers, self.wait_s = workers, wait_s
         except BaseException:
             self.close()
@@ -161,7 +162,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
     own. `on_step(StepOutput)` hears of each step as it is taken."""
     if infra is None:
         with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file,
-                            cfg.worker_wait_s, cfg.secure) as own:
+                            cfg.worker_wait_s, cfg.secure, cfg.scene) as own:
             return run_episode(cfg, progress_factory, own, on_step)
     sc, core_options = episode_scenario(cfg.scenario, cfg.players, cfg.seed, cfg.scene_file)
     if cfg.estimator:

@@ -49,7 +49,7 @@ class FakeWorker:
         self.fault, self.asked, self._held = fault, 0, []
         self.session = zenoh.open(make_config(connect=connect))
         wid = target if fault == "rogue" else f"fake-{os.getpid()}"
-        self.key = keys.worker_solve(ns, wid)
+        self.key = keys.worker_solve_any(ns, wid)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._qbl = self.session.declare_queryable(self.key, self._inbox.put)
@@ -70,7 +70,7 @@ class FakeWorker:
                 continue
             try:
                 results = impostor_results(q.payload.to_bytes(), nan=self.fault == "nan")
-                q.reply(self.key, encode_solve_reply(SolveReply("fake", "fake", results)))
+                q.reply(q.key_expr, encode_solve_reply(SolveReply("fake", "fake", results)))
             finally:
                 q.drop()
 

@@ -112,3 +112,15 @@ def test_a_coordinator_certificate_sends_games_only_under_its_own_scene(identifi
                     for who, session in (("demo", demo), ("shared", shared)) for sc in ("demo", "other", "third")}
     assert answered == {("demo", "demo"): True, ("demo", "other"): False, ("demo", "third"): False,
                         ("shared", "demo"): False, ("shared", "other"): False, ("shared", "third"): True}
+
+
+def test_run_secure_on_a_directory_of_identities_takes_the_scenes_and_a_workers_own(identified):
+    """`run --secure` where the certificates are per worker and per scene: its coordinator is
+    demo's, its local workers are worker-1's (the shared certificates would be denied both)."""
+    from lucidgames.services.sim.episode import EpisodeConfig, run_episode
+
+    certs, ns, ep = identified
+    ep_ = run_episode(EpisodeConfig(scenario="merging", players=2, method="lucidgames", seed=1, duration_s=1.0,
+                                    workers=1, namespace=ns, connect=(ep,), secure=certs, worker_wait_s=30.0))
+    s = ep_.summary
+    assert s["steps"] == 7 and s["failed"] == 0 and s["missed_controls"] == 0 and s["games"] > 0

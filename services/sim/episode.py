@@ -13,6 +13,7 @@ import numpy as np
 import zenoh
 
 from lucidgames.protocol import keys
+from lucidgames.protocol.secure import pick_identity, read_identities
 from lucidgames.protocol.session import make_config, open_checked
 from lucidgames.protocol.game import PARAM_NAMES
 
@@ -121,7 +122,13 @@ class Infrastructure:
                                             secure=None if secure is None else (secure, role, namespace)),
                                 namespace, list(connect), secure is not None)
 
-        self.session = session("coordinator")
+        # secured, the scene's own coordinator certificate where one was made, and the first
+        # per-worker certificate for the local workers where those were
+        coordinator, worker = "coordinator", None
+        if secure is not None:
+            coordinator = pick_identity(secure, "coordinator", scene=scene)
+            worker = (read_identities(secure)["workers"] or [None])[0]
+        self.session = session(coordinator)
         # secured, the world is a sensor on a certificate of its own; else it shares the session
         self.world_session = session("sensor") if secure else self.session
         self.pool = None
@@ -129,7 +136,7 @@ class Infrastructure:
         try:
             if workers > 0:
                 self.pool = WorkerPool(workers, namespace, connect=_worker_endpoint(tuple(listen), tuple(connect)),
-                                       config=config_file, secure=secure)
+                                       config=config_file, secure=secure, identity=worker)
             self.dispatcher = Dispatcher(self.session, namespace, DispatchOptions(), requester=scene)
             self.workers, self.wait_s = workers, wait_s
         except BaseException:

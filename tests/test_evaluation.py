@@ -67,13 +67,11 @@ def test_time_to_oracle_is_when_the_ratio_comes_within_the_factor_and_stays():
     assert never["time_to_oracle_s"] is None and never["ratio_at"]["1"] == 3.0
 
 
-@pytest.mark.xfail(strict=True, reason="known: the robust plan around far-spread sigma points (alpha 1) "
-                                       "closes in on driver 2 (docs/results/findings.md)")
 def test_the_robust_planner_passes_the_studys_overtaking_seed_31_without_contact():
-    """The one robust collision of the paper-world study with the sigma points 2.45 standard
-    deviations out (alpha 1: five steps in contact, 1.65 m of overlap): the ellipses around
-    far-spread predictions made the plan infeasible from 2.7 s and it went on without them.
-    With alpha 0.3 or 0.1 the robot keeps clear all the way."""
+    """The one robust collision of the paper-world study (five steps in contact, 1.65 m of
+    overlap): the robot, heading down into the right lane beside driver 2, had its ellipses
+    shrunk to admit braking straight ahead along that heading, into driver 2's lane. The
+    ellipses now leave braking in the lane open, and the robot slows in behind driver 2."""
     from lucidgames.services.sim.episode import EpisodeConfig, run_episode
 
     ep = run_episode(EpisodeConfig(scenario="overtaking", players=3, method="robust", seed=31, duration_s=12.0,

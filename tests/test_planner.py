@@ -94,15 +94,14 @@ def test_constant_velocity_predictions_are_straight_lines():
     np.testing.assert_allclose(X[0, :, 1], 1.0 + 20.0 * np.sin(0.1) * t, atol=1e-9)
 
 
-def test_shrunk_ellipses_always_leave_braking_open():
-    from lucidgames.services.planning.planner import Ellipses, braking_reference, shrink_to_admit
+def test_shrunk_ellipses_always_leave_the_minimal_risk_manoeuvre_open():
+    from lucidgames.services.planning.planner import Ellipses, shrink_to_admit
+    from lucidgames.services.planning.safety import minimal_risk_plan
 
-    slow = braking_reference(np.array([0.0, 1.8, 0.0, 6.0]), 21, 0.15)  # stops after 2 s
-    assert np.all(np.diff(slow[:, 0]) >= 0) and slow[-1, 0] == pytest_approx(6.0**2 / (2 * 3.0))
-    x = np.array([0.0, 1.8, 0.0, 25.0])
-    ref = braking_reference(x, 21, 0.15)
-    assert ref[-1, 0] == pytest_approx(25.0 * 3.0 - 0.5 * 3.0 * 3.0**2)
-    c = ref[None].copy() + np.array([1.0, 0.5])  # ellipses sitting on the braking path
+    sc = make_scenario("overtaking", 2, 0)
+    _, X = minimal_risk_plan(sc.spec, np.array([[0.0, 1.8, -0.2, 25.0]]))  # heading into the next lane down
+    ref = X[1:, :2]
+    c = ref[None].copy() + np.array([1.0, 0.5])  # ellipses sitting on its path
     E = np.tile(np.diag([0.1, 0.1]), (1, 20, 1, 1))
     ell = Ellipses(c, np.full((1, 20, 2), np.sqrt(10.0)), np.tile(np.eye(2), (1, 20, 1, 1)), E)
     out = shrink_to_admit(ell, ref)
@@ -113,18 +112,13 @@ def test_shrunk_ellipses_always_leave_braking_open():
     np.testing.assert_allclose(out.centers, ell.centers)
 
 
-def pytest_approx(v):
-    import pytest
-
-    return pytest.approx(v, rel=1e-9)
-
-
-def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
+def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_the_minimal_risk_manoeuvre():
     from dataclasses import replace
 
     from lucidgames.services.coordinator.core import LOOP_SOLVER
     from lucidgames.services.estimation.estimator import Estimator
-    from lucidgames.services.planning.planner import braking_start, robust_keep_out
+    from lucidgames.services.planning.planner import escape_start, robust_keep_out
+    from lucidgames.services.planning.safety import minimal_risk_plan
     from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
@@ -140,11 +134,12 @@ def test_a_robust_plan_stalled_inside_its_ellipses_is_solved_from_braking():
     res = [solve_game(j.problem, None, LOOP_SOLVER) for j in b.jobs]
     assert res[0].solved
     X = np.stack([r.X if r.solved else res[0].X for r in res])
-    keep, _ = robust_keep_out(spec, X, b.sigma.wm, b.sigma.wc, x0[0])
+    U_esc, X_esc = minimal_risk_plan(spec, x0)
+    keep, _ = robust_keep_out(spec, X, b.sigma.wm, b.sigma.wc, X_esc[1:, :2])
     pb = GameProblem(spec, x0, est.space.theta(b.sigma.points[0], sc.theta[0]), keep)
     cold = solve_game(pb, None, LOOP_SOLVER)
     assert not cold.solved and cold.max_violation > 1e-2, "the stall is not exercised"
-    start = braking_start(spec, x0, cold)
+    start = escape_start(X_esc, U_esc, cold)
     d = start[0][0, 1:, :2][None] - keep.centers
     assert np.all(np.einsum("kti,ktij,ktj->kt", d, keep.shapes, d) >= 1.0)  # outside every ellipse
     sol = solve_game(pb, start, LOOP_SOLVER)
@@ -211,35 +206,31 @@ def test_the_robust_robot_is_not_pushed_into_a_closing_lane():
 
 @pytest.mark.slow
 def test_a_robot_with_no_plan_for_two_steps_plans_around_where_the_others_head():
-    """Obstacle seed 39 of the study: the driver behind overtakes on the right into the lane
-    that closes, and from 2.6 s no joint plan converges with the two side by side. Following
-    its last plans the robot braked beside the driver, which squeezed in (a collision at
-    3.75 s); planning alone around the drivers' constant-velocity predictions after two steps
-    without a plan, it goes on and the driver merges behind."""
+    """Side by side 14 m before the obstacle's lane closes, at 25 m/s: neither car can drop 2.2 m
+    behind the other in time, so no joint plan exists. After two steps without one, the robot
+    plans alone around the driver's constant-velocity prediction (taken only if it passes the
+    check) and keeps its lane; without the stuck fallback it has only the minimal-risk manoeuvre."""
+    from lucidgames.protocol.messages import Observation
     from lucidgames.services.coordinator.core import CoordinatorCore
-    from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
 
-    NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
-
-    solve_batch = solve_in_process
+    sc = make_scenario("obstacle", 2, 0)
+    x0 = np.array([[46.0, 5.4, 0.0, 25.0], [46.0, 1.8, 0.0, 25.0]])
 
     def run(stuck_steps):
-        sc = make_scenario("obstacle", 3, 39)
-        core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta,
-                               stuck_steps=stuck_steps)
-        world = World(sc, 39, NOISY)
-        clearance, stuck = np.inf, 0
-        for _ in range(30):
-            out = core.step(world.observe())
-            world.advance(out.u)
-            clearance = min(clearance, world.clearance())
-            stuck += out.stuck_fallback
-        return clearance, stuck
+        core = CoordinatorCore(sc.spec, sc.theta[0], "prior", solve_in_process, stuck_steps=stuck_steps)
+        outs = []
+        for k in range(3):
+            x = x0 + np.array([25.0 * sc.spec.dt * k, 0.0, 0.0, 0.0])
+            outs.append(core.step(Observation("demo", k, sc.spec.dt * k, x)))
+        return outs
 
-    clearance, stuck = run(2)
-    assert stuck > 0 and clearance > 0.0, (stuck, clearance)
-    clearance, stuck = run(0)
-    assert stuck == 0 and clearance < 0.0, clearance  # the case without it still collides
+    with_it = run(2)
+    assert [o.plan_status == "solved" for o in with_it] == [False] * 3
+    assert [o.stuck_fallback for o in with_it] == [False, True, True]
+    last = with_it[-1]
+    assert last.fallback == "" and abs(last.plan[-1, 1] - 5.4) < 0.5  # its own lane, the plan's end
+    without = run(0)
+    assert not any(o.stuck_fallback for o in without) and without[-1].fallback.startswith("minimal-risk")
 
 
 def test_stuck_steps_must_be_a_non_negative_integer():

@@ -25,8 +25,9 @@ from lucidgames.protocol.solution import SolverOptions, SolveStatus
 from lucidgames.services.dispatch.report import MISSED_DEADLINE, BatchReport, merge_reports
 from lucidgames.services.estimation.estimator import Belief, Estimator, EstimatorStep, SigmaBatch
 from lucidgames.services.estimation.ukf import SigmaPoints
-from lucidgames.services.planning.planner import (Ellipses, braking_start, braking_stays_on_road,
+from lucidgames.services.planning.planner import (Ellipses, escape_start, braking_stays_on_road,
                                                   plan_constant_velocity, robust_keep_out, shift_trajectories)
+from lucidgames.services.planning.safety import minimal_risk_plan
 from lucidgames.workers.solver import solve_game
 
 from .games import Games, PendingBatch
@@ -332,14 +333,17 @@ class Robust(Method):
         if est.sigma_trajectories is None:
             return super().plan(ctx, est)
         spec, x, theta = ctx.spec, ctx.x_plan, ctx.plan_theta
-        keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, x[0], ctx.x_var)
+        # the ellipses leave the minimal-risk manoeuvre open: braking in the lane, not straight
+        # ahead along a heading that may point into the next lane
+        U_esc, X_esc = minimal_risk_plan(spec, x)
+        keep, ellipses = robust_keep_out(spec, est.sigma_trajectories, est.sigma.wm, est.sigma.wc, X_esc[1:, :2],
+                                         ctx.x_var)
         problem = GameProblem(spec, x, theta, keep)
         sol = solve_game(problem, ctx.warm.plan, ctx.local_options(), ctx.warm.plan_duals)
         if not sol.solved and not ctx.out_of_time() and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.U)):
             # the keep-out rows are not convex: from a start inside an ellipse the SQP can
-            # stall on their violation; braking straight ahead is outside them all
-            # (robust_keep_out shrank the ellipses to admit it), so start there
-            sol = solve_game(problem, braking_start(spec, x, sol), ctx.local_options())
+            # stall on their violation; the manoeuvre is outside them all, so start there
+            sol = solve_game(problem, escape_start(X_esc, U_esc, sol), ctx.local_options())
         fallback = not (sol.solved and braking_stays_on_road(spec, sol.X[0]))
         if fallback and not ctx.out_of_time():
             # the ellipses made the plan infeasible, or pushed it where braking would run off

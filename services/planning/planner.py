@@ -68,21 +68,6 @@ BRAKE_DECEL = 3.0  # [m/s^2] the fallback manoeuvre the safety ellipses must alw
 SHRINK_MARGIN = 1e-3
 
 
-def _braking(x: np.ndarray, n_knots: int, dt: float, decel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (N-1, 2) and speeds [m/s] (N-1,) at knots 1..N-1 braking straight ahead
-    from x (4,) to a stop."""
-    t = dt * np.arange(1, n_knots)
-    v = max(float(x[3]), 0.0)
-    t_stop = v / decel
-    s = np.where(t < t_stop, v * t - 0.5 * decel * t**2, 0.5 * v * t_stop)
-    return x[:2] + s[:, None] * np.array([np.cos(x[2]), np.sin(x[2])]), np.maximum(v - decel * t, 0.0)
-
-
-def braking_reference(x: np.ndarray, n_knots: int, dt: float, decel: float = BRAKE_DECEL) -> np.ndarray:
-    """Positions (N-1, 2) at knots 1..N-1 of braking straight ahead from x (4,) to a stop."""
-    return _braking(x, n_knots, dt, decel)[0]
-
-
 def braking_stays_on_road(spec: GameSpec, X: np.ndarray, decel: float = BRAKE_DECEL,
                           tol: float = 0.05, spacing: float = 0.5) -> bool:
     """Whether, from every knot of the robot's plan X (N, 4), braking to a stop at `decel`
@@ -96,18 +81,12 @@ def braking_stays_on_road(spec: GameSpec, X: np.ndarray, decel: float = BRAKE_DE
     return bool(np.all(y - r >= low - tol) and np.all(y + r <= spec.road.y_max + tol))
 
 
-def braking_start(spec: GameSpec, x: np.ndarray, guess) -> tuple[np.ndarray, np.ndarray]:
-    """A warm start (X (M, N, 4), U (M, N-1, 2)): the robot (player 0) braking straight
-    ahead at BRAKE_DECEL from x[0] (to a stop, then standing), the agents as in guess (any
-    object with X and U)."""
+def escape_start(X_escape: np.ndarray, U_escape: np.ndarray, guess) -> tuple[np.ndarray, np.ndarray]:
+    """A warm start (X (M, N, 4), U (M, N-1, 2)): the robot (player 0) on its escape manoeuvre
+    (states X_escape (N, 4), controls U_escape (N-1, 2)), the agents as in guess (any object
+    with X and U)."""
     X, U = np.array(guess.X, float), np.array(guess.U, float)
-    pos, v = _braking(x[0], spec.n_knots, spec.dt, BRAKE_DECEL)
-    X[0, 0] = x[0]
-    X[0, 1:, :2] = pos
-    X[0, 1:, 2] = x[0, 2]
-    X[0, 1:, 3] = v
-    U[0] = 0.0
-    U[0, :, 1] = np.where(v > 0.0, -BRAKE_DECEL, 0.0)
+    X[0], U[0] = X_escape, U_escape
     return X, U
 
 
@@ -138,11 +117,12 @@ def state_spread(x: np.ndarray, x_var: np.ndarray, n_knots: int, dt: float) -> n
 
 
 def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.ndarray,
-                    x_robot: np.ndarray | None = None, x_var: np.ndarray | None = None) -> tuple[KeepOut, Ellipses]:
+                    escape: np.ndarray | None = None, x_var: np.ndarray | None = None) -> tuple[KeepOut, Ellipses]:
     """Safety ellipses for the robot (player 0) from sigma trajectories (S, M, N, 4) that
-    already start at the current state. With x_robot (4,), ellipses that would forbid
-    braking to a stop are shrunk to let it: under large uncertainty the robot then slows
-    down behind the keep-out zone instead of finding no plan. With x_var (M, 4), the players'
+    already start at the current state. With escape (N-1, 2), the robot's positions at knots
+    1..N-1 of a manoeuvre that must stay open (braking in its lane), ellipses that would forbid
+    it are shrunk to let it: under large uncertainty the robot then slows down behind the
+    keep-out zone instead of finding no plan. With x_var (M, 4), the players'
     state variances (a vehicle seen by position alone), each ellipse also holds the spread
     that state uncertainty gives its positions (`state_spread`)."""
     pos = sigma_X[:, 1:, 1:, :2]  # agents, knots 1..N-1
@@ -154,8 +134,8 @@ def robust_keep_out(spec: GameSpec, sigma_X: np.ndarray, wm: np.ndarray, wc: np.
         v[:, 3] = np.minimum(v[:, 3], SPREAD_SPEED_STD ** 2)
         extra = state_spread(sigma_X[0, 1:, 0], v, spec.n_knots, spec.dt)
     ell = fit_ellipses(pos, wm, wc, r[1:] + r[0], extra)
-    if x_robot is not None:
-        ell = shrink_to_admit(ell, braking_reference(x_robot, spec.n_knots, spec.dt))
+    if escape is not None:
+        ell = shrink_to_admit(ell, escape)
     return KeepOut(0, ell.centers, ell.shapes), ell
 
 

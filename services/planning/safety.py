@@ -183,20 +183,24 @@ def minimal_risk(spec: GameSpec, x: np.ndarray, radii: np.ndarray | None = None)
     joint state x (M, 4) (the robot first; M may be more than the game's players, with their
     `radii` (M,) [m], default the spec's): brake in the lane (see the module's docstring), the
     same law applied at every knot."""
+    U, X = minimal_risk_plan(spec, x, radii)
+    return U[0].copy(), X
+
+
+def minimal_risk_plan(spec: GameSpec, x: np.ndarray, radii: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The minimal-risk manoeuvre's controls (N-1, 2) and states (N, 4), as `minimal_risk`."""
     radii = np.asarray(spec.radii if radii is None else radii, float)
     hard = _car_ahead_too_near(spec, x, BRAKE_DECEL, radii) or _road_narrows_ahead(spec, x[0], BRAKE_DECEL)
     decel = -spec.bounds.accel_min if hard else BRAKE_DECEL
     pace = None if hard else _pace_of_car_behind(spec, x, decel, radii)
-    X = np.empty((spec.n_knots, 4))
+    X, U = np.empty((spec.n_knots, 4)), np.empty((spec.n_knots - 1, 2))
     X[0] = x[0]
-    u0 = None
     for k in range(spec.n_knots - 1):
-        u = _braking_in_lane(spec, X[k], decel)
+        U[k] = _braking_in_lane(spec, X[k], decel)
         if pace is not None:
-            u[1] = float(np.clip((pace - X[k, 3]) / spec.dt, -decel, spec.bounds.accel_max))
-        u0 = u if u0 is None else u0
-        X[k + 1] = dynamics.step(X[k], u, spec.dt)
-    return u0, X
+            U[k, 1] = float(np.clip((pace - X[k, 3]) / spec.dt, -decel, spec.bounds.accel_max))
+        X[k + 1] = dynamics.step(X[k], U[k], spec.dt)
+    return U, X
 
 
 def _braking_in_lane(spec: GameSpec, s: np.ndarray, decel: float) -> np.ndarray:

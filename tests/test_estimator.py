@@ -105,14 +105,16 @@ def test_sigma_lanes_stay_where_the_road_is_on_every_scenario():
     assert make_scenario("obstacle", 3, 0).spec.road.lowest() == 0.0
 
 
-def _stuck_run(gate: bool, steps: int):
+def _stuck_run(gate: bool, steps: int, alpha: float = 1.0):
     """An agent cruising alone at its desired speed, believed 7 m/s faster with 1 m/s std:
     every sigma point accelerates at the bound, so the prediction cannot tell them apart."""
+    from lucidgames.services.estimation.ukf import UKFOptions
+
     sc = make_scenario("overtaking", 2, 0)
     spec = sc.spec
     x = sc.x0.copy()
     x[1] = [x[0, 0] + 60.0, sc.theta[1, 1], 0.0, sc.theta[1, 0]]  # far ahead, in its lane, at speed
-    opts = EstimatorOptions() if gate else EstimatorOptions(nis_quantile=None)
+    opts = EstimatorOptions(ukf=UKFOptions(alpha=alpha), **({} if gate else {"nis_quantile": None}))
     est = Estimator(spec, sc.theta[0], opts)
     mean = sc.theta[1].copy()
     mean[0] += 7.0
@@ -139,6 +141,23 @@ def test_innovation_gate_widens_a_belief_stuck_where_the_prediction_is_flat():
     assert abs(stuck.mean[0] - v) > 5.0, stuck.mean
     assert abs(gated.mean[0] - v) < 0.5, gated.mean
     assert gated.cov[0, 0] <= EstimatorOptions().prior_std[0] ** 2  # never wider than the prior
+
+
+@pytest.mark.slow
+def test_with_a_narrow_spread_the_batch_after_the_gate_widens_spreads_its_points_as_alpha_1():
+    """alpha 0.1 puts the points 0.17 standard deviations out: a widened block alone leaves them
+    all on the bound (the belief stayed 7 m/s off after 12 steps), so the batch after a widening
+    spreads them as alpha 1 does, and the ones after it are narrow again."""
+    from lucidgames.services.estimation.ukf import UKFOptions
+
+    gated, inflated, v = _stuck_run(gate=True, steps=12, alpha=0.1)
+    assert inflated[0] == (1,) and abs(gated.mean[0] - v) < 0.5, gated.mean
+    assert not gated.wide and inflated[-1] == ()
+    sc = make_scenario("overtaking", 2, 0)
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(ukf=UKFOptions(alpha=0.1)))
+    b = est.space.prior()
+    spread = {w: np.ptp(est.batch(type(b)(b.mean, b.cov, w), sc.x0, 0).sigma.points[:, 0]) for w in (False, True)}
+    np.testing.assert_allclose(spread[True] / spread[False], 10.0, rtol=1e-6)
 
 
 def test_invalid_gate_options_are_refused_by_name():

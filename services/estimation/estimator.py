@@ -31,7 +31,9 @@ agent's block of the updated covariance is scaled up by NIS / threshold (at most
 `inflation_max`, never past the prior's variances). Why: a mean stuck where every sigma point
 drives the same saturated control (an estimated desired speed so high that all of them
 accelerate at the bound) has no sensitivity, hence no gain, however wrong the prediction; only a
-wider spread brings points back where the observation tells them apart.
+wider spread brings points back where the observation tells them apart. With alpha below 1 the
+points sit so near the mean that a widened block still leaves them all on the bound, so the
+batch after a gate's widening spreads its points as alpha 1 does (`Belief.wide`).
 """
 
 from __future__ import annotations
@@ -80,6 +82,7 @@ class EstimatorOptions:
 class Belief:
     mean: np.ndarray  # (q,)
     cov: np.ndarray  # (q, q)
+    wide: bool = False  # the last update's gate widened it: the next sigma points sit as alpha 1 puts them
 
 
 class ParameterSpace:
@@ -189,7 +192,7 @@ class Estimator:
         each variance at most the prior's (a long silence is no reason to know less than nothing)."""
         cov = nearest_spd(belief.cov + gap * self.Q)
         d = np.sqrt(np.minimum(1.0, self.prior_var / np.diag(cov)))
-        return Belief(belief.mean.copy(), cov * d[:, None] * d[None, :])
+        return Belief(belief.mean.copy(), cov * d[:, None] * d[None, :], belief.wide)
 
     def batch(self, belief: Belief, x_prev: np.ndarray, step: int,
               warm: list | None = None, warm_points: np.ndarray | None = None, gap: int = 1,
@@ -202,7 +205,8 @@ class Estimator:
         if not self.bridges(gap):
             raise ValueError(f"estimator: a gap of {gap} steps is not bridged (max_gap_steps {self.opts.max_gap_steps})")
         cov = nearest_spd(belief.cov + gap * self.Q)
-        sp = sigma_points(belief.mean, cov, self.opts.ukf)
+        ukf = self.opts.ukf
+        sp = sigma_points(belief.mean, cov, replace(ukf, alpha=1.0) if belief.wide and ukf.alpha < 1.0 else ukf)
         inv = np.linalg.inv(cov)
         jobs, dist = [], []
         for i, pt in enumerate(sp.points):
@@ -256,7 +260,7 @@ class Estimator:
         nis = self.nis(self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)
         information = np.clip(1.0 - np.diag(upd.cov) / np.diag(prior.cov), 0.0, 1.0).reshape(len(agents), 3)
         cov, inflated = self._gate(upd.cov, nis)
-        return EstimatorStep(Belief(self.space.project(upd.mean), cov), traj, n - sum(ok), True, inflated,
+        return EstimatorStep(Belief(self.space.project(upd.mean), cov, bool(inflated)), traj, n - sum(ok), True, inflated,
                              nis=nis, information=information)
 
     def nis(self, nu: np.ndarray, S: np.ndarray) -> np.ndarray:

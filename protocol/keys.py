@@ -46,11 +46,16 @@ def worker_tokens(ns: str) -> str:
     return f"{namespace(ns)}/workers/*/*"
 
 
+def requester_name(name: str) -> str:
+    """A requester's name as a solve key takes it (a scene's: segments, no wildcards)."""
+    return _check("requester", name)
+
+
 def worker_solve(ns: str, wid: str, requester: str = DEFAULT_SCENE) -> str:
     """Where `requester` (a coordinator's scene) sends the worker its games: the worker shares
     its time between requesters, and a secured router lets a scene's coordinator certificate ask
     only under its own scene."""
-    return f"{worker_key(ns, wid)}/solve/{_check('requester', requester)}"
+    return f"{worker_key(ns, wid)}/solve/{requester_name(requester)}"
 
 
 def worker_solve_any(ns: str, wid: str) -> str:
@@ -63,7 +68,7 @@ def solve_requester(ns: str, wid: str, key: str) -> str | None:
     prefix = f"{worker_key(ns, wid)}/solve/"
     rest = key[len(prefix):] if key.startswith(prefix) else ""
     try:
-        return _check("requester", rest)
+        return requester_name(rest)
     except ValueError:
         return None
 

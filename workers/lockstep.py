@@ -111,7 +111,7 @@ class Lockstep:
 
     def round(self) -> None:
         iterating, joining = sum(map(len, self._groups.values())), {}
-        work = sum(e.work for g in self._groups.values() for e in g)
+        work = 0 if self.work_limit is None else sum(e.work for g in self._groups.values() for e in g)
         while self._waiting:
             first = self._waiting[0][1]
             budgeted = first.sqp.options.time_limit_s < _ANY_TIME

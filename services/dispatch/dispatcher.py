@@ -55,8 +55,7 @@ class Dispatcher:
     def __init__(self, session: zenoh.Session, namespace: str, options: DispatchOptions = DispatchOptions(),
                  requester: str = keys.DEFAULT_SCENE):
         self.session, self.ns, self.options = session, keys.namespace(namespace), options
-        keys.worker_solve(self.ns, "w", requester)  # a requester that makes no key is refused here
-        self.requester = requester
+        self.requester = keys.requester_name(requester)  # refused here, not at the first game
         # Zenoh's callbacks and every thread that calls `solve` share this: _lock guards _claims,
         # _book all the batches keep of the workers (docs/design.md, threads).
         self._lock = threading.Lock()

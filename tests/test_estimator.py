@@ -520,9 +520,11 @@ def test_the_update_says_when_it_learnt_nothing_of_a_driver_on_a_bound():
     sc = make_scenario("overtaking", 2, 0)
     spec = sc.spec
     x = sc.x0.copy()
-    x[1] = [x[0, 0] + 60.0, sc.theta[1, 1], 0.0, sc.theta[1, 0] - 3.0]  # far ahead, in its lane, below its speed
+    # far ahead, in its lane, 1.5 m/s below its speed: it accelerates, but not at the bound
+    x[1] = [x[0, 0] + 60.0, sc.theta[1, 1], 0.0, sc.theta[1, 0] - 1.5]
     est = Estimator(spec, sc.theta[0], EstimatorOptions(nis_quantile=None))
     sol = solve_game(GameProblem(spec, x, sc.theta))
+    assert 0.5 < sol.U[1, 0, 1] < 0.6 * spec.bounds.accel_max
     x_next = dynamics.step(x, sol.U[:, 0], spec.dt)
     infos = {}
     for name, shift in (("stuck", 7.0), ("near", 0.5)):

@@ -105,6 +105,9 @@ def test_replay_of_a_committed_sumo_log_answers_every_step_and_scores_both_metho
         assert d["ade_m"][m]["median"] is not None and 0.0 <= d["ade_m"][m]["median"] < 10.0
     assert d["games"]["solved"] > 0 and d["step_ms"]["p99"] >= d["step_ms"]["p50"] > 0
     assert d["desired_speed_rel_error_final"]["median"] is not None
+    causes = d["step_ms_by_cause"]
+    assert sum(c["steps"] for c in causes.values()) == d["replay"]["steps"] and causes["first step"]["steps"] == 1
+    assert max(c["max"] for c in causes.values()) == pytest.approx(d["step_ms"]["max"])
     assert len(d["ade_by_time"]["t"]) == len(d["ade_by_time"]["lucidgames"]) == len(rec.t) - 1
     # the logs are long enough to score the 3 s prediction made 3 s in
     assert all(d["ade_at_s"]["3"][m] is not None for m in ("lucidgames", "constant-velocity"))
@@ -154,3 +157,18 @@ def test_a_log_off_the_scene_files_road_is_refused_before_any_replay(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "onramp-000: " in out.stderr and "off the road of scene" in out.stderr
+
+
+def test_a_replay_step_is_named_by_the_first_cause_that_holds():
+    from types import SimpleNamespace as NS
+
+    from lucidgames.services.tools.replay import step_cause
+
+    def out(ids=("r", "a"), unsolved=0, failed=0, status="solved"):
+        return NS(in_game=ids, unsolved=unsolved, failed=failed, plan_status=status)
+
+    assert step_cause(None, out()) == "first step"
+    assert step_cause(out(), out(ids=("r", "a", "b"), unsolved=3)) == "vehicles entered or left the game"
+    assert step_cause(out(), out(failed=1, status="max_iterations")) == "a game unsolved or failed"
+    assert step_cause(out(), out(status="max_iterations")) == "the plan unsolved"
+    assert step_cause(out(), out()) == "ordinary"

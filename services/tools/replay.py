@@ -120,6 +120,25 @@ class SceneScore:
     near: list[list[bool]] | None = None  # per scored pair of ade: another vehicle within NEAR_M
     # per scored pair of ade: the ADE of the fading-acceleration lane keeper alone (a reference)
     ade_fading: list[list[float]] | None = None
+    step_causes: list[str] | None = None  # per step, `step_cause`'s name for it
+
+
+# what may make a step long, most telling first: `step_cause` names each step by the first that holds
+STEP_CAUSES = ("first step", "vehicles entered or left the game", "a game unsolved or failed",
+               "the plan unsolved", "ordinary")
+
+
+def step_cause(prev, out) -> str:
+    """Which of STEP_CAUSES holds of the step whose output is `out` (prev: the step before's, or
+    None). A change of the game's vehicles starts its games anew: a new vehicle's belief is the
+    prior's, and no game has a warm start."""
+    if prev is None:
+        return STEP_CAUSES[0]
+    if tuple(out.in_game) != tuple(prev.in_game):
+        return STEP_CAUSES[1]
+    if out.unsolved or out.failed:
+        return STEP_CAUSES[2]
+    return STEP_CAUSES[3] if str(out.plan_status) != "solved" else STEP_CAUSES[4]
 
 
 NEAR_M = 6.6  # [m] another vehicle this near is in the interaction zone (eta (r + r) at 1.1 m radii)
@@ -181,7 +200,8 @@ def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, 
     picks = sorted({0, len(outputs) // 3, 2 * len(outputs) // 3}) if outputs else []
     snaps = [(k, outputs[k].in_game, outputs[k].prediction) for k in picks]
     return SceneScore(rec, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
-                      sum(o.failed for o in outputs), len(in_game), errs, snaps, near, fading)
+                      sum(o.failed for o in outputs), len(in_game), errs, snaps, near, fading,
+                      [step_cause(p, o) for p, o in zip([None, *outputs[:-1]], outputs)])
 
 
 def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]]:
@@ -213,6 +233,17 @@ def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]
 def _stats(a: np.ndarray) -> dict:
     a = a[np.isfinite(a)]
     return {"median": float(np.median(a)) if a.size else None, "mean": float(np.mean(a)) if a.size else None}
+
+
+def _by_cause(scores: list[SceneScore]) -> dict:
+    """Per STEP_CAUSES entry that any step has: its steps and their time's p50, p99, max [ms]."""
+    out = {}
+    for cause in STEP_CAUSES:
+        ms = np.array([v for s in scores for v, c in zip(s.step_ms, s.step_causes or ()) if c == cause])
+        if ms.size:
+            out[cause] = {"steps": int(ms.size), "p50": float(np.percentile(ms, 50)),
+                          "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+    return out
 
 
 def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], scene: SceneConfig) -> dict:
@@ -252,6 +283,7 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
         "step_ms": {"p50": float(np.percentile(steps, 50)) if steps.size else None,
                     "p99": float(np.percentile(steps, 99)) if steps.size else None,
                     "max": float(np.max(steps)) if steps.size else None},
+        "step_ms_by_cause": _by_cause(scores),
         "games": {"solved": int(sum(s.games - s.failed for s in scores)), "failed": int(sum(s.failed for s in scores))},
     }
 
@@ -290,6 +322,9 @@ def write_replay_report(summary: dict, scores: list[SceneScore], out: str, spec)
     lines += ["", f"Step time p50 {s['p50']} ms, p99 {s['p99']} ms, max {s['max']} ms; games solved "
               f"{summary['games']['solved']}, failed {summary['games']['failed']}; final desired-speed error "
               f"(median, relative) {summary['desired_speed_rel_error_final']['median']}.", "",
+              "| step | steps | p50 [ms] | p99 [ms] | max [ms] |", "| --- | --- | --- | --- | --- |",
+              *[f"| {c} | {v['steps']} | {v['p50']:.0f} | {v['p99']:.0f} | {v['max']:.0f} |"
+                for c, v in summary.get("step_ms_by_cause", {}).items()], "",
               "![ADE over time](ade_over_time.png)", "", "![trajectories](trajectories.png)", ""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines))

@@ -1,6 +1,7 @@
 """Estimator settings by name, and the calibration that chooses them on seeds the study never sees."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,12 +21,15 @@ def test_settings_by_name_change_only_what_they_name():
     assert o.nis_quantile is None and o.process_std == (0.1, 0.02, 0.03)
     assert o.measurement_std == d.measurement_std and o.prior_std == d.prior_std
     assert apply_settings(d, ()) == d and describe(()) == "defaults"
+    b = parse_settings("box=on")
+    assert describe(b) == "box=on" and apply_settings(d, b) == replace(d, sigma_box=True) and not d.sigma_box
 
 
 @pytest.mark.parametrize("text, match", [
     ("alpha", "write name=value"), ("alpha=x", "not a number"), ("speed=3", "unknown estimator setting 'speed'"),
     ("prior_std=1,2", "needs 3 numbers, got 2"), ("alpha=1.5", r"alpha: need \(0, 1\]"),
-    ("measurement_std=0.1,0.1,0,0.1", "finite and > 0"), ("gate=1.5", "nis_quantile")])
+    ("measurement_std=0.1,0.1,0,0.1", "finite and > 0"), ("gate=1.5", "nis_quantile"),
+    ("box=1", "box: on or off")])
 def test_a_bad_setting_is_an_error_that_names_it(text, match):
     with pytest.raises(ValueError, match=match):
         apply_settings(EstimatorOptions(), parse_settings(text))

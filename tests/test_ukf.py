@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from lucidgames.services.estimation.ukf import UKFOptions, angle_residual, measurement_update, sigma_points
+from lucidgames.services.estimation.ukf import (BOX_SHARE_MIN, UKFOptions, angle_residual, measurement_update, sigma_points,
+                                               sigma_points_in_box)
 from tests import tolerances as tol
 
 
@@ -17,6 +18,42 @@ def test_sigma_points_reproduce_mean_and_covariance():
         d = sp.points - mean
         np.testing.assert_allclose((sp.wc[:, None] * d).T @ d - (1 - opts.alpha**2 + opts.beta) * np.outer(d[0], d[0]),
                                    cov, atol=1e-10)
+
+
+def test_sigma_points_kept_in_a_box_still_reproduce_mean_and_covariance_and_stay_inside():
+    """A prior like the estimator's (speed 20 +- 5, lane 0 +- 3.6 between +-4.3, aggressiveness
+    1.5 +- 1 above 0.05): the usual points leave the box; the kept ones do not, and their
+    weighted moments are the mean and covariance still. Far from the bounds they are the usual
+    points. A linear measurement updates exactly as the Kalman filter does."""
+    rng = np.random.default_rng(3)
+    mean = np.array([20.0, 0.0, 1.5, 22.0, 1.0, 2.0])
+    A = rng.normal(scale=0.3, size=(6, 6))
+    cov = np.diag([5.0, 3.6, 1.0, 5.0, 3.6, 1.0]) ** 2 + A @ A.T
+    lo, hi = np.tile([0.0, -4.3, 0.05], 2), np.tile([45.0, 4.3, 20.0], 2)
+    for opts in (UKFOptions(), UKFOptions(alpha=0.5)):
+        usual, kept = sigma_points(mean, cov, opts), sigma_points_in_box(mean, cov, opts, lo, hi)
+        assert opts.alpha < 1 or np.any((usual.points < lo) | (usual.points > hi))
+        assert np.all((kept.points >= lo - 1e-9) & (kept.points <= hi + 1e-9))
+        np.testing.assert_allclose(kept.wm @ kept.points, mean, atol=1e-10)
+        d = kept.points - mean
+        np.testing.assert_allclose((kept.wc[:, None] * d).T @ d, cov, atol=1e-9)
+        assert kept.wm.sum() == pytest.approx(1.0)
+        far = sigma_points_in_box(mean, cov, opts, lo - 1e3, hi + 1e3)
+        np.testing.assert_allclose(far.points, usual.points)
+        np.testing.assert_allclose(far.wm, usual.wm)
+        np.testing.assert_allclose(far.wc, usual.wc)
+    # a mean on a bound: its pairs come in no nearer than BOX_SHARE_MIN, and the moments hold
+    on = sigma_points_in_box(np.array([20.0, 4.3, 0.05, 22.0, 1.0, 2.0]), cov, UKFOptions(), lo, hi)
+    steps = np.linalg.norm(on.points[1:7] - on.points[0], axis=1)
+    full = np.linalg.norm(sigma_points(mean, cov, UKFOptions()).points[1:7] - mean, axis=1)
+    assert np.all(steps >= BOX_SHARE_MIN * full - 1e-9)
+    H = rng.normal(size=(4, 6))
+    R = 0.1 * np.eye(4)
+    z = rng.normal(size=4)
+    upd = measurement_update(on, on.points @ H.T, z, R)
+    K = cov @ H.T @ np.linalg.inv(H @ cov @ H.T + R)
+    np.testing.assert_allclose(upd.mean, on.points[0] + K @ (z - H @ on.points[0]), atol=tol.KF_MATCH)
+    np.testing.assert_allclose(upd.cov, cov - K @ H @ cov, atol=tol.KF_MATCH)
 
 
 @pytest.mark.parametrize("opts", [UKFOptions(alpha=0.7, beta=2.0, kappa=0.5), UKFOptions(alpha=0.3),

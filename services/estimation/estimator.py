@@ -48,7 +48,8 @@ from lucidgames.workers import dynamics
 from lucidgames.protocol.game import PARAM_NAMES, GameProblem, GameSpec
 from lucidgames.protocol.solution import SolverOptions
 
-from lucidgames.services.estimation.ukf import SigmaPoints, UKFOptions, angle_residual, measurement_update, nearest_spd, sigma_points
+from lucidgames.services.estimation.ukf import (SigmaPoints, UKFOptions, angle_residual, measurement_update, nearest_spd,
+                                               sigma_points, sigma_points_in_box)
 
 
 CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviations), see SigmaBatch.central_first
@@ -68,6 +69,9 @@ class EstimatorOptions:
     nis_quantile: float | None = 0.999  # None: no innovation gating
     inflation_max: float = 4.0  # [-] largest variance scale per step
     max_gap_steps: int = 4  # longest gap between observations [steps] a measurement bridges
+    # the sigma points brought inside the parameters' box (ukf.sigma_points_in_box) instead of
+    # projected onto it for their games
+    sigma_box: bool = False
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:
@@ -206,7 +210,9 @@ class Estimator:
             raise ValueError(f"estimator: a gap of {gap} steps is not bridged (max_gap_steps {self.opts.max_gap_steps})")
         cov = nearest_spd(belief.cov + gap * self.Q)
         ukf = self.opts.ukf
-        sp = sigma_points(belief.mean, cov, replace(ukf, alpha=1.0) if belief.wide and ukf.alpha < 1.0 else ukf)
+        ukf = replace(ukf, alpha=1.0) if belief.wide and ukf.alpha < 1.0 else ukf
+        sp = (sigma_points_in_box(belief.mean, cov, ukf, self.space.lo, self.space.hi) if self.opts.sigma_box
+              else sigma_points(belief.mean, cov, ukf))
         inv = np.linalg.inv(cov)
         jobs, dist = [], []
         for i, pt in enumerate(sp.points):

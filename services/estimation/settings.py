@@ -20,6 +20,7 @@ SETTINGS = {
     "measurement_std": (4, "x [m], y [m], heading [rad], speed [m/s]"),
     "prior_std": (3, "the prior's: desired speed [m/s], lane [m], aggressiveness [-]"),
     "gate": (1, "the innovation gate's chi-square quantile in (0, 1), or off"),
+    "box": (1, "on: the sigma points brought inside the parameters' box, off: projected onto it"),
 }
 
 Settings = tuple[tuple[str, object], ...]
@@ -37,6 +38,11 @@ def parse_settings(text: str) -> Settings:
             raise ValueError(f"unknown estimator setting {name!r}; known: {sorted(SETTINGS)}")
         if name == "gate" and value == "off":
             out.append((name, None))
+            continue
+        if name == "box":
+            if value not in ("on", "off"):
+                raise ValueError(f"estimator setting box: on or off, got {value!r}")
+            out.append((name, value == "on"))
             continue
         try:
             nums = tuple(float(v) for v in value.split(","))
@@ -61,9 +67,13 @@ def apply_settings(opts: EstimatorOptions, settings: Mapping[str, object] | Sett
     if "alpha" in items and not 0.0 < items["alpha"] <= 1.0:
         raise ValueError(f"estimator setting alpha: need (0, 1], got {items['alpha']}")
     ukf = {k: float(items.pop(k)) for k in ("alpha", "beta", "kappa") if k in items}
-    changes = {k: tuple(float(x) for x in v) for k, v in items.items() if k != "gate"}
+    changes = {k: tuple(float(x) for x in v) for k, v in items.items() if k not in ("gate", "box")}
     if "gate" in items:
         changes["nis_quantile"] = items["gate"]
+    if "box" in items:
+        if not isinstance(items["box"], bool):
+            raise ValueError(f"estimator setting box: on or off, got {items['box']!r}")
+        changes["sigma_box"] = items["box"]
     u = opts.ukf
     return replace(opts, ukf=UKFOptions(**{"alpha": u.alpha, "beta": u.beta, "kappa": u.kappa, **ukf}), **changes)
 
@@ -73,5 +83,7 @@ def describe(settings: Settings) -> str:
     def value(v):
         if v is None:
             return "off"
+        if isinstance(v, bool):
+            return "on" if v else "off"
         return ",".join(f"{x:g}" for x in v) if isinstance(v, tuple) else f"{v:g}"
     return " ".join(f"{k}={value(v)}" for k, v in settings) or "defaults"

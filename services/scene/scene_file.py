@@ -112,7 +112,7 @@ _CLOSURE = {"lane", "x_start", "x_end", "taper"}
 _ROBOT = {"id", "desired_speed", "lane", "aggressiveness"}
 _GAME = {"players", "knots", "dt", "recovery_knots", "lateral_scale"}
 _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std",
-              "prediction", "game_prediction", "alpha", "beta", "kappa", "gate"}
+              "prediction", "game_prediction", "alpha", "beta", "kappa", "gate", "box"}
 PREDICTIONS = ("game", "mixture")
 GAME_PREDICTIONS = ("mean", "sigma-mean")
 
@@ -237,8 +237,12 @@ def _estimator(t: dict, limit: float | None, width: float) -> tuple[str, Estimat
         gate = None
     elif gate is not None:
         gate = _num(t, "estimator.gate", 0.5, 1.0 - 1e-9, default=d.nis_quantile)
+    box = t.get("box", "off")
+    if box not in ("on", "off"):
+        raise SceneError(f"estimator.box: {box!r}; choose 'on' or 'off'")
     try:
-        opts = apply_settings(opts, {**{k: v for k, v in ukf.items() if v is not None}, "gate": gate})
+        opts = apply_settings(opts, {**{k: v for k, v in ukf.items() if v is not None}, "gate": gate,
+                                     "box": box == "on"})
     except ValueError as exc:
         raise SceneError(f"estimator: {exc}") from None
     return prior, opts

@@ -55,7 +55,9 @@ def traffic_parsers(sub) -> None:
     r.set_defaults(func=cmd_replay)
 
     t = sub.add_parser("traffic", help="recorded traffic from SUMO (pip install -e '.[traffic]'), as replay logs")
-    t.add_argument("kind", choices=("highway", "onramp"), help="the road SUMO drives")
+    t.add_argument("kind", choices=("highway", "onramp", "offramp", "lanedrop"),
+                   help="the road SUMO drives: straight, an acceleration lane from an on-ramp, a deceleration "
+                        "lane to an off-ramp, or the rightmost lane ending")
     t.add_argument("--scenes", type=_count(1), default=20, help="logs to write")
     t.add_argument("--seed", type=int, default=1, help="SUMO's seed for the first scene")
     t.add_argument("--lanes", type=_count(1), default=3, help="through lanes")

@@ -1,6 +1,8 @@
 """Recorded traffic from a simulator nobody on this project wrote: SUMO (`pip install -e '.[traffic]'`).
 
-`lucidgames traffic highway|onramp --scenes N --out DIR` builds a SUMO network, runs drivers
+`lucidgames traffic highway|onramp|offramp|lanedrop --scenes N --out DIR` builds a SUMO network
+(a straight road; an acceleration lane fed by an on-ramp; a deceleration lane to an off-ramp;
+the rightmost lane ending), runs drivers
 with varied car-following models and speed factors at 0.1 s, and cuts the trajectories into N
 scenes of one robot and the vehicles around it: one CSV each (the replay's format, in the
 scene file's coordinates, with each driver's true desired speed) and the scene file of the road.
@@ -23,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 LIMIT = 33.33  # [m/s] the network's speed limit
-KINDS = ("highway", "onramp")
+KINDS = ("highway", "onramp", "offramp", "lanedrop")
 
 
 @dataclass(frozen=True)
@@ -31,10 +33,14 @@ class Road:
     lanes: int
     width: float  # [m] of a lane
     length: float  # [m] of the main road
-    ramp: tuple[float, float] | None  # (x where the acceleration lane starts, where it has closed)
+    # (x where the extra lane starts, where it has closed): an on-ramp's acceleration lane, an
+    # off-ramp's deceleration lane; a lane drop's (x where the rightmost lane ends, the same)
+    ramp: tuple[float, float] | None
+    kind: str = "onramp"  # with a ramp: onramp, offramp or lanedrop
 
 
 RAMP = (1000.0, 1200.0)
+DROP_X = 1200.0  # [m] where a lane drop's rightmost lane ends
 TAPER_M = 60.0  # [m] the scene file's taper of the acceleration lane
 CAR_FOLLOWING = ("mix", "IDM", "Krauss")
 LANE_CHANGE = ("SL2015", "LC2013")
@@ -118,28 +124,41 @@ def _sumo_bin(name: str) -> str:
     return os.path.join(sumo.SUMO_HOME, "bin", name)
 
 
-def _network(road: Road, d: str) -> str:
+def _layout(road: Road) -> tuple[list, list, str]:
+    """The network's nodes (id, x, y), edges (id, from, to, lanes) and connections (XML lines)."""
     n = road.lanes
     nodes = [("a", 0.0, 0.0), ("e", road.length, 0.0)]
-    edges = []
     if road.ramp is None:
-        edges.append(("main", "a", "e", n))
-    else:
-        x0, x1 = road.ramp
-        nodes += [("m0", x0, 0.0), ("m1", x1, 0.0), ("r", x0 - 300.0, -60.0)]
-        edges += [("main", "a", "m0", n), ("accel", "m0", "m1", n + 1), ("after", "m1", "e", n), ("ramp", "r", "m0", 1)]
+        return nodes, [("main", "a", "e", n)], ""
+    x0, x1 = road.ramp
+    if road.kind == "lanedrop":
+        # the rightmost lane (SUMO's 0) has no way on: its cars must change lanes before x0
+        return (nodes + [("m0", x0, 0.0)], [("main", "a", "m0", n), ("after", "m0", "e", n - 1)],
+                "".join(f'  <connection from="main" to="after" fromLane="{i}" toLane="{i - 1}"/>\n' for i in range(1, n)))
+    nodes += [("m0", x0, 0.0), ("m1", x1, 0.0)]
+    edges = [("main", "a", "m0", n), ("accel", "m0", "m1", n + 1), ("after", "m1", "e", n)]
+    through = "".join(f'  <connection from="accel" to="after" fromLane="{i + 1}" toLane="{i}"/>\n' for i in range(n))
+    into = "".join(f'  <connection from="main" to="accel" fromLane="{i}" toLane="{i + 1}"/>\n' for i in range(n))
+    if road.kind == "offramp":
+        # the deceleration lane opens off the rightmost lane and leads to the exit
+        nodes.append(("x", x1 + 300.0, -60.0))
+        edges.append(("exit", "m1", "x", 1))
+        return nodes, edges, (into + '  <connection from="main" to="accel" fromLane="0" toLane="0"/>\n' + through
+                              + '  <connection from="accel" to="exit" fromLane="0" toLane="0"/>\n')
+    # the ramp feeds the acceleration lane (lane 0 of "accel"), the main road the others
+    nodes.append(("r", x0 - 300.0, -60.0))
+    edges.append(("ramp", "r", "m0", 1))
+    return nodes, edges, '  <connection from="ramp" to="accel" fromLane="0" toLane="0"/>\n' + into + through
+
+
+def _network(road: Road, d: str) -> str:
+    nodes, edges, con = _layout(road)
     with open(os.path.join(d, "n.nod.xml"), "w") as f:
         f.write("<nodes>\n" + "".join(f'  <node id="{i}" x="{x}" y="{y}"/>\n' for i, x, y in nodes) + "</nodes>\n")
     with open(os.path.join(d, "n.edg.xml"), "w") as f:
         f.write("<edges>\n" + "".join(
             f'  <edge id="{i}" from="{a}" to="{b}" numLanes="{k}" speed="{LIMIT}" width="{road.width}"/>\n'
             for i, a, b, k in edges) + "</edges>\n")
-    con = ""
-    if road.ramp is not None:
-        # the ramp feeds the acceleration lane (lane 0 of "accel"), the main road the others
-        con = ('  <connection from="ramp" to="accel" fromLane="0" toLane="0"/>\n'
-               + "".join(f'  <connection from="main" to="accel" fromLane="{i}" toLane="{i + 1}"/>\n' for i in range(n))
-               + "".join(f'  <connection from="accel" to="after" fromLane="{i + 1}" toLane="{i}"/>\n' for i in range(n)))
     with open(os.path.join(d, "n.con.xml"), "w") as f:
         f.write("<connections>\n" + con + "</connections>\n")
     net = os.path.join(d, "n.net.xml")
@@ -151,17 +170,29 @@ def _network(road: Road, d: str) -> str:
 
 def _routes(road: Road, d: str, duration: float, drivers: Drivers) -> str:
     types = drivers.vtypes()
-    main = "main" if road.ramp is None else "main accel after"
+    main = "main" if road.ramp is None else "main after" if road.kind == "lanedrop" else "main accel after"
     flows = [f'<flow id="f" type="mix" begin="0" end="{duration}" vehsPerHour="{drivers.flow:g}" departLane="random" '
              f'departSpeed="desired" route="r_main"/>']
     routes = [f'<route id="r_main" edges="{main}"/>']
-    if road.ramp is not None:
+    if road.ramp is not None and road.kind == "onramp":
         routes.append('<route id="r_ramp" edges="ramp accel after"/>')
         flows.append(f'<flow id="g" type="mix" begin="0" end="{duration}" vehsPerHour="500" departLane="0" '
                      f'departSpeed="desired" route="r_ramp"/>')
+    if road.ramp is not None and road.kind == "offramp":
+        routes.append('<route id="r_exit" edges="main accel exit"/>')
+        flows.append(f'<flow id="x" type="mix" begin="0" end="{duration}" vehsPerHour="500" departLane="random" '
+                     f'departSpeed="desired" route="r_exit"/>')
+    late = ""
+    if road.ramp is not None and road.kind == "lanedrop":
+        # cars that keep to the ending lane until it ends (a low strategic eagerness): without
+        # them SUMO's drivers leave it a kilometre early, and nobody merges at the drop
+        late = ('<vType id="late" carFollowModel="IDM" speedFactor="normc(0.95,0.08,0.7,1.2)" tau="1.2" '
+                'lcStrategic="0.05" lcCooperative="1" length="4.6" width="1.8"/>\n')
+        flows.append(f'<flow id="d" type="late" begin="0" end="{duration}" vehsPerHour="500" departLane="0" '
+                     f'departSpeed="desired" route="r_main"/>')
     path = os.path.join(d, "r.rou.xml")
     with open(path, "w") as f:
-        f.write('<routes>\n<vTypeDistribution id="mix">\n' + "\n".join(types) + "\n</vTypeDistribution>\n"
+        f.write('<routes>\n<vTypeDistribution id="mix">\n' + "\n".join(types) + "\n</vTypeDistribution>\n" + late
                 + "\n".join(routes + flows) + "\n</routes>\n")
     return path
 
@@ -191,8 +222,8 @@ def _tracks(fcd: str, vr: str, road: Road) -> tuple[dict, dict]:
         t = float(ts.get("time"))
         for v in ts.iter("vehicle"):
             lane = v.get("lane", "")
-            if lane.startswith(("ramp", ":")):
-                continue  # before the ramp joins the road, and inside junctions: not on our road
+            if lane.startswith(("ramp", "exit", ":")):
+                continue  # on a ramp, and inside junctions: not on our road
             y = float(v.get("y")) - y_right
             heading = np.deg2rad(90.0 - float(v.get("angle")))
             L, W = sizes.get(v.get("type", ""), (4.5, 1.8))
@@ -208,13 +239,16 @@ def _at(rows: list, t: float):
 
 
 def _scenes(tracks: dict, desired: dict, n: int, span_s: float, reach_m: float, rng, x_window,
-            ramp: bool) -> list[list]:
-    """n scenes of span_s each. Highway: a robot chosen at random among the vehicles in the
-    window of interest, with every vehicle within reach_m of it at its first sample there.
-    On-ramp: each scene starts as a ramp car enters the acceleration lane; the robot is the
-    vehicle nearest to it, and the scene holds the ramp car and every vehicle near the robot."""
+            flow: str | None) -> list[list]:
+    """n scenes of span_s each. Highway and lane drop: a robot chosen at random among the
+    vehicles in the window of interest, with every vehicle within reach_m of it at its first
+    sample there. On- and off-ramp: each scene starts as a car of the ramp's `flow` (its ids'
+    prefix) enters the window (the acceleration lane; the last stretch before the deceleration
+    lane); the robot is the vehicle nearest to it, and the scene holds that car and every
+    vehicle near the robot."""
+    ramp = flow is not None
     anchors = [vid for vid, rows in tracks.items() if rows[-1][0] - rows[0][0] > span_s + 1.0
-               and (vid.startswith("g.") if ramp else True)]
+               and (vid.startswith(flow + ".") if ramp else True)]
     rng.shuffle(anchors)
     out = []
     for anchor in anchors:
@@ -242,8 +276,13 @@ def scene_text(kind: str, road: Road) -> str:
     """The scene file of a generated road."""
     text = (f"# The road of the SUMO {kind} logs beside this file.\n[road]\nlanes = {road.lanes}\n"
             f"lane_width = {road.width}\nspeed_limit = {LIMIT}\n")
-    if road.ramp is not None:
-        # SUMO's acceleration lane is whole up to its end and then gone: the taper starts there
+    if road.ramp is not None and road.kind == "lanedrop":
+        # SUMO's lane is whole up to its end and then gone: the closure's taper starts there
+        text += (f"\n[[road.closures]]\nlane = 0\nx_start = {road.ramp[0] + TAPER_M}\nx_end = {road.length + 1000.0}\n"
+                 f"taper = {TAPER_M}\n")
+    elif road.ramp is not None:
+        # SUMO's extra lane is whole up to its end and then gone: the taper starts there (an
+        # off-ramp's deceleration lane is an extra lane too, left by the exit at its end)
         text += (f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {road.ramp[1] + TAPER_M}\n"
                  f"taper = {TAPER_M}\n")
     text += "\n[vehicles]\nradius = 1.2\n"
@@ -260,18 +299,22 @@ def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float 
         raise ValueError(f"traffic: unknown kind {kind!r}; choose one of {list(KINDS)}")
     if not (1 <= lanes <= 6 and 2.5 <= lane_width <= 5.0):
         raise ValueError("traffic: need 1 to 6 lanes of 2.5 to 5 m")
-    road = Road(lanes, lane_width, 2500.0, RAMP if kind == "onramp" else None)
+    if kind == "lanedrop" and lanes < 2:
+        raise ValueError("traffic: a lane drop needs at least 2 lanes")
+    ramp = RAMP if kind in ("onramp", "offramp") else (DROP_X, DROP_X) if kind == "lanedrop" else None
+    road = Road(lanes, lane_width, 2500.0, ramp, kind)
     os.makedirs(out, exist_ok=True)
     with tempfile.TemporaryDirectory() as d:
         net = _network(road, d)
         fcd, vr = _simulate(net, _routes(road, d, 420.0, drivers), d, 420.0, seed, drivers.lane_change)
         tracks, desired = _tracks(fcd, vr, road)
-    window = (400.0, 1800.0) if road.ramp is None else (road.ramp[0], road.ramp[0] + 40.0)
+    window = {"highway": (400.0, 1800.0), "onramp": (RAMP[0], RAMP[0] + 40.0),
+              "offramp": (RAMP[0] - 150.0, RAMP[0] - 100.0), "lanedrop": (DROP_X - 300.0, DROP_X - 200.0)}[kind]
     rng = np.random.default_rng(seed)
     paths = []
     noisy = np.random.default_rng(seed)
     std = np.array([noise.position, noise.position, noise.heading, noise.speed])
-    for i, rows in enumerate(_scenes(tracks, desired, scenes, span_s, 60.0, rng, window, road.ramp is not None)):
+    for i, rows in enumerate(_scenes(tracks, desired, scenes, span_s, 60.0, rng, window, {"onramp": "g", "offramp": "x"}.get(kind))):
         p = os.path.join(out, f"{kind}-{i:03d}.csv")
         with open(p, "w", newline="") as f:
             w = csv.writer(f)

@@ -229,7 +229,8 @@ class GameProblem:
         A measured state carries noise: two cars stopped side by side start a few
         centimetres inside each other, which no control undoes within a knot, and on an
         infeasible problem the SQP ends in a failed line search. So a row may start as
-        far below zero as x0 itself is; the allowance is held for the first half of
+        far below zero as x0 itself is, or as a car heading for a road edge may have to go
+        (turning back at the yaw-rate bound); the allowance is held for the first half of
         `recovery_knots` (a stopped car needs that long to turn and move off) and fades
         out over the second half. Where x0 satisfies the constraints, as it normally does,
         every allowance is zero and the problem is the exact one. A solution's
@@ -244,8 +245,14 @@ class GameProblem:
         pi, pj = np.triu_indices(M, 1)
         d = np.linalg.norm(self.x0[pi, :2] - self.x0[pj, :2], axis=-1) - r[pi] - r[pj]
         low, _ = spec.road.lower(self.x0[:, 0])
+        # a car heading for an edge that turns back along the road at the yaw-rate bound and its
+        # speed goes the arc's (1 - cos heading) radius further; braking shortens that, so it bounds
+        # what an edge it cannot help crossing needs
+        swing = np.maximum(self.x0[:, 3], 0.0) / spec.bounds.yaw_rate_max * (1.0 - np.cos(self.x0[:, 2]))
+        y = self.x0[:, 1]
         out = tuple(np.maximum(0.0, -g)[:, None] * fade[None]
-                    for g in (d, spec.road.y_max - r - self.x0[:, 1], self.x0[:, 1] - r - low))
+                    for g in (d, spec.road.y_max - r - (y + np.where(np.sin(self.x0[:, 2]) > 0, swing, 0.0)),
+                              y - np.where(np.sin(self.x0[:, 2]) < 0, swing, 0.0) - r - low))
         if not any(a.any() for a in out):
             return None
         for a in out:

@@ -106,7 +106,7 @@ def test_replay_of_a_committed_sumo_log_answers_every_step_and_scores_both_metho
     assert d["games"]["solved"] > 0 and d["step_ms"]["p99"] >= d["step_ms"]["p50"] > 0
     assert d["desired_speed_rel_error_final"]["median"] is not None
     causes = d["step_ms_by_cause"]
-    assert sum(c["steps"] for c in causes.values()) == d["replay"]["steps"] and causes["first step"]["steps"] == 1
+    assert sum(c["steps"] for c in causes.values()) == d["replay"]["steps"] and causes["first steps"]["steps"] == 2
     assert max(c["max"] for c in causes.values()) == pytest.approx(d["step_ms"]["max"])
     assert len(d["ade_by_time"]["t"]) == len(d["ade_by_time"]["lucidgames"]) == len(rec.t) - 1
     # the logs are long enough to score the 3 s prediction made 3 s in
@@ -167,8 +167,9 @@ def test_a_replay_step_is_named_by_the_first_cause_that_holds():
     def out(ids=("r", "a"), unsolved=0, failed=0, status="solved"):
         return NS(in_game=ids, unsolved=unsolved, failed=failed, plan_status=status)
 
-    assert step_cause(None, out()) == "first step"
-    assert step_cause(out(), out(ids=("r", "a", "b"), unsolved=3)) == "vehicles entered or left the game"
-    assert step_cause(out(), out(failed=1, status="max_iterations")) == "a game unsolved or failed"
-    assert step_cause(out(), out(status="max_iterations")) == "the plan unsolved"
-    assert step_cause(out(), out()) == "ordinary"
+    assert step_cause([], out()) == step_cause([out()], out()) == "first steps"
+    assert step_cause([out(), out()], out(ids=("r", "a", "b"), unsolved=3)) == "vehicles entered or left the game"
+    assert step_cause([out(), out(ids=("r", "b"))], out(ids=("r", "b"))) == "vehicles entered or left the game"
+    assert step_cause([out(), out()], out(failed=1, status="max_iterations")) == "a game unsolved or failed"
+    assert step_cause([out(), out()], out(status="max_iterations")) == "the plan unsolved"
+    assert step_cause([out(), out()], out()) == "ordinary"

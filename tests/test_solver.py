@@ -376,6 +376,38 @@ def test_a_start_inside_another_car_is_relaxed_then_recovered():
     assert sol.min_clearance_m == pytest.approx(gaps.min(), abs=1e-9)  # the true clearance, not the relaxed row
 
 
+@pytest.mark.slow
+def test_a_car_heading_off_the_road_faster_than_it_can_turn_back_is_relaxed_and_solved():
+    """A recorded car changing lanes at 28.8 m/s, heading 0.22 rad down toward the edge 0.99 m
+    below its disk. Turning back at the yaw-rate bound (0.5 rad/s), simulated with the game's
+    own dynamics, takes it 1.39 m down: no control keeps it on the road, and with the exact
+    constraints no game from that state converges. The allowance is that arc's overshoot; with
+    it the game is solved and certified, and the car is back on the road from `recovery_knots`."""
+    from lucidgames.workers import dynamics
+
+    road = Road(y_base=-3.5, y_max=10.5)
+    x0 = np.array([[980.0, 5.25, 0.0, 27.6], [1003.8, -3.5 + 1.2 + 0.99, -0.22, 28.8]])
+    theta = np.array([[27.6, 5.25, 1.0], [28.8, -1.75, 1.0]])
+    x, lowest = x0[1].copy(), x0[1, 1]
+    for _ in range(100):  # the yaw-rate bound back to the road's heading, 10 ms steps
+        x = dynamics.step(x, np.array([min(0.5, -x[2] / 0.01), 0.0]), 0.01)
+        lowest = min(lowest, x[1])
+    overshoot = x0[1, 1] - lowest
+    assert overshoot == pytest.approx(1.39, abs=0.01) and overshoot > 0.99
+    exact = solve_game(GameProblem(GameSpec(radii=(1.2, 1.2), road=road, recovery_knots=0), x0, theta))
+    assert not exact.solved
+    spec = GameSpec(radii=(1.2, 1.2), road=road, recovery_knots=10)
+    pb = GameProblem(spec, x0, theta)
+    lower = pb.relaxation[2]
+    assert lower[1, 0] == pytest.approx(overshoot - 0.99, abs=0.01) and not lower[0].any()
+    assert not pb.relaxation[0].any() and not pb.relaxation[1].any()
+    sol = solve_game(pb, options=SolverOptions(certify=True))
+    assert sol.solved
+    assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
+    edge = sol.X[1, 1:, 1] - 1.2 - (-3.5)
+    assert np.all(edge >= -lower[1] + tol.CLEARANCE) and np.all(edge[spec.recovery_knots - 1:] >= tol.CLEARANCE)
+
+
 def test_recovery_knots_must_be_a_non_negative_integer():
     for bad in (-1, 2.5, True):
         with pytest.raises(InvalidGame, match="recovery_knots"):

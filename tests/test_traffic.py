@@ -51,14 +51,15 @@ def test_the_on_ramps_scene_file_keeps_the_acceleration_lane_whole_where_sumos_i
 
 def test_the_off_ramp_and_lane_drop_scene_files_are_never_narrower_than_sumos_road():
     """The off-ramp's deceleration lane is an extra lane from 1000 m, whole to 1200 m, where the
-    exit leaves it; the lane drop's rightmost lane is whole to 1200 m and closed from 1260 m."""
+    exit leaves it, and on along the exit (its cars leave the road, they do not merge back);
+    the lane drop's rightmost lane is whole to 1200 m and closed from 1260 m."""
     import tomllib
 
     from lucidgames.services.scene.scene_file import parse_scene
 
     off = parse_scene(tomllib.loads(scene_text("offramp", Road(3, 3.5, 2500.0, (1000.0, 1200.0), "offramp")))).spec(1).road
     assert float(off.lower(900.0)[0]) == pytest.approx(0.0)
-    assert float(off.lower(1000.0)[0]) == pytest.approx(-3.5) and float(off.lower(1199.0)[0]) == pytest.approx(-3.5)
+    assert float(off.lower(1000.0)[0]) == pytest.approx(-3.5) and float(off.lower(1439.0)[0]) == pytest.approx(-3.5)
     drop = parse_scene(tomllib.loads(scene_text("lanedrop", Road(3, 3.5, 2500.0, (1200.0, 1200.0), "lanedrop"))))
     road = drop.spec(1).road
     assert float(road.lower(1199.0)[0]) == pytest.approx(0.0)

@@ -124,17 +124,18 @@ class SceneScore:
 
 
 # what may make a step long, most telling first: `step_cause` names each step by the first that holds
-STEP_CAUSES = ("first step", "vehicles entered or left the game", "a game unsolved or failed",
+STEP_CAUSES = ("first steps", "vehicles entered or left the game", "a game unsolved or failed",
                "the plan unsolved", "ordinary")
 
 
-def step_cause(prev, out) -> str:
-    """Which of STEP_CAUSES holds of the step whose output is `out` (prev: the step before's, or
-    None). A change of the game's vehicles starts its games anew: a new vehicle's belief is the
-    prior's, and no game has a warm start."""
-    if prev is None:
+def step_cause(before: list, out) -> str:
+    """Which of STEP_CAUSES holds of the step whose output is `out` (before: the outputs of the
+    steps before it, the last two at least). A scene's first two steps, and the two from a
+    change of the game's vehicles, start its games anew: the first has no update, the second's
+    games have no warm start (and a new vehicle's belief is the prior's)."""
+    if len(before) < 2:
         return STEP_CAUSES[0]
-    if tuple(out.in_game) != tuple(prev.in_game):
+    if tuple(out.in_game) != tuple(before[-1].in_game) or tuple(before[-1].in_game) != tuple(before[-2].in_game):
         return STEP_CAUSES[1]
     if out.unsolved or out.failed:
         return STEP_CAUSES[2]
@@ -201,7 +202,7 @@ def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, 
     snaps = [(k, outputs[k].in_game, outputs[k].prediction) for k in picks]
     return SceneScore(rec, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
                       sum(o.failed for o in outputs), len(in_game), errs, snaps, near, fading,
-                      [step_cause(p, o) for p, o in zip([None, *outputs[:-1]], outputs)])
+                      [step_cause(outputs[max(0, k - 2):k], o) for k, o in enumerate(outputs)])
 
 
 def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]]:

@@ -41,6 +41,7 @@ class Road:
 
 RAMP = (1000.0, 1200.0)
 DROP_X = 1200.0  # [m] where a lane drop's rightmost lane ends
+EXIT_M = 300.0  # [m] along the road, the off-ramp's exit from the deceleration lane to its end
 TAPER_M = 60.0  # [m] the scene file's taper of the acceleration lane
 CAR_FOLLOWING = ("mix", "IDM", "Krauss")
 LANE_CHANGE = ("SL2015", "LC2013")
@@ -141,7 +142,7 @@ def _layout(road: Road) -> tuple[list, list, str]:
     into = "".join(f'  <connection from="main" to="accel" fromLane="{i}" toLane="{i + 1}"/>\n' for i in range(n))
     if road.kind == "offramp":
         # the deceleration lane opens off the rightmost lane and leads to the exit
-        nodes.append(("x", x1 + 300.0, -60.0))
+        nodes.append(("x", x1 + EXIT_M, -60.0))
         edges.append(("exit", "m1", "x", 1))
         return nodes, edges, (into + '  <connection from="main" to="accel" fromLane="0" toLane="0"/>\n' + through
                               + '  <connection from="accel" to="exit" fromLane="0" toLane="0"/>\n')
@@ -281,10 +282,12 @@ def scene_text(kind: str, road: Road) -> str:
         text += (f"\n[[road.closures]]\nlane = 0\nx_start = {road.ramp[0] + TAPER_M}\nx_end = {road.length + 1000.0}\n"
                  f"taper = {TAPER_M}\n")
     elif road.ramp is not None:
-        # SUMO's extra lane is whole up to its end and then gone: the taper starts there (an
-        # off-ramp's deceleration lane is an extra lane too, left by the exit at its end)
-        text += (f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {road.ramp[1] + TAPER_M}\n"
-                 f"taper = {TAPER_M}\n")
+        # SUMO's extra lane is whole up to its end and then gone: the taper starts there. An
+        # off-ramp's deceleration lane is an extra lane too, kept on along the exit: its cars
+        # leave the road there, which the road model cannot say, and a lane that closed would
+        # have the games merge them back, a merge no car makes
+        end = road.ramp[1] + (EXIT_M if road.kind == "offramp" else TAPER_M)
+        text += f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {end}\ntaper = {TAPER_M}\n"
     text += "\n[vehicles]\nradius = 1.2\n"
     if road.ramp is not None:
         text += "\n[game]\nrecovery_knots = 10   # SUMO's lane ends square, ours tapers: a car may start past our edge\n"

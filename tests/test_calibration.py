@@ -21,8 +21,8 @@ def test_settings_by_name_change_only_what_they_name():
     assert o.nis_quantile is None and o.process_std == (0.1, 0.02, 0.03)
     assert o.measurement_std == d.measurement_std and o.prior_std == d.prior_std
     assert apply_settings(d, ()) == d and describe(()) == "defaults"
-    b = parse_settings("box=off")
-    assert describe(b) == "box=off" and apply_settings(d, b) == replace(d, sigma_box=False) and d.sigma_box
+    b = parse_settings("box=on")
+    assert describe(b) == "box=on" and apply_settings(d, b) == replace(d, sigma_box=True) and not d.sigma_box
 
 
 @pytest.mark.parametrize("text, match", [

@@ -6,12 +6,10 @@ sigma point, the game at the previous observed state x_{t-1} with the agents' pa
 to that sigma point (the robot's own parameters are known), and every agent's first control
 applied for one step; only the agents' states are measured (the robot's own are known).
 
-Validity: the box is speed in [0, speed_max], lane between the road edges (less the radius),
-aggressiveness in [gamma_min, gamma_max]. By default (`sigma_box`) each symmetric pair of sigma
-points is brought inside it, with weights that keep the belief's mean and covariance exact
-(`ukf.sigma_points_in_box`); a point still outside (a mean on a bound) is projected onto it
-before its game is solved, and the filter keeps the unprojected point. The updated mean is
-projected onto the same box.
+Validity: a sigma point is projected onto the box speed in [0, speed_max], lane between the
+road edges (less the radius), aggressiveness in [gamma_min, gamma_max] before its game is
+solved; the filter keeps the unprojected points, so the unscented transform is unchanged
+inside the box. The updated mean is projected onto the same box.
 
 Time: the measurement model runs for the time since the previous observation, in knots of the
 game: each sigma point's agents under their first controls for the whole knots, then under the
@@ -59,8 +57,7 @@ CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviati
 
 @dataclass(frozen=True)
 class EstimatorOptions:
-    # alpha 0.3 with the points kept in the box (sigma_box), chosen on calibration seeds
-    # (docs/results/calibration.md); the paper's is alpha 1, projected
+    # alpha 1, the paper's (a calibrated alternative: docs/results/calibration.md)
     ukf: UKFOptions = field(default_factory=UKFOptions)
     process_std: tuple[float, float, float] = (0.05, 0.02, 0.02)  # per step: [m/s], [m], [-]
     measurement_std: tuple[float, float, float, float] = (0.05, 0.05, 0.01, 0.05)  # [m] [m] [rad] [m/s]
@@ -74,7 +71,7 @@ class EstimatorOptions:
     max_gap_steps: int = 4  # longest gap between observations [steps] a measurement bridges
     # the sigma points brought inside the parameters' box (ukf.sigma_points_in_box) instead of
     # projected onto it for their games
-    sigma_box: bool = True
+    sigma_box: bool = False
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:

@@ -17,7 +17,7 @@ import numpy as np
 class UKFOptions:
     """Scaled sigma points (Wan & van der Merwe): lambda = alpha^2 (q + kappa) - q."""
 
-    alpha: float = 0.3  # chosen on calibration seeds (docs/results/calibration.md); the paper's is 1
+    alpha: float = 1.0
     beta: float = 2.0
     kappa: float = 0.0
 

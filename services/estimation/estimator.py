@@ -9,7 +9,9 @@ applied for one step; only the agents' states are measured (the robot's own are 
 Validity: a sigma point is projected onto the box speed in [0, speed_max], lane between the
 road edges (less the radius), aggressiveness in [gamma_min, gamma_max] before its game is
 solved; the filter keeps the unprojected points, so the unscented transform is unchanged
-inside the box. The updated mean is projected onto the same box.
+inside the box. With `sigma_box` each symmetric pair is brought inside the box instead, with
+weights that keep the belief's mean and covariance exact (`ukf.sigma_points_in_box`). The
+updated mean is projected onto the same box.
 
 Time: the measurement model runs for the time since the previous observation, in knots of the
 game: each sigma point's agents under their first controls for the whole knots, then under the

@@ -237,7 +237,7 @@ def _estimator(t: dict, limit: float | None, width: float) -> tuple[str, Estimat
         gate = None
     elif gate is not None:
         gate = _num(t, "estimator.gate", 0.5, 1.0 - 1e-9, default=d.nis_quantile)
-    box = t.get("box", "off")
+    box = t.get("box", "on" if d.sigma_box else "off")
     if box not in ("on", "off"):
         raise SceneError(f"estimator.box: {box!r}; choose 'on' or 'off'")
     try:

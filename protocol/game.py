@@ -245,14 +245,13 @@ class GameProblem:
         pi, pj = np.triu_indices(M, 1)
         d = np.linalg.norm(self.x0[pi, :2] - self.x0[pj, :2], axis=-1) - r[pi] - r[pj]
         low, _ = spec.road.lower(self.x0[:, 0])
-        # a car heading for an edge that turns back along the road at the yaw-rate bound and its
-        # speed goes the arc's (1 - cos heading) radius further; braking shortens that, so it bounds
-        # what an edge it cannot help crossing needs
+        # turning back along the road at the yaw-rate bound takes a car heading for an edge the
+        # arc's (1 - cos heading) radius further; braking only shortens that
         swing = np.maximum(self.x0[:, 3], 0.0) / spec.bounds.yaw_rate_max * (1.0 - np.cos(self.x0[:, 2]))
+        side = np.sign(np.sin(self.x0[:, 2]))  # +1 toward the upper edge, -1 the lower
         y = self.x0[:, 1]
         out = tuple(np.maximum(0.0, -g)[:, None] * fade[None]
-                    for g in (d, spec.road.y_max - r - (y + np.where(np.sin(self.x0[:, 2]) > 0, swing, 0.0)),
-                              y - np.where(np.sin(self.x0[:, 2]) < 0, swing, 0.0) - r - low))
+                    for g in (d, spec.road.y_max - r - (y + swing * (side > 0)), y - swing * (side < 0) - r - low))
         if not any(a.any() for a in out):
             return None
         for a in out:

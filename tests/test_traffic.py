@@ -41,7 +41,7 @@ def test_the_on_ramps_scene_file_keeps_the_acceleration_lane_whole_where_sumos_i
 
     from lucidgames.services.scene.scene_file import parse_scene
 
-    text = scene_text("onramp", Road(3, 3.5, 2500.0, (1000.0, 1200.0)))
+    text = scene_text("onramp", Road(3, 3.5, 2500.0, (1000.0, 1200.0), "onramp"))
     lane = tomllib.loads(text)["road"]["acceleration_lane"]
     assert lane["x_end"] - lane["taper"] == 1200.0
     road = parse_scene(tomllib.loads(text)).spec(1).road
@@ -57,7 +57,8 @@ def test_the_off_ramp_and_lane_drop_scene_files_are_never_narrower_than_sumos_ro
 
     from lucidgames.services.scene.scene_file import parse_scene
 
-    off = parse_scene(tomllib.loads(scene_text("offramp", Road(3, 3.5, 2500.0, (1000.0, 1200.0), "offramp")))).spec(1).road
+    text = scene_text("offramp", Road(3, 3.5, 2500.0, (1000.0, 1200.0), "offramp"))
+    off = parse_scene(tomllib.loads(text)).spec(1).road
     assert float(off.lower(900.0)[0]) == pytest.approx(0.0)
     assert float(off.lower(1000.0)[0]) == pytest.approx(-3.5) and float(off.lower(1439.0)[0]) == pytest.approx(-3.5)
     drop = parse_scene(tomllib.loads(scene_text("lanedrop", Road(3, 3.5, 2500.0, (1200.0, 1200.0), "lanedrop"))))

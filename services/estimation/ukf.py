@@ -63,26 +63,24 @@ BOX_SHARE_MIN = 0.25
 
 def sigma_points_in_box(mean: np.ndarray, cov: np.ndarray, opts: UKFOptions, lo: np.ndarray,
                         hi: np.ndarray) -> SigmaPoints:
-    """The scaled sigma points with each symmetric pair +-t_i L_i brought in to the box [lo, hi]
-    (q,): t_i is the largest share in [BOX_SHARE_MIN, 1] of the usual distance that keeps both
-    points inside (1 where they already are). The pair's weights become 1 / (2 (q + lambda)
-    t_i^2) and the central point takes the rest, so the weighted mean and covariance are still
-    exactly mean and cov (pairs symmetric about the mean, each covering its direction's share of
-    the covariance); the points' spread is the box's where the usual one leaves it."""
+    """`sigma_points` with each symmetric pair +-t_i L_i brought in to the box [lo, hi] (q,): t_i
+    is the largest share in [BOX_SHARE_MIN, 1] of the usual distance that keeps both points
+    inside (1 where they already are). The pair's weights grow by 1 / t_i^2 and the central point
+    takes the rest, so the weighted mean and covariance are still exactly mean and cov."""
+    sp = sigma_points(mean, cov, opts)
     q = mean.size
-    lam = opts.alpha**2 * (q + opts.kappa) - q
-    if q + lam <= 0:
-        raise ValueError("UKFOptions: q + lambda must be positive")
-    L = np.linalg.cholesky(nearest_spd((q + lam) * cov)).T  # row i: the i-th direction
-    room = np.minimum(hi - mean, mean - lo)  # (q,) to the nearer bound, both signs alike
+    L = sp.points[1:q + 1] - mean  # row i: the i-th direction
+    room = np.maximum(np.minimum(hi - mean, mean - lo), 0.0)  # (q,) to the nearer bound
     with np.errstate(divide="ignore", invalid="ignore"):
-        share = np.where(np.abs(L) > 0, np.maximum(room, 0.0)[None, :] / np.abs(L), np.inf)
+        share = np.where(np.abs(L) > 0, room[None, :] / np.abs(L), np.inf)
     t = np.clip(np.min(share, axis=1), BOX_SHARE_MIN, 1.0)  # (q,)
+    if np.all(t == 1.0):
+        return sp
     D = t[:, None] * L
-    pts = np.vstack([mean, mean + D, mean - D])
-    w = np.tile(1.0 / (2 * (q + lam) * t**2), 2)
-    wm, wc = np.concatenate([[1.0 - w.sum()], w]), np.concatenate([[1.0 - w.sum() + (1 - opts.alpha**2 + opts.beta)], w])
-    return SigmaPoints(pts, wm, wc)
+    w = np.tile(sp.wm[1] / t**2, 2)
+    centre = 1.0 - w.sum()
+    return SigmaPoints(np.vstack([mean, mean + D, mean - D]), np.concatenate([[centre], w]),
+                       np.concatenate([[centre + sp.wc[0] - sp.wm[0]], w]))
 
 
 Residual = Callable[[np.ndarray, np.ndarray], np.ndarray]

@@ -36,12 +36,13 @@ class Road:
     # (x where the extra lane starts, where it has closed): an on-ramp's acceleration lane, an
     # off-ramp's deceleration lane; a lane drop's (x where the rightmost lane ends, the same)
     ramp: tuple[float, float] | None
-    kind: str = "onramp"  # with a ramp: onramp, offramp or lanedrop
+    kind: str = "highway"  # one of KINDS
 
 
 RAMP = (1000.0, 1200.0)
 DROP_X = 1200.0  # [m] where a lane drop's rightmost lane ends
 EXIT_M = 300.0  # [m] along the road, the off-ramp's exit from the deceleration lane to its end
+RAMP_FLOWS = {"onramp": "g", "offramp": "x"}  # the ramp's own cars: their flow's id, their ids' prefix
 TAPER_M = 60.0  # [m] the scene file's taper of the acceleration lane
 CAR_FOLLOWING = ("mix", "IDM", "Krauss")
 LANE_CHANGE = ("SL2015", "LC2013")
@@ -171,22 +172,22 @@ def _network(road: Road, d: str) -> str:
 
 def _routes(road: Road, d: str, duration: float, drivers: Drivers) -> str:
     types = drivers.vtypes()
-    main = "main" if road.ramp is None else "main after" if road.kind == "lanedrop" else "main accel after"
+    main = {"highway": "main", "lanedrop": "main after"}.get(road.kind, "main accel after")
     flows = [f'<flow id="f" type="mix" begin="0" end="{duration}" vehsPerHour="{drivers.flow:g}" departLane="random" '
              f'departSpeed="desired" route="r_main"/>']
     routes = [f'<route id="r_main" edges="{main}"/>']
-    if road.ramp is not None and road.kind == "onramp":
+    if road.kind == "onramp":
         routes.append('<route id="r_ramp" edges="ramp accel after"/>')
-        flows.append(f'<flow id="g" type="mix" begin="0" end="{duration}" vehsPerHour="500" departLane="0" '
-                     f'departSpeed="desired" route="r_ramp"/>')
-    if road.ramp is not None and road.kind == "offramp":
+        flows.append(f'<flow id="{RAMP_FLOWS["onramp"]}" type="mix" begin="0" end="{duration}" vehsPerHour="500" '
+                     f'departLane="0" departSpeed="desired" route="r_ramp"/>')
+    if road.kind == "offramp":
         routes.append('<route id="r_exit" edges="main accel exit"/>')
-        flows.append(f'<flow id="x" type="mix" begin="0" end="{duration}" vehsPerHour="500" departLane="random" '
-                     f'departSpeed="desired" route="r_exit"/>')
+        flows.append(f'<flow id="{RAMP_FLOWS["offramp"]}" type="mix" begin="0" end="{duration}" vehsPerHour="500" '
+                     f'departLane="random" departSpeed="desired" route="r_exit"/>')
     late = ""
-    if road.ramp is not None and road.kind == "lanedrop":
-        # cars that keep to the ending lane until it ends (a low strategic eagerness): without
-        # them SUMO's drivers leave it a kilometre early, and nobody merges at the drop
+    if road.kind == "lanedrop":
+        # cars that keep to the ending lane until it ends (a low strategic eagerness): SUMO's
+        # own drivers leave it long before the drop
         late = ('<vType id="late" carFollowModel="IDM" speedFactor="normc(0.95,0.08,0.7,1.2)" tau="1.2" '
                 'lcStrategic="0.05" lcCooperative="1" length="4.6" width="1.8"/>\n')
         flows.append(f'<flow id="d" type="late" begin="0" end="{duration}" vehsPerHour="500" departLane="0" '
@@ -277,15 +278,13 @@ def scene_text(kind: str, road: Road) -> str:
     """The scene file of a generated road."""
     text = (f"# The road of the SUMO {kind} logs beside this file.\n[road]\nlanes = {road.lanes}\n"
             f"lane_width = {road.width}\nspeed_limit = {LIMIT}\n")
-    if road.ramp is not None and road.kind == "lanedrop":
+    if road.kind == "lanedrop":
         # SUMO's lane is whole up to its end and then gone: the closure's taper starts there
         text += (f"\n[[road.closures]]\nlane = 0\nx_start = {road.ramp[0] + TAPER_M}\nx_end = {road.length + 1000.0}\n"
                  f"taper = {TAPER_M}\n")
     elif road.ramp is not None:
-        # SUMO's extra lane is whole up to its end and then gone: the taper starts there. An
-        # off-ramp's deceleration lane is an extra lane too, kept on along the exit: its cars
-        # leave the road there, which the road model cannot say, and a lane that closed would
-        # have the games merge them back, a merge no car makes
+        # SUMO's extra lane is whole up to its end, where the taper starts. An off-ramp's lane
+        # goes on along the exit, since its cars leave the road there rather than merge back
         end = road.ramp[1] + (EXIT_M if road.kind == "offramp" else TAPER_M)
         text += f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {end}\ntaper = {TAPER_M}\n"
     text += "\n[vehicles]\nradius = 1.2\n"
@@ -317,7 +316,7 @@ def make_traffic(kind: str, scenes: int, out: str, seed: int = 1, span_s: float 
     paths = []
     noisy = np.random.default_rng(seed)
     std = np.array([noise.position, noise.position, noise.heading, noise.speed])
-    for i, rows in enumerate(_scenes(tracks, desired, scenes, span_s, 60.0, rng, window, {"onramp": "g", "offramp": "x"}.get(kind))):
+    for i, rows in enumerate(_scenes(tracks, desired, scenes, span_s, 60.0, rng, window, RAMP_FLOWS.get(kind))):
         p = os.path.join(out, f"{kind}-{i:03d}.csv")
         with open(p, "w", newline="") as f:
             w = csv.writer(f)

@@ -23,13 +23,20 @@ def test_settings_by_name_change_only_what_they_name():
     assert apply_settings(d, ()) == d and describe(()) == "defaults"
     b = parse_settings("box=on")
     assert describe(b) == "box=on" and apply_settings(d, b) == replace(d, sigma_box=True) and not d.sigma_box
+    a = parse_settings("alphas=1,0.3,0.5")
+    assert describe(a) == "alphas=1,0.3,0.5" and d.alphas is None
+    per = apply_settings(d, a)
+    assert per == replace(d, alphas=(1.0, 0.3, 0.5))
+    # one alpha after them is one spread for all again
+    assert apply_settings(per, parse_settings("alpha=0.4")) == replace(d, ukf=replace(d.ukf, alpha=0.4))
 
 
 @pytest.mark.parametrize("text, match", [
     ("alpha", "write name=value"), ("alpha=x", "not a number"), ("speed=3", "unknown estimator setting 'speed'"),
     ("prior_std=1,2", "needs 3 numbers, got 2"), ("alpha=1.5", r"alpha: need \(0, 1\]"),
     ("measurement_std=0.1,0.1,0,0.1", "finite and > 0"), ("gate=1.5", "nis_quantile"),
-    ("box=1", "box: on or off")])
+    ("box=1", "box: on or off"), ("alphas=1,0.3", "needs 3 numbers"), ("alphas=1,0,0.3", r"alphas: need 3 spreads in \(0, 1\]"),
+    ("alphas=1,1.2,0.3", "alphas: need")])
 def test_a_bad_setting_is_an_error_that_names_it(text, match):
     with pytest.raises(ValueError, match=match):
         apply_settings(EstimatorOptions(), parse_settings(text))
@@ -41,6 +48,11 @@ def test_a_scene_file_sets_the_spread_and_the_gate():
     assert parse_scene({"road": {"lanes": 3}, "estimator": {"gate": 0.99}}).estimator.nis_quantile == 0.99
     with pytest.raises(SceneError, match="estimator.alpha"):
         parse_scene({"road": {"lanes": 3}, "estimator": {"alpha": 2.0}})
+    per = parse_scene({"road": {"lanes": 3}, "estimator": {"alphas": [1, 0.3, 0.3], "box": "on"}}).estimator
+    assert per.alphas == (1.0, 0.3, 0.3) and per.sigma_box
+    for bad in ([1, 0.3], [1, 2, 0.3]):
+        with pytest.raises(SceneError, match="estimator.*alphas"):
+            parse_scene({"road": {"lanes": 3}, "estimator": {"alphas": bad}})
     with pytest.raises(SceneError, match="estimator.gate"):
         parse_scene({"road": {"lanes": 3}, "estimator": {"gate": "sometimes"}})
 

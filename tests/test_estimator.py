@@ -87,6 +87,23 @@ def test_sigma_points_are_projected_to_valid_parameters_before_solving():
     assert np.any(b.sigma.points[:, 2] < 0), "the filter keeps the unprojected points"
 
 
+def test_each_parameter_kind_gets_its_own_spread_and_a_widened_belief_the_full_one():
+    """alphas (1, 0.3, 0.3): each agent's desired-speed direction sits sqrt(q) standard
+    deviations out as alpha 1 puts it, its lane and aggressiveness directions 0.3 of that (the
+    Mahalanobis distance of a point from the mean); after a gate's widening all sit as alpha 1."""
+    from dataclasses import replace
+
+    sc = make_scenario("merging", 3, 0)
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(alphas=(1.0, 0.3, 0.3)))
+    belief = est.space.prior()
+    q = est.space.q
+    for wide, expect in ((False, np.tile([1.0, 0.3, 0.3], q // 3)), (True, np.ones(q))):
+        b = est.batch(replace(belief, wide=wide), sc.x0, 1)
+        d = b.sigma.points[1:q + 1] - b.sigma.points[0]
+        dist = np.sqrt(np.einsum("ij,jk,ik->i", d, b.metric, d))
+        np.testing.assert_allclose(dist, expect * np.sqrt(q), rtol=1e-9)
+
+
 def test_sigma_lanes_stay_where_the_road_is_on_every_scenario():
     # the lowest lane centre a car can hold, found independently on a dense grid of the road
     for name in ("overtaking", "merging", "obstacle"):

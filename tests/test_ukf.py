@@ -56,11 +56,40 @@ def test_sigma_points_kept_in_a_box_still_reproduce_mean_and_covariance_and_stay
     np.testing.assert_allclose(upd.cov, cov - K @ H @ cov, atol=tol.KF_MATCH)
 
 
-@pytest.mark.parametrize("opts", [UKFOptions(alpha=0.7, beta=2.0, kappa=0.5), UKFOptions(alpha=0.3),
-                                  UKFOptions(alpha=1.0)])
-def test_ukf_equals_kalman_filter_on_a_linear_gaussian_model(opts):
+def test_a_spread_per_direction_keeps_the_moments_and_is_the_usual_one_when_all_are_alike():
+    """alphas (q,): direction i's pair sits alpha_i sqrt(q + kappa) of its Cholesky column out,
+    weighted 1 / (2 alpha_i^2 (q + kappa)); the weighted mean and covariance are exact, inside a
+    box too, and equal alphas give Wan & van der Merwe's points and weights."""
+    rng = np.random.default_rng(4)
+    q = 6
+    A = rng.normal(size=(q, q))
+    cov = A @ A.T + np.eye(q)
+    mean = rng.normal(size=q)
+    opts = UKFOptions(alpha=0.5, kappa=0.5)
+    same = sigma_points(mean, cov, opts, np.full(q, 0.5))
+    usual = sigma_points(mean, cov, opts)
+    for a, b in ((same.points, usual.points), (same.wm, usual.wm), (same.wc, usual.wc)):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    alphas = np.array([1.0, 0.3, 0.3, 1.0, 0.3, 0.3])
+    sp = sigma_points(mean, cov, opts, alphas)
+    L = np.linalg.cholesky(cov)
+    np.testing.assert_allclose(sp.points[1:q + 1] - mean, (L * alphas * np.sqrt(q + opts.kappa)).T, atol=1e-12)
+    lo, hi = mean - 0.5, mean + 0.5
+    for pts in (sp, sigma_points_in_box(mean, cov, opts, lo, hi, alphas)):
+        np.testing.assert_allclose(pts.wm @ pts.points, mean, atol=1e-10)
+        d = pts.points - mean
+        np.testing.assert_allclose((pts.wc[:, None] * d).T @ d, cov, atol=1e-9)
+    for bad in (np.ones(q - 1), np.r_[np.ones(q - 1), 0.0], np.r_[np.ones(q - 1), np.nan]):
+        with pytest.raises(ValueError, match="alphas"):
+            sigma_points(mean, cov, opts, bad)
+
+
+@pytest.mark.parametrize("opts,alphas", [(UKFOptions(alpha=0.7, beta=2.0, kappa=0.5), None), (UKFOptions(alpha=0.3), None),
+                                         (UKFOptions(alpha=1.0), None), (UKFOptions(), (1.0, 0.3, 0.3, 0.6))])
+def test_ukf_equals_kalman_filter_on_a_linear_gaussian_model(opts, alphas):
     """Random-walk parameters, linear measurements: the unscented update is exact, whatever
-    the spread (alpha 0.3 gives the central point a negative weight)."""
+    the spread (alpha 0.3 gives the central point a negative weight), one spread per direction
+    too."""
     rng = np.random.default_rng(1)
     q, m = 4, 6
     H = rng.normal(size=(m, q))
@@ -78,7 +107,7 @@ def test_ukf_equals_kalman_filter_on_a_linear_gaussian_model(opts):
         mu_k = mu_k + K @ (z - H @ mu_k)
         S_k = (np.eye(q) - K @ H) @ Sp
         # UKF with the measurement function evaluated on the sigma points
-        sp = sigma_points(mu_u, S_u + Q, opts)
+        sp = sigma_points(mu_u, S_u + Q, opts, alphas)
         upd = measurement_update(sp, sp.points @ H.T, z, R)
         mu_u, S_u = upd.mean, upd.cov
         np.testing.assert_allclose(mu_u, mu_k, atol=tol.KF_MATCH)

@@ -11,7 +11,9 @@ road edges (less the radius), aggressiveness in [gamma_min, gamma_max] before it
 solved; the filter keeps the unprojected points, so the unscented transform is unchanged
 inside the box. With `sigma_box` each symmetric pair is brought inside the box instead, with
 weights that keep the belief's mean and covariance exact (`ukf.sigma_points_in_box`). The
-updated mean is projected onto the same box.
+updated mean is projected onto the same box. `alphas` spreads each parameter's direction by its
+own alpha: a desired speed's points must straddle the observed speed to tell accelerating from
+cruising, where a lane's or an aggressiveness's near the mean already read the controls.
 
 Time: the measurement model runs for the time since the previous observation, in knots of the
 game: each sigma point's agents under their first controls for the whole knots, then under the
@@ -74,6 +76,9 @@ class EstimatorOptions:
     # the sigma points brought inside the parameters' box (ukf.sigma_points_in_box) instead of
     # projected onto it for their games
     sigma_box: bool = False
+    # the sigma points' spread per parameter (desired speed, lane, aggressiveness), each an
+    # alpha of UKFOptions; None: ukf.alpha for all
+    alphas: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:
@@ -82,6 +87,8 @@ class EstimatorOptions:
             raise ValueError(f"inflation_max: need a finite scale >= 1, got {self.inflation_max}")
         if isinstance(self.max_gap_steps, bool) or not isinstance(self.max_gap_steps, int) or self.max_gap_steps < 1:
             raise ValueError(f"max_gap_steps: need an integer >= 1, got {self.max_gap_steps!r}")
+        if self.alphas is not None and (len(self.alphas) != 3 or not all(0.0 < a <= 1.0 for a in self.alphas)):
+            raise ValueError(f"alphas: need 3 spreads in (0, 1], got {self.alphas!r}")
 
 
 @dataclass(frozen=True)
@@ -211,10 +218,12 @@ class Estimator:
         if not self.bridges(gap):
             raise ValueError(f"estimator: a gap of {gap} steps is not bridged (max_gap_steps {self.opts.max_gap_steps})")
         cov = nearest_spd(belief.cov + gap * self.Q)
-        ukf = self.opts.ukf
-        ukf = replace(ukf, alpha=1.0) if belief.wide and ukf.alpha < 1.0 else ukf
-        sp = (sigma_points_in_box(belief.mean, cov, ukf, self.space.lo, self.space.hi) if self.opts.sigma_box
-              else sigma_points(belief.mean, cov, ukf))
+        ukf, alphas = self.opts.ukf, self.opts.alphas
+        alphas = None if alphas is None else np.tile(alphas, len(self.space.agents))
+        if belief.wide:
+            ukf, alphas = replace(ukf, alpha=1.0), None
+        sp = (sigma_points_in_box(belief.mean, cov, ukf, self.space.lo, self.space.hi, alphas) if self.opts.sigma_box
+              else sigma_points(belief.mean, cov, ukf, alphas))
         inv = np.linalg.inv(cov)
         jobs, dist = [], []
         for i, pt in enumerate(sp.points):

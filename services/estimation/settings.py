@@ -14,6 +14,7 @@ from lucidgames.services.estimation.ukf import UKFOptions
 # name -> (how many numbers, what it is)
 SETTINGS = {
     "alpha": (1, "the sigma points' spread, (0, 1]: lambda = alpha^2 (q + kappa) - q"),
+    "alphas": (3, "the spread per parameter, desired speed, lane, aggressiveness, each in (0, 1] (default: alpha)"),
     "beta": (1, "the central point's covariance weight (2 for a Gaussian prior)"),
     "kappa": (1, "the secondary spread (0 usual)"),
     "process_std": (3, "per step: desired speed [m/s], lane [m], aggressiveness [-]"),
@@ -66,8 +67,10 @@ def apply_settings(opts: EstimatorOptions, settings: Mapping[str, object] | Sett
             raise ValueError(f"estimator setting {name}: every standard deviation must be finite and > 0")
     if "alpha" in items and not 0.0 < items["alpha"] <= 1.0:
         raise ValueError(f"estimator setting alpha: need (0, 1], got {items['alpha']}")
+    if "alpha" in items and "alphas" not in items:
+        items["alphas"] = None  # one alpha is one spread for every parameter
     ukf = {k: float(items.pop(k)) for k in ("alpha", "beta", "kappa") if k in items}
-    changes = {k: tuple(float(x) for x in v) for k, v in items.items() if k not in ("gate", "box")}
+    changes = {k: v if v is None else tuple(float(x) for x in v) for k, v in items.items() if k not in ("gate", "box")}
     if "gate" in items:
         changes["nis_quantile"] = items["gate"]
     if "box" in items:

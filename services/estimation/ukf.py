@@ -42,17 +42,24 @@ def nearest_spd(cov: np.ndarray, floor: float = 1e-10) -> np.ndarray:
     return (V * np.maximum(w, floor)) @ V.T
 
 
-def sigma_points(mean: np.ndarray, cov: np.ndarray, opts: UKFOptions) -> SigmaPoints:
+def sigma_points(mean: np.ndarray, cov: np.ndarray, opts: UKFOptions,
+                 alphas: np.ndarray | None = None) -> SigmaPoints:
+    """The scaled sigma points mean +- c_i L_i, L_i the i-th column of cov's Cholesky factor and
+    c_i = alpha_i sqrt(q + kappa), each pair weighted 1 / (2 c_i^2), the central point the rest.
+    alphas (q,): a spread per direction (default: opts.alpha for all, Wan & van der Merwe's
+    points); the weighted mean and covariance are mean and cov whatever the spreads."""
     q = mean.size
-    lam = opts.alpha**2 * (q + opts.kappa) - q
-    if q + lam <= 0:
-        raise ValueError("UKFOptions: q + lambda must be positive")
-    L = np.linalg.cholesky(nearest_spd((q + lam) * cov))
+    a = np.full(q, opts.alpha) if alphas is None else np.asarray(alphas, float)
+    if a.shape != (q,) or not np.all(np.isfinite(a) & (a > 0)):
+        raise ValueError(f"sigma_points: alphas must be {q} finite spreads > 0")
+    if q + opts.kappa <= 0:
+        raise ValueError("UKFOptions: q + kappa must be positive")
+    c2 = a**2 * (q + opts.kappa)  # (q,) each direction's q + lambda
+    L = np.linalg.cholesky(nearest_spd(cov)) * np.sqrt(c2)[None, :]
     pts = np.vstack([mean, mean + L.T, mean - L.T])  # columns of L are the square-root directions
-    wm = np.full(2 * q + 1, 1.0 / (2 * (q + lam)))
+    wm = np.concatenate([[1.0 - np.sum(1.0 / c2)], np.tile(0.5 / c2, 2)])
     wc = wm.copy()
-    wm[0] = lam / (q + lam)
-    wc[0] = lam / (q + lam) + (1 - opts.alpha**2 + opts.beta)
+    wc[0] += 1 - np.mean(a**2) + opts.beta
     return SigmaPoints(pts, wm, wc)
 
 
@@ -62,12 +69,12 @@ BOX_SHARE_MIN = 0.25
 
 
 def sigma_points_in_box(mean: np.ndarray, cov: np.ndarray, opts: UKFOptions, lo: np.ndarray,
-                        hi: np.ndarray) -> SigmaPoints:
+                        hi: np.ndarray, alphas: np.ndarray | None = None) -> SigmaPoints:
     """`sigma_points` with each symmetric pair +-t_i L_i brought in to the box [lo, hi] (q,): t_i
     is the largest share in [BOX_SHARE_MIN, 1] of the usual distance that keeps both points
     inside (1 where they already are). The pair's weights grow by 1 / t_i^2 and the central point
     takes the rest, so the weighted mean and covariance are still exactly mean and cov."""
-    sp = sigma_points(mean, cov, opts)
+    sp = sigma_points(mean, cov, opts, alphas)
     q = mean.size
     L = sp.points[1:q + 1] - mean  # row i: the i-th direction
     room = np.maximum(np.minimum(hi - mean, mean - lo), 0.0)  # (q,) to the nearer bound
@@ -77,7 +84,7 @@ def sigma_points_in_box(mean: np.ndarray, cov: np.ndarray, opts: UKFOptions, lo:
     if np.all(t == 1.0):
         return sp
     D = t[:, None] * L
-    w = np.tile(sp.wm[1] / t**2, 2)
+    w = np.tile(sp.wm[1:q + 1] / t**2, 2)
     centre = 1.0 - w.sum()
     return SigmaPoints(np.vstack([mean, mean + D, mean - D]), np.concatenate([[centre], w]),
                        np.concatenate([[centre + sp.wc[0] - sp.wm[0]], w]))

@@ -27,6 +27,9 @@ def test_settings_by_name_change_only_what_they_name():
     assert describe(a) == "alphas=1,0.3,0.5" and d.alphas is None
     per = apply_settings(d, a)
     assert per == replace(d, alphas=(1.0, 0.3, 0.5))
+    f = apply_settings(d, parse_settings("forgetting=0.98"))
+    assert f == replace(d, forgetting=0.98) and apply_settings(f, parse_settings("forgetting=off")) == d
+    assert describe(parse_settings("forgetting=off")) == "forgetting=off"
     # one alpha after them is one spread for all again
     assert apply_settings(per, parse_settings("alpha=0.4")) == replace(d, ukf=replace(d.ukf, alpha=0.4))
 
@@ -36,7 +39,7 @@ def test_settings_by_name_change_only_what_they_name():
     ("prior_std=1,2", "needs 3 numbers, got 2"), ("alpha=1.5", r"alpha: need \(0, 1\]"),
     ("measurement_std=0.1,0.1,0,0.1", "finite and > 0"), ("gate=1.5", "nis_quantile"),
     ("box=1", "box: on or off"), ("alphas=1,0.3", "needs 3 numbers"), ("alphas=1,0,0.3", r"alphas: need 3 spreads in \(0, 1\]"),
-    ("alphas=1,1.2,0.3", "alphas: need")])
+    ("alphas=1,1.2,0.3", "alphas: need"), ("forgetting=1", r"forgetting: need a factor in \(0, 1\)")])
 def test_a_bad_setting_is_an_error_that_names_it(text, match):
     with pytest.raises(ValueError, match=match):
         apply_settings(EstimatorOptions(), parse_settings(text))
@@ -48,8 +51,12 @@ def test_a_scene_file_sets_the_spread_and_the_gate():
     assert parse_scene({"road": {"lanes": 3}, "estimator": {"gate": 0.99}}).estimator.nis_quantile == 0.99
     with pytest.raises(SceneError, match="estimator.alpha"):
         parse_scene({"road": {"lanes": 3}, "estimator": {"alpha": 2.0}})
-    per = parse_scene({"road": {"lanes": 3}, "estimator": {"alphas": [1, 0.3, 0.3], "box": "on"}}).estimator
-    assert per.alphas == (1.0, 0.3, 0.3) and per.sigma_box
+    per = parse_scene({"road": {"lanes": 3}, "estimator": {"alphas": [1, 0.3, 0.3], "box": "on",
+                                                           "forgetting": 0.98}}).estimator
+    assert per.alphas == (1.0, 0.3, 0.3) and per.sigma_box and per.forgetting == 0.98
+    assert parse_scene({"road": {"lanes": 3}, "estimator": {"forgetting": "off"}}).estimator.forgetting is None
+    with pytest.raises(SceneError, match="estimator.forgetting"):
+        parse_scene({"road": {"lanes": 3}, "estimator": {"forgetting": 1.0}})
     for bad in ([1, 0.3], [1, 2, 0.3]):
         with pytest.raises(SceneError, match="estimator.*alphas"):
             parse_scene({"road": {"lanes": 3}, "estimator": {"alphas": bad}})

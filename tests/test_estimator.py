@@ -104,6 +104,26 @@ def test_each_parameter_kind_gets_its_own_spread_and_a_widened_belief_the_full_o
         np.testing.assert_allclose(dist, expect * np.sqrt(q), rtol=1e-9)
 
 
+def test_forgetting_discounts_old_information_and_never_knows_less_than_the_prior():
+    """forgetting lambda: the covariance gap knots on is P / lambda^gap + gap Q, each variance at
+    most the prior's; the sigma points spread that covariance. Without it, P + gap Q."""
+    sc = make_scenario("merging", 3, 0)
+    plain = Estimator(sc.spec, sc.theta[0])
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(forgetting=0.9))
+    prior = est.space.prior()
+    sharp = type(prior)(prior.mean, prior.cov * 1e-4)
+    for gap in (1, 2.5):
+        np.testing.assert_allclose(est.time_update(sharp, gap).cov, sharp.cov / 0.9 ** gap + gap * est.Q, rtol=1e-9)
+        np.testing.assert_allclose(plain.time_update(sharp, gap).cov, sharp.cov + gap * plain.Q, rtol=1e-9)
+    # a belief as wide as the prior stays as wide, not wider
+    np.testing.assert_allclose(np.diag(est.time_update(prior, 3).cov), np.diag(prior.cov), rtol=1e-9)
+    b = est.batch(sharp, sc.x0, 1)
+    d = b.sigma.points - b.sigma.wm @ b.sigma.points
+    np.testing.assert_allclose((b.sigma.wc[:, None] * d).T @ d, est.predicted_cov(sharp.cov, 1), rtol=1e-7, atol=1e-12)
+    with pytest.raises(ValueError, match="forgetting"):
+        EstimatorOptions(forgetting=1.0)
+
+
 def test_sigma_lanes_stay_where_the_road_is_on_every_scenario():
     # the lowest lane centre a car can hold, found independently on a dense grid of the road
     for name in ("overtaking", "merging", "obstacle"):

@@ -1,7 +1,7 @@
 """LUCIDGames' parameter estimator (paper Algorithm 1) around the pure UKF parts.
 
 The belief is Gaussian over theta = (speed [m/s], lane [m], aggressiveness [-]) of every
-agent (players 1..M-1), q = 3(M-1). Process model: random walk. Measurement model: for each
+agent (players 1..M-1), q = 3(M-1). Process model: random walk (with `forgetting`, older information discounted as well). Measurement model: for each
 sigma point, the game at the previous observed state x_{t-1} with the agents' parameters set
 to that sigma point (the robot's own parameters are known), and every agent's first control
 applied for one step; only the agents' states are measured (the robot's own are known).
@@ -79,6 +79,9 @@ class EstimatorOptions:
     # the sigma points' spread per parameter (desired speed, lane, aggressiveness), each an
     # alpha of UKFOptions; None: ukf.alpha for all
     alphas: tuple[float, float, float] | None = None
+    # [-] per knot: older information discounted by this factor as well as process_std added
+    # (van der Merwe's forgetting for parameter estimation); None: the random walk alone
+    forgetting: float | None = None
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:
@@ -89,6 +92,8 @@ class EstimatorOptions:
             raise ValueError(f"max_gap_steps: need an integer >= 1, got {self.max_gap_steps!r}")
         if self.alphas is not None and (len(self.alphas) != 3 or not all(0.0 < a <= 1.0 for a in self.alphas)):
             raise ValueError(f"alphas: need 3 spreads in (0, 1], got {self.alphas!r}")
+        if self.forgetting is not None and not 0.0 < self.forgetting < 1.0:
+            raise ValueError(f"forgetting: need a factor in (0, 1) or None, got {self.forgetting!r}")
 
 
 @dataclass(frozen=True)
@@ -203,9 +208,18 @@ class Estimator:
     def time_update(self, belief: Belief, gap: float) -> Belief:
         """The belief `gap` knots on without a measurement: the random walk's covariance added,
         each variance at most the prior's (a long silence is no reason to know less than nothing)."""
-        cov = nearest_spd(belief.cov + gap * self.Q)
+        return Belief(belief.mean.copy(), self.predicted_cov(belief.cov, gap, True), belief.wide)
+
+    def predicted_cov(self, cov: np.ndarray, gap: float, capped: bool = False) -> np.ndarray:
+        """(q, q) the belief's covariance `gap` knots on: cov + gap Q, or with `forgetting`
+        lambda cov / lambda^gap + gap Q, so that the noise added shrinks as the belief sharpens.
+        capped (always with forgetting): each variance at most the prior's."""
+        f = self.opts.forgetting
+        cov = nearest_spd((cov if f is None else cov * f ** -gap) + gap * self.Q)
+        if not (capped or f is not None):
+            return cov
         d = np.sqrt(np.minimum(1.0, self.prior_var / np.diag(cov)))
-        return Belief(belief.mean.copy(), cov * d[:, None] * d[None, :], belief.wide)
+        return cov * d[:, None] * d[None, :]
 
     def batch(self, belief: Belief, x_prev: np.ndarray, step: int,
               warm: list | None = None, warm_points: np.ndarray | None = None, gap: int = 1,
@@ -217,7 +231,7 @@ class Estimator:
         robot_theta = self.robot_theta if robot_theta is None else np.asarray(robot_theta, float)
         if not self.bridges(gap):
             raise ValueError(f"estimator: a gap of {gap} steps is not bridged (max_gap_steps {self.opts.max_gap_steps})")
-        cov = nearest_spd(belief.cov + gap * self.Q)
+        cov = self.predicted_cov(belief.cov, gap)
         ukf, alphas = self.opts.ukf, self.opts.alphas
         alphas = None if alphas is None else np.tile(alphas, len(self.space.agents))
         if belief.wide:

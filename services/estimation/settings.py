@@ -20,6 +20,7 @@ SETTINGS = {
     "process_std": (3, "per step: desired speed [m/s], lane [m], aggressiveness [-]"),
     "measurement_std": (4, "x [m], y [m], heading [rad], speed [m/s]"),
     "prior_std": (3, "the prior's: desired speed [m/s], lane [m], aggressiveness [-]"),
+    "forgetting": (1, "per step, older information discounted by this factor in (0, 1), or off"),
     "gate": (1, "the innovation gate's chi-square quantile in (0, 1), or off"),
     "box": (1, "on: the sigma points brought inside the parameters' box, off: projected onto it"),
 }
@@ -37,7 +38,7 @@ def parse_settings(text: str) -> Settings:
             raise ValueError(f"estimator setting {pair!r}: write name=value")
         if name not in SETTINGS:
             raise ValueError(f"unknown estimator setting {name!r}; known: {sorted(SETTINGS)}")
-        if name == "gate" and value == "off":
+        if name in ("gate", "forgetting") and value == "off":
             out.append((name, None))
             continue
         if name == "box":
@@ -70,7 +71,10 @@ def apply_settings(opts: EstimatorOptions, settings: Mapping[str, object] | Sett
     if "alpha" in items and "alphas" not in items:
         items["alphas"] = None  # one alpha is one spread for every parameter
     ukf = {k: float(items.pop(k)) for k in ("alpha", "beta", "kappa") if k in items}
-    changes = {k: v if v is None else tuple(float(x) for x in v) for k, v in items.items() if k not in ("gate", "box")}
+    changes = {k: v if v is None else tuple(float(x) for x in v) for k, v in items.items()
+               if k not in ("gate", "box", "forgetting")}
+    if "forgetting" in items:
+        changes["forgetting"] = None if items["forgetting"] is None else float(items["forgetting"])
     if "gate" in items:
         changes["nis_quantile"] = items["gate"]
     if "box" in items:

@@ -79,3 +79,19 @@ def test_the_robust_planner_passes_the_studys_overtaking_seed_31_without_contact
     assert ep.summary["collisions"] == 0 and ep.summary["steps"] == 80
     assert min(r["clearance"] for r in ep.truth) > 0.0
 
+
+
+@pytest.mark.slow
+def test_a_lockstep_plan_keeps_a_margin_from_the_road_so_the_worlds_noise_cannot_push_the_robot_off():
+    """Merging, seed 0, the others seen by position alone: a plan that brought the robot's disk
+    to the road's edge with no room left had the world's noise put it 0.05 m nearer, from where
+    no plan kept it on the road, and it came 0.11 m past the edge. With LOCKSTEP_MARGIN_M its
+    plans keep that far inside, and the disk stays on the road."""
+    from lucidgames.services.planning.safety import LOCKSTEP_MARGIN_M
+    from lucidgames.services.sim.episode import EpisodeConfig, run_episode
+
+    assert LOCKSTEP_MARGIN_M > 0
+    ep = run_episode(EpisodeConfig(scenario="merging", players=3, method="robust", seed=0, duration_s=3.0,
+                                   observe="positions", position_noise_m=0.1, namespace=unique_namespace(),
+                                   listen=(free_endpoint(),)))
+    assert ep.summary["off_road_m"] < 0.0 and ep.summary["collisions"] == 0

@@ -23,7 +23,8 @@ from lucidgames.protocol.solution import SolverOptions
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions, Estimator
 from lucidgames.services.estimation.tracker import StateTracker
 from lucidgames.services.planning.planner import constant_velocity_predictions, plan_constant_velocity
-from lucidgames.services.planning.safety import TimedPlan, check_plan, execution_spec, minimal_risk, read_on
+from lucidgames.services.planning.safety import (TimedPlan, check_plan, execution_spec, lockstep_spec, minimal_risk,
+                                                  read_on)
 from lucidgames.workers import dynamics
 from lucidgames.workers.layout import shift_duals
 
@@ -84,7 +85,7 @@ class CoordinatorCore:
                           reselect_steps=reselect_steps, initial=initial, deadline_s=deadline_s, pipeline=pipeline,
                           deadline_share=deadline_share, lead=lead)
         self.spec, self.method, self.solver = spec, method, solver
-        self.plan_spec = execution_spec(spec) if lead else spec
+        self.plan_spec = execution_spec(spec) if lead else lockstep_spec(spec)
         self.strategy = _STRATEGIES[method]
         self.robot_theta = np.asarray(robot_theta, float)
         self.est = Estimator(spec, self.robot_theta, estimator, solver)

@@ -44,6 +44,10 @@ HEADING_GAIN_DT = 0.5
 # [m] added to the robot's radius in the games it plans by on a sensor's clock: it applies each
 # control a latency late and holds it over its own period, so it runs a little beside its plan
 EXECUTION_MARGIN_M = 0.5
+# [m] added to it in lock-step, where the robot applies each control as planned: its measured
+# state is a few centimetres off and the world moves it a few more a knot, so a plan riding an
+# edge exactly is one knot away from having no plan at all (a few standard deviations of both)
+LOCKSTEP_MARGIN_M = 0.2
 # [-] of the yaw-rate bound those games may use: the rest is the tracking law's, to turn the
 # robot back onto a plan it has drifted from
 YAW_RESERVE = 0.7
@@ -55,6 +59,11 @@ def execution_spec(spec: GameSpec) -> GameSpec:
     estimator's games keep the spec as it is."""
     return replace(spec, radii=(spec.radii[0] + EXECUTION_MARGIN_M, *spec.radii[1:]),
                    bounds=replace(spec.bounds, yaw_rate_max=YAW_RESERVE * spec.bounds.yaw_rate_max))
+
+
+def lockstep_spec(spec: GameSpec) -> GameSpec:
+    """The spec of the games the robot plans by in lock-step: its radius grown by LOCKSTEP_MARGIN_M."""
+    return replace(spec, radii=(spec.radii[0] + LOCKSTEP_MARGIN_M, *spec.radii[1:]))
 
 
 @dataclass(frozen=True)

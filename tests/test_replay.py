@@ -108,6 +108,9 @@ def test_replay_of_a_committed_sumo_log_answers_every_step_and_scores_both_metho
     causes = d["step_ms_by_cause"]
     assert sum(c["steps"] for c in causes.values()) == d["replay"]["steps"] and causes["first steps"]["steps"] == 2
     assert max(c["max"] for c in causes.values()) == pytest.approx(d["step_ms"]["max"])
+    # every step's control latency, from the observation's arrival (so a little past its step's time)
+    c = d["control_ms"]
+    assert 0 < c["p50"] <= c["p99"] <= c["max"] and c["p50"] >= 0.5 * d["step_ms"]["p50"]
     assert len(d["ade_by_time"]["t"]) == len(d["ade_by_time"]["lucidgames"]) == len(rec.t) - 1
     # the logs are long enough to score the 3 s prediction made 3 s in
     assert all(d["ade_at_s"]["3"][m] is not None for m in ("lucidgames", "constant-velocity"))

@@ -121,6 +121,7 @@ class SceneScore:
     # per scored pair of ade: the ADE of the fading-acceleration lane keeper alone (a reference)
     ade_fading: list[list[float]] | None = None
     step_causes: list[str] | None = None  # per step, `step_cause`'s name for it
+    control_ms: list[float] | None = None  # per step, from the observation to its control
 
 
 # what may make a step long, most telling first: `step_cause` names each step by the first that holds
@@ -202,7 +203,8 @@ def replay_recording(infra: Infrastructure, scene: SceneConfig, rec: Recording, 
     snaps = [(k, outputs[k].in_game, outputs[k].prediction) for k in picks]
     return SceneScore(rec, ade, cv, [1e3 * o.step_time_s for o in outputs], sum(o.games for o in outputs),
                       sum(o.failed for o in outputs), len(in_game), errs, snaps, near, fading,
-                      [step_cause(outputs[max(0, k - 2):k], o) for k, o in enumerate(outputs)])
+                      [step_cause(outputs[max(0, k - 2):k], o) for k, o in enumerate(outputs)],
+                      [1e3 * o.control_latency_s for o in outputs])
 
 
 def run_replay(cfg: ReplayConfig, progress=None) -> tuple[dict, list[SceneScore]]:
@@ -247,6 +249,12 @@ def _by_cause(scores: list[SceneScore]) -> dict:
     return out
 
 
+def _percentiles(ms: np.ndarray) -> dict:
+    """p50, p99 and max [ms] of `ms`, None each for none."""
+    return {k: float(f(ms)) if ms.size else None for k, f in
+            (("p50", lambda a: np.percentile(a, 50)), ("p99", lambda a: np.percentile(a, 99)), ("max", np.max))}
+
+
 def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], scene: SceneConfig) -> dict:
     flat = lambda rows: np.array([v for r in rows for v in r], float)  # noqa: E731
     ade = flat([r for s in scores for r in s.ade])
@@ -281,9 +289,10 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
         "ade_at_s": at,  # the median ADE at 1, 3, 6, 9 s into the scenes
         f"ade_by_zone_{NEAR_M:g}m": zone,  # another vehicle within NEAR_M, or not
         "desired_speed_rel_error_final": {"median": _stats(speed)["median"]},
-        "step_ms": {"p50": float(np.percentile(steps, 50)) if steps.size else None,
-                    "p99": float(np.percentile(steps, 99)) if steps.size else None,
-                    "max": float(np.max(steps)) if steps.size else None},
+        "step_ms": _percentiles(steps),
+        # the robot's latency: with the estimator's games solved ahead (--pipeline on) the
+        # control goes out once the plan is in, before the step's update
+        "control_ms": _percentiles(np.array([v for s in scores for v in (s.control_ms or ())])),
         "step_ms_by_cause": _by_cause(scores),
         "games": {"solved": int(sum(s.games - s.failed for s in scores)), "failed": int(sum(s.failed for s in scores))},
     }
@@ -319,8 +328,9 @@ def write_replay_report(summary: dict, scores: list[SceneScore], out: str, spec)
     if a.get("fading-acceleration", {}).get("median") is not None:
         fa = a["fading-acceleration"]
         lines.append(f"| (reference: the fading-acceleration hypothesis alone) | {fa['median']} | {fa['mean']} |")
-    s = summary["step_ms"]
-    lines += ["", f"Step time p50 {s['p50']} ms, p99 {s['p99']} ms, max {s['max']} ms; games solved "
+    s, c = summary["step_ms"], summary["control_ms"]
+    lines += ["", f"Step time p50 {s['p50']} ms, p99 {s['p99']} ms, max {s['max']} ms (observation to control: "
+              f"p50 {c['p50']} ms, p99 {c['p99']} ms, max {c['max']} ms); games solved "
               f"{summary['games']['solved']}, failed {summary['games']['failed']}; final desired-speed error "
               f"(median, relative) {summary['desired_speed_rel_error_final']['median']}.", "",
               "| step | steps | p50 [ms] | p99 [ms] | max [ms] |", "| --- | --- | --- | --- | --- |",

@@ -135,6 +135,9 @@ class GameSpec:
     # per player, a factor [-] on the lateral tracking weights q[0] and q_terminal[0] (how
     # firmly the player holds its lane); empty: 1 for everyone
     lane_weights: tuple[float, ...] = ()
+    # per player, a margin [m] its disk keeps from the road's edges beyond its radius (the
+    # robot's plan keeps one); empty: 0 for everyone. Collisions keep the radii alone
+    road_margins: tuple[float, ...] = ()
 
     def __post_init__(self):
         if len(self.radii) < 1 or any(not np.isfinite(r) or r <= 0 for r in self.radii):
@@ -157,6 +160,9 @@ class GameSpec:
         lw = self.lane_weights
         if lw and (len(lw) != len(self.radii) or any(not np.isfinite(v) or v <= 0 for v in lw)):
             raise InvalidGame(f"lane_weights: need one positive finite factor per player or none, got {lw}")
+        rm = self.road_margins
+        if rm and (len(rm) != len(self.radii) or any(not np.isfinite(v) or not 0.0 <= v <= 5.0 for v in rm)):
+            raise InvalidGame(f"road_margins: need one margin from 0 to 5 m per player or none, got {rm}")
 
     @property
     def n_players(self) -> int:
@@ -166,6 +172,11 @@ class GameSpec:
     def lane_factors(self) -> np.ndarray:
         """(M,) the factors of lane_weights, ones when it is empty."""
         return np.array(self.lane_weights, float) if self.lane_weights else np.ones(len(self.radii))
+
+    def road_radii(self) -> np.ndarray:
+        """(M,) [m] how far each player's centre keeps from the road's edges: radius plus margin."""
+        r = np.asarray(self.radii, float)
+        return r + np.asarray(self.road_margins, float) if self.road_margins else r
 
 
 @dataclass(frozen=True)
@@ -244,6 +255,7 @@ class GameProblem:
         r = np.asarray(spec.radii)
         pi, pj = np.triu_indices(M, 1)
         d = np.linalg.norm(self.x0[pi, :2] - self.x0[pj, :2], axis=-1) - r[pi] - r[pj]
+        r = spec.road_radii()
         low, _ = spec.road.lower(self.x0[:, 0])
         # turning back along the road at the yaw-rate bound takes a car heading for an edge the
         # arc's (1 - cos heading) radius further; braking only shortens that

@@ -93,9 +93,11 @@ def test_spec_round_trip_for_every_scenario():
     for name in ("overtaking", "merging", "obstacle"):
         spec = make_scenario(name, 4, 1).spec
         assert spec_from_wire(spec_to_wire(spec)) == spec
-    spec = dataclasses.replace(spec, recovery_knots=4, lane_weights=(10.0, 1.0, 1.0, 1.0))
+    spec = dataclasses.replace(spec, recovery_knots=4, lane_weights=(10.0, 1.0, 1.0, 1.0),
+                               road_margins=(0.2, 0.0, 0.0, 0.0))
     back = spec_from_wire(spec_to_wire(spec))
     assert back.recovery_knots == 4 and back.lane_weights == (10.0, 1.0, 1.0, 1.0)
+    assert back.road_margins == (0.2, 0.0, 0.0, 0.0) and back == spec
 
 
 @settings(max_examples=100, deadline=None)
@@ -123,6 +125,8 @@ def _mutated(mutate):
     (lambda m: m["games"][0]["spec"].update(recovery_knots="ten"), "recovery_knots: expected an integer"),
     (lambda m: m["games"][0]["spec"].update(recovery_knots=-1), "recovery_knots: need an integer >= 0"),
     (lambda m: m["games"][0]["spec"].update(lane_weights=[1.0]), "lane_weights: need one positive"),
+    (lambda m: m["games"][0]["spec"].update(road_margins=[-1.0, 0.0]), "road_margins: need one margin"),
+    (lambda m: m["games"][0]["spec"].update(road_margins="wide"), "road_margins: expected a list"),
     (lambda m: m["games"][0].pop("theta"), "missing field 'theta'"),
     (lambda m: m.update(games=[]), "empty"),
 ])

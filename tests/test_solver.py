@@ -430,6 +430,32 @@ def test_a_players_own_lane_weight_is_the_game_its_certificates_check():
     assert off(sol) < off(shared)
 
 
+@pytest.mark.slow
+def test_a_road_margin_keeps_a_players_disk_that_far_from_the_edges_and_nothing_else_changes_for_it():
+    """A robot that wants a lane past the road's upper edge presses its disk against it. With a
+    road margin m it stays m further in, certified; alone on the road that is the game of a disk
+    m larger (an independent spec of the same constraints), and the collisions keep the radii."""
+    sc = make_scenario("overtaking", 3, 0)
+    theta = sc.theta.copy()
+    theta[0, 1] = sc.spec.road.y_max + 1.0
+    m, r = 0.3, sc.spec.radii[0]
+    margin = dataclasses.replace(sc.spec, road_margins=(m, 0.0, 0.0))
+    plain = solve_game(GameProblem(sc.spec, sc.x0, theta))
+    kept = solve_game(GameProblem(margin, sc.x0, theta), options=SolverOptions(certify=True))
+    assert plain.solved and kept.solved
+    assert np.all(kept.kkt_residual <= tol.KKT) and np.all(kept.best_response_gap <= tol.BEST_RESPONSE)
+    edge = lambda s: np.max(s.X[0, 1:, 1]) + r - sc.spec.road.y_max  # noqa: E731
+    assert edge(plain) > -0.05 and edge(kept) <= -m + 1e-4
+    alone = dataclasses.replace(sc.spec, radii=(r,), lane_weights=(), road_margins=(m,))
+    grown = dataclasses.replace(alone, radii=(r + m,), road_margins=())
+    a = solve_game(GameProblem(alone, sc.x0[:1], theta[:1]))
+    g = solve_game(GameProblem(grown, sc.x0[:1], theta[:1]))
+    np.testing.assert_allclose(a.X, g.X, atol=1e-6)
+    for bad in ((0.2,), (0.2, -0.1, 0.0), (0.2, float("nan"), 0.0)):
+        with pytest.raises(InvalidGame, match="road_margins"):
+            dataclasses.replace(sc.spec, road_margins=bad)
+
+
 def test_lane_weights_need_one_positive_factor_per_player():
     road = Road(y_base=0.0, y_max=7.2)
     for bad in ((1.0,), (1.0, 0.0), (1.0, float("nan"))):

@@ -86,7 +86,7 @@ def best_response_gap(problem: GameProblem, sol: GameSolution, v: int) -> float:
     b = spec.bounds
     X0, U0 = sol.X, sol.U
     K = spec.n_knots - 1
-    r = np.asarray(spec.radii)
+    r, rr = np.asarray(spec.radii), spec.road_radii()
     # the problem the solver solved: rows that x0 violates start relaxed
     M = spec.n_players
     iu = np.triu_indices(M, 1)
@@ -109,7 +109,7 @@ def best_response_gap(problem: GameProblem, sol: GameSolution, v: int) -> float:
             if mu != v:
                 out.append(np.linalg.norm(p - X[mu, 1:, :2], axis=-1) - (r[v] + r[mu]) + allow_pair[pair[v, mu]])
         low, _ = spec.road.lower(p[:, 0])
-        out += [spec.road.y_max - r[v] - p[:, 1] + allow_up[v], p[:, 1] - r[v] - low + allow_low[v],
+        out += [spec.road.y_max - rr[v] - p[:, 1] + allow_up[v], p[:, 1] - rr[v] - low + allow_low[v],
                 X[v, 1:, 3], b.speed_max - X[v, 1:, 3]]
         ko = problem.keep_out
         if ko is not None and ko.player == v:

@@ -165,7 +165,7 @@ def _pair_geometry(X: np.ndarray, S: Stack):
 
 def _inequalities(X: np.ndarray, U: np.ndarray, S: Stack, d, rsum, curvature=False):
     spec, G = S.spec, S.G
-    r = np.asarray(spec.radii)[:, None]
+    r = spec.road_radii()[:, None]
     px, py, v = X[:, :, 1:, 0], X[:, :, 1:, 1], X[:, :, 1:, 3]
     low, dlow, d2low = spec.road.lower(px, curvature) if curvature else (*spec.road.lower(px), None)
     parts = [d - rsum, spec.road.y_max - r - py, py - r - low]

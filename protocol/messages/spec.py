@@ -27,6 +27,7 @@ def spec_to_wire(spec: GameSpec) -> dict:
         "bounds": {f.name: getattr(spec.bounds, f.name) for f in fields(Bounds)},
         "recovery_knots": spec.recovery_knots,
         "lane_weights": list(spec.lane_weights),
+        "road_margins": list(spec.road_margins),
     }
 
 
@@ -94,6 +95,7 @@ def _spec_from_wire(d) -> GameSpec:
             n_knots=n_knots, dt=_floats([d.get("dt", 0.15)], "spec.dt", 1)[0], weights=weights, bounds=bounds,
             recovery_knots=recovery,
             lane_weights=_floats(d.get("lane_weights", []), "spec.lane_weights"),
+            road_margins=_floats(d.get("road_margins", []), "spec.road_margins"),
         )
     except KeyError as exc:
         raise DecodeError(f"spec: missing field {exc.args[0]!r}") from None

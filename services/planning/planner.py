@@ -73,7 +73,7 @@ def braking_stays_on_road(spec: GameSpec, X: np.ndarray, decel: float = BRAKE_DE
     """Whether, from every knot of the robot's plan X (N, 4), braking to a stop at `decel`
     [m/s^2] along the road (+x), holding the lateral position as a driver braking in its lane
     does, keeps the robot's disk on the road (within tol [m]; checked every `spacing` [m])."""
-    r = spec.radii[0]
+    r = spec.road_radii()[0]
     reach = np.maximum(X[:, 3], 0.0) ** 2 / (2.0 * decel)  # stopping distance [m] (N,)
     s = np.minimum(np.arange(0.0, float(reach.max()) + spacing, spacing)[None], reach[:, None])
     low, _ = spec.road.lower(X[:, 0, None] + s)
@@ -173,6 +173,6 @@ def plan_constant_velocity(spec: GameSpec, x: np.ndarray, robot_theta: np.ndarra
     E = np.zeros((A, K, 2, 2))
     E[..., 0, 0] = E[..., 1, 1] = 1.0 / (r[1:] + r[0])[:, None] ** 2
     # the spec with the robot alone: every other field carries over as it is
-    solo = replace(spec, radii=spec.radii[:1], lane_weights=spec.lane_weights[:1])
+    solo = replace(spec, radii=spec.radii[:1], lane_weights=spec.lane_weights[:1], road_margins=spec.road_margins[:1])
     pb = GameProblem(solo, x[:1], robot_theta[None], KeepOut(0, pred[:, 1:, :2], E))
     return solve_game(pb, warm, options), pred

@@ -44,9 +44,11 @@ HEADING_GAIN_DT = 0.5
 # [m] added to the robot's radius in the games it plans by on a sensor's clock: it applies each
 # control a latency late and holds it over its own period, so it runs a little beside its plan
 EXECUTION_MARGIN_M = 0.5
-# [m] added to it in lock-step, where the robot applies each control as planned: its measured
-# state is a few centimetres off and the world moves it a few more a knot, so a plan riding an
-# edge exactly is one knot away from having no plan at all (a few standard deviations of both)
+# [m] kept from the road's edges by the robot's plans in lock-step, where it applies each control
+# as planned: its measured state is a few centimetres off and the world moves it a few more a
+# knot, so a plan riding an edge exactly is one knot away from having no plan at all (a few
+# standard deviations of both). The road's alone: a grown disk would have the others in the
+# plan's game, its prediction of them, keep away from a robot larger than the one they see
 LOCKSTEP_MARGIN_M = 0.2
 # [-] of the yaw-rate bound those games may use: the rest is the tracking law's, to turn the
 # robot back onto a plan it has drifted from
@@ -62,8 +64,9 @@ def execution_spec(spec: GameSpec) -> GameSpec:
 
 
 def lockstep_spec(spec: GameSpec) -> GameSpec:
-    """The spec of the games the robot plans by in lock-step: its radius grown by LOCKSTEP_MARGIN_M."""
-    return replace(spec, radii=(spec.radii[0] + LOCKSTEP_MARGIN_M, *spec.radii[1:]))
+    """The spec of the games the robot plans by in lock-step: the robot keeps LOCKSTEP_MARGIN_M
+    from the road's edges."""
+    return replace(spec, road_margins=(LOCKSTEP_MARGIN_M,) + (0.0,) * (spec.n_players - 1))
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ solved; the filter keeps the unprojected points, so the unscented transform is u
 inside the box. With `sigma_box` each symmetric pair is brought inside the box instead, with
 weights that keep the belief's mean and covariance exact (`ukf.sigma_points_in_box`). The
 updated mean is projected onto the same box. `alphas` spreads each parameter's direction by its
-own alpha: a desired speed's points must straddle the observed speed to tell accelerating from
-cruising, where a lane's or an aggressiveness's near the mean already read the controls.
+own alpha (wide speed points correct a wrong speed prior faster; narrow ones predict the first
+seconds better: docs/results/calibration.md).
 
 Time: the measurement model runs for the time since the previous observation, in knots of the
 game: each sigma point's agents under their first controls for the whole knots, then under the

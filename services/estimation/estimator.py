@@ -1,7 +1,8 @@
 """LUCIDGames' parameter estimator (paper Algorithm 1) around the pure UKF parts.
 
 The belief is Gaussian over theta = (speed [m/s], lane [m], aggressiveness [-]) of every
-agent (players 1..M-1), q = 3(M-1). Process model: random walk (with `forgetting`, older information discounted as well). Measurement model: for each
+agent (players 1..M-1), q = 3(M-1). Process model: random walk (with `forgetting`, older
+information discounted as well). Measurement model: for each
 sigma point, the game at the previous observed state x_{t-1} with the agents' parameters set
 to that sigma point (the robot's own parameters are known), and every agent's first control
 applied for one step; only the agents' states are measured (the robot's own are known).
@@ -12,8 +13,7 @@ solved; the filter keeps the unprojected points, so the unscented transform is u
 inside the box. With `sigma_box` each symmetric pair is brought inside the box instead, with
 weights that keep the belief's mean and covariance exact (`ukf.sigma_points_in_box`). The
 updated mean is projected onto the same box. `alphas` spreads each parameter's direction by its
-own alpha (wide speed points correct a wrong speed prior faster; narrow ones predict the first
-seconds better: docs/results/calibration.md).
+own alpha.
 
 Time: the measurement model runs for the time since the previous observation, in knots of the
 game: each sigma point's agents under their first controls for the whole knots, then under the
@@ -216,7 +216,7 @@ class Estimator:
         capped (always with forgetting): each variance at most the prior's."""
         f = self.opts.forgetting
         cov = nearest_spd((cov if f is None else cov * f ** -gap) + gap * self.Q)
-        if not (capped or f is not None):
+        if f is None and not capped:
             return cov
         d = np.sqrt(np.minimum(1.0, self.prior_var / np.diag(cov)))
         return cov * d[:, None] * d[None, :]

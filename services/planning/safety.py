@@ -44,11 +44,8 @@ HEADING_GAIN_DT = 0.5
 # [m] added to the robot's radius in the games it plans by on a sensor's clock: it applies each
 # control a latency late and holds it over its own period, so it runs a little beside its plan
 EXECUTION_MARGIN_M = 0.5
-# [m] kept from the road's edges by the robot's plans in lock-step, where it applies each control
-# as planned: its measured state is a few centimetres off and the world moves it a few more a
-# knot, so a plan riding an edge exactly is one knot away from having no plan at all (a few
-# standard deviations of both). The road's alone: a grown disk would have the others in the
-# plan's game, its prediction of them, keep away from a robot larger than the one they see
+# [m] kept from the road's edges by the robot's lock-step plans: state noise moves it centimetres
+# a knot, and a plan riding an edge exactly has none left after one (the road's alone: docs/design.md)
 LOCKSTEP_MARGIN_M = 0.2
 # [-] of the yaw-rate bound those games may use: the rest is the tracking law's, to turn the
 # robot back onto a plan it has drifted from

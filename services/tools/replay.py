@@ -251,8 +251,8 @@ def _by_cause(scores: list[SceneScore]) -> dict:
 
 def _percentiles(ms: np.ndarray) -> dict:
     """p50, p99 and max [ms] of `ms`, None each for none."""
-    return {k: float(f(ms)) if ms.size else None for k, f in
-            (("p50", lambda a: np.percentile(a, 50)), ("p99", lambda a: np.percentile(a, 99)), ("max", np.max))}
+    values = np.percentile(ms, [50, 99, 100]) if ms.size else [None] * 3
+    return {k: None if v is None else float(v) for k, v in zip(("p50", "p99", "max"), values)}
 
 
 def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], scene: SceneConfig) -> dict:
@@ -290,8 +290,7 @@ def summarise(cfg: ReplayConfig, files: list[str], scores: list[SceneScore], sce
         f"ade_by_zone_{NEAR_M:g}m": zone,  # another vehicle within NEAR_M, or not
         "desired_speed_rel_error_final": {"median": _stats(speed)["median"]},
         "step_ms": _percentiles(steps),
-        # the robot's latency: with the estimator's games solved ahead (--pipeline on) the
-        # control goes out once the plan is in, before the step's update
+        # the robot's latency, from the observation's arrival to its control
         "control_ms": _percentiles(np.array([v for s in scores for v in (s.control_ms or ())])),
         "step_ms_by_cause": _by_cause(scores),
         "games": {"solved": int(sum(s.games - s.failed for s in scores)), "failed": int(sum(s.failed for s in scores))},

@@ -245,17 +245,22 @@ def test_stuck_steps_must_be_a_non_negative_integer():
 @pytest.mark.slow
 def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driven_equilibrium():
     """Overtaking seed 4: the plan warm-started from the first, prior-driven steps stays on
-    an equilibrium of higher potential than a cold start finds once the estimates moved."""
+    an equilibrium of higher potential than a cold start finds once the estimates moved. The
+    cold start goes alone, beside the steps that follow, and RESELECT_LAG steps on it
+    warm-starts a second plan game beside that step's own."""
     from lucidgames.services.coordinator.core import CoordinatorCore
+    from lucidgames.services.coordinator.reselect import RESELECT_LAG
     from lucidgames.services.dispatch.report import BatchReport
     from lucidgames.services.sim.simulator import NOISY_BELIEFS_WORLD, World, WorldOptions
+    from lucidgames.workers.dynamics import shift_plan
 
     NOISY = WorldOptions(world=NOISY_BELIEFS_WORLD)  # the world these seeds' episodes were studied in
     from lucidgames.protocol.messages import GameResult
 
-    seen, jobs_seen = {}, {}
+    seen, jobs_seen, calls = {}, {}, []
 
     def solve_batch(jobs):
+        calls.append([j.id for j in jobs])
         res = {j.id: GameResult.from_solution(j.id, solve_game(j.problem, j.warm_start, j.options, j.warm_duals))
                for j in jobs}
         seen.update(res)
@@ -265,7 +270,7 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
     sc = make_scenario("overtaking", 3, 4)
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=1)
     world = World(sc, 4, NOISY)
-    switched = 0
+    switched = compared = 0
     followed = None
     for _ in range(20):
         obs = world.observe()
@@ -276,20 +281,58 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
             sigma = [j for i, j in jobs_seen.items() if i.startswith(f"s{obs.step}-")]
             assert sigma and all(np.array_equal(j.warm_start[0], followed) for j in sigma)
         followed = out.prediction if out.reselected else None
-        warm, cold = seen.get(f"p{obs.step}"), seen.get(f"p{obs.step}-cold")
-        if cold is None:
+        warm, again = seen.get(f"p{obs.step}"), seen.get(f"p{obs.step}-reselect")
+        if again is None:
             continue
-        assert warm is not None and np.isfinite(warm.potential) and np.isfinite(cold.potential)
-        kept, other = (cold, warm) if np.array_equal(out.prediction, cold.X) else (warm, cold)
+        # started from the cold start of RESELECT_LAG steps before, shifted to this state
+        cold = seen[f"p{obs.step - RESELECT_LAG}-cold"]
+        start = shift_plan(cold.X, cold.U, sc.spec.dt, RESELECT_LAG)
+        np.testing.assert_array_equal(jobs_seen[f"p{obs.step}-reselect"].warm_start[0], start[0])
+        compared += 1
+        assert warm is not None and np.isfinite(warm.potential) and np.isfinite(again.potential)
+        kept, other = (again, warm) if np.array_equal(out.prediction, again.X) else (warm, again)
         np.testing.assert_array_equal(out.prediction, kept.X)
-        # flagged when the kept cold one is another equilibrium: a car more than a radius apart
-        assert out.reselected == (kept is cold and np.max(np.abs(cold.X - warm.X)[..., :2]) > 1.1)
+        # flagged when the kept one is another equilibrium: a car more than a radius apart
+        assert out.reselected == (kept is again and np.max(np.abs(again.X - warm.X)[..., :2]) > 1.1)
         if other.solved:
             # the plan followed is the lower one (to a relative 1e-9: on a near tie the two
             # are one equilibrium to the solver's precision, and the warm one is kept)
             assert kept.solved and kept.potential <= other.potential + 1e-9 * abs(other.potential)
         switched += out.reselected
+    assert all(len(c) == 1 for c in calls if any(i.endswith("-cold") for i in c))  # never in a step's batch
+    assert compared >= 20 - 2 - RESELECT_LAG  # from the second step's cold start on, every step compared
     assert switched > 0  # the lower equilibrium was another one, at least once
+
+
+def test_a_cold_start_is_taken_its_lag_of_steps_on_with_the_knots_between_and_only_then():
+    """The reselection's bookkeeping, on games solved in process: a cold start begun at step n
+    is the candidate of step n + RESELECT_LAG alone, shifted by the knots its observation
+    times are apart; one never taken is dropped once it is older; the shifted start is the
+    cold solution moved on those knots."""
+    from lucidgames.protocol.messages import GameJob
+    from lucidgames.services.coordinator.core import LOOP_SOLVER
+    from lucidgames.services.coordinator.games import Games
+    from lucidgames.services.coordinator.reselect import RESELECT_LAG, Reselection, rewarmed
+    from lucidgames.workers.dynamics import shift_plan
+
+    sc = make_scenario("merging", 2, 0)
+    spec, games = sc.spec, Games(sc.spec, solve_in_process)
+    pb = GameProblem(spec, sc.x0, sc.theta)
+    r = Reselection(every=1)
+    assert not r.due(0) and r.due(1) and r.due(40) and not r.due(41)  # over the first 40 steps only
+    dt = spec.dt
+    r.start(GameJob("p5-cold", pb, None, LOOP_SOLVER), 5, 5 * dt, games)
+    r.start(GameJob("p6-cold", pb, None, LOOP_SOLVER), 6, 6 * dt, games)
+    assert r.take(5 + RESELECT_LAG - 1, 6 * dt, dt, spec.n_knots) is None  # too early: kept
+    # a missed observation between: three knots on, not RESELECT_LAG
+    c = r.take(5 + RESELECT_LAG, 8 * dt, dt, spec.n_knots)
+    assert c is not None and c.result.id == "p5-cold" and c.result.solved and c.knots == 3
+    job = rewarmed(GameJob("p7", pb, None, LOOP_SOLVER), c, games)
+    assert job.id == "p7-reselect" and job.problem is pb
+    np.testing.assert_array_equal(job.warm_start[0], shift_plan(c.result.X, c.result.U, dt, 3)[0])
+    assert r.take(6 + RESELECT_LAG + 1, 9 * dt, dt, spec.n_knots) is None  # p6's step passed: dropped
+    r.start(GameJob("p10-cold", pb, None, LOOP_SOLVER), 10, 10 * dt, games)
+    assert r.take(10 + RESELECT_LAG, (10 + spec.n_knots - 1) * dt, dt, spec.n_knots) is None  # past its horizon
 
 
 def test_reselect_steps_must_be_a_non_negative_integer():

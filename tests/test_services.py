@@ -427,7 +427,9 @@ def test_the_estimator_games_solved_ahead_give_the_beliefs_of_the_games_solved_a
     assert cores[0].steps_ahead == 0 and cores[1].steps_ahead == 8 - 3
     calls = lucid_calls
     assert any(n == 1 and jid.endswith("-0") for n, _, jid in calls)  # a central game went first
-    assert any(u and n == 2 for n, u, _ in calls)  # the plan and its cold start (a reselection)
+    assert any(u and n == 2 for n, u, _ in calls)  # the plan twice, warm and from the cold start (a reselection)
+    colds = [(n, u) for n, u, jid in calls if jid.endswith("-cold")]
+    assert colds and all(c == (1, False) for c in colds)  # the cold start alone, not urgent, beside the steps
     # after the first, every step sent its plan alone, urgent, but the lost observation's and
     # the next one's (its batch was solved ahead for the last gap again, two knots)
     assert sum(u for _, u, _ in calls) == 14 - 3

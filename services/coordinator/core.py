@@ -33,6 +33,7 @@ from .games import BatchSolver, Games, SolvedAhead
 from .behind import DEFERRED, Behind, land, waiting
 from .methods import METHODS as _STRATEGIES, Estimate, Plan, Planned, SeenSigma, StepContext
 from .output import StepOutput
+from .reselect import RESELECT_STEPS, Reselection
 from .state import LastObservation, StepClock, WarmStarts
 
 __all__ = ["BatchSolver", "CoordinatorCore", "LOOP_SOLVER", "METHODS", "StepOutput", "check_advance", "implausible"]
@@ -45,11 +46,6 @@ METHODS = tuple(_STRATEGIES)
 # rather than stalling its batch. Half the pair curvature keeps the QPs convex far more often.
 LOOP_SOLVER = SolverOptions(tol_stationarity=2e-2, tol_feasibility=1e-3, tol_complementarity=1e-4,
                             max_iterations=20, qp_tolerance=1e-6, pair_curvature=0.5)
-# Every this many steps, over the first RESELECT_UNTIL, the plan's game is also solved from a
-# cold start and the equilibrium of lower potential kept (0: never): a plan warm-started step
-# after step stays on the equilibrium the prior's first steps chose (docs/design.md)
-RESELECT_STEPS = 5
-RESELECT_UNTIL = 40
 PLAN_VIOLATION_LIMIT = 0.1  # [m] largest violation of a non-converged plan still kept as a warm start
 # After this many steps in a row without a converged plan the robot plans alone around the
 # others' constant-velocity predictions (0: never): two cars side by side where the road
@@ -92,6 +88,7 @@ class CoordinatorCore:
         self.theta_true = None if theta_true is None else np.asarray(theta_true, float)
         self.stuck_steps, self.reselect_steps, self.initial = stuck_steps, reselect_steps, initial
         self.games = Games(spec, solve_batch)
+        self.reselection = Reselection(reselect_steps)
         # a sensor is taken to come at the knots' period until two observations tell its own
         self.clock = StepClock(deadline_s, deadline_share, spec.dt)
         self.belief = self.est.space.prior()
@@ -273,13 +270,11 @@ class CoordinatorCore:
 
     def _context(self, x: np.ndarray, x_plan: np.ndarray, step: int, t: float, gap: float | None, ahead,
                  rest: str | None) -> StepContext:
-        n = self.steps_planned
-        reselect = (bool(self.reselect_steps) and self.warm.plan is not None and 0 < n <= RESELECT_UNTIL
-                    and n % self.reselect_steps == 0)
         return StepContext(spec=self.plan_spec, x=x, x_plan=x_plan, step=step, t=t, gap=gap, prev_x=self.prev_x, belief=self.belief,
                            warm=self.warm, plan_theta=self.plan_theta(), robot_theta=self.robot_theta,
-                           solver=self.solver, reselect=reselect, ahead=ahead, estimator=self.est,
-                           games=self.games, clock=self.clock, rest=rest, seen=self.seen, x_var=self.x_var)
+                           solver=self.solver, reselection=self.reselection, ahead=ahead, estimator=self.est,
+                           games=self.games, clock=self.clock, rest=rest, seen=self.seen, x_var=self.x_var,
+                           steps_planned=self.steps_planned)
 
     def _keep(self, est: Estimate) -> None:
         """What an estimate changed: the belief and the sigma-point games' warm starts."""

@@ -51,16 +51,17 @@ class Games:
         return self.solve_batch(jobs, **kw)
 
     def sigma(self, b: SigmaBatch, extra: tuple[GameJob, ...] = (), shift: int | None = None,
-              cold: tuple[GameJob, ...] = (), deadline=None, on_central=None) -> tuple[BatchReport, SigmaWarm]:
-        """A sigma-point batch with `extra` and `cold` games riding along: (its report, each sigma
+              as_is: tuple[GameJob, ...] = (), deadline=None, on_central=None) -> tuple[BatchReport, SigmaWarm]:
+        """A sigma-point batch with `extra` and `as_is` games riding along (the extra ones warm-started
+        from the central game when it goes first, the others as they are): (its report, each sigma
         game's solution shifted `shift` knots as the next step's warm start). shift defaults to
         the batch's gap (a first batch at the current state is followed by one from the same
         state: 0). `on_central(result)` hears of the central game when it goes first."""
         k = int(round(b.gap)) if shift is None else shift
         if b.central_first:
-            rep = self._central_first(b, extra, cold, k, deadline, on_central)
+            rep = self._central_first(b, extra, as_is, k, deadline, on_central)
         else:
-            rep = self.solve(list(b.jobs) + list(extra) + list(cold), deadline)
+            rep = self.solve(list(b.jobs) + list(extra) + list(as_is), deadline)
         res = [rep.results.get(j.id) for j in b.jobs]
         # a game stopped at its budget is no measurement, but where it got to is a better
         # start for the next step's game than a cold one
@@ -74,7 +75,7 @@ class Games:
                 warm[i] = ((Xs[n], Us[n]), self.shifted_duals(res[i], k))
         return rep, SigmaWarm(tuple(warm), b.sigma.points)
 
-    def _central_first(self, b: SigmaBatch, extra, cold, k: int, deadline, on_central) -> BatchReport:
+    def _central_first(self, b: SigmaBatch, extra, as_is, k: int, deadline, on_central) -> BatchReport:
         """After a large update no earlier game is near the new sigma points, but the central
         game, solved first, is: the others then start warm from it (about half the work)."""
         first = self.solve([b.jobs[0]], deadline)
@@ -84,7 +85,7 @@ class Games:
         if r0 is not None and r0.solved:
             b = b.rewarm(r0)
             extra = tuple(self.from_central(j, r0, k) for j in extra)
-        return merge_reports(first, self.solve(list(b.jobs[1:]) + list(extra) + list(cold), deadline))
+        return merge_reports(first, self.solve(list(b.jobs[1:]) + list(extra) + list(as_is), deadline))
 
     def from_central(self, job: GameJob, r0: GameResult, k: int) -> GameJob:
         """The plan's job warm-started from the central game's solution, `k` knots on: it was

@@ -31,6 +31,7 @@ from lucidgames.services.planning.safety import minimal_risk_plan
 from lucidgames.workers.solver import solve_game
 
 from .games import Games, PendingBatch
+from .reselect import Reselection, elsewhere, lower_potential, rewarmed
 from .state import SigmaWarm, StepClock, WarmStarts
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ class StepContext:
     plan_theta: np.ndarray  # (M, 3) the parameters the plan's game is solved at
     robot_theta: np.ndarray  # (3,)
     solver: SolverOptions
-    reselect: bool  # the plan's game is also solved from a cold start this step (RESELECT_STEPS)
+    reselection: Reselection  # the core's cold starts of the plan's game (services.coordinator.reselect)
     ahead: PendingBatch | None  # this step's batch, solved ahead
     estimator: Estimator
     games: Games
@@ -63,6 +64,7 @@ class StepContext:
     rest: str | None = None
     seen: "SeenSigma | None" = None  # the newest sigma-point predictions, from an earlier step
     x_var: np.ndarray | None = None  # (M, 4) x's uncertainty beyond the measurement noise (tracker.variances)
+    steps_planned: int = 0  # the core's steps before this one
 
     def sigma_batch(self, x_from: np.ndarray, warm: SigmaWarm | None, gap: float = 1) -> SigmaBatch:
         """The sigma-point games of this step's belief, played from x_from (M, 4) for an
@@ -71,8 +73,17 @@ class StepContext:
         return self.estimator.batch(self.belief, x_from, self.step, starts, points, gap, robot_theta=self.robot_theta)
 
     def solve_sigma(self, b: SigmaBatch, extra: tuple[GameJob, ...] = (), shift: int | None = None,
-                    cold: tuple[GameJob, ...] = ()) -> tuple[BatchReport, SigmaWarm]:
-        return self.games.sigma(b, extra, shift, cold, self.clock.games_due)
+                    as_is: tuple[GameJob, ...] = ()) -> tuple[BatchReport, SigmaWarm]:
+        return self.games.sigma(b, extra, shift, as_is, self.clock.games_due)
+
+    def reselect_jobs(self, pb: GameProblem, plan_job: GameJob) -> tuple[GameJob, ...]:
+        """A cold solve of the plan's game started now, on this step of the core's schedule; and
+        the plan's job again from the cold start of RESELECT_LAG steps before, if it solved."""
+        r, n = self.reselection, self.steps_planned
+        if r.due(n) and self.warm.plan is not None:
+            r.start(GameJob(f"p{self.step}-cold", pb, None, self.solver), n, self.t, self.games)
+        c = r.take(n, self.t, self.spec.dt, self.spec.n_knots, self.clock.wait_due)
+        return () if c is None else (rewarmed(plan_job, c, self.games),)
 
     def solve_plan(self, jobs: list[GameJob]) -> BatchReport:
         """The plan's games, urgent: the workers serve them before a batch solved ahead."""
@@ -234,24 +245,24 @@ class Lucidgames(Method):
         # solved ahead for this step
         pb = GameProblem(ctx.spec, ctx.x_plan, ctx.plan_theta)
         plan_job = GameJob(f"p{ctx.step}", pb, ctx.warm.plan, ctx.solver, ctx.warm.plan_duals)
-        cold = (GameJob(f"p{ctx.step}-cold", pb, None, ctx.solver),) if ctx.reselect else ()
+        again = ctx.reselect_jobs(pb, plan_job)
         ahead = ctx.ahead
         if ctx.rest is not None:  # the plan's games alone, the estimator resting
-            rep = ctx.solve_plan([plan_job, *cold])
+            rep = ctx.solve_plan([plan_job, *again])
         elif ahead is None:
             b = ctx.sigma_batch(ctx.prev_x, ctx.warm.sigma, ctx.gap)
-            rep, warm = ctx.solve_sigma(b, (plan_job,), cold=cold)
+            rep, warm = ctx.solve_sigma(b, (plan_job,), as_is=again)
         else:
             # as in a batch solved now, the plan starts from it, if it is in while there is time
             central = ahead.central(ctx.clock.wait_due)
             if central is not None and central.solved:
                 plan_job = ctx.from_central(plan_job, central, int(round(ahead.gap)))
-            rep = ctx.solve_plan([plan_job, *cold])
+            rep = ctx.solve_plan([plan_job, *again])
         planned = rep.results.get(plan_job.id)
         reselected = False
-        if cold:
+        if again:
             warm_plan = planned
-            planned = lower_potential(warm_plan, rep.results.get(cold[0].id))
+            planned = lower_potential(warm_plan, rep.results.get(again[0].id))
             reselected = planned is not warm_plan and elsewhere(planned, warm_plan, min(ctx.spec.radii))
         if ctx.rest is not None:
             return Estimate(planned=planned, reselected=reselected, games=rep.games, failed=rep.failed,
@@ -375,17 +386,3 @@ def stopped_at_budget(ctx: StepContext, sol) -> Planned | None:
 
 METHODS = {m.name: m for m in (Lucidgames(), Robust(), Oracle(), Method(), ConstantVelocity())}
 
-
-def elsewhere(a: GameResult, b: GameResult | None, distance: float) -> bool:
-    """Whether plan a has some car at some knot more than `distance` [m] from where plan b
-    has it, along x or y (True without b)."""
-    return b is None or b.X is None or bool(np.max(np.abs(a.X - b.X)[..., :2]) > distance)
-
-
-def lower_potential(a: GameResult | None, b: GameResult | None) -> GameResult | None:
-    """Of two solutions of one game, the solved one of lower potential (a on a tie)."""
-    if b is None or not b.solved:
-        return a
-    if a is None or not a.solved:
-        return b
-    return b if b.potential < a.potential - 1e-9 * max(1.0, abs(a.potential)) else a

@@ -1,0 +1,117 @@
+"""The plan's equilibrium reselected from a cold start, solved beside the steps that follow.
+
+A plan warm-started step after step stays on the equilibrium the prior's first steps chose.
+Every RESELECT_STEPS steps over the first RESELECT_UNTIL, the plan's game is also solved from
+a cold start. That solve takes three to five times the iterations of a warm-started game, so it
+is not waited for: it runs in a thread of its own while the next RESELECT_LAG - 1 steps go on,
+and RESELECT_LAG steps after its start its solution, shifted to the state of then, warm-starts a
+second plan game beside that step's own. The plan of lower potential is kept
+(docs/design.md). In lock-step the step it lands at waits for it, so that results never
+depend on the machine's speed."""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from lucidgames.protocol.messages import GameJob, GameResult
+from lucidgames.workers import dynamics
+
+from .games import Games, _left
+
+RESELECT_STEPS = 5
+RESELECT_UNTIL = 40
+RESELECT_LAG = 2  # steps from a cold start to the step whose plan it is compared with
+
+
+def reselects_at(n: int, every: int) -> bool:
+    """Whether the core's n-th step (0: the first) starts a cold solve of its plan's game."""
+    return bool(every) and 0 < n <= RESELECT_UNTIL and n % every == 0
+
+
+class ColdStart:
+    """One cold solve of the plan's game, started at step n from the state at time t [s]."""
+
+    def __init__(self, job: GameJob, n: int, t: float, games: Games, deadline=None):
+        self.job, self.n, self.t = job, n, t
+        self._done = threading.Event()
+        self._result: GameResult | None = None
+        threading.Thread(target=self._run, args=(games, deadline), daemon=True,
+                         name="lucidgames-cold-start").start()
+
+    def _run(self, games: Games, deadline) -> None:
+        try:
+            self._result = games.solve([self.job], deadline).results.get(self.job.id)
+        except Exception:  # the pool's failure is the step's to see; here only no candidate
+            self._result = None
+        finally:
+            self._done.set()
+
+    def result(self, until: float | None = None) -> GameResult | None:
+        """Its result once in; None if it is not in by `until` (time.monotonic() [s]; None: no
+        limit) or did not solve."""
+        if not self._done.wait(_left(until)):
+            return None
+        r = self._result
+        return r if r is not None and r.solved else None
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A cold start's solution (its result) and the knots from its start to this step's."""
+
+    result: GameResult
+    knots: int
+
+
+class Reselection:
+    """A core's cold starts under way, oldest first."""
+
+    def __init__(self, every: int, lag: int = RESELECT_LAG):
+        self.every, self.lag = every, lag
+        self._pending: deque[ColdStart] = deque()
+
+    def due(self, n: int) -> bool:
+        return reselects_at(n, self.every)
+
+    def start(self, job: GameJob, n: int, t: float, games: Games, deadline=None) -> None:
+        self._pending.append(ColdStart(job, n, t, games, deadline))
+
+    def take(self, n: int, t: float, dt: float, n_knots: int, until: float | None = None) -> Candidate | None:
+        """The cold start begun `lag` steps before step n, if it solved (waited for until
+        `until`), with the knots from its start to time t [s]; earlier ones are dropped."""
+        while self._pending and self._pending[0].n < n - self.lag:
+            self._pending.popleft()
+        if not self._pending or self._pending[0].n != n - self.lag:
+            return None
+        cold = self._pending.popleft()
+        knots = int(round((t - cold.t) / dt))
+        r = cold.result(until)
+        if r is None or r.X is None or r.X.shape[1] != n_knots or not 0 < knots <= n_knots - 2:
+            return None
+        return Candidate(r, knots)
+
+
+def rewarmed(plan_job: GameJob, c: Candidate, games: Games) -> GameJob:
+    """This step's plan job started from the cold start's solution `c.knots` knots on."""
+    X, U = dynamics.shift_plan(c.result.X, c.result.U, games.spec.dt, c.knots)
+    return replace(plan_job, id=f"{plan_job.id}-reselect", warm_start=(X, U),
+                   warm_duals=games.shifted_duals(c.result, c.knots))
+
+
+def elsewhere(a: GameResult, b: GameResult | None, distance: float) -> bool:
+    """Whether plan a has some car at some knot more than `distance` [m] from where plan b
+    has it, along x or y (True without b)."""
+    return b is None or b.X is None or bool(np.max(np.abs(a.X - b.X)[..., :2]) > distance)
+
+
+def lower_potential(a: GameResult | None, b: GameResult | None) -> GameResult | None:
+    """Of two solutions of one game, the solved one of lower potential (a on a tie)."""
+    if b is None or not b.solved:
+        return a
+    if a is None or not a.solved:
+        return b
+    return b if b.potential < a.potential - 1e-9 * max(1.0, abs(a.potential)) else a

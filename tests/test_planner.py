@@ -323,16 +323,18 @@ def test_a_cold_start_is_taken_its_lag_of_steps_on_with_the_knots_between_and_on
     dt = spec.dt
     r.start(GameJob("p5-cold", pb, None, LOOP_SOLVER), 5, 5 * dt, games)
     r.start(GameJob("p6-cold", pb, None, LOOP_SOLVER), 6, 6 * dt, games)
-    assert r.take(5 + RESELECT_LAG - 1, 6 * dt, dt, spec.n_knots) is None  # too early: kept
+    assert r.take(5 + RESELECT_LAG - 1, 6 * dt, dt) is None  # too early: kept
     # a missed observation between: three knots on, not RESELECT_LAG
-    c = r.take(5 + RESELECT_LAG, 8 * dt, dt, spec.n_knots)
-    assert c is not None and c.result.id == "p5-cold" and c.result.solved and c.knots == 3
+    c = r.take(5 + RESELECT_LAG, 8 * dt, dt)
+    assert c is not None and c.result.id == "p5-cold" and c.knots == 3 and c.usable(spec.n_knots)
+    assert c.report.games == 1 and set(c.report.results) == {"p5-cold"}  # counted where it lands
     job = rewarmed(GameJob("p7", pb, None, LOOP_SOLVER), c, games)
     assert job.id == "p7-reselect" and job.problem is pb
     np.testing.assert_array_equal(job.warm_start[0], shift_plan(c.result.X, c.result.U, dt, 3)[0])
-    assert r.take(6 + RESELECT_LAG + 1, 9 * dt, dt, spec.n_knots) is None  # p6's step passed: dropped
+    assert r.take(6 + RESELECT_LAG + 1, 9 * dt, dt) is None  # p6's step passed: dropped
     r.start(GameJob("p10-cold", pb, None, LOOP_SOLVER), 10, 10 * dt, games)
-    assert r.take(10 + RESELECT_LAG, (10 + spec.n_knots - 1) * dt, dt, spec.n_knots) is None  # past its horizon
+    late = r.take(10 + RESELECT_LAG, (10 + spec.n_knots - 1) * dt, dt)
+    assert late is not None and late.result.solved and not late.usable(spec.n_knots)  # past its horizon
 
 
 def test_reselect_steps_must_be_a_non_negative_integer():

@@ -76,14 +76,17 @@ class StepContext:
                     as_is: tuple[GameJob, ...] = ()) -> tuple[BatchReport, SigmaWarm]:
         return self.games.sigma(b, extra, shift, as_is, self.clock.games_due)
 
-    def reselect_jobs(self, pb: GameProblem, plan_job: GameJob) -> tuple[GameJob, ...]:
+    def reselect_jobs(self, pb: GameProblem, plan_job: GameJob) -> tuple[tuple[GameJob, ...], BatchReport | None]:
         """A cold solve of the plan's game started now, on this step of the core's schedule; and
-        the plan's job again from the cold start of RESELECT_LAG steps before, if it solved."""
+        (the plan's job again from the cold start of RESELECT_LAG steps before, if it solved;
+        that cold start's report, counted with this step's games)."""
         r, n = self.reselection, self.steps_planned
         if r.due(n) and self.warm.plan is not None:
             r.start(GameJob(f"p{self.step}-cold", pb, None, self.solver), n, self.t, self.games)
-        c = r.take(n, self.t, self.spec.dt, self.spec.n_knots, self.clock.wait_due)
-        return () if c is None else (rewarmed(plan_job, c, self.games),)
+        c = r.take(n, self.t, self.spec.dt, self.clock.wait_due)
+        if c is None:
+            return (), None
+        return ((rewarmed(plan_job, c, self.games),) if c.usable(self.spec.n_knots) else ()), c.report
 
     def solve_plan(self, jobs: list[GameJob]) -> BatchReport:
         """The plan's games, urgent: the workers serve them before a batch solved ahead."""
@@ -245,7 +248,7 @@ class Lucidgames(Method):
         # solved ahead for this step
         pb = GameProblem(ctx.spec, ctx.x_plan, ctx.plan_theta)
         plan_job = GameJob(f"p{ctx.step}", pb, ctx.warm.plan, ctx.solver, ctx.warm.plan_duals)
-        again = ctx.reselect_jobs(pb, plan_job)
+        again, landed = ctx.reselect_jobs(pb, plan_job)
         ahead = ctx.ahead
         if ctx.rest is not None:  # the plan's games alone, the estimator resting
             rep = ctx.solve_plan([plan_job, *again])
@@ -258,6 +261,8 @@ class Lucidgames(Method):
             if central is not None and central.solved:
                 plan_job = ctx.from_central(plan_job, central, int(round(ahead.gap)))
             rep = ctx.solve_plan([plan_job, *again])
+        if landed is not None:
+            rep = merge_reports(rep, landed)
         planned = rep.results.get(plan_job.id)
         reselected = False
         if again:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from lucidgames.protocol.messages import GameJob, GameResult
+from lucidgames.services.dispatch.report import BatchReport
 from lucidgames.workers import dynamics
 
 from .games import Games, _left
@@ -38,33 +39,41 @@ class ColdStart:
     def __init__(self, job: GameJob, n: int, t: float, games: Games, deadline=None):
         self.job, self.n, self.t = job, n, t
         self._done = threading.Event()
-        self._result: GameResult | None = None
+        self._report: BatchReport | None = None
         threading.Thread(target=self._run, args=(games, deadline), daemon=True,
                          name="lucidgames-cold-start").start()
 
     def _run(self, games: Games, deadline) -> None:
         try:
-            self._result = games.solve([self.job], deadline).results.get(self.job.id)
+            self._report = games.solve([self.job], deadline)
         except Exception:  # the pool's failure is the step's to see; here only no candidate
-            self._result = None
+            self._report = None
         finally:
             self._done.set()
 
-    def result(self, until: float | None = None) -> GameResult | None:
-        """Its result once in; None if it is not in by `until` (time.monotonic() [s]; None: no
-        limit) or did not solve."""
-        if not self._done.wait(_left(until)):
-            return None
-        r = self._result
-        return r if r is not None and r.solved else None
+    def report(self, until: float | None = None) -> BatchReport | None:
+        """Its report once in; None if it is not in by `until` (time.monotonic() [s]; None: no
+        limit) or the pool failed."""
+        return self._report if self._done.wait(_left(until)) else None
 
 
 @dataclass(frozen=True)
 class Candidate:
-    """A cold start's solution (its result) and the knots from its start to this step's."""
+    """A cold start's report, its job's id and the knots from its start to this step's."""
 
-    result: GameResult
+    report: BatchReport
+    job_id: str
     knots: int
+
+    @property
+    def result(self) -> GameResult | None:
+        return self.report.results.get(self.job_id)
+
+    def usable(self, n_knots: int) -> bool:
+        """Whether it solved, with a plan of n_knots knots that reaches past this step's start."""
+        r = self.result
+        return (r is not None and r.solved and r.X is not None and r.X.shape[1] == n_knots
+                and 0 < self.knots <= n_knots - 2)
 
 
 class Reselection:
@@ -80,19 +89,16 @@ class Reselection:
     def start(self, job: GameJob, n: int, t: float, games: Games, deadline=None) -> None:
         self._pending.append(ColdStart(job, n, t, games, deadline))
 
-    def take(self, n: int, t: float, dt: float, n_knots: int, until: float | None = None) -> Candidate | None:
-        """The cold start begun `lag` steps before step n, if it solved (waited for until
-        `until`), with the knots from its start to time t [s]; earlier ones are dropped."""
+    def take(self, n: int, t: float, dt: float, until: float | None = None) -> Candidate | None:
+        """The cold start begun `lag` steps before step n, once in (waited for until `until`),
+        with the knots from its start to time t [s]; earlier ones are dropped."""
         while self._pending and self._pending[0].n < n - self.lag:
             self._pending.popleft()
         if not self._pending or self._pending[0].n != n - self.lag:
             return None
         cold = self._pending.popleft()
-        knots = int(round((t - cold.t) / dt))
-        r = cold.result(until)
-        if r is None or r.X is None or r.X.shape[1] != n_knots or not 0 < knots <= n_knots - 2:
-            return None
-        return Candidate(r, knots)
+        rep = cold.report(until)
+        return None if rep is None else Candidate(rep, cold.job.id, int(round((t - cold.t) / dt)))
 
 
 def rewarmed(plan_job: GameJob, c: Candidate, games: Games) -> GameJob:

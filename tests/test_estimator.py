@@ -104,6 +104,41 @@ def test_each_parameter_kind_gets_its_own_spread_and_a_widened_belief_the_full_o
         np.testing.assert_allclose(dist, expect * np.sqrt(q), rtol=1e-9)
 
 
+def test_the_warm_sigma_games_but_the_central_one_get_the_capped_iterations_and_a_capped_one_warms_the_next():
+    """sigma_iterations 3: at a step with warm starts every game but the central one is capped
+    at 3 SQP iterations, the central one and any cold one keep the solver's budget; a game
+    stopped at its cap with a finite iterate still warms the next step's (`stopped_short`)."""
+    from dataclasses import replace
+
+    from lucidgames.protocol.solution import SolveStatus
+    from lucidgames.services.coordinator.core import LOOP_SOLVER
+    from lucidgames.services.coordinator.games import Games, stopped_short
+
+    sc = make_scenario("merging", 3, 0)
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(sigma_iterations=3), LOOP_SOLVER)
+    belief = est.space.prior()
+    first = est.batch(belief, sc.x0, 0)
+    assert all(j.options.max_iterations == LOOP_SOLVER.max_iterations for j in first.jobs)  # cold: uncapped
+    games = Games(sc.spec, solve_in_process)
+    rep, warm = games.sigma(first, shift=0)
+    starts = list(warm.starts)
+    starts[1] = None  # one direction starts cold
+    b = est.batch(belief, sc.x0, 1, starts, warm.points)
+    caps = [j.options.max_iterations for j in b.jobs]
+    assert caps[0] == LOOP_SOLVER.max_iterations and caps[1] == LOOP_SOLVER.max_iterations
+    assert set(caps[2:]) == {3}
+    assert all(j.options.max_iterations == LOOP_SOLVER.max_iterations
+               for j in Estimator(sc.spec, sc.theta[0], EstimatorOptions(), LOOP_SOLVER).batch(
+                   belief, sc.x0, 1, starts, warm.points).jobs)  # off by default
+    with pytest.raises(ValueError, match="sigma_iterations"):
+        EstimatorOptions(sigma_iterations=0)
+    # a game stopped at its cap with a finite iterate warms the next step's
+    job = b.jobs[2]
+    short = GameResult.from_solution(job.id, solve_game(job.problem, None, replace(job.options, max_iterations=1)))
+    assert short.status == SolveStatus.MAX_ITERATIONS.value
+    assert stopped_short(short) and not short.solved
+
+
 def test_forgetting_discounts_old_information_and_never_knows_less_than_the_prior():
     """forgetting lambda: the covariance gap knots on is P / lambda^gap + gap Q, each variance at
     most the prior's; the sigma points spread that covariance. Without it, P + gap Q."""

@@ -32,9 +32,10 @@ from .state import ESTIMATE_WINDOW, SigmaWarm, StepClock
 BatchSolver = Callable[..., BatchReport]
 
 
-def stopped_in_time(r: GameResult) -> bool:
-    """A game stopped at its budget with a finite iterate."""
-    return (r.status == SolveStatus.TIME_LIMIT.value and r.X is not None and r.U is not None
+def stopped_short(r: GameResult) -> bool:
+    """A game stopped at its budget, of time or iterations, with a finite iterate."""
+    return (r.status in (SolveStatus.TIME_LIMIT.value, SolveStatus.MAX_ITERATIONS.value)
+            and r.X is not None and r.U is not None
             and bool(np.all(np.isfinite(r.X)) and np.all(np.isfinite(r.U))))
 
 
@@ -65,7 +66,7 @@ class Games:
         res = [rep.results.get(j.id) for j in b.jobs]
         # a game stopped at its budget is no measurement, but where it got to is a better
         # start for the next step's game than a cold one
-        done = [i for i, r in enumerate(res) if r is not None and (r.solved or stopped_in_time(r))]
+        done = [i for i, r in enumerate(res) if r is not None and (r.solved or stopped_short(r))]
         warm: list = [None] * len(res)  # per sigma index; a failed one starts cold next step
         if done:
             # one shift for all the plans (the dynamics broadcast over leading axes)

@@ -82,6 +82,10 @@ class EstimatorOptions:
     # [-] per knot: older information discounted by this factor as well as process_std added
     # (van der Merwe's forgetting for parameter estimation); None: the random walk alone
     forgetting: float | None = None
+    # SQP iterations of each warm-started sigma-point game but the central one (None: the
+    # solver's). It shortens the slowest steps but loses directions in the first updates, where
+    # the warm starts are the plan's (docs/results/replay.md)
+    sigma_iterations: int | None = None
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:
@@ -92,6 +96,9 @@ class EstimatorOptions:
             raise ValueError(f"max_gap_steps: need an integer >= 1, got {self.max_gap_steps!r}")
         if self.alphas is not None and (len(self.alphas) != 3 or not all(0.0 < a <= 1.0 for a in self.alphas)):
             raise ValueError(f"alphas: need 3 spreads in (0, 1], got {self.alphas!r}")
+        if self.sigma_iterations is not None and (isinstance(self.sigma_iterations, bool) or not
+                                                  isinstance(self.sigma_iterations, int) or self.sigma_iterations < 1):
+            raise ValueError(f"sigma_iterations: need an integer >= 1 or None, got {self.sigma_iterations!r}")
         if self.forgetting is not None and not 0.0 < self.forgetting < 1.0:
             raise ValueError(f"forgetting: need a factor in (0, 1) or None, got {self.forgetting!r}")
 
@@ -192,6 +199,10 @@ class Estimator:
                  solver: SolverOptions = SolverOptions()):
         self.space = ParameterSpace(spec, opts)
         self.spec, self.robot_theta, self.opts, self.solver = spec, np.asarray(robot_theta, float), opts, solver
+        # a warm-started game beside the central one gets at most opts.sigma_iterations: the
+        # step waits for its slowest game, and one unsolved is a direction without information
+        cap = opts.sigma_iterations
+        self.capped = solver if cap is None or cap >= solver.max_iterations else replace(solver, max_iterations=cap)
         self.Q = np.diag(np.tile(np.square(opts.process_std), len(self.space.agents)))
         self.R = np.diag(np.tile(np.square(opts.measurement_std), len(self.space.agents)))
         self.residual = angle_residual(np.arange(2, 4 * len(self.space.agents), 4))
@@ -247,7 +258,7 @@ class Estimator:
             if w is not None:
                 d = 0.0 if warm_points is None else float((pt - warm_points[i]) @ inv @ (pt - warm_points[i]))
             ws, wd = (None, None) if w is None else w
-            jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver, wd))
+            jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver if i == 0 or ws is None else self.capped, wd))
             dist.append(d)
         return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), tuple(dist), inv, gap)
 

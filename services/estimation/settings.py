@@ -23,6 +23,7 @@ SETTINGS = {
     "forgetting": (1, "per step, older information discounted by this factor in (0, 1), or off"),
     "gate": (1, "the innovation gate's chi-square quantile in (0, 1), or off"),
     "box": (1, "on: the sigma points brought inside the parameters' box, off: projected onto it"),
+    "sigma_iterations": (1, "SQP iterations of each warm-started sigma-point game but the central one, or off"),
 }
 
 Settings = tuple[tuple[str, object], ...]
@@ -38,7 +39,7 @@ def parse_settings(text: str) -> Settings:
             raise ValueError(f"estimator setting {pair!r}: write name=value")
         if name not in SETTINGS:
             raise ValueError(f"unknown estimator setting {name!r}; known: {sorted(SETTINGS)}")
-        if name in ("gate", "forgetting") and value == "off":
+        if name in ("gate", "forgetting", "sigma_iterations") and value == "off":
             out.append((name, None))
             continue
         if name == "box":
@@ -72,11 +73,16 @@ def apply_settings(opts: EstimatorOptions, settings: Mapping[str, object] | Sett
         items["alphas"] = None  # one alpha is one spread for every parameter
     ukf = {k: float(items.pop(k)) for k in ("alpha", "beta", "kappa") if k in items}
     changes = {k: v if v is None else tuple(float(x) for x in v) for k, v in items.items()
-               if k not in ("gate", "box", "forgetting")}
+               if k not in ("gate", "box", "forgetting", "sigma_iterations")}
     if "forgetting" in items:
         changes["forgetting"] = None if items["forgetting"] is None else float(items["forgetting"])
     if "gate" in items:
         changes["nis_quantile"] = items["gate"]
+    if "sigma_iterations" in items:
+        n = items["sigma_iterations"]
+        if n is not None and (float(n) != int(n) or n < 1):
+            raise ValueError(f"estimator setting sigma_iterations: need a whole number >= 1 or off, got {n}")
+        changes["sigma_iterations"] = None if n is None else int(n)
     if "box" in items:
         if not isinstance(items["box"], bool):
             raise ValueError(f"estimator setting box: on or off, got {items['box']!r}")

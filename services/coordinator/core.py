@@ -86,7 +86,7 @@ class CoordinatorCore:
         self.robot_theta = np.asarray(robot_theta, float)
         self.est = Estimator(spec, self.robot_theta, estimator, solver)
         self.theta_true = None if theta_true is None else np.asarray(theta_true, float)
-        self.stuck_steps, self.reselect_steps, self.initial = stuck_steps, reselect_steps, initial
+        self.stuck_steps, self.initial = stuck_steps, initial
         self.games = Games(spec, solve_batch)
         self.reselection = Reselection(reselect_steps)
         # a sensor is taken to come at the knots' period until two observations tell its own

@@ -152,7 +152,7 @@ class PendingBatch:
         once. None too if it is not in by `until` (time.monotonic() [s]; None: no limit)."""
         if not self.batch.central_first:
             return None
-        if not self._central_in.wait(_left(until)):
+        if not self._central_in.wait(seconds_left(until)):
             return None
         return self._central
 
@@ -162,14 +162,14 @@ class PendingBatch:
     def result(self, until: float | None = None):
         """What `run` returned (a BatchReport and what goes with it), once the batch is in; None
         if it is not in by `until` (time.monotonic() [s]; None: no limit)."""
-        if not self._done.wait(_left(until)):
+        if not self._done.wait(seconds_left(until)):
             return None
         if self._error is not None:
             raise self._error
         return self._value
 
 
-def _left(until: float | None) -> float | None:
+def seconds_left(until: float | None) -> float | None:
     """[s] from now to `until` (never negative), or None for no limit."""
     return None if until is None else max(0.0, until - time.monotonic())
 

@@ -21,31 +21,25 @@ from lucidgames.protocol.messages import GameJob, GameResult
 from lucidgames.services.dispatch.report import BatchReport
 from lucidgames.workers import dynamics
 
-from .games import Games, _left
+from .games import Games, seconds_left
 
 RESELECT_STEPS = 5
 RESELECT_UNTIL = 40
 RESELECT_LAG = 2  # steps from a cold start to the step whose plan it is compared with
 
 
-def reselects_at(n: int, every: int) -> bool:
-    """Whether the core's n-th step (0: the first) starts a cold solve of its plan's game."""
-    return bool(every) and 0 < n <= RESELECT_UNTIL and n % every == 0
-
-
 class ColdStart:
     """One cold solve of the plan's game, started at step n from the state at time t [s]."""
 
-    def __init__(self, job: GameJob, n: int, t: float, games: Games, deadline=None):
+    def __init__(self, job: GameJob, n: int, t: float, games: Games):
         self.job, self.n, self.t = job, n, t
         self._done = threading.Event()
         self._report: BatchReport | None = None
-        threading.Thread(target=self._run, args=(games, deadline), daemon=True,
-                         name="lucidgames-cold-start").start()
+        threading.Thread(target=self._run, args=(games,), daemon=True, name="lucidgames-cold-start").start()
 
-    def _run(self, games: Games, deadline) -> None:
+    def _run(self, games: Games) -> None:
         try:
-            self._report = games.solve([self.job], deadline)
+            self._report = games.solve([self.job])
         except Exception:  # the pool's failure is the step's to see; here only no candidate
             self._report = None
         finally:
@@ -54,7 +48,7 @@ class ColdStart:
     def report(self, until: float | None = None) -> BatchReport | None:
         """Its report once in; None if it is not in by `until` (time.monotonic() [s]; None: no
         limit) or the pool failed."""
-        return self._report if self._done.wait(_left(until)) else None
+        return self._report if self._done.wait(seconds_left(until)) else None
 
 
 @dataclass(frozen=True)
@@ -70,10 +64,9 @@ class Candidate:
         return self.report.results.get(self.job_id)
 
     def usable(self, n_knots: int) -> bool:
-        """Whether it solved, with a plan of n_knots knots that reaches past this step's start."""
+        """Whether it solved, with a plan that reaches past this step's start."""
         r = self.result
-        return (r is not None and r.solved and r.X is not None and r.X.shape[1] == n_knots
-                and 0 < self.knots <= n_knots - 2)
+        return r is not None and r.solved and 0 < self.knots <= n_knots - 2
 
 
 class Reselection:
@@ -84,10 +77,11 @@ class Reselection:
         self._pending: deque[ColdStart] = deque()
 
     def due(self, n: int) -> bool:
-        return reselects_at(n, self.every)
+        """Whether the core's n-th step (0: the first) starts a cold solve of its plan's game."""
+        return bool(self.every) and 0 < n <= RESELECT_UNTIL and n % self.every == 0
 
-    def start(self, job: GameJob, n: int, t: float, games: Games, deadline=None) -> None:
-        self._pending.append(ColdStart(job, n, t, games, deadline))
+    def start(self, job: GameJob, n: int, t: float, games: Games) -> None:
+        self._pending.append(ColdStart(job, n, t, games))
 
     def take(self, n: int, t: float, dt: float, until: float | None = None) -> Candidate | None:
         """The cold start begun `lag` steps before step n, once in (waited for until `until`),

@@ -83,8 +83,7 @@ class EstimatorOptions:
     # (van der Merwe's forgetting for parameter estimation); None: the random walk alone
     forgetting: float | None = None
     # SQP iterations of each warm-started sigma-point game but the central one (None: the
-    # solver's). It shortens the slowest steps but loses directions in the first updates, where
-    # the warm starts are the plan's (docs/results/replay.md)
+    # solver's); no default, as it loses directions in the first updates (docs/results/replay.md)
     sigma_iterations: int | None = None
 
     def __post_init__(self):

@@ -32,6 +32,9 @@ def test_settings_by_name_change_only_what_they_name():
     assert describe(parse_settings("forgetting=off")) == "forgetting=off"
     c = apply_settings(d, parse_settings("sigma_iterations=4"))
     assert c == replace(d, sigma_iterations=4) and apply_settings(c, parse_settings("sigma_iterations=off")) == d
+    r = apply_settings(d, parse_settings("relinearize=2"))
+    assert r == replace(d, relinearizations=2) and apply_settings(r, parse_settings("relinearize=off")) == d
+    assert describe(parse_settings("relinearize=1")) == "relinearize=1"
     # one alpha after them is one spread for all again
     assert apply_settings(per, parse_settings("alpha=0.4")) == replace(d, ukf=replace(d.ukf, alpha=0.4))
 
@@ -42,7 +45,8 @@ def test_settings_by_name_change_only_what_they_name():
     ("measurement_std=0.1,0.1,0,0.1", "finite and > 0"), ("gate=1.5", "nis_quantile"),
     ("box=1", "box: on or off"), ("alphas=1,0.3", "needs 3 numbers"), ("alphas=1,0,0.3", r"alphas: need 3 spreads in \(0, 1\]"),
     ("alphas=1,1.2,0.3", "alphas: need"), ("forgetting=1", r"forgetting: need a factor in \(0, 1\)"),
-    ("sigma_iterations=0", "sigma_iterations: need a whole number"), ("sigma_iterations=2.5", "whole number")])
+    ("sigma_iterations=0", "sigma_iterations: need a whole number"), ("sigma_iterations=2.5", "whole number"),
+    ("relinearize=6", "relinearize: need a whole number 0 to 5"), ("relinearize=0.5", "relinearize: need")])
 def test_a_bad_setting_is_an_error_that_names_it(text, match):
     with pytest.raises(ValueError, match=match):
         apply_settings(EstimatorOptions(), parse_settings(text))
@@ -63,6 +67,9 @@ def test_a_scene_file_sets_the_spread_and_the_gate():
     assert parse_scene({"road": {"lanes": 3}, "estimator": {"sigma_iterations": 4}}).estimator.sigma_iterations == 4
     with pytest.raises(SceneError, match="estimator.sigma_iterations"):
         parse_scene({"road": {"lanes": 3}, "estimator": {"sigma_iterations": 0}})
+    assert parse_scene({"road": {"lanes": 3}, "estimator": {"relinearize": 1}}).estimator.relinearizations == 1
+    with pytest.raises(SceneError, match="estimator.relinearize"):
+        parse_scene({"road": {"lanes": 3}, "estimator": {"relinearize": 9}})
     for bad in ([1, 0.3], [1, 2, 0.3]):
         with pytest.raises(SceneError, match="estimator.*alphas"):
             parse_scene({"road": {"lanes": 3}, "estimator": {"alphas": bad}})

@@ -611,3 +611,45 @@ def test_the_update_says_when_it_learnt_nothing_of_a_driver_on_a_bound():
     assert infos["stuck"].information[0, 0] < 0.05
     assert infos["near"].information[0, 0] > 0.2
     assert infos["near"].nis[0] < 18.5  # chi-square, 4 degrees of freedom: its 99.9 % quantile
+
+
+def test_an_update_beyond_its_sigma_points_is_relinearised_about_its_posterior_from_the_same_state():
+    """Narrow points (alpha 0.3) and the prior far from the truth: the first updates pull the
+    belief past the points' reach. Each relinearisation plays the posterior's sigma points from
+    the batch's own state, warm-started from the batch's games by index; its update keeps the
+    first one's trajectories and innovation statistics; none is due without the option, past
+    its count, or for a posterior within reach."""
+    from dataclasses import replace as _replace
+    from lucidgames.services.estimation.ukf import beyond_reach
+
+    sc = make_scenario("merging", 2, 4)
+    opts = EstimatorOptions(ukf=_replace(EstimatorOptions().ukf, alpha=0.3), sigma_box=True, relinearizations=1)
+    est, plain = Estimator(sc.spec, sc.theta[0], opts), Estimator(sc.spec, sc.theta[0], _replace(opts, relinearizations=0))
+    belief, x, rng = est.space.prior(), sc.x0.copy(), np.random.default_rng(0)
+    relinearised = 0
+    for step in range(1, 6):
+        x_next = dynamics.step(x, solve_game(GameProblem(sc.spec, x, sc.theta)).U[:, 0], sc.spec.dt) \
+            + rng.normal(0, 0.01, size=x.shape)
+        b = est.batch(belief, x, step)
+        results = _solve_all(b.jobs)
+        first = est.finish(b, results, x_next)
+        assert plain.relinearized(b, first, results, 1) is None and est.relinearized(b, first, results, 2) is None
+        nb = est.relinearized(b, first, results, 1)
+        assert (nb is not None) == beyond_reach(b.sigma, first.belief.mean)
+        res = first
+        if nb is not None:
+            relinearised += 1
+            assert [j.id for j in nb.jobs] == [f"s{step}-r1-{i}" for i in range(len(b.jobs))]
+            np.testing.assert_allclose(nb.sigma.wm @ nb.sigma.points, first.belief.mean, atol=1e-9)
+            for j, j0 in zip(nb.jobs, b.jobs):
+                np.testing.assert_array_equal(j.problem.x0, x)
+                r = results[j0.id] if results[j0.id].solved else results[b.jobs[0].id]
+                np.testing.assert_array_equal(j.warm_start[0], r.X)
+            res = est.finish_relinearized(b, nb, _solve_all(nb.jobs), x_next, None, first)
+            assert res is not None and res.trajectories is first.trajectories and res.nis is first.nis
+            assert not np.allclose(res.belief.mean, first.belief.mean)
+            assert np.all(np.isfinite(res.belief.mean)) and np.all(np.linalg.eigvalsh(res.belief.cov) > 0)
+        belief, x = res.belief, x_next
+    assert relinearised >= 1
+    with pytest.raises(ValueError, match="relinearizations"):
+        EstimatorOptions(relinearizations=-1)

@@ -3,6 +3,8 @@
 import json
 import os
 
+import numpy as np
+
 from lucidgames.services.tools.evaluation import StudyConfig, run_study
 from lucidgames.services.tools.report import checks
 from tests.zenoh_helpers import free_endpoint, unique_namespace
@@ -95,3 +97,21 @@ def test_a_lockstep_plan_keeps_a_margin_from_the_road_so_the_worlds_noise_cannot
                                    observe="positions", position_noise_m=0.1, namespace=unique_namespace(),
                                    listen=(free_endpoint(),)))
     assert ep.summary["off_road_m"] < 0.0 and ep.summary["collisions"] == 0
+
+
+def test_relinearised_updates_go_to_the_workers_and_are_counted_with_the_step():
+    """Overtaking over real workers with narrow points and one relinearisation: some of the
+    first updates land beyond their sigma points, and those steps send a second batch of 2q + 1
+    games, counted in the step's games; every belief stays finite. (0.9 s: before the first
+    reselection's games join a step's count.)"""
+    from lucidgames.services.sim.episode import EpisodeConfig, run_episode
+
+    settings = (("alpha", 0.3), ("box", True), ("relinearize", 1))
+    ep = run_episode(EpisodeConfig(scenario="overtaking", players=3, method="lucidgames", seed=1006, duration_s=0.9,
+                                   estimator=settings, namespace=unique_namespace(), listen=(free_endpoint(),)))
+    q = 6
+    batch = 2 * q + 1 + 1  # the sigma points' games and the plan's riding along
+    games = [o.games for o in ep.outputs[1:]]
+    assert all(g in (batch, batch + 2 * q + 1) for g in games), games
+    assert batch + 2 * q + 1 in games
+    assert all(np.all(np.isfinite(o.belief.mean)) for o in ep.outputs)

@@ -1,8 +1,10 @@
 import numpy as np
 import pytest
 
-from lucidgames.services.estimation.ukf import (BOX_SHARE_MIN, UKFOptions, angle_residual, measurement_update, sigma_points,
-                                               sigma_points_in_box)
+from scipy.optimize import minimize_scalar
+
+from lucidgames.services.estimation.ukf import (BOX_SHARE_MIN, UKFOptions, angle_residual, beyond_reach, linearized_update,
+                                               measurement_update, sigma_points, sigma_points_in_box)
 from tests import tolerances as tol
 
 
@@ -129,3 +131,66 @@ def test_heading_measurement_across_the_wrap_updates_like_a_small_residual():
     upd = measurement_update(sp, chi, np.array([-np.pi + 0.01]), np.array([[1e-4]]), res)
     assert abs(upd.mean[0]) < 5.0  # a 2 pi jump would send the estimate hundreds of units away
     assert upd.mean[0] > 0.5  # it moved the right way: a larger heading explains the observation
+
+
+def _h(theta):
+    """A nonlinear measurement (P, 3) of parameters (P, 2), like a control that saturates."""
+    return np.stack([np.tanh(theta[:, 0]) + 0.3 * theta[:, 1], theta[:, 0] * theta[:, 1], np.sin(theta[:, 1])], 1)
+
+
+@pytest.mark.parametrize("opts", [UKFOptions(alpha=0.3), UKFOptions(alpha=1.0)])
+def test_the_update_linearised_about_the_prior_itself_is_the_unscented_update(opts):
+    mean, cov = np.array([0.4, -0.2]), np.array([[0.5, 0.1], [0.1, 0.3]])
+    z, R = np.array([0.9, 0.1, -0.1]), np.diag([0.01, 0.02, 0.01])
+    sp = sigma_points_in_box(mean, cov, opts, np.array([-0.5, -1.0]), np.array([2.0, 1.0]))
+    a, b = measurement_update(sp, _h(sp.points), z, R), linearized_update(mean, cov, sp, _h(sp.points), z, R)
+    for x, y in ((a.mean, b.mean), (a.cov, b.cov), (a.predicted, b.predicted), (a.innovation_cov, b.innovation_cov)):
+        np.testing.assert_allclose(y, x, atol=tol.KF_MATCH)
+
+
+def test_on_a_linear_model_the_update_linearised_about_any_density_is_the_kalman_update():
+    rng = np.random.default_rng(3)
+    q, m = 3, 5
+    H, c = rng.normal(size=(m, q)), rng.normal(size=m)
+    mean, cov = rng.normal(size=q), np.diag([2.0, 1.0, 0.5])
+    R = np.diag(rng.uniform(0.05, 0.2, m))
+    z = H @ rng.normal(size=q) + c
+    K = cov @ H.T @ np.linalg.inv(H @ cov @ H.T + R)
+    for centre, spread in ((mean + 3.0, 0.1), (mean - 1.0, 2.0)):
+        sp = sigma_points(centre, spread * np.eye(q), UKFOptions(alpha=0.3))
+        upd = linearized_update(mean, cov, sp, sp.points @ H.T + c, z, R)
+        np.testing.assert_allclose(upd.mean, mean + K @ (z - H @ mean - c), atol=tol.KF_MATCH)
+        np.testing.assert_allclose(upd.cov, (np.eye(q) - K @ H) @ cov, atol=tol.KF_MATCH)
+
+
+def test_relinearised_about_its_own_posterior_the_update_reaches_the_posterior_mode():
+    """A scalar parameter seen through a saturating measurement, the prior's mean far from the
+    truth: one unscented update regresses over points near the prior and falls short; the update
+    relinearised about its own posterior converges to the mode, found here by a direct
+    minimisation of the negative log posterior."""
+    h = lambda th: np.tanh(th - 1.0)  # noqa: E731
+    mean, cov, z, r = np.array([0.0]), np.array([[4.0]]), np.array([np.tanh(1.5)]), 1e-4
+    mode = minimize_scalar(lambda t: t * t / (2 * cov[0, 0]) + (z[0] - h(t)) ** 2 / (2 * r), bounds=(-5, 8),
+                           method="bounded", options={"xatol": 1e-10}).x
+    opts = UKFOptions(alpha=0.05)
+    sp = sigma_points(mean, cov, opts)
+    first = measurement_update(sp, h(sp.points), z, np.array([[r]]))
+    m, P = first.mean, first.cov
+    for _ in range(30):
+        sp = sigma_points(m, P, opts)
+        nxt = linearized_update(mean, cov, sp, h(sp.points), z, np.array([[r]]))
+        m, P = nxt.mean, nxt.cov
+    assert abs(first.mean[0] - mode) > 0.5  # the single update is far off
+    # the regression's mean is the unscented one, E h = h + h'' P / 2 to second order, so the
+    # fixed point sits off the mode by about h'' P / (2 h'); twice that is the tolerance
+    t = m[0] - 1.0
+    d1, d2 = 1.0 - np.tanh(t) ** 2, -2.0 * np.tanh(t) * (1.0 - np.tanh(t) ** 2)
+    assert abs(m[0] - mode) < 2.0 * abs(d2 * P[0, 0] / (2.0 * d1)) + 1e-9, (m, mode)
+
+
+def test_a_mean_is_beyond_the_reach_of_sigma_points_past_the_nearest_of_them():
+    mean, cov = np.zeros(2), np.diag([4.0, 1.0])
+    sp = sigma_points(mean, cov, UKFOptions(alpha=0.3))  # points 0.3 sqrt(2) = 0.42 standard deviations out
+    assert not beyond_reach(sp, np.array([0.8, 0.0]))  # 0.4 of a standard deviation along the first
+    assert beyond_reach(sp, np.array([0.0, 0.45]))
+    assert not beyond_reach(sigma_points(mean, cov, UKFOptions(alpha=1.0)), np.array([0.0, 1.4]))

@@ -31,6 +31,7 @@ from lucidgames.services.planning.safety import minimal_risk_plan
 from lucidgames.workers.solver import solve_game
 
 from .games import Games, PendingBatch
+from .relinearize import relinearized
 from .reselect import Reselection, elsewhere, lower_potential, rewarmed
 from .state import SigmaWarm, StepClock, WarmStarts
 
@@ -228,6 +229,7 @@ def unsolved(rep: BatchReport) -> int:
 def measured(ctx: StepContext, rep: BatchReport, warm: SigmaWarm, b: SigmaBatch, **more) -> Estimate:
     """The measurement update from a batch's results (Algorithm 1's update of the paper)."""
     res: EstimatorStep = ctx.estimator.finish(b, rep.results, ctx.x, ctx.x_var)
+    res, rep = relinearized(ctx, b, res, rep)
     return Estimate(belief=res.belief, sigma_warm=warm, sigma_trajectories=shift_trajectories(res.trajectories),
                     sigma=b.sigma, games=rep.games, redispatched=rep.redispatched, failed=rep.failed,
                     unsolved=unsolved(rep),

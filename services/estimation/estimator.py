@@ -52,8 +52,8 @@ from lucidgames.workers import dynamics
 from lucidgames.protocol.game import PARAM_NAMES, GameProblem, GameSpec
 from lucidgames.protocol.solution import SolverOptions
 
-from lucidgames.services.estimation.ukf import (SigmaPoints, UKFOptions, angle_residual, measurement_update, nearest_spd,
-                                               sigma_points, sigma_points_in_box)
+from lucidgames.services.estimation.ukf import (SigmaPoints, UKFOptions, angle_residual, beyond_reach, linearized_update,
+                                               measurement_update, nearest_spd, sigma_points, sigma_points_in_box)
 
 
 CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviations), see SigmaBatch.central_first
@@ -85,6 +85,9 @@ class EstimatorOptions:
     # SQP iterations of each warm-started sigma-point game but the central one (None: the
     # solver's); no default, as it loses directions in the first updates (docs/results/replay.md)
     sigma_iterations: int | None = None
+    # at most this many relinearisations of an update about its own posterior, each only where
+    # that posterior lies beyond its sigma points' reach (iterated posterior linearisation)
+    relinearizations: int = 0
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:
@@ -98,6 +101,9 @@ class EstimatorOptions:
         if self.sigma_iterations is not None and (isinstance(self.sigma_iterations, bool) or not
                                                   isinstance(self.sigma_iterations, int) or self.sigma_iterations < 1):
             raise ValueError(f"sigma_iterations: need an integer >= 1 or None, got {self.sigma_iterations!r}")
+        if isinstance(self.relinearizations, bool) or not isinstance(self.relinearizations, int) or \
+                not 0 <= self.relinearizations <= 5:
+            raise ValueError(f"relinearizations: need an integer 0 to 5, got {self.relinearizations!r}")
         if self.forgetting is not None and not 0.0 < self.forgetting < 1.0:
             raise ValueError(f"forgetting: need a factor in (0, 1) or None, got {self.forgetting!r}")
 
@@ -242,13 +248,20 @@ class Estimator:
         if not self.bridges(gap):
             raise ValueError(f"estimator: a gap of {gap} steps is not bridged (max_gap_steps {self.opts.max_gap_steps})")
         cov = self.predicted_cov(belief.cov, gap)
+        sp = self._points(belief.mean, cov, belief.wide)
+        inv = np.linalg.inv(cov)
+        return self._games(sp, x_prev, f"s{step}", warm, warm_points, inv, gap, robot_theta)
+
+    def _points(self, mean: np.ndarray, cov: np.ndarray, wide: bool) -> SigmaPoints:
         ukf, alphas = self.opts.ukf, self.opts.alphas
         alphas = None if alphas is None else np.tile(alphas, len(self.space.agents))
-        if belief.wide:
+        if wide:
             ukf, alphas = replace(ukf, alpha=1.0), None
-        sp = (sigma_points_in_box(belief.mean, cov, ukf, self.space.lo, self.space.hi, alphas) if self.opts.sigma_box
-              else sigma_points(belief.mean, cov, ukf, alphas))
-        inv = np.linalg.inv(cov)
+        return (sigma_points_in_box(mean, cov, ukf, self.space.lo, self.space.hi, alphas) if self.opts.sigma_box
+                else sigma_points(mean, cov, ukf, alphas))
+
+    def _games(self, sp: SigmaPoints, x_prev: np.ndarray, prefix: str, warm, warm_points, inv: np.ndarray,
+               gap: float, robot_theta: np.ndarray) -> SigmaBatch:
         jobs, dist = [], []
         for i, pt in enumerate(sp.points):
             pb = GameProblem(self.spec, x_prev, self.space.theta(pt, robot_theta))
@@ -257,9 +270,29 @@ class Estimator:
             if w is not None:
                 d = 0.0 if warm_points is None else float((pt - warm_points[i]) @ inv @ (pt - warm_points[i]))
             ws, wd = (None, None) if w is None else w
-            jobs.append(GameJob(f"s{step}-{i}", pb, ws, self.solver if i == 0 or ws is None else self.capped, wd))
+            jobs.append(GameJob(f"{prefix}-{i}", pb, ws, self.solver if i == 0 or ws is None else self.capped, wd))
             dist.append(d)
         return SigmaBatch(sp, tuple(jobs), np.asarray(x_prev, float), tuple(dist), inv, gap)
+
+    def relinearized(self, b: SigmaBatch, step: "EstimatorStep", results: dict[str, GameResult],
+                     k: int) -> SigmaBatch | None:
+        """The games of the k-th relinearisation (1, 2, ...) of the update `step` that batch b's
+        `results` gave: sigma points of step's belief, played from b's state, each warm-started
+        from b's game of the same index. None where none is due: no update, a gated one, k past
+        `relinearizations`, or a posterior within the reach of b's sigma points."""
+        if (k > self.opts.relinearizations or not step.updated or step.inflated
+                or not beyond_reach(b.sigma, step.belief.mean)):
+            return None
+        central = results[b.jobs[0].id]
+        warm = []
+        for j in b.jobs:
+            r = results.get(j.id)
+            r = r if r is not None and r.solved else central
+            warm.append(((r.X, r.U), None if r.dual_dynamics is None else (r.dual_dynamics, r.dual_inequality)))
+        sp = self._points(step.belief.mean, step.belief.cov, step.belief.wide)
+        robot_theta = b.jobs[0].problem.theta[0]
+        return self._games(sp, b.x_prev, f"{b.jobs[0].id.split('-')[0]}-r{k}", warm, b.sigma.points,
+                           np.linalg.inv(step.belief.cov), b.gap, robot_theta)
 
     def finish(self, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray,
                x_var: np.ndarray | None = None) -> EstimatorStep:
@@ -278,8 +311,42 @@ class Estimator:
             return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the central sigma-point game failed")
         for i, j in enumerate(b.jobs):
             traj[i] = results[j.id].X if ok[i] else results[b.jobs[0].id].X
-        # every sigma point's agents b.gap knots of time on under its controls, all at once: the
-        # whole knots, then the rest of one under the next control (held, as the game holds it)
+        chi = self._predicted(b, results, ok)
+        z, R = self._measured(b, x_obs, x_var)
+        upd = measurement_update(sp, chi, z, R, self.residual)
+        if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
+            return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the update was not finite")
+        nis = self.nis(self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)
+        information = np.clip(1.0 - np.diag(upd.cov) / np.diag(prior.cov), 0.0, 1.0).reshape(len(agents), 3)
+        cov, inflated = self._gate(upd.cov, nis)
+        return EstimatorStep(Belief(self.space.project(upd.mean), cov, bool(inflated)), traj, n - sum(ok), True, inflated,
+                             nis=nis, information=information)
+
+    def finish_relinearized(self, b0: SigmaBatch, b: SigmaBatch, results: dict[str, GameResult], x_obs: np.ndarray,
+                            x_var: np.ndarray | None, step: "EstimatorStep") -> "EstimatorStep | None":
+        """The update of b0's prior again, by the regression over the relinearised batch b's
+        `results`; `step` is the update before it, whose trajectories, innovation statistics
+        and gate stand. None where b's central game failed or the update was not finite."""
+        ok = [results.get(j.id) is not None and results[j.id].solved for j in b.jobs]
+        if not ok[0]:
+            return None
+        sp0 = b0.sigma
+        mean = sp0.wm @ sp0.points
+        d = sp0.points - mean
+        cov = nearest_spd((sp0.wc[:, None] * d).T @ d)
+        z, R = self._measured(b, x_obs, x_var)
+        upd = linearized_update(mean, cov, b.sigma, self._predicted(b, results, ok), z, R, self.residual)
+        if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
+            return None
+        information = np.clip(1.0 - np.diag(upd.cov) / np.diag(cov), 0.0, 1.0).reshape(len(self.space.agents), 3)
+        return replace(step, belief=Belief(self.space.project(upd.mean), upd.cov, step.belief.wide),
+                       information=information)
+
+    def _predicted(self, b: SigmaBatch, results: dict[str, GameResult], ok: list[bool]) -> np.ndarray:
+        """(n, 4A) every sigma point's agents b.gap knots of time on under its controls, all at
+        once: the whole knots, then the rest of one under the next control (held, as the game
+        holds it); a failed game's point under the central game's controls."""
+        agents, n = self.space.agents, len(b.jobs)
         full = int(np.floor(b.gap + 1e-9))
         rest = b.gap - full
         U = np.stack([(results[j.id] if ok[i] else results[b.jobs[0].id]).U[agents, : full + (rest > 0)]
@@ -289,20 +356,17 @@ class Estimator:
             nxt = dynamics.step(nxt, U[:, :, k], self.spec.dt)
         if rest > 0:
             nxt = dynamics.step(nxt, U[:, :, full], rest * self.spec.dt)
-        chi = nxt.reshape(n, 4 * len(agents))
+        return nxt.reshape(n, 4 * len(agents))
+
+    def _measured(self, b: SigmaBatch, x_obs: np.ndarray, x_var: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The agents' measured states (4A,) and their noise covariance (4A, 4A)."""
+        agents = self.space.agents
         z = np.asarray(x_obs, float)[agents].ravel()
         # one observation's noise at least; an open-loop prediction over several knots, more
         R = max(1.0, b.gap) * self.R
         if x_var is not None:
             R = R + np.diag(np.asarray(x_var, float)[agents].ravel())
-        upd = measurement_update(sp, chi, z, R, self.residual)
-        if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):
-            return EstimatorStep(prior, traj, n - sum(ok), False, why_not="the update was not finite")
-        nis = self.nis(self.residual(z[None, :], upd.predicted[None, :])[0], upd.innovation_cov)
-        information = np.clip(1.0 - np.diag(upd.cov) / np.diag(prior.cov), 0.0, 1.0).reshape(len(agents), 3)
-        cov, inflated = self._gate(upd.cov, nis)
-        return EstimatorStep(Belief(self.space.project(upd.mean), cov, bool(inflated)), traj, n - sum(ok), True, inflated,
-                             nis=nis, information=information)
+        return z, R
 
     def nis(self, nu: np.ndarray, S: np.ndarray) -> np.ndarray:
         """(A,) each agent's normalised innovation squared: its block of the innovation nu

@@ -24,6 +24,7 @@ SETTINGS = {
     "gate": (1, "the innovation gate's chi-square quantile in (0, 1), or off"),
     "box": (1, "on: the sigma points brought inside the parameters' box, off: projected onto it"),
     "sigma_iterations": (1, "SQP iterations of each warm-started sigma-point game but the central one, or off"),
+    "relinearize": (1, "at most this many relinearisations of an update about its posterior, where it is beyond the sigma points, or off"),
 }
 
 Settings = tuple[tuple[str, object], ...]
@@ -39,7 +40,7 @@ def parse_settings(text: str) -> Settings:
             raise ValueError(f"estimator setting {pair!r}: write name=value")
         if name not in SETTINGS:
             raise ValueError(f"unknown estimator setting {name!r}; known: {sorted(SETTINGS)}")
-        if name in ("gate", "forgetting", "sigma_iterations") and value == "off":
+        if name in ("gate", "forgetting", "sigma_iterations", "relinearize") and value == "off":
             out.append((name, None))
             continue
         if name == "box":
@@ -73,7 +74,7 @@ def apply_settings(opts: EstimatorOptions, settings: Mapping[str, object] | Sett
         items["alphas"] = None  # one alpha is one spread for every parameter
     ukf = {k: float(items.pop(k)) for k in ("alpha", "beta", "kappa") if k in items}
     changes = {k: v if v is None else tuple(float(x) for x in v) for k, v in items.items()
-               if k not in ("gate", "box", "forgetting", "sigma_iterations")}
+               if k not in ("gate", "box", "forgetting", "sigma_iterations", "relinearize")}
     if "forgetting" in items:
         changes["forgetting"] = None if items["forgetting"] is None else float(items["forgetting"])
     if "gate" in items:
@@ -83,6 +84,11 @@ def apply_settings(opts: EstimatorOptions, settings: Mapping[str, object] | Sett
         if n is not None and (float(n) != int(n) or n < 1):
             raise ValueError(f"estimator setting sigma_iterations: need a whole number >= 1 or off, got {n}")
         changes["sigma_iterations"] = None if n is None else int(n)
+    if "relinearize" in items:
+        n = items["relinearize"]
+        if n is not None and (float(n) != int(n) or not 0 <= n <= 5):
+            raise ValueError(f"estimator setting relinearize: need a whole number 0 to 5 or off, got {n}")
+        changes["relinearizations"] = 0 if n is None else int(n)
     if "box" in items:
         if not isinstance(items["box"], bool):
             raise ValueError(f"estimator setting box: on or off, got {items['box']!r}")

@@ -137,3 +137,36 @@ def measurement_update(sp: SigmaPoints, chi: np.ndarray, z: np.ndarray, R: np.nd
     cov_pts = (sp.wc[:, None] * dth).T @ dth
     cov = nearest_spd(cov_pts - K @ P @ K.T)
     return UKFUpdate(mean, cov, zbar, P, K)
+
+
+def linearized_update(mean: np.ndarray, cov: np.ndarray, sp: SigmaPoints, chi: np.ndarray, z: np.ndarray,
+                      R: np.ndarray, residual: Residual = plain_residual) -> UKFUpdate:
+    """Update the prior (mean (q,), cov (q, q)) with measurement z through the statistical linear
+    regression of the measurement function over the sigma points `sp` of another density, chi
+    their predictions: z = A theta + b + e, e ~ N(0, Omega + R), Omega the regression's residual
+    covariance (iterated posterior linearisation, Garcia-Fernandez et al. 2015). With `sp` drawn
+    from the prior itself this is `measurement_update`."""
+    mu = sp.wm @ sp.points
+    zbar = weighted_mean(chi, sp.wm, residual)
+    dz = residual(chi, zbar[None, :])
+    dth = sp.points - mu
+    P_pts = (sp.wc[:, None] * dth).T @ dth
+    A = np.linalg.solve(P_pts, (sp.wc[:, None] * dth).T @ dz).T  # (m, q)
+    # not clipped: with a negative central weight the regression's residual covariance can be
+    # indefinite, and unclipped it makes the first iteration the unscented update exactly
+    omega = (sp.wc[:, None] * dz).T @ dz - A @ P_pts @ A.T
+    S = A @ cov @ A.T + omega + R
+    K = np.linalg.solve(S, A @ cov).T
+    predicted = zbar + A @ (mean - mu)
+    new_mean = mean + K @ residual(z[None, :], predicted[None, :])[0]
+    return UKFUpdate(new_mean, nearest_spd(cov - K @ S @ K.T), predicted, S, K)
+
+
+def beyond_reach(sp: SigmaPoints, mean: np.ndarray) -> bool:
+    """Whether `mean` (q,) lies further from the sigma points' mean, in the metric of their
+    covariance, than the nearest of the points: the regression over them was extrapolated."""
+    mu = sp.wm @ sp.points
+    d = sp.points - mu
+    inv = np.linalg.inv(nearest_spd((sp.wc[:, None] * d).T @ d))
+    reach = min(float(p @ inv @ p) for p in d[1:])
+    return float((mean - mu) @ inv @ (mean - mu)) > reach * (1.0 + 1e-9)

@@ -113,7 +113,7 @@ _ROBOT = {"id", "desired_speed", "lane", "aggressiveness"}
 _GAME = {"players", "knots", "dt", "recovery_knots", "lateral_scale"}
 _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "measurement_std", "process_std",
               "prediction", "game_prediction", "alpha", "alphas", "beta", "kappa", "gate", "box",
-              "forgetting", "sigma_iterations"}
+              "forgetting", "sigma_iterations", "relinearize"}
 PREDICTIONS = ("game", "mixture")
 GAME_PREDICTIONS = ("mean", "sigma-mean")
 
@@ -245,6 +245,8 @@ def _estimator(t: dict, limit: float | None, width: float) -> tuple[str, Estimat
         ukf["alphas"] = _nums(t, "estimator.alphas", 3, default=None)
     if t.get("sigma_iterations", "off") != "off":
         ukf["sigma_iterations"] = _int(t, "estimator.sigma_iterations", 1, 60, default=None)
+    if t.get("relinearize", "off") != "off":
+        ukf["relinearize"] = _int(t, "estimator.relinearize", 0, 5, default=None)
     if t.get("forgetting", "off") != "off":
         ukf["forgetting"] = _num(t, "estimator.forgetting", 0.5, 1.0 - 1e-9, default=None)
     try:

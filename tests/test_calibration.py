@@ -13,16 +13,17 @@ from lucidgames.services.tools.calibration import OVERCONFIDENT_SHARE, Calibrati
 
 
 def test_settings_by_name_change_only_what_they_name():
-    s = parse_settings("alpha=0.3 gate=off process_std=0.1,0.02,0.03")
-    assert describe(s) == "alpha=0.3 gate=off process_std=0.1,0.02,0.03" and parse_settings(describe(s)) == s
+    s = parse_settings("alpha=0.5 gate=off process_std=0.1,0.02,0.03")
+    assert describe(s) == "alpha=0.5 gate=off process_std=0.1,0.02,0.03" and parse_settings(describe(s)) == s
     d = EstimatorOptions()
     o = apply_settings(d, s)
-    assert o.ukf.alpha == 0.3 and o.ukf.beta == d.ukf.beta and o.ukf.kappa == d.ukf.kappa
+    assert d.ukf.alpha != 0.5 and o.ukf.alpha == 0.5 and o.ukf.beta == d.ukf.beta and o.ukf.kappa == d.ukf.kappa
     assert o.nis_quantile is None and o.process_std == (0.1, 0.02, 0.03)
     assert o.measurement_std == d.measurement_std and o.prior_std == d.prior_std
     assert apply_settings(d, ()) == d and describe(()) == "defaults"
-    b = parse_settings("box=on")
-    assert describe(b) == "box=on" and apply_settings(d, b) == replace(d, sigma_box=True) and not d.sigma_box
+    b = parse_settings("box=off")
+    assert describe(b) == "box=off" and apply_settings(d, b) == replace(d, sigma_box=False) and d.sigma_box
+    assert apply_settings(apply_settings(d, b), parse_settings("box=on")) == d
     a = parse_settings("alphas=1,0.3,0.5")
     assert describe(a) == "alphas=1,0.3,0.5" and d.alphas is None
     per = apply_settings(d, a)
@@ -32,8 +33,8 @@ def test_settings_by_name_change_only_what_they_name():
     assert describe(parse_settings("forgetting=off")) == "forgetting=off"
     c = apply_settings(d, parse_settings("sigma_iterations=4"))
     assert c == replace(d, sigma_iterations=4) and apply_settings(c, parse_settings("sigma_iterations=off")) == d
-    r = apply_settings(d, parse_settings("relinearize=2"))
-    assert r == replace(d, relinearizations=2) and apply_settings(r, parse_settings("relinearize=off")) == d
+    r = apply_settings(d, parse_settings("relinearize=off"))
+    assert r == replace(d, relinearizations=0) and apply_settings(r, parse_settings(f"relinearize={d.relinearizations}")) == d
     assert describe(parse_settings("relinearize=1")) == "relinearize=1"
     # one alpha after them is one spread for all again
     assert apply_settings(per, parse_settings("alpha=0.4")) == replace(d, ukf=replace(d.ukf, alpha=0.4))
@@ -68,6 +69,7 @@ def test_a_scene_file_sets_the_spread_and_the_gate():
     with pytest.raises(SceneError, match="estimator.sigma_iterations"):
         parse_scene({"road": {"lanes": 3}, "estimator": {"sigma_iterations": 0}})
     assert parse_scene({"road": {"lanes": 3}, "estimator": {"relinearize": 1}}).estimator.relinearizations == 1
+    assert parse_scene({"road": {"lanes": 3}, "estimator": {"relinearize": "off"}}).estimator.relinearizations == 0
     with pytest.raises(SceneError, match="estimator.relinearize"):
         parse_scene({"road": {"lanes": 3}, "estimator": {"relinearize": 9}})
     for bad in ([1, 0.3], [1, 2, 0.3]):

@@ -4,6 +4,7 @@ import pytest
 from tests.inprocess import solve_in_process
 from lucidgames.protocol.messages import GameResult
 from lucidgames.services.estimation.estimator import Estimator, EstimatorOptions
+from tests.filters import PAPER_FILTER
 from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.workers import dynamics
 from lucidgames.protocol.game import GameProblem
@@ -94,7 +95,7 @@ def test_each_parameter_kind_gets_its_own_spread_and_a_widened_belief_the_full_o
     from dataclasses import replace
 
     sc = make_scenario("merging", 3, 0)
-    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(alphas=(1.0, 0.3, 0.3)))
+    est = Estimator(sc.spec, sc.theta[0], replace(PAPER_FILTER, alphas=(1.0, 0.3, 0.3)))
     belief = est.space.prior()
     q = est.space.q
     for wide, expect in ((False, np.tile([1.0, 0.3, 0.3], q // 3)), (True, np.ones(q))):
@@ -254,7 +255,8 @@ def test_a_far_moved_belief_solves_its_central_game_first_and_starts_the_others_
         return solve_in_process(jobs)
 
     # no cold plan of the reselection in the batches: their sizes are what is counted
-    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=0)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=0,
+                           estimator=PAPER_FILTER)
     world = World(sc, 4, NOISY)
     sizes = []
     for k in range(6):
@@ -304,7 +306,7 @@ def test_robust_step_one_takes_up_the_sigma_games_of_step_zero():
         res = {i: GameResult.from_solution(i, s) for i, s in sols.items()}
         return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
 
-    core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "robust", solve_batch, theta_true=sc.theta, estimator=PAPER_FILTER)
     world = World(sc, 4, NOISY)
     world.advance(core.step(world.observe()).u)
     step0 = {j.id.split("-")[1]: s for c in calls for j, s in c}
@@ -393,7 +395,7 @@ def test_the_coordinator_bridges_short_gaps_and_restarts_after_long_ones():
         res = _solve_all(jobs)
         return BatchReport(res, len(jobs), 0, 0, 0.0)
 
-    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch)
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, estimator=PAPER_FILTER)
     n_sigma = 2 * core.est.space.q + 1
     x = sc.x0.copy()
     seen = {}

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from tests.filters import PAPER_FILTER
 from tests.inprocess import solve_in_process
 from lucidgames.services.estimation.estimator import Estimator
 from lucidgames.services.planning.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
@@ -268,7 +269,9 @@ def test_reselection_keeps_the_plan_of_lower_potential_and_leaves_the_prior_driv
         return BatchReport(res, len(jobs), 0, sum(not r.solved for r in res.values()), 0.0)
 
     sc = make_scenario("overtaking", 3, 4)
-    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=1)
+    # the seed's belief under the paper's filter is what leaves a lower equilibrium to switch to
+    core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_batch, theta_true=sc.theta, reselect_steps=1,
+                           estimator=PAPER_FILTER)
     world = World(sc, 4, NOISY)
     switched = compared = 0
     followed = None

@@ -61,8 +61,9 @@ CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviati
 
 @dataclass(frozen=True)
 class EstimatorOptions:
-    # alpha 1, the paper's (a calibrated alternative: docs/results/calibration.md)
-    ukf: UKFOptions = field(default_factory=UKFOptions)
+    # alpha 0.3 with the points in the box and relinearised updates, chosen on calibration seeds
+    # (docs/results/calibration.md); the paper's is alpha 1, box off, no relinearisation
+    ukf: UKFOptions = field(default_factory=lambda: UKFOptions(alpha=0.3))
     process_std: tuple[float, float, float] = (0.05, 0.02, 0.02)  # per step: [m/s], [m], [-]
     measurement_std: tuple[float, float, float, float] = (0.05, 0.05, 0.01, 0.05)  # [m] [m] [rad] [m/s]
     gamma_min: float = 0.05
@@ -75,7 +76,7 @@ class EstimatorOptions:
     max_gap_steps: int = 4  # longest gap between observations [steps] a measurement bridges
     # the sigma points brought inside the parameters' box (ukf.sigma_points_in_box) instead of
     # projected onto it for their games
-    sigma_box: bool = False
+    sigma_box: bool = True
     # the sigma points' spread per parameter (desired speed, lane, aggressiveness), each an
     # alpha of UKFOptions; None: ukf.alpha for all
     alphas: tuple[float, float, float] | None = None
@@ -87,7 +88,7 @@ class EstimatorOptions:
     sigma_iterations: int | None = None
     # at most this many relinearisations of an update about its own posterior, each only where
     # that posterior lies beyond its sigma points' reach (iterated posterior linearisation)
-    relinearizations: int = 0
+    relinearizations: int = 2
 
     def __post_init__(self):
         if self.nis_quantile is not None and not 0.0 < self.nis_quantile < 1.0:

@@ -245,8 +245,8 @@ def _estimator(t: dict, limit: float | None, width: float) -> tuple[str, Estimat
         ukf["alphas"] = _nums(t, "estimator.alphas", 3, default=None)
     if t.get("sigma_iterations", "off") != "off":
         ukf["sigma_iterations"] = _int(t, "estimator.sigma_iterations", 1, 60, default=None)
-    if t.get("relinearize", "off") != "off":
-        ukf["relinearize"] = _int(t, "estimator.relinearize", 0, 5, default=None)
+    if "relinearize" in t:
+        ukf["relinearize"] = 0 if t["relinearize"] == "off" else _int(t, "estimator.relinearize", 0, 5)
     if t.get("forgetting", "off") != "off":
         ukf["forgetting"] = _num(t, "estimator.forgetting", 0.5, 1.0 - 1e-9, default=None)
     try:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -18,6 +18,7 @@ from lucidgames.protocol.game import Bounds, CostWeights, GameSpec, Road, Step
 
 from lucidgames.services.estimation.estimator import Belief, EstimatorOptions
 from lucidgames.services.estimation.settings import apply_settings
+from lucidgames.services.estimation.ukf import UKFOptions
 
 OPENING_M = 10.0  # [m] over which an acceleration lane with an x_start opens to its full width
 
@@ -51,7 +52,7 @@ class SceneConfig:
     n_knots: int = 21
     dt: float = 0.15  # [s]
     prior: str = "observed"  # "observed": each vehicle's first observation; "fixed": prior_speed
-    estimator: EstimatorOptions = field(default_factory=EstimatorOptions)
+    estimator: EstimatorOptions = field(default_factory=lambda: SCENE_FILTER)
     # knots over which a start inside another car or past the road's edge must be undone
     # (GameSpec.recovery_knots): recorded traffic does not always keep to the modelled road
     recovery_knots: int = 0
@@ -115,6 +116,10 @@ _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "meas
               "prediction", "game_prediction", "alpha", "alphas", "beta", "kappa", "gate", "box",
               "forgetting", "sigma_iterations", "relinearize"}
 PREDICTIONS = ("game", "mixture")
+# a scene file's filter, unless it sets one: the paper's (alpha 1, points projected, no
+# relinearisation). The built-in scenarios' calibrated one predicted recorded traffic no better
+# and made its slowest steps three times longer (docs/results/replay.md).
+SCENE_FILTER = EstimatorOptions(ukf=UKFOptions(alpha=1.0), sigma_box=False, relinearizations=0)
 GAME_PREDICTIONS = ("mean", "sigma-mean")
 
 
@@ -224,8 +229,9 @@ def _estimator(t: dict, limit: float | None, width: float) -> tuple[str, Estimat
     prior = t.get("prior", "observed")
     if prior not in ("observed", "fixed"):
         raise SceneError(f"estimator.prior: {prior!r}; choose 'observed' or 'fixed'")
-    d = EstimatorOptions()
-    opts = EstimatorOptions(
+    d = SCENE_FILTER
+    opts = replace(
+        SCENE_FILTER,
         prior_speed=_num(t, "estimator.prior_speed", 0.0, 80.0, default=limit if limit else d.prior_speed),
         prior_std=_nums(t, "estimator.prior_std", 3, default=(d.prior_std[0], width, d.prior_std[2])),
         prior_gamma=_num(t, "estimator.prior_aggressiveness", 0.05, 20.0, default=d.prior_gamma),

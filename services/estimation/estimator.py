@@ -53,7 +53,7 @@ from lucidgames.protocol.game import PARAM_NAMES, GameProblem, GameSpec
 from lucidgames.protocol.solution import SolverOptions
 
 from lucidgames.services.estimation.ukf import (SigmaPoints, UKFOptions, angle_residual, beyond_reach, linearized_update,
-                                               measurement_update, nearest_spd, sigma_points, sigma_points_in_box)
+                                               measurement_update, moments, nearest_spd, sigma_points, sigma_points_in_box)
 
 
 CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviations), see SigmaBatch.central_first
@@ -303,8 +303,7 @@ class Estimator:
         n = len(b.jobs)
         ok = [results.get(j.id) is not None and results[j.id].solved for j in b.jobs]
         sp = b.sigma
-        prior = Belief(sp.wm @ sp.points, nearest_spd((sp.wc[:, None] * (sp.points - sp.wm @ sp.points)).T
-                                                      @ (sp.points - sp.wm @ sp.points)))
+        prior = Belief(*moments(sp))
         N = self.spec.n_knots
         traj = np.empty((n, self.spec.n_players, N, 4))
         if not ok[0]:
@@ -331,10 +330,7 @@ class Estimator:
         ok = [results.get(j.id) is not None and results[j.id].solved for j in b.jobs]
         if not ok[0]:
             return None
-        sp0 = b0.sigma
-        mean = sp0.wm @ sp0.points
-        d = sp0.points - mean
-        cov = nearest_spd((sp0.wc[:, None] * d).T @ d)
+        mean, cov = moments(b0.sigma)
         z, R = self._measured(b, x_obs, x_var)
         upd = linearized_update(mean, cov, b.sigma, self._predicted(b, results, ok), z, R, self.residual)
         if not (np.all(np.isfinite(upd.mean)) and np.all(np.isfinite(upd.cov))):

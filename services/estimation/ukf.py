@@ -162,11 +162,17 @@ def linearized_update(mean: np.ndarray, cov: np.ndarray, sp: SigmaPoints, chi: n
     return UKFUpdate(new_mean, nearest_spd(cov - K @ S @ K.T), predicted, S, K)
 
 
+def moments(sp: SigmaPoints) -> tuple[np.ndarray, np.ndarray]:
+    """The sigma points' weighted mean (q,) and covariance (q, q), made positive definite."""
+    mu = sp.wm @ sp.points
+    d = sp.points - mu
+    return mu, nearest_spd((sp.wc[:, None] * d).T @ d)
+
+
 def beyond_reach(sp: SigmaPoints, mean: np.ndarray) -> bool:
     """Whether `mean` (q,) lies further from the sigma points' mean, in the metric of their
     covariance, than the nearest of the points: the regression over them was extrapolated."""
-    mu = sp.wm @ sp.points
-    d = sp.points - mu
-    inv = np.linalg.inv(nearest_spd((sp.wc[:, None] * d).T @ d))
-    reach = min(float(p @ inv @ p) for p in d[1:])
+    mu, cov = moments(sp)
+    inv = np.linalg.inv(cov)
+    reach = min(float(p @ inv @ p) for p in sp.points[1:] - mu)
     return float((mean - mu) @ inv @ (mean - mu)) > reach * (1.0 + 1e-9)

@@ -231,7 +231,7 @@ def _estimator(t: dict, limit: float | None, width: float) -> tuple[str, Estimat
         raise SceneError(f"estimator.prior: {prior!r}; choose 'observed' or 'fixed'")
     d = SCENE_FILTER
     opts = replace(
-        SCENE_FILTER,
+        d,
         prior_speed=_num(t, "estimator.prior_speed", 0.0, 80.0, default=limit if limit else d.prior_speed),
         prior_std=_nums(t, "estimator.prior_std", 3, default=(d.prior_std[0], width, d.prior_std[2])),
         prior_gamma=_num(t, "estimator.prior_aggressiveness", 0.05, 20.0, default=d.prior_gamma),

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tests.filters import PAPER_FILTER
+from lucidgames.services.estimation.estimator import PAPER_FILTER
 from tests.inprocess import solve_in_process
 from lucidgames.services.estimation.estimator import Estimator
 from lucidgames.services.planning.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out

@@ -252,6 +252,7 @@ def _study_parsers(sub) -> None:
     c.add_argument("--workers", type=_count(0), default=2, help="local worker processes (0: use running workers)")
     c.add_argument("--out", required=True, metavar="DIR", help="calibration.json and calibration.md")
     _world_arg(c)
+    _observe_arg(c)
     add_connection_args(c, secure=False)
     c.set_defaults(func=cmd_calibrate)
 

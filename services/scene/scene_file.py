@@ -16,9 +16,8 @@ import numpy as np
 
 from lucidgames.protocol.game import Bounds, CostWeights, GameSpec, Road, Step
 
-from lucidgames.services.estimation.estimator import Belief, EstimatorOptions
+from lucidgames.services.estimation.estimator import PAPER_FILTER, Belief, EstimatorOptions
 from lucidgames.services.estimation.settings import apply_settings
-from lucidgames.services.estimation.ukf import UKFOptions
 
 OPENING_M = 10.0  # [m] over which an acceleration lane with an x_start opens to its full width
 
@@ -119,7 +118,7 @@ PREDICTIONS = ("game", "mixture")
 # a scene file's filter, unless it sets one: the paper's (alpha 1, points projected, no
 # relinearisation). The built-in scenarios' calibrated one predicted recorded traffic no better
 # and made its slowest steps three times longer (docs/results/replay.md).
-SCENE_FILTER = EstimatorOptions(ukf=UKFOptions(alpha=1.0), sigma_box=False, relinearizations=0)
+SCENE_FILTER = PAPER_FILTER
 GAME_PREDICTIONS = ("mean", "sigma-mean")
 
 

@@ -31,6 +31,8 @@ class CalibrationConfig:
     players: int = 3
     duration_s: float = 6.0
     world: str = PAPER_WORLD
+    observe: str = "full"  # what the world observes of the others (services.sim.simulator.WorldOptions)
+    position_noise_m: float | None = None
     workers: int = 2
     namespace: str = "lucidcal"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7451",)
@@ -91,17 +93,21 @@ def choose(scored: list[dict]) -> int:
     return min(eligible or [0], key=lambda i: scored[i]["objective"])
 
 
+def episode_config(cfg: CalibrationConfig, scenario: str, seed: int, settings: Settings | None) -> EpisodeConfig:
+    """The episode of lucidgames at `settings` (the oracle if None) on one calibration seed."""
+    method = "oracle" if settings is None else "lucidgames"
+    return EpisodeConfig(scenario=scenario, players=cfg.players, method=method, seed=seed, duration_s=cfg.duration_s,
+                         namespace=cfg.namespace, scene=f"cal-{scenario}-{seed}-{method}", world=cfg.world,
+                         estimator=settings or (), observe=cfg.observe, position_noise_m=cfg.position_noise_m)
+
+
 def _episodes(infra, cfg: CalibrationConfig, seeds, settings: Settings | None, progress) -> tuple[dict, float]:
     """scenario -> list of per-run series of lucidgames at `settings` (the oracle if None)."""
     out, dt = {}, 0.15
     for scen in cfg.scenarios:
         runs = []
         for seed in seeds:
-            method = "oracle" if settings is None else "lucidgames"
-            ec = EpisodeConfig(scenario=scen, players=cfg.players, method=method, seed=seed, duration_s=cfg.duration_s,
-                               namespace=cfg.namespace, scene=f"cal-{scen}-{seed}-{method}", world=cfg.world,
-                               estimator=settings or ())
-            ep = run_episode(ec, infra=infra)
+            ep = run_episode(episode_config(cfg, scen, seed, settings), infra=infra)
             dt = ep.spec.dt
             x = _series(ep)
             if settings is not None:
@@ -131,7 +137,8 @@ def run_calibration(cfg: CalibrationConfig, progress=None) -> dict:
             oracle_h, _ = _episodes(infra, cfg, cfg.held_out, None, progress)
             held = [scored(cfg.held_out, cfg.candidates[i], oracle_h) for i in sorted({0, chosen})]
     return {"config": {"seeds": list(cfg.seeds), "held_out": list(cfg.held_out), "scenarios": list(cfg.scenarios),
-                       "players": cfg.players, "duration_s": cfg.duration_s, "world": cfg.world},
+                       "players": cfg.players, "duration_s": cfg.duration_s, "world": cfg.world,
+                       "observe": cfg.observe, "position_noise_m": cfg.position_noise_m},
             "calibration": calibration, "chosen": describe(cfg.candidates[chosen]), "held_out": held}
 
 
@@ -153,6 +160,13 @@ def _table(rows: list[dict], scenarios) -> list[str]:
     return lines
 
 
+def _observed(c: dict) -> str:
+    if c.get("observe", "full") == "full":
+        return ""
+    noise = c.get("position_noise_m")
+    return ", the others seen by position alone" + ("" if noise is None else f" at {noise:g} m of noise")
+
+
 def write_calibration(result: dict, out_dir: str) -> str:
     """calibration.json and calibration.md in out_dir; returns the markdown's path."""
     os.makedirs(out_dir, exist_ok=True)
@@ -161,7 +175,7 @@ def write_calibration(result: dict, out_dir: str) -> str:
     c, scen = result["config"], result["config"]["scenarios"]
     lines = ["# Estimator calibration", "",
              f"Made by `lucidgames calibrate` ({c['world']} world, {c['players']} players, {c['duration_s']:g} s "
-             f"episodes). Chosen on seeds {c['seeds'][0]}-{c['seeds'][-1]}, reported on the held-out seeds "
+             f"episodes{_observed(c)}). Chosen on seeds {c['seeds'][0]}-{c['seeds'][-1]}, reported on the held-out seeds "
              f"{c['held_out'][0]}-{c['held_out'][-1]} (the study's seeds 0-49 are neither). "
              "Ratios are of median 3 s prediction errors, lucidgames over the oracle; the objective is their mean "
              f"log over scenarios and 1, 2, 3 s; a setting leaving more than {100 * OVERCONFIDENT_SHARE:.0f} % of "

@@ -115,3 +115,25 @@ def test_relinearised_updates_go_to_the_workers_and_are_counted_with_the_step():
     assert all(g in (batch, batch + 2 * q + 1) for g in games), games
     assert batch + 2 * q + 1 in games
     assert all(np.all(np.isfinite(o.belief.mean)) for o in ep.outputs)
+
+
+def test_the_prediction_error_is_scored_against_the_true_positions_not_the_noisy_observations():
+    """The paper scores the 3 s prediction against the ground-truth trajectory: a prediction of
+    the true future scores 0 however noisy the sensor, one of the observed future scores the
+    noise, and a future not yet known scores None."""
+    from types import SimpleNamespace
+
+    from lucidgames.services.sim.episode import prediction_errors
+
+    rng = np.random.default_rng(3)
+    M, N, steps = 3, 5, 8
+    x = np.cumsum(rng.normal(size=(steps, M, 4)), axis=0)
+    noise = rng.normal(0.0, 0.1, size=x.shape)
+    truth = [{"step": k, "x": x[k], "obs": x[k] + noise[k]} for k in range(steps)]
+    exact = SimpleNamespace(step=1, prediction=np.stack([x[1 + k] for k in range(N)], 1))
+    observed = SimpleNamespace(step=1, prediction=np.stack([x[1 + k] + noise[1 + k] for k in range(N)], 1))
+    late = SimpleNamespace(step=steps - 2, prediction=exact.prediction)
+    e_exact, e_obs, e_late = prediction_errors([exact, observed, late], truth, N)
+    want = np.mean(np.linalg.norm(np.stack([noise[1 + k, 1:, :2] for k in range(1, N)], 1), axis=-1))
+    assert e_exact == pytest.approx(0.0, abs=1e-12) and e_obs == pytest.approx(want, rel=1e-12) and e_obs > 0.05
+    assert e_late is None

@@ -175,7 +175,9 @@ def _prior_text() -> str:
     o = EstimatorOptions()
     return (f"The estimator's prior for every driver: desired speed {o.prior_speed:g} +- {o.prior_std[0]:g} m/s, "
             f"lane the road's centre +- {o.prior_std[1]:g} m, aggressiveness {o.prior_gamma:g} +- {o.prior_std[2]:g}; "
-            "a fall is the median error at the start over the median error at the end.")
+            "a fall is the median error at the start over the median error at the end. The prediction error "
+            "is the mean distance, over the other vehicles and the horizon's knots, from the 3 s prediction to "
+            "the true positions (the paper's ground-truth trajectory), not to the noisy observed ones.")
 
 
 WORLD_TEXT = {

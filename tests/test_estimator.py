@@ -3,8 +3,7 @@ import pytest
 
 from tests.inprocess import solve_in_process
 from lucidgames.protocol.messages import GameResult
-from lucidgames.services.estimation.estimator import Estimator, EstimatorOptions
-from lucidgames.services.estimation.estimator import PAPER_FILTER
+from lucidgames.services.estimation.estimator import PAPER_FILTER, Estimator, EstimatorOptions
 from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.workers import dynamics
 from lucidgames.protocol.game import GameProblem

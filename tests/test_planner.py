@@ -1,9 +1,8 @@
 import numpy as np
 import pytest
 
-from lucidgames.services.estimation.estimator import PAPER_FILTER
 from tests.inprocess import solve_in_process
-from lucidgames.services.estimation.estimator import Estimator
+from lucidgames.services.estimation.estimator import PAPER_FILTER, Estimator
 from lucidgames.services.planning.planner import CHI2_2_95, constant_velocity_predictions, fit_ellipses, robust_keep_out
 from lucidgames.services.scene.scenarios import make_scenario
 from lucidgames.services.estimation.ukf import UKFOptions, sigma_points

@@ -515,7 +515,7 @@ def test_a_queryable_on_a_real_workers_key_from_another_session_is_ignored():
     equilibrium, and the rogue's replies are counted as rejected."""
     ns, ep = unique_namespace(), free_endpoint()
     # twelve 3-player cold games take the worker some 0.3 s: the rogue, answering at once, is
-    # heard before the batch ends even on a loaded machine (four, 0.1 s, once were not)
+    # heard before the batch ends even on a loaded machine
     jobs = _jobs(12, players=3)
     with host_session(ep) as s, workers(1, ns, ep), \
             Dispatcher(s, ns, DispatchOptions(check_answers=False)) as d:

@@ -325,7 +325,8 @@ def cmd_calibrate(a) -> int:
     tried = a.candidate or [parse_settings(f"alpha={v}") for v in ("0.5", "0.3", "0.1")]
     cfg = CalibrationConfig(candidates=(a.baseline, *tried), seeds=a.seeds, held_out=a.held_out, scenarios=scen,
                             players=a.players, duration_s=a.duration, world=a.world, observe=a.observe,
-                            position_noise_m=a.position_noise, workers=a.workers, listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect))
+                            position_noise_m=a.position_noise, workers=a.workers,
+                            listen=tuple(a.listen) or ("tcp/127.0.0.1:7451",), connect=tuple(a.connect))
     total = len(scen) * (len(cfg.seeds) * (1 + len(cfg.candidates)) + len(cfg.held_out) * 3)
     with tqdm(total=total, desc="calibrate", unit="episode") as bar:
         def tick(s, seed, what):

@@ -97,10 +97,10 @@ def prediction_errors(outputs: list[StepOutput], truth: list[dict], n_knots: int
     """Mean l2 distance over agents and knots 1..N-1 between the prediction made at step t and
     the true positions at t+1..t+N-1 (the paper's ground-truth trajectory: an observation's
     noise, which no predictor removes, is not scored); None while that future is not known."""
-    obs = {r["step"]: r["x"] for r in truth}
+    true = {r["step"]: r["x"] for r in truth}
     out = []
     for o in outputs:
-        fut = [obs.get(o.step + k) for k in range(1, n_knots)]
+        fut = [true.get(o.step + k) for k in range(1, n_knots)]
         if any(f is None for f in fut):
             out.append(None)
             continue

@@ -175,9 +175,11 @@ def _prior_text() -> str:
     o = EstimatorOptions()
     return (f"The estimator's prior for every driver: desired speed {o.prior_speed:g} +- {o.prior_std[0]:g} m/s, "
             f"lane the road's centre +- {o.prior_std[1]:g} m, aggressiveness {o.prior_gamma:g} +- {o.prior_std[2]:g}; "
-            "a fall is the median error at the start over the median error at the end. The prediction error "
-            "is the mean distance, over the other vehicles and the horizon's knots, from the 3 s prediction to "
-            "the true positions (the paper's ground-truth trajectory), not to the noisy observed ones.")
+            "a fall is the median error at the start over the median error at the end.")
+
+
+METRIC_TEXT = ("The prediction error is the mean distance, over the other vehicles and the horizon's knots, from the "
+               "3 s prediction to the true positions (the paper's ground-truth trajectory), not to the noisy observed ones.")
 
 
 WORLD_TEXT = {
@@ -231,7 +233,7 @@ def _world_section(world: str, summary: dict) -> list[str]:
 
 def write_report(summaries: dict[str, dict], out: str) -> None:
     """One report.md in `out` for the studies of every world in `summaries` (world -> summary)."""
-    lines = ["# LUCIDGames Monte Carlo study", "", _prior_text(),
+    lines = ["# LUCIDGames Monte Carlo study", "", f"{_prior_text()} {METRIC_TEXT}",
              "The paper's timing (16-core machine): 132 Hz (2 players), 38 Hz (3), 11.4 Hz (4); see "
              "`lucidgames bench step` for ours. What the figures say and why: [findings.md](findings.md).", ""]
     for world in sorted(summaries, key=lambda w: (w != "paper", w)):

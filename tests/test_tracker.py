@@ -1,6 +1,8 @@
 """Vehicles seen by position alone: the tracking filter against least squares, and what the
 coordinator does with such observations."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,7 @@ def test_with_no_process_noise_the_filter_is_the_least_squares_line_through_the_
     velocity is the least-squares slope of the positions over time, and its position the
     fitted line at the last time (numpy's polynomial fit, an independent method)."""
     rng = np.random.default_rng(4)
-    tr = StateTracker(TrackerOptions(accel_psd=(1e-12, 1e-12), initial_speed_std=1e6))
+    tr = StateTracker(TrackerOptions(accel_psd=(1e-12, 1e-12), manoeuvre_psd=None, initial_speed_std=1e6))
     t = 0.15 * np.arange(12)
     z = np.array([_car(tk) for tk in t]) + rng.normal(0.0, 0.1, (t.size, 2))
     for tk, zk in zip(t, z):
@@ -29,6 +31,73 @@ def test_with_no_process_noise_the_filter_is_the_least_squares_line_through_the_
         # the velocity prior is near flat, not flat (1e12 m^2/s^2, which also costs digits in P)
         assert s[2 + axis] == pytest.approx(slope, rel=1e-5, abs=1e-6)
         assert s[axis] == pytest.approx(slope * t[-1] + icpt, abs=1e-4)
+
+
+def _feed(tr, path, noise, rng, mu=None):
+    """Positions (K, 2) every 0.15 s with noise [m] into tracker tr; its (x, y, heading, speed)
+    rows (K, 4). The manoeuvring model's probability after each goes to the list mu, if given."""
+    out = []
+    for k, p in enumerate(path):
+        out.append(tr.update("c", 0.15 * k, np.array([*(p + rng.normal(0.0, noise, 2)), np.nan, np.nan]), noise))
+        if mu is not None:
+            mu.append(tr.tracks["c"].mu[-1])
+    return np.array(out)
+
+
+def test_an_imm_of_two_equal_models_is_the_single_model_filter():
+    """Two copies of one model mix to that model whatever the chain does: the IMM's moments are
+    the Kalman filter's, detections and misses alike."""
+    rng = np.random.default_rng(8)
+    path = np.array([_car(0.15 * k) for k in range(30)])
+    path = np.delete(path, [10, 11, 12], axis=0)
+    one = StateTracker(TrackerOptions(manoeuvre_psd=None))
+    two = StateTracker(TrackerOptions(manoeuvre_psd=TrackerOptions().accel_psd, switch_rate=3.0))
+    for k, p in enumerate(path):
+        t = 0.15 * (k + 3 * (k >= 10))
+        z = np.array([*(p + rng.normal(0.0, 0.1, 2)), np.nan, np.nan])
+        np.testing.assert_allclose(two.update("c", t, z, 0.1), one.update("c", t, z, 0.1), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(two.tracks["c"].P, one.tracks["c"].P, rtol=1e-10, atol=1e-14)
+    assert two.tracks["c"].mu.sum() == pytest.approx(1.0)
+
+
+def _lane_change(k):
+    """A car at 25 m/s that moves 3.5 m across the road over 3 s from 1.5 s (a smooth S-curve)."""
+    t = 0.15 * k
+    s = np.clip((t - 1.5) / 3.0, 0.0, 1.0)
+    return np.array([25.0 * t, 1.75 + 3.5 * (s - np.sin(2 * np.pi * s) / (2 * np.pi))])
+
+
+def test_the_imm_follows_a_lane_change_the_lane_keeping_filter_lags_and_keeps_a_steady_car_steadier_than_one_noisy_model():
+    """Against the truth of an S-curve lane change under 0.1 m noise, over 20 noise draws: the
+    manoeuvring model takes over during the change, and the IMM's worst position across the
+    road is nearer than its lane-keeping model's alone; on a straight car its heading is
+    steadier than the one model of the manoeuvring noise that would follow the change too."""
+    imm = TrackerOptions()
+    keeping, noisy = replace(imm, manoeuvre_psd=None), replace(imm, accel_psd=imm.manoeuvre_psd, manoeuvre_psd=None)
+    change = np.array([_lane_change(k) for k in range(50)])
+    straight = np.array([_car(0.15 * k, heading=0.0) for k in range(50)])
+    worst, jitter, mu_rise = {}, {}, []
+    for name, opts in (("keeping", keeping), ("noisy", noisy), ("imm", imm)):
+        worst[name], jitter[name] = [], []
+        for seed in range(20):
+            tr = StateTracker(opts)
+            rows = _feed(tr, change, 0.1, np.random.default_rng(seed), mu := [])
+            worst[name].append(np.max(np.abs(rows[10:, 1] - change[10:, 1])))
+            if name == "imm":
+                mu_rise.append(max(mu[10:35]) - mu[9])
+            jitter[name].append(np.std(_feed(StateTracker(opts), straight, 0.1, np.random.default_rng(100 + seed))[10:, 2]))
+    assert np.median(mu_rise) > 0.3  # the lane change moves the chain to the manoeuvring model
+    assert np.median(worst["imm"]) < 0.5 * np.median(worst["keeping"])
+    assert np.median(jitter["imm"]) < 0.5 * np.median(jitter["noisy"])
+
+
+def test_tracker_options_refuse_what_they_cannot_mean():
+    for bad in (dict(manoeuvre_psd=(0.1,)), dict(manoeuvre_psd=(0.1, -1.0)), dict(switch_rate=0.0),
+                dict(initial_manoeuvre_prob=1.0), dict(accel_psd=(0.1, np.nan))):
+        with pytest.raises(ValueError, match="TrackerOptions"):
+            TrackerOptions(**bad)
+    with pytest.raises(TypeError):
+        TrackerOptions(manoeuvre_rate=1.0)
 
 
 def test_a_car_seen_by_position_alone_gets_its_heading_and_speed_and_a_full_row_passes_through():
@@ -119,7 +188,6 @@ def test_a_car_missed_for_a_while_comes_back_without_a_jump_and_is_measured_agai
     a truck, say) and comes back. Its belief does not jump by more than its standard deviation,
     and the step after it is back updates it."""
     import os
-    from dataclasses import replace
 
     from lucidgames.services.coordinator.tracking import TrackedCoordinator
     from lucidgames.services.scene.scene_file import load_scene

@@ -10,6 +10,13 @@ updates the filter with the position and its noise (the row's `position_std`, or
 and gets the filter's position, heading (the velocity's direction; the last one below
 `HEADING_MIN_SPEED`) and speed. A vehicle first seen by position alone starts along the road
 at `initial_speed` with a wide velocity variance, so its second detection sets its speed.
+
+With `manoeuvre_psd` set (the default) the filter is an interacting multiple model (IMM) one: a lane-keeping
+model (`accel_psd`) and a manoeuvring one with more noise, mixed each step by a Markov chain
+that switches at `switch_rate` [1/s] and weighted by how well each explains the detections
+(Blom and Bar-Shalom's IMM). A steady car is tracked with the small noise, a lane change
+with the large one, where one model must trade the lag of the first for the jitter of the
+second.
 """
 
 from __future__ import annotations
@@ -27,22 +34,39 @@ HEADING_MIN_SPEED = 1.0  # [m/s] below this the velocity's direction is noise: t
 
 @dataclass(frozen=True)
 class TrackerOptions:
-    # [m^2/s^3] white acceleration noise along and across the road (x, y): cars on a road turn
-    # far less than they speed up, which keeps a heading read off noisy positions steady
-    # (chosen on recorded traffic: docs/results/replay.md)
-    accel_psd: tuple[float, float] = (0.1, 0.005)
+    # [m^2/s^3] the lane-keeping model's white acceleration noise along and across the road (x, y):
+    # cars on a road turn far less than they speed up, which keeps a heading read off noisy
+    # positions steady; a lane change is the manoeuvring model's (chosen with it on recorded and
+    # simulated traffic: docs/results/positions.md)
+    accel_psd: tuple[float, float] = (0.1, 0.001)
     position_std: float = 0.1  # [m] a detection's noise when the observation gives none
     speed_std: float = 0.3  # [m/s] of a measured speed, as velocity along the measured heading
     initial_speed: float = 25.0  # [m/s] of a vehicle first seen by position alone
     initial_speed_std: float = 10.0  # [m/s]
     forget_after_s: float = 2.0  # [s] a track unseen this long starts anew
+    # [m^2/s^3] the manoeuvring model's noise along and across the road; None: one model
+    manoeuvre_psd: tuple[float, float] | None = (0.1, 0.2)
+    switch_rate: float = 0.02  # [1/s] how often the IMM's Markov chain leaves its model
+    initial_manoeuvre_prob: float = 0.1  # of a new track
 
     def __post_init__(self):
-        vals = (*self.accel_psd, self.position_std, self.speed_std, self.initial_speed_std, self.forget_after_s)
-        if not (all(np.isfinite(v) and v > 0 for v in vals) and np.isfinite(self.initial_speed)
-                and self.initial_speed >= 0):
-            raise ValueError("TrackerOptions: accel_psd, position_std, speed_std, initial_speed_std and "
-                             "forget_after_s must be finite and > 0, initial_speed finite and >= 0")
+        vals = (*self.accel_psd, *(self.manoeuvre_psd or ()), self.position_std, self.speed_std,
+                self.initial_speed_std, self.forget_after_s, self.switch_rate)
+        if not (len(self.accel_psd) == 2 and (self.manoeuvre_psd is None or len(self.manoeuvre_psd) == 2)
+                and all(np.isfinite(v) and v > 0 for v in vals) and np.isfinite(self.initial_speed)
+                and self.initial_speed >= 0 and 0.0 < self.initial_manoeuvre_prob < 1.0):
+            raise ValueError("TrackerOptions: accel_psd and manoeuvre_psd are pairs; they, position_std, "
+                             "speed_std, initial_speed_std, forget_after_s and switch_rate must be finite and > 0, "
+                             "initial_speed finite and >= 0, initial_manoeuvre_prob in (0, 1)")
+
+    @property
+    def models(self) -> tuple[tuple[float, float], ...]:
+        return (self.accel_psd,) if self.manoeuvre_psd is None else (self.accel_psd, self.manoeuvre_psd)
+
+    def initial_mu(self) -> np.ndarray:
+        if self.manoeuvre_psd is None:
+            return np.ones(1)
+        return np.array([1.0 - self.initial_manoeuvre_prob, self.initial_manoeuvre_prob])
 
 
 @dataclass
@@ -52,6 +76,9 @@ class Track:
     P: np.ndarray  # (4, 4)
     heading: float  # [rad] the last one given or read from the velocity
     seen: int = 1  # updates so far
+    ms: np.ndarray | None = None  # (r, 4) each model's state; s and P are their mixture's moments
+    mP: np.ndarray | None = None  # (r, 4, 4)
+    mu: np.ndarray | None = None  # (r,) each model's probability
 
 
 @dataclass
@@ -65,17 +92,21 @@ class StateTracker:
         tr = self.tracks.get(key)
         if tr is None or t < tr.t or t - tr.t > self.options.forget_after_s:
             return None
-        F, Q = self._model(t - tr.t)
-        return Track(t, F @ tr.s, F @ tr.P @ F.T + Q, tr.heading, tr.seen)
-
-    def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        dt = t - tr.t
         F = np.eye(4)
         F[0, 2] = F[1, 3] = dt
-        Q = np.zeros((4, 4))
-        for i, q in enumerate(self.options.accel_psd):
-            Q[i, i], Q[i, i + 2] = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0
-            Q[i + 2, i], Q[i + 2, i + 2] = q * dt ** 2 / 2.0, q * dt
-        return F, Q
+        r = len(tr.mu)
+        p = 0.0 if r == 1 else 1.0 - np.exp(-self.options.switch_rate * dt)
+        Pi = (1.0 - p) * np.eye(r) + p / max(r - 1, 1) * (1.0 - np.eye(r))  # Pi[i, j]: from i to j
+        c = Pi.T @ tr.mu
+        W = Pi * tr.mu[:, None] / c[None, :]  # W[i, j]: the chance it was in i, now in j
+        ms, mP = np.empty_like(tr.ms), np.empty_like(tr.mP)
+        for j, psd in enumerate(self.options.models):
+            x0 = W[:, j] @ tr.ms
+            d = tr.ms - x0
+            P0 = np.einsum("i,ijk->jk", W[:, j], tr.mP + d[:, :, None] * d[:, None, :])
+            ms[j], mP[j] = F @ x0, F @ P0 @ F.T + _white_acceleration(psd, dt)
+        return Track(t, *_moments(c, ms, mP), tr.heading, tr.seen, ms, mP, c)
 
     def update(self, key, t: float, row: np.ndarray, position_std: float | None = None) -> np.ndarray:
         """The row (4,) x, y, heading, speed, with NaN heading and speed filled from the track
@@ -92,14 +123,22 @@ class StateTracker:
             s = np.array([row[0], row[1], v * np.cos(heading), v * np.sin(heading)])
             vs = o.speed_std if full else o.initial_speed_std
             P = np.diag([sp ** 2, sp ** 2, vs ** 2, vs ** 2])
-            self.tracks[key] = Track(t, s, P, heading)
+            mu = o.initial_mu()
+            self.tracks[key] = Track(t, s, P, heading, 1, np.tile(s, (mu.size, 1)), np.tile(P, (mu.size, 1, 1)), mu)
         else:
-            S = H @ prior.P @ H.T + R
-            K = np.linalg.solve(S, H @ prior.P).T
-            s = prior.s + K @ (z - H @ prior.s)
-            P = (np.eye(4) - K @ H) @ prior.P
-            P = 0.5 * (P + P.T)
-            self.tracks[key] = Track(t, s, P, prior.heading, prior.seen + 1)
+            ms, mP, loglik = np.empty_like(prior.ms), np.empty_like(prior.mP), np.empty(prior.mu.size)
+            for j in range(prior.mu.size):
+                S = H @ prior.mP[j] @ H.T + R
+                K = np.linalg.solve(S, H @ prior.mP[j]).T
+                nu = z - H @ prior.ms[j]
+                ms[j] = prior.ms[j] + K @ nu
+                Pj = (np.eye(4) - K @ H) @ prior.mP[j]
+                mP[j] = 0.5 * (Pj + Pj.T)
+                loglik[j] = -0.5 * (nu @ np.linalg.solve(S, nu) + np.linalg.slogdet(S)[1])
+            w = prior.mu * np.exp(loglik - loglik.max())
+            mu = np.maximum(w / w.sum(), 1e-9)  # no model is ever ruled out for good
+            mu /= mu.sum()
+            self.tracks[key] = Track(t, *_moments(mu, ms, mP), prior.heading, prior.seen + 1, ms, mP, mu)
         tr = self.tracks[key]
         if full:
             tr.heading = float(row[2])
@@ -183,3 +222,20 @@ class StateTracker:
             if not stale[i]:
                 out[i] = self.update(k, t, x[i], None if std is None else float(std[i]))
         return replace(obs, x=out) if np.any(partial) else obs
+
+
+def _white_acceleration(psd: tuple[float, float], dt: float) -> np.ndarray:
+    """(4, 4) the process noise over dt [s] of white accelerations of densities psd [m^2/s^3]
+    along x and y."""
+    Q = np.zeros((4, 4))
+    for i, q in enumerate(psd):
+        Q[i, i], Q[i, i + 2] = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0
+        Q[i + 2, i], Q[i + 2, i + 2] = q * dt ** 2 / 2.0, q * dt
+    return Q
+
+
+def _moments(mu: np.ndarray, ms: np.ndarray, mP: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mean (4,) and covariance (4, 4) of the models' Gaussians (r, 4), (r, 4, 4) mixed by mu (r,)."""
+    s = mu @ ms
+    d = ms - s
+    return s, np.einsum("i,ijk->jk", mu, mP + d[:, :, None] * d[:, None, :])

@@ -38,15 +38,15 @@ class TrackerOptions:
     # cars on a road turn far less than they speed up, which keeps a heading read off noisy
     # positions steady; a lane change is the manoeuvring model's (chosen with it on recorded and
     # simulated traffic: docs/results/positions.md)
-    accel_psd: tuple[float, float] = (0.01, 0.001)
+    accel_psd: tuple[float, float] = (0.1, 0.001)
     position_std: float = 0.1  # [m] a detection's noise when the observation gives none
     speed_std: float = 0.3  # [m/s] of a measured speed, as velocity along the measured heading
     initial_speed: float = 25.0  # [m/s] of a vehicle first seen by position alone
     initial_speed_std: float = 10.0  # [m/s]
     forget_after_s: float = 2.0  # [s] a track unseen this long starts anew
     # [m^2/s^3] the manoeuvring model's noise along and across the road; None: one model
-    manoeuvre_psd: tuple[float, float] | None = (1.0, 0.2)
-    switch_rate: float = 0.1  # [1/s] how often the IMM's Markov chain leaves its model
+    manoeuvre_psd: tuple[float, float] | None = (0.1, 0.2)
+    switch_rate: float = 0.02  # [1/s] how often the IMM's Markov chain leaves its model
     initial_manoeuvre_prob: float = 0.1  # of a new track
 
     def __post_init__(self):

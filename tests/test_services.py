@@ -435,11 +435,15 @@ def test_the_estimator_games_solved_ahead_give_the_beliefs_of_the_games_solved_a
     assert sum(u for _, u, _ in calls) == 14 - 3
 
 
+SLOW_S = 0.6  # [s] what the slow pool adds to each sigma-point batch
+
+
 def test_the_control_goes_out_before_the_update_waits_for_a_slow_batch():
-    """A pool whose sigma-point batches take 0.3 s more than their games (not the central game
+    """A pool whose sigma-point batches take 0.6 s more than their games (not the central game
     that goes first after a large update: the plan starts from it): a core that solves them
     ahead publishes each control after its plan alone, and the step then waits for the batch;
-    the control's latency is far below the step's time."""
+    the control goes out at least the batch's added time before the step ends, however loaded
+    the machine is."""
     sc = make_scenario("merging", 2, 0)
     ns, ep = unique_namespace(), free_endpoint()
     with host_session(ep) as s, workers(1, ns, ep), Dispatcher(s, ns) as d:
@@ -448,7 +452,7 @@ def test_the_control_goes_out_before_the_update_waits_for_a_slow_batch():
         def slow_pool(jobs, deadline=None, urgent=False):
             rep = d.solve(jobs, deadline=deadline, urgent=urgent)
             if not urgent and len(jobs) > 1:
-                time.sleep(0.3)
+                time.sleep(SLOW_S)
             return rep
 
         core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", slow_pool, theta_true=sc.theta, pipeline=True)
@@ -466,8 +470,9 @@ def test_the_control_goes_out_before_the_update_waits_for_a_slow_batch():
     for (_, at, u), o in zip(heard[2:], outs[2:]):
         np.testing.assert_array_equal(u, o.u)
         assert o.update == "done"
-        assert at < 0.25 and o.step_time_s > 0.3  # the control came before the batch was in
-        assert o.control_latency_s < 0.25
+        # the control came before the batch was in (0.1 s of the delay spared for the clocks)
+        assert at < o.step_time_s - (SLOW_S - 0.1)
+        assert o.control_latency_s < o.step_time_s - (SLOW_S - 0.1)
 
 
 def test_a_world_on_a_sensors_clock_observes_every_period_and_holds_the_last_control_when_one_is_late():

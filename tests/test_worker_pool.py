@@ -542,7 +542,8 @@ def test_a_second_session_claiming_a_live_workers_id_neither_takes_nor_erases_it
     (before, it took the worker's games). With the answer checks off, only the claims tell
     them apart: the honest worker keeps its id and every game ends with its equilibrium."""
     ns, ep = unique_namespace(), free_endpoint()
-    jobs = _jobs(4, players=3)
+    # twelve cold games, as above: the rogue's immediate replies land before the batch ends
+    jobs = _jobs(12, players=3)
     with host_session(ep) as s, workers(1, ns, ep), \
             Dispatcher(s, ns, DispatchOptions(check_answers=False)) as d:
         assert d.wait_for_workers(1, 30.0)

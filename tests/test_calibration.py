@@ -125,7 +125,9 @@ def test_calibrate_runs_candidates_on_its_seeds_and_the_choice_on_held_out_ones(
     assert json.load(open(tmp_path / "calibration.json"))["chosen"] == result["chosen"]
 
 
-def test_calibration_by_position_alone_runs_its_episodes_so():
+def test_calibration_by_position_alone_runs_its_episodes_so_and_a_built_in_scenario_gets_the_papers_filter():
+    from lucidgames.services.estimation.estimator import PAPER_FILTER
+    from lucidgames.services.sim.episode import episode_scenario
     from lucidgames.services.tools.calibration import episode_config
 
     cfg = CalibrationConfig(candidates=((),), observe="positions", position_noise_m=0.1)
@@ -133,3 +135,7 @@ def test_calibration_by_position_alone_runs_its_episodes_so():
         ec = episode_config(cfg, "merging", 1003, settings)
         assert (ec.observe, ec.position_noise_m, ec.method, ec.seed) == ("positions", 0.1, method, 1003)
     assert episode_config(CalibrationConfig(candidates=((),)), "merging", 1003, ()).observe == "full"
+    assert episode_scenario("merging", 3, 0, observe="positions")[1] == {"estimator": PAPER_FILTER}
+    assert episode_scenario("merging", 3, 0)[1] == {} and PAPER_FILTER != EstimatorOptions()
+    # the settings still go over it, as over any default
+    assert apply_settings(PAPER_FILTER, parse_settings("alpha=0.3")).ukf.alpha == 0.3

@@ -109,7 +109,8 @@ class EstimatorOptions:
             raise ValueError(f"forgetting: need a factor in (0, 1) or None, got {self.forgetting!r}")
 
 
-# the paper's filter (alpha 1, points projected, no relinearisation): a scene file's
+# the paper's filter: a scene file's, and the built-in scenarios' with the others seen by
+# position alone, where it predicted better on calibration seeds (docs/results/calibration.md)
 PAPER_FILTER = EstimatorOptions(ukf=UKFOptions(alpha=1.0), sigma_box=False, relinearizations=0)
 
 

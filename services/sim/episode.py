@@ -23,7 +23,7 @@ from lucidgames.services.coordinator.state import DEADLINE_SHARE
 from lucidgames.services.dispatch.dispatcher import Dispatcher
 from lucidgames.services.dispatch.report import DispatchOptions
 from lucidgames.services.dispatch.pool import WorkerPool
-from lucidgames.services.estimation.estimator import EstimatorOptions
+from lucidgames.services.estimation.estimator import PAPER_FILTER, EstimatorOptions
 from lucidgames.services.estimation.settings import apply_settings
 from lucidgames.services.scene.scenarios import make_scenario, sample_scene
 from lucidgames.services.scene.scene_file import load_scene
@@ -172,7 +172,7 @@ def run_episode(cfg: EpisodeConfig, progress_factory=None, infra: Infrastructure
         with Infrastructure(cfg.workers, cfg.namespace, cfg.listen, cfg.connect, cfg.config_file,
                             cfg.worker_wait_s, cfg.secure, cfg.scene) as own:
             return run_episode(cfg, progress_factory, own, on_step)
-    sc, core_options = episode_scenario(cfg.scenario, cfg.players, cfg.seed, cfg.scene_file)
+    sc, core_options = episode_scenario(cfg.scenario, cfg.players, cfg.seed, cfg.scene_file, cfg.observe)
     if cfg.estimator:
         core_options["estimator"] = apply_settings(core_options.get("estimator", EstimatorOptions()), cfg.estimator)
     spec = sc.spec
@@ -222,12 +222,13 @@ def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorC
     return sim
 
 
-def episode_scenario(scenario: str, players: int, seed: int, scene_file: str | None = None):
+def episode_scenario(scenario: str, players: int, seed: int, scene_file: str | None = None, observe: str = "full"):
     """(the sampled start, the coordinator's options for it): a built-in scenario, or a start
     sampled over a user's scene file, whose estimator and first-observation prior the
-    coordinator takes."""
+    coordinator takes. A built-in scenario whose others are `observe`d by position alone
+    gets the paper's filter."""
     if scene_file is None:
-        return make_scenario(scenario, players, seed), {}
+        return make_scenario(scenario, players, seed), {"estimator": PAPER_FILTER} if observe == "positions" else {}
     scene = load_scene(scene_file)
     return sample_scene(scene, seed), {"estimator": scene.estimator, "initial": scene.initial}
 

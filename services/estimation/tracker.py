@@ -11,12 +11,12 @@ and gets the filter's position, heading (the velocity's direction; the last one 
 `HEADING_MIN_SPEED`) and speed. A vehicle first seen by position alone starts along the road
 at `initial_speed` with a wide velocity variance, so its second detection sets its speed.
 
-With `manoeuvre_psd` set (the default) the filter is an interacting multiple model (IMM) one: a lane-keeping
-model (`accel_psd`) and a manoeuvring one with more noise, mixed each step by a Markov chain
-that switches at `switch_rate` [1/s] and weighted by how well each explains the detections
-(Blom and Bar-Shalom's IMM). A steady car is tracked with the small noise, a lane change
-with the large one, where one model must trade the lag of the first for the jitter of the
-second.
+With `manoeuvre_psd` set (the default) the filter is an interacting multiple model (IMM) one,
+Blom and Bar-Shalom's: a lane-keeping model (`accel_psd`) and a manoeuvring one with more
+noise, mixed each step by a Markov chain that switches at `switch_rate` [1/s] and weighted by
+how well each explains the detections. A steady car is tracked with the small noise and a lane
+change with the large one, where one model must trade the lag of the first for the jitter of
+the second.
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -71,14 +72,29 @@ class TrackerOptions:
 
 @dataclass
 class Track:
+    """A vehicle's filter: each of its r models' Gaussian over (x [m], y [m], vx [m/s], vy [m/s])
+    and the models' probabilities; `s` and `P` are their mixture's mean and covariance."""
+
     t: float  # [s] of its last update
-    s: np.ndarray  # (4,) x [m], y [m], vx [m/s], vy [m/s]
-    P: np.ndarray  # (4, 4)
+    ms: np.ndarray  # (r, 4) each model's state
+    mP: np.ndarray  # (r, 4, 4)
+    mu: np.ndarray  # (r,) each model's probability
     heading: float  # [rad] the last one given or read from the velocity
     seen: int = 1  # updates so far
-    ms: np.ndarray | None = None  # (r, 4) each model's state; s and P are their mixture's moments
-    mP: np.ndarray | None = None  # (r, 4, 4)
-    mu: np.ndarray | None = None  # (r,) each model's probability
+
+    @cached_property
+    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
+        s = self.mu @ self.ms
+        d = self.ms - s
+        return s, np.einsum("i,ijk->jk", self.mu, self.mP + d[:, :, None] * d[:, None, :])
+
+    @property
+    def s(self) -> np.ndarray:
+        return self._moments[0]
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._moments[1]
 
 
 @dataclass
@@ -106,7 +122,7 @@ class StateTracker:
             d = tr.ms - x0
             P0 = np.einsum("i,ijk->jk", W[:, j], tr.mP + d[:, :, None] * d[:, None, :])
             ms[j], mP[j] = F @ x0, F @ P0 @ F.T + _white_acceleration(psd, dt)
-        return Track(t, *_moments(c, ms, mP), tr.heading, tr.seen, ms, mP, c)
+        return Track(t, ms, mP, c, tr.heading, tr.seen)
 
     def update(self, key, t: float, row: np.ndarray, position_std: float | None = None) -> np.ndarray:
         """The row (4,) x, y, heading, speed, with NaN heading and speed filled from the track
@@ -124,7 +140,7 @@ class StateTracker:
             vs = o.speed_std if full else o.initial_speed_std
             P = np.diag([sp ** 2, sp ** 2, vs ** 2, vs ** 2])
             mu = o.initial_mu()
-            self.tracks[key] = Track(t, s, P, heading, 1, np.tile(s, (mu.size, 1)), np.tile(P, (mu.size, 1, 1)), mu)
+            self.tracks[key] = Track(t, np.tile(s, (mu.size, 1)), np.tile(P, (mu.size, 1, 1)), mu, heading)
         else:
             ms, mP, loglik = np.empty_like(prior.ms), np.empty_like(prior.mP), np.empty(prior.mu.size)
             for j in range(prior.mu.size):
@@ -138,7 +154,7 @@ class StateTracker:
             w = prior.mu * np.exp(loglik - loglik.max())
             mu = np.maximum(w / w.sum(), 1e-9)  # no model is ever ruled out for good
             mu /= mu.sum()
-            self.tracks[key] = Track(t, *_moments(mu, ms, mP), prior.heading, prior.seen + 1, ms, mP, mu)
+            self.tracks[key] = Track(t, ms, mP, mu, prior.heading, prior.seen + 1)
         tr = self.tracks[key]
         if full:
             tr.heading = float(row[2])
@@ -233,9 +249,3 @@ def _white_acceleration(psd: tuple[float, float], dt: float) -> np.ndarray:
         Q[i + 2, i], Q[i + 2, i + 2] = q * dt ** 2 / 2.0, q * dt
     return Q
 
-
-def _moments(mu: np.ndarray, ms: np.ndarray, mP: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The mean (4,) and covariance (4, 4) of the models' Gaussians (r, 4), (r, 4, 4) mixed by mu (r,)."""
-    s = mu @ ms
-    d = ms - s
-    return s, np.einsum("i,ijk->jk", mu, mP + d[:, :, None] * d[:, None, :])

@@ -9,7 +9,7 @@ import pytest
 from lucidgames.services.estimation.estimator import EstimatorOptions
 from lucidgames.services.estimation.settings import apply_settings, describe, parse_settings
 from lucidgames.services.scene.scene_file import SceneError, parse_scene
-from lucidgames.services.tools.calibration import OVERCONFIDENT_SHARE, CalibrationConfig, choose, objective
+from lucidgames.services.tools.calibration import OVERCONFIDENT_SHARE, CalibrationConfig, choose, claims_met, objective
 
 
 def test_settings_by_name_change_only_what_they_name():
@@ -88,8 +88,9 @@ def test_calibration_keeps_its_seeds_apart_from_the_held_out_and_the_studys():
         CalibrationConfig(candidates=())
 
 
-def _scored(ratios, beyond=0.0):
-    return {"scenarios": {f"s{i}": {"ratio_at": {"1": r, "2": r, "3": None}, "beyond_3_std": beyond}
+def _scored(ratios, beyond=0.0, speed_fall=50.0):
+    return {"scenarios": {f"s{i}": {"ratio_at": {"1": r, "2": r, "3": None}, "beyond_3_std": beyond,
+                                    "fall": {"speed": speed_fall, "lane": None, "aggressiveness": 1.5}}
                           for i, r in enumerate(ratios)}, "objective": objective(
         {f"s{i}": {"ratio_at": {"1": r, "2": r, "3": None}} for i, r in enumerate(ratios)})}
 
@@ -99,6 +100,14 @@ def test_the_choice_is_the_lowest_mean_log_ratio_that_is_not_overconfident():
     assert np.isclose(better["objective"], np.mean(np.log([2.0, 2.0, 1.5, 1.5])))
     assert 0.2 > OVERCONFIDENT_SHARE and choose([base, better, best_but_overconfident]) == 1
     assert choose([base, best_but_overconfident]) == 0
+
+
+def test_a_setting_that_meets_more_of_the_papers_claims_is_chosen_over_a_better_prediction():
+    predicts, claims = _scored([2.0, 1.5]), _scored([3.0, 2.0], speed_fall=120.0)
+    assert claims_met(claims["scenarios"]) == 2 and claims_met(predicts["scenarios"]) == 0
+    assert choose([predicts, claims]) == 1
+    # ...but not when it is overconfident
+    assert choose([predicts, _scored([3.0, 2.0], 0.2, speed_fall=120.0)]) == 0
 
 
 @pytest.mark.slow

@@ -20,6 +20,8 @@ from lucidgames.services.tools.report import _fall, oracle_timing
 # at the end is overconfident, whatever its error (a Gaussian leaves 0.3 %)
 OVERCONFIDENT_SHARE = 0.1
 TIMES_S = (1.0, 2.0, 3.0)
+# the paper's claims on the parameters: each error's fall over an episode, first over last median
+PAPER_FALLS = {"speed": 100.0, "lane": 20.0, "aggressiveness": 2.0}
 
 
 @dataclass(frozen=True)
@@ -85,12 +87,20 @@ def objective(scores: dict) -> float:
     return float(np.mean(logs)) if logs else float("inf")
 
 
+def claims_met(scores: dict) -> int:
+    """How many of the paper's parameter claims (`PAPER_FALLS`, per scenario) are met."""
+    return sum(1 for s in scores.values() for k, target in PAPER_FALLS.items()
+               if (s.get("fall") or {}).get(k) is not None and s["fall"][k] >= target)
+
+
 def choose(scored: list[dict]) -> int:
-    """The index of the lowest objective among the settings that are not overconfident (the
-    baseline, 0, if all are)."""
+    """The index of the chosen setting among those that are not overconfident (the baseline,
+    0, if all are): the most of the paper's parameter claims met, then the lowest objective.
+    The claims are the paper's results, so a setting is not chosen for its prediction alone
+    over one that meets more of them."""
     eligible = [i for i, c in enumerate(scored)
                 if all((s["beyond_3_std"] or 0.0) <= OVERCONFIDENT_SHARE for s in c["scenarios"].values())]
-    return min(eligible or [0], key=lambda i: scored[i]["objective"])
+    return min(eligible or [0], key=lambda i: (-claims_met(scored[i]["scenarios"]), scored[i]["objective"]))
 
 
 def episode_config(cfg: CalibrationConfig, scenario: str, seed: int, settings: Settings | None) -> EpisodeConfig:
@@ -179,7 +189,9 @@ def write_calibration(result: dict, out_dir: str) -> str:
              f"{c['held_out'][0]}-{c['held_out'][-1]} (the study's seeds 0-49 are neither). "
              "Ratios are of median 3 s prediction errors, lucidgames over the oracle; the objective is their mean "
              f"log over scenarios and 1, 2, 3 s; a setting leaving more than {100 * OVERCONFIDENT_SHARE:.0f} % of "
-             "the drivers' parameters beyond 3 standard deviations at the end is not chosen.", "",
+             "the drivers' parameters beyond 3 standard deviations at the end is not chosen. Of the rest, the one "
+             "meeting the most of the paper's claims on the parameters' falls (speed 100x, lane 20x, "
+             "aggressiveness 2x, per scenario) is chosen, and among those the lowest objective.", "",
              f"Chosen: `{result['chosen']}`.", "", "## Calibration seeds", ""]
     lines += _table(result["calibration"], scen)
     if result["held_out"]:

@@ -28,8 +28,9 @@ def test_settings_by_name_change_only_what_they_name():
     assert describe(a) == "alphas=1,0.3,0.5" and d.alphas is None
     per = apply_settings(d, a)
     assert per == replace(d, alphas=(1.0, 0.3, 0.5))
-    f = apply_settings(d, parse_settings("forgetting=0.98"))
-    assert f == replace(d, forgetting=0.98) and apply_settings(f, parse_settings("forgetting=off")) == d
+    f = apply_settings(d, parse_settings("forgetting=0.9"))
+    assert f == replace(d, forgetting=0.9) and d.forgetting != 0.9
+    assert apply_settings(f, parse_settings("forgetting=off")) == replace(d, forgetting=None)
     assert describe(parse_settings("forgetting=off")) == "forgetting=off"
     c = apply_settings(d, parse_settings("sigma_iterations=4"))
     assert c == replace(d, sigma_iterations=4) and apply_settings(c, parse_settings("sigma_iterations=off")) == d

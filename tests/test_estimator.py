@@ -69,7 +69,10 @@ def test_failed_sigma_point_solves_follow_the_policy():
     r = est.finish(b, no_centre, x_next)
     assert not r.updated and r.failed == 1 + bad_already
     np.testing.assert_allclose(r.belief.mean, belief.mean, atol=1e-9)
-    np.testing.assert_allclose(r.belief.cov, belief.cov + est.Q, atol=1e-9)
+    # the time update: a random walk adds Q; with forgetting the prior's diagonal covariance,
+    # discounted and Q added, is capped back at the prior's variances
+    expected = belief.cov + est.Q if est.opts.forgetting is None else belief.cov
+    np.testing.assert_allclose(r.belief.cov, expected, atol=1e-9)
     # nothing at all came back
     r = est.finish(b, {}, x_next)
     assert not r.updated and r.failed == len(b.jobs) and np.all(np.isfinite(r.trajectories))
@@ -77,7 +80,8 @@ def test_failed_sigma_point_solves_follow_the_policy():
 
 def test_sigma_points_are_projected_to_valid_parameters_before_solving():
     sc = make_scenario("merging", 3, 0)
-    est = Estimator(sc.spec, sc.theta[0])
+    # a random walk alone: forgetting would cap the belief at the prior's spread
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(forgetting=None))
     belief = est.space.prior()
     wide = type(belief)(belief.mean, belief.cov * 100.0)  # sigma points far outside the box
     b = est.batch(wide, sc.x0, 1)
@@ -143,7 +147,7 @@ def test_forgetting_discounts_old_information_and_never_knows_less_than_the_prio
     """forgetting lambda: the covariance gap knots on is P / lambda^gap + gap Q, each variance at
     most the prior's; the sigma points spread that covariance. Without it, P + gap Q."""
     sc = make_scenario("merging", 3, 0)
-    plain = Estimator(sc.spec, sc.theta[0])
+    plain = Estimator(sc.spec, sc.theta[0], EstimatorOptions(forgetting=None))
     est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(forgetting=0.9))
     prior = est.space.prior()
     sharp = type(prior)(prior.mean, prior.cov * 1e-4)
@@ -167,7 +171,7 @@ def test_sigma_lanes_stay_where_the_road_is_on_every_scenario():
         px = np.linspace(-200.0, 400.0, 60001)  # 1 cm apart
         lowest = float(np.min(road.lower(px)[0]))
         assert abs(road.lowest() - lowest) < 1e-6, name
-        est = Estimator(sc.spec, sc.theta[0])
+        est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(forgetting=None))  # uncapped, as above
         belief = est.space.prior()
         b = est.batch(type(belief)(belief.mean, belief.cov * 100.0), sc.x0, 1)
         lanes = np.concatenate([j.problem.theta[1:, 1] for j in b.jobs])
@@ -363,7 +367,7 @@ def test_the_estimator_measures_across_missed_observations():
 def test_a_gap_past_max_gap_steps_is_a_time_update_only():
     import pytest
     sc = make_scenario("merging", 2, 0)
-    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(max_gap_steps=3))
+    est = Estimator(sc.spec, sc.theta[0], EstimatorOptions(max_gap_steps=3, forgetting=None))
     belief = est.space.prior()
     assert est.bridges(1) and est.bridges(3) and est.bridges(0.67) and not est.bridges(4) and not est.bridges(0)
     with pytest.raises(ValueError, match="gap of 4 steps"):

@@ -61,10 +61,11 @@ CENTRAL_FIRST_DISTANCE = 9.0  # squared Mahalanobis distance (3 standard deviati
 
 @dataclass(frozen=True)
 class EstimatorOptions:
-    # alpha 0.3 with the points in the box and relinearised updates, chosen on calibration seeds
-    # (docs/results/calibration.md); the paper's is alpha 1, box off, no relinearisation
+    # alpha 0.3 with the points in the box, relinearised updates and forgetting, chosen on
+    # calibration seeds (docs/results/calibration.md); the paper's is alpha 1, box off, no
+    # relinearisation, a random walk alone (PAPER_FILTER)
     ukf: UKFOptions = field(default_factory=lambda: UKFOptions(alpha=0.3))
-    process_std: tuple[float, float, float] = (0.05, 0.02, 0.02)  # per step: [m/s], [m], [-]
+    process_std: tuple[float, float, float] = (0.01, 0.004, 0.004)  # per step: [m/s], [m], [-]
     measurement_std: tuple[float, float, float, float] = (0.05, 0.05, 0.01, 0.05)  # [m] [m] [rad] [m/s]
     gamma_min: float = 0.05
     gamma_max: float = 20.0
@@ -82,7 +83,7 @@ class EstimatorOptions:
     alphas: tuple[float, float, float] | None = None
     # [-] per knot: older information discounted by this factor as well as process_std added
     # (van der Merwe's forgetting for parameter estimation); None: the random walk alone
-    forgetting: float | None = None
+    forgetting: float | None = 0.98
     # SQP iterations of each warm-started sigma-point game but the central one (None: the
     # solver's); no default, as it loses directions in the first updates (docs/results/replay.md)
     sigma_iterations: int | None = None
@@ -111,7 +112,8 @@ class EstimatorOptions:
 
 # the paper's filter: a scene file's, and the built-in scenarios' with the others seen by
 # position alone, where it predicted better on calibration seeds (docs/results/calibration.md)
-PAPER_FILTER = EstimatorOptions(ukf=UKFOptions(alpha=1.0), sigma_box=False, relinearizations=0)
+PAPER_FILTER = EstimatorOptions(ukf=UKFOptions(alpha=1.0), process_std=(0.05, 0.02, 0.02), sigma_box=False,
+                                relinearizations=0, forgetting=None)
 
 
 @dataclass(frozen=True)

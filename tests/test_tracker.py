@@ -150,11 +150,9 @@ def test_an_observation_by_position_reads_as_json_nulls_or_msgpack_nans_and_noth
 
 def _merge(observe: str, steps: int = 40):
     from lucidgames.services.coordinator.core import CoordinatorCore
-    from lucidgames.services.sim.episode import relative_errors
+    from lucidgames.services.sim.episode import episode_scenario, relative_errors
     from lucidgames.services.sim.simulator import World, WorldOptions
     from tests.inprocess import solve_in_process
-
-    from lucidgames.services.sim.episode import episode_scenario
 
     sc, options = episode_scenario("merging", 3, 3, observe=observe)  # by position, the paper's filter, as episodes have it
     core = CoordinatorCore(sc.spec, sc.theta[0], "lucidgames", solve_in_process, theta_true=sc.theta, **options)

@@ -256,14 +256,18 @@ class GameProblem:
         pi, pj = np.triu_indices(M, 1)
         d = np.linalg.norm(self.x0[pi, :2] - self.x0[pj, :2], axis=-1) - r[pi] - r[pj]
         r = spec.road_radii()
-        low, _ = spec.road.lower(self.x0[:, 0])
-        # turning back along the road at the yaw-rate bound takes a car heading for an edge the
-        # arc's (1 - cos heading) radius further; braking only shortens that
-        swing = np.maximum(self.x0[:, 3], 0.0) / spec.bounds.yaw_rate_max * (1.0 - np.cos(self.x0[:, 2]))
-        side = np.sign(np.sin(self.x0[:, 2]))  # +1 toward the upper edge, -1 the lower
+        low, slope = spec.road.lower(self.x0[:, 0])
+        # turning along an edge at the yaw-rate bound takes a car heading into it the arc's
+        # (1 - cos) radius further, the angle taken to the edge's own direction (a taper rises);
+        # braking only shortens that
+        reach = np.maximum(self.x0[:, 3], 0.0) / spec.bounds.yaw_rate_max
+        up = self.x0[:, 2]  # the upper edge runs along the road
+        down = self.x0[:, 2] - np.arctan(slope)
         y = self.x0[:, 1]
+        to_upper = reach * (1.0 - np.cos(up)) * (np.sin(up) > 0)
+        to_lower = reach * (1.0 - np.cos(down)) * (np.sin(down) < 0)
         out = tuple(np.maximum(0.0, -g)[:, None] * fade[None]
-                    for g in (d, spec.road.y_max - r - (y + swing * (side > 0)), y - swing * (side < 0) - r - low))
+                    for g in (d, spec.road.y_max - r - (y + to_upper), y - to_lower - r - low))
         if not any(a.any() for a in out):
             return None
         for a in out:

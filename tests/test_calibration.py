@@ -137,7 +137,7 @@ def test_calibrate_runs_candidates_on_its_seeds_and_the_choice_on_held_out_ones(
 
 def test_calibration_by_position_alone_runs_its_episodes_so_and_a_built_in_scenario_gets_the_papers_filter():
     from lucidgames.services.estimation.estimator import PAPER_FILTER
-    from lucidgames.services.sim.episode import episode_scenario
+    from lucidgames.services.sim.episode import POSITION_RECOVERY_KNOTS, episode_scenario
     from lucidgames.services.tools.calibration import episode_config
 
     cfg = CalibrationConfig(candidates=((),), observe="positions", position_noise_m=0.1)
@@ -147,5 +147,9 @@ def test_calibration_by_position_alone_runs_its_episodes_so_and_a_built_in_scena
     assert episode_config(CalibrationConfig(candidates=((),)), "merging", 1003, ()).observe == "full"
     assert episode_scenario("merging", 3, 0, observe="positions")[1] == {"estimator": PAPER_FILTER}
     assert episode_scenario("merging", 3, 0)[1] == {} and PAPER_FILTER != EstimatorOptions()
+    # ...and games in which a tracked car may start a little past a road edge; the full state's are exact
+    by_position, full = episode_scenario("merging", 3, 0, observe="positions")[0], episode_scenario("merging", 3, 0)[0]
+    assert by_position.spec.recovery_knots == POSITION_RECOVERY_KNOTS > 0 and full.spec.recovery_knots == 0
+    assert np.array_equal(by_position.x0, full.x0) and np.array_equal(by_position.theta, full.theta)
     # the settings still go over it, as over any default
     assert apply_settings(PAPER_FILTER, parse_settings("alpha=0.3")).ukf.alpha == 0.3

@@ -408,6 +408,33 @@ def test_a_car_heading_off_the_road_faster_than_it_can_turn_back_is_relaxed_and_
     assert np.all(edge >= -lower[1] + tol.CLEARANCE) and np.all(edge[spec.recovery_knots - 1:] >= tol.CLEARANCE)
 
 
+def test_a_car_behind_a_rising_taper_is_relaxed_by_its_heading_to_the_edge_and_solved():
+    """The merging road's acceleration lane tapers up (its lower edge rises 0.07 m per metre
+    here). A ramp car tracked from noisy positions starts 0.17 m below that edge's constraint,
+    heading 0.02 rad up: more slowly than the edge rises, so it is heading into it. No game from
+    that state converges with the exact constraints. Its allowance is the start's violation and
+    the overshoot of turning to the edge's direction at the yaw-rate bound, simulated here in
+    the edge's frame with the game's own dynamics; with it the game is solved and certified."""
+    sc = make_scenario("merging", 3, 1)
+    x0 = np.array([[57.88, 3.91, -0.03, 28.96], [55.18, -2.094, 0.021, 23.35], [42.39, 5.38, 0.0, 24.15]])
+    low, slope = sc.spec.road.lower(x0[1:2, 0])
+    below = float(low[0] + sc.spec.radii[1] - x0[1, 1])
+    assert 0.15 < below < 0.2 and x0[1, 2] < np.arctan(slope[0])
+    exact = solve_game(GameProblem(dataclasses.replace(sc.spec, recovery_knots=0), x0, sc.theta))
+    assert not exact.solved
+    x, lowest = np.array([0.0, 0.0, x0[1, 2] - np.arctan(slope[0]), x0[1, 3]]), 0.0
+    for _ in range(100):  # toward the edge's direction at the yaw-rate bound, 10 ms steps
+        x = dynamics.step(x, np.array([min(0.5, -x[2] / 0.01), 0.0]), 0.01)
+        lowest = min(lowest, x[1])
+    spec = dataclasses.replace(sc.spec, recovery_knots=10)
+    pb = GameProblem(spec, x0, sc.theta)
+    lower = pb.relaxation[2]
+    assert lower[1, 0] == pytest.approx(below - lowest, abs=0.005) and not lower[0].any() and not lower[2].any()
+    sol = solve_game(pb, options=SolverOptions(certify=True))
+    assert sol.solved
+    assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
+
+
 def test_recovery_knots_must_be_a_non_negative_integer():
     for bad in (-1, 2.5, True):
         with pytest.raises(InvalidGame, match="recovery_knots"):

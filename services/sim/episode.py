@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import zenoh
@@ -222,13 +222,22 @@ def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorC
     return sim
 
 
+# a state tracked from noisy positions may start a car a little past a road edge, where no
+# game is feasible (GameProblem.relaxation); as long as the scene files of recorded ramps allow
+POSITION_RECOVERY_KNOTS = 10
+
+
 def episode_scenario(scenario: str, players: int, seed: int, scene_file: str | None = None, observe: str = "full"):
     """(the sampled start, the coordinator's options for it): a built-in scenario, or a start
     sampled over a user's scene file, whose estimator and first-observation prior the
     coordinator takes. A built-in scenario whose others are `observe`d by position alone
-    gets the paper's filter."""
+    gets the paper's filter, and games that let a tracked car start past a road edge
+    (`POSITION_RECOVERY_KNOTS`)."""
     if scene_file is None:
-        return make_scenario(scenario, players, seed), {"estimator": PAPER_FILTER} if observe == "positions" else {}
+        sc = make_scenario(scenario, players, seed)
+        if observe != "positions":
+            return sc, {}
+        return replace(sc, spec=replace(sc.spec, recovery_knots=POSITION_RECOVERY_KNOTS)), {"estimator": PAPER_FILTER}
     scene = load_scene(scene_file)
     return sample_scene(scene, seed), {"estimator": scene.estimator, "initial": scene.initial}
 

@@ -84,9 +84,7 @@ class Track:
 
     @cached_property
     def _moments(self) -> tuple[np.ndarray, np.ndarray]:
-        s = self.mu @ self.ms
-        d = self.ms - s
-        return s, np.einsum("i,ijk->jk", self.mu, self.mP + d[:, :, None] * d[:, None, :])
+        return _mixed(self.mu, self.ms, self.mP)
 
     @property
     def s(self) -> np.ndarray:
@@ -118,9 +116,7 @@ class StateTracker:
         W = Pi * tr.mu[:, None] / c[None, :]  # W[i, j]: the chance it was in i, now in j
         ms, mP = np.empty_like(tr.ms), np.empty_like(tr.mP)
         for j, psd in enumerate(self.options.models):
-            x0 = W[:, j] @ tr.ms
-            d = tr.ms - x0
-            P0 = np.einsum("i,ijk->jk", W[:, j], tr.mP + d[:, :, None] * d[:, None, :])
+            x0, P0 = _mixed(W[:, j], tr.ms, tr.mP)
             ms[j], mP[j] = F @ x0, F @ P0 @ F.T + _white_acceleration(psd, dt)
         return Track(t, ms, mP, c, tr.heading, tr.seen)
 
@@ -249,3 +245,9 @@ def _white_acceleration(psd: tuple[float, float], dt: float) -> np.ndarray:
         Q[i + 2, i], Q[i + 2, i + 2] = q * dt ** 2 / 2.0, q * dt
     return Q
 
+
+def _mixed(w: np.ndarray, ms: np.ndarray, mP: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mean (4,) and covariance (4, 4) of Gaussians (r, 4), (r, 4, 4) mixed by weights w (r,)."""
+    s = w @ ms
+    d = ms - s
+    return s, np.einsum("i,ijk->jk", w, mP + d[:, :, None] * d[:, None, :])

@@ -223,7 +223,7 @@ def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorC
 
 
 # a state tracked from noisy positions may start a car a little past a road edge, where no
-# game is feasible (GameProblem.relaxation); as long as the scene files of recorded ramps allow
+# game is feasible (GameProblem.relaxation); as long a recovery as recorded ramps' scene files have
 POSITION_RECOVERY_KNOTS = 10
 
 

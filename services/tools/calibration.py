@@ -14,14 +14,12 @@ from lucidgames.services.estimation.settings import Settings, describe
 from lucidgames.services.sim.episode import Episode, EpisodeConfig, Infrastructure, run_episode
 from lucidgames.services.sim.simulator import PAPER_WORLD
 from lucidgames.services.tools.evaluation import _quartiles, _series
-from lucidgames.services.tools.report import _fall, oracle_timing
+from lucidgames.services.tools.report import PAPER_FALLS, _fall, oracle_timing
 
 # a setting whose beliefs leave more drivers' parameters than this beyond 3 standard deviations
 # at the end is overconfident, whatever its error (a Gaussian leaves 0.3 %)
 OVERCONFIDENT_SHARE = 0.1
 TIMES_S = (1.0, 2.0, 3.0)
-# the paper's claims on the parameters: each error's fall over an episode, first over last median
-PAPER_FALLS = {"speed": 100.0, "lane": 20.0, "aggressiveness": 2.0}
 
 
 @dataclass(frozen=True)
@@ -89,8 +87,8 @@ def objective(scores: dict) -> float:
 
 def claims_met(scores: dict) -> int:
     """How many of the paper's parameter claims (`PAPER_FALLS`, per scenario) are met."""
-    return sum(1 for s in scores.values() for k, target in PAPER_FALLS.items()
-               if (s.get("fall") or {}).get(k) is not None and s["fall"][k] >= target)
+    falls = [s.get("fall") or {} for s in scores.values()]
+    return sum(1 for f in falls for k, target in PAPER_FALLS.items() if (f.get(k) or 0.0) >= target)
 
 
 def choose(scored: list[dict]) -> int:
@@ -190,8 +188,9 @@ def write_calibration(result: dict, out_dir: str) -> str:
              "Ratios are of median 3 s prediction errors, lucidgames over the oracle; the objective is their mean "
              f"log over scenarios and 1, 2, 3 s; a setting leaving more than {100 * OVERCONFIDENT_SHARE:.0f} % of "
              "the drivers' parameters beyond 3 standard deviations at the end is not chosen. Of the rest, the one "
-             "meeting the most of the paper's claims on the parameters' falls (speed 100x, lane 20x, "
-             "aggressiveness 2x, per scenario) is chosen, and among those the lowest objective.", "",
+             "meeting the most of the paper's claims on the parameters' falls ("
+             + ", ".join(f"{k} {v:g}x" for k, v in PAPER_FALLS.items())
+             + ", per scenario) is chosen, and among those the lowest objective.", "",
              f"Chosen: `{result['chosen']}`.", "", "## Calibration seeds", ""]
     lines += _table(result["calibration"], scen)
     if result["held_out"]:

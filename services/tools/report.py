@@ -105,6 +105,10 @@ def _ratio_end(a, b) -> float | None:
     return None if k.size == 0 else float(a[k[-1]] / b[k[-1]])
 
 
+# the paper's claims on the parameters: each error's fall over an episode, first over last median
+PAPER_FALLS = {"speed": 100, "lane": 20, "aggressiveness": 2}
+
+
 def checks(summary: dict) -> list[tuple[str, str, str, bool | None]]:
     """(what, target, measured, passed) for the paper's claims."""
     out = []
@@ -113,7 +117,7 @@ def checks(summary: dict) -> list[tuple[str, str, str, bool | None]]:
         ms = s["methods"]
         lg = ms.get("lucidgames")
         if lg and "speed_rel_error" in lg:
-            for k, target in (("speed", 100), ("lane", 20), ("aggressiveness", 2)):
+            for k, target in PAPER_FALLS.items():
                 v = _fall(lg[f"{k}_rel_error"])
                 out.append((f"{name}: {k} error falls", f">= {target}x", fmt(v), None if v is None else v >= target))
         if lg and "oracle" in ms:

@@ -46,7 +46,9 @@ def test_the_weights_move_to_the_hypothesis_that_generated_the_data(truth):
 
 
 def test_the_weights_of_a_new_car_are_the_priors_and_none_falls_below_its_share():
-    opts = MixtureOptions(prior_game=0.3, prior_acceleration=0.5, share_time_s=2.0)
+    # the squared loss, whose 100 m miss takes all the weight a step can take; the log loss is
+    # a ratio and moves a step's weights by a bounded amount
+    opts = MixtureOptions(prior_game=0.3, prior_acceleration=0.5, share_time_s=2.0, loss="squared")
     mix = DriverMixture(DT, opts)
     np.testing.assert_allclose(mix.weights("new"), [0.3, 0.2, 0.5])
     mix.observe("c", 0.0, np.zeros(2))
@@ -58,7 +60,8 @@ def test_the_weights_of_a_new_car_are_the_priors_and_none_falls_below_its_share(
     assert w.sum() == pytest.approx(1.0)
     np.testing.assert_allclose(w[1:], share * opts.prior()[1:], rtol=1e-9)
     for bad in (dict(learning_rate=0.0), dict(share_time_s=-1.0), dict(prior_game=0.6, prior_acceleration=0.4),
-                dict(prior_acceleration=0.0), dict(learning_rate=float("nan"))):
+                dict(prior_acceleration=0.0), dict(learning_rate=float("nan")), dict(loss="absolute"),
+                dict(loss_floor_m2=0.0)):
         with pytest.raises(ValueError):
             MixtureOptions(**bad)
 
@@ -81,13 +84,14 @@ def _track(rng, steps: int):
     return truth, preds
 
 
-def test_the_weights_keep_the_hedge_bound_on_the_losses_as_they_arrive():
+@pytest.mark.parametrize("loss", ["squared", "log"])
+def test_the_weights_keep_the_hedge_bound_on_the_losses_as_they_arrive(loss):
     """The forecaster's own guarantee, checked with losses computed here from the truth (not
     the mixture's): the weights' average of each step's arriving losses adds up to at most
     any hypothesis' total plus ln(1 / prior) / eta, the fixed share's sum of ln(1 / (1 - share))
     / eta, and eta / 8 times the sum of each step's squared loss range (Hoeffding's lemma)."""
     rng = np.random.default_rng(3)
-    opts = MixtureOptions(learning_rate=2.0, share_time_s=5.0)
+    opts = MixtureOptions(learning_rate=2.0, share_time_s=5.0, loss=loss)
     mix = DriverMixture(DT, opts)
     truth, preds = _track(rng, 120)
     horizon = (N - 1) * DT
@@ -95,13 +99,15 @@ def test_the_weights_keep_the_hedge_bound_on_the_losses_as_they_arrive():
     for k in range(len(truth)):
         w = mix.weights("c")
         if k:  # what each earlier prediction's knot at this step costs
-            loss = np.zeros(3)
+            step_loss = np.zeros(3)
             for j in range(max(0, k - (N - 1)), k):
-                err = [preds[j][h][k - j] - truth[k] for h in HYPOTHESES]
-                loss += DT * DT / horizon * np.array([e @ e for e in err])
-            paid += float(w @ loss)
-            total += loss
-            range2 += float(np.ptp(loss)) ** 2
+                sq = np.array([(preds[j][h][k - j] - truth[k]) @ (preds[j][h][k - j] - truth[k]) for h in HYPOTHESES])
+                if loss == "log":  # each knot's squared error against the best one's, in log
+                    sq = np.log((sq + opts.loss_floor_m2) / (sq.min() + opts.loss_floor_m2))
+                step_loss += DT * DT / horizon * sq
+            paid += float(w @ step_loss)
+            total += step_loss
+            range2 += float(np.ptp(step_loss)) ** 2
             share_cost += -np.log(np.exp(-DT / opts.share_time_s))
         mix.observe("c", k * DT, truth[k])
         mix.remember("c", k * DT, preds[k])
@@ -109,6 +115,30 @@ def test_the_weights_keep_the_hedge_bound_on_the_losses_as_they_arrive():
     bound = np.min(total + np.log(1.0 / opts.prior()) / eta) + share_cost / eta + eta * range2 / 8.0
     assert paid <= bound
     assert paid < np.max(total)  # the bound has something to bound: the hypotheses differ
+
+
+def test_the_log_loss_learns_the_same_from_centimetres_as_from_metres():
+    """The same car and hypotheses with every error a hundred times smaller (its hypotheses'
+    deviations scaled about the truth): the log loss' weights are the same to the floor's
+    effect, the squared loss' learn far less from the small errors."""
+    rng = np.random.default_rng(5)
+    truth, preds = _track(rng, 60)
+
+    def weights(scale, loss):
+        mix = DriverMixture(DT, MixtureOptions(loss=loss, loss_floor_m2=1e-12))
+        for k in range(len(truth)):
+            mix.observe("c", k * DT, truth[k])
+            # about the truth it will reach: a hypothesis' error at a knot is scaled by `scale`
+            future = np.array([truth[min(k + j, len(truth) - 1)] for j in range(N)])
+            mix.remember("c", k * DT, {h: future + scale * (p - future) for h, p in preds[k].items()})
+        return mix.weights("c")
+
+    # not to rounding: where holding the speed is exact (no acceleration), the floor is the
+    # ratio's denominator and the scale shows through it
+    np.testing.assert_allclose(weights(0.01, "log"), weights(1.0, "log"), rtol=0.02)
+    prior = MixtureOptions().prior()
+    moved = lambda w: np.abs(w - prior).sum()
+    assert moved(weights(0.01, "squared")) < 0.1 * moved(weights(1.0, "squared"))
 
 
 def test_the_mixture_follows_a_driver_who_changes_what_he_does():

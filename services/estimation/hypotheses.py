@@ -6,17 +6,19 @@ well each has predicted the vehicle so far. The paper's footnote proposes a mult
 this is a form of it with the game's Gaussian belief inside the first component.
 
 The weights are an exponentially weighted forecaster with fixed share (Hedge; Herbster and
-Warmuth's tracking of the best expert) on the loss the predictions are judged by: each
-hypothesis' squared position error over its 3 s horizon. Every remembered prediction is
-scored at each observation that reaches into its horizon, against where the vehicle is then,
-so a prediction's whole loss, its mean squared error over the horizon weighted by the time it
-stood for, arrives as its future is seen (a delayed, progressive feedback). A hypothesis'
-log-weight falls by `learning_rate` times its loss; then a share of the weight, `1 - exp(-dt /
-share_time_s)` over a gap of dt, goes back to the prior, so that a driver who changes what he
-does is followed within a few share times, and no weight falls below its prior times that
-share. The published prediction is the mixture's mean: by the squared loss' convexity its loss
-is at most the weights' average loss, which the forecaster keeps within its regret bound of
-the best hypothesis (`docs/design.md`).
+Warmuth's tracking of the best expert) on the hypotheses' position errors over their 3 s
+horizon. Every remembered prediction is scored at each observation that reaches into its
+horizon, against where the vehicle is then, so a prediction's whole loss, weighted by the time
+it stood for, arrives as its future is seen (a delayed, progressive feedback). The loss of a
+knot is, by default, how many times worse in log its squared error is than the best
+hypothesis' there (`loss="log"`, with a floor of `loss_floor_m2`): a ratio, so the weights
+learn as fast on a highway whose errors are centimetres as on a merge whose errors are metres;
+`loss="squared"` is the squared error itself. A hypothesis' log-weight falls by
+`learning_rate` times its loss; then a share of the weight, `1 - exp(-dt / share_time_s)` over
+a gap of dt, goes back to the prior, so that a driver who changes what he does is followed
+within a few share times, and no weight falls below its prior times that share. The
+forecaster keeps the weights' average loss within its regret bound of the best hypothesis
+(`docs/design.md`); the published prediction is the mixture's mean.
 """
 
 from __future__ import annotations
@@ -27,25 +29,30 @@ import numpy as np
 
 GAME, CONSTANT_VELOCITY, FADING_ACCELERATION = "game", "constant-velocity", "fading-acceleration"
 HYPOTHESES = (GAME, CONSTANT_VELOCITY, FADING_ACCELERATION)
+LOSSES = ("log", "squared")
 
 
 @dataclass(frozen=True)
 class MixtureOptions:
-    # [1 / (m^2 s)] per unit of loss: a prediction's mean squared error over its horizon [m^2]
-    # times the time it stood for [s]
-    learning_rate: float = 30.0
+    # [1 / s] per unit of loss: a prediction's mean loss over its horizon (in [1 / m^2] with the
+    # squared loss) times the time it stood for [s]; these defaults were chosen by `lucidgames
+    # fit-mixture` on calibration traffic (docs/results/replay.md)
+    learning_rate: float = 3.0
     share_time_s: float = 10.0  # [s] the time constant of the weight shared back to the prior
     # a vehicle first seen is believed to keep its lane: the game has to earn its weight; the
     # rest is shared between holding its speed and its fading acceleration
     prior_game: float = 0.02
     prior_acceleration: float = 0.9
+    loss: str = "log"  # a knot's loss: "log", ln((e^2 + floor) / (e_best^2 + floor)); "squared", e^2 [m^2]
+    loss_floor_m2: float = 1e-5  # [m^2] errors below about its square root count as equal, with "log"
 
     def __post_init__(self):
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0 and np.isfinite(self.share_time_s)
                 and self.share_time_s > 0 and 0 < self.prior_game and 0 < self.prior_acceleration
-                and self.prior_game + self.prior_acceleration < 1):
+                and self.prior_game + self.prior_acceleration < 1 and self.loss in LOSSES
+                and np.isfinite(self.loss_floor_m2) and self.loss_floor_m2 > 0):
             raise ValueError("MixtureOptions: learning_rate > 0, share_time_s > 0, prior_game and "
-                             "prior_acceleration > 0 with a sum below 1")
+                             f"prior_acceleration > 0 with a sum below 1, loss one of {LOSSES}, loss_floor_m2 > 0")
 
     def prior(self) -> np.ndarray:
         """(len(HYPOTHESES),) in HYPOTHESES' order."""
@@ -81,10 +88,10 @@ class DriverMixture:
         return (self.options.prior() if tr is None else tr.weights).copy()
 
     def losses(self, vid: str, t: float, position: np.ndarray) -> np.ndarray:
-        """(len(HYPOTHESES),) [m^2 s] what the observation of `position` (2,) [m] at time t [s]
-        costs each hypothesis: per remembered prediction whose horizon reaches t, its squared
-        error there, times the share of its horizon since the last observation and the time
-        it stands for."""
+        """(len(HYPOTHESES),) [s, or m^2 s with the squared loss] what the observation of
+        `position` (2,) [m] at time t [s] costs each hypothesis: per remembered prediction whose
+        horizon reaches t, its loss there (`MixtureOptions.loss`), times the share of its
+        horizon since the last observation and the time it stands for."""
         tr = self.tracks.get(vid)
         loss = np.zeros(len(HYPOTHESES))
         if tr is None or tr.last_t is None or not t > tr.last_t:
@@ -104,6 +111,9 @@ class DriverMixture:
         k = np.arange(len(live))
         at = (1.0 - a) * P[k, :, lo] + a * P[k, :, hi]  # (K, H, 2)
         sq = np.sum((at - position) ** 2, axis=-1)  # (K, H)
+        if self.options.loss == "log":
+            floor = self.options.loss_floor_m2
+            sq = np.log((sq + floor) / (sq.min(axis=1, keepdims=True) + floor))
         share = stands * np.minimum(seen, t - made) / (horizon * self.dt)
         return share @ sq
 

@@ -28,9 +28,12 @@ from lucidgames.services.sim.episode import Infrastructure, run_lockstep
 from lucidgames.services.tools.replay import LogWorld
 from lucidgames.services.tools.replay_log import Recording, check_fits, log_files, read_log, record
 
-# the candidates: learning rates [1 / (m^2 s)], share times [s], prior weights of the fading acceleration
-GRID = {"learning_rate": (3.0, 10.0, 30.0, 100.0, 300.0, 1000.0), "share_time_s": (2.0, 5.0, 10.0, 30.0),
-        "prior_acceleration": (0.5, 0.9)}
+# the candidates, a grid per loss: learning rates [1 / s, 1 / (m^2 s) with the squared loss],
+# share times [s], prior weights of the fading acceleration, the log loss' floors [m^2]
+GRID = ({"loss": ("log",), "loss_floor_m2": (1e-5, 1e-4, 1e-3), "learning_rate": (1.0, 3.0, 10.0, 30.0),
+         "share_time_s": (5.0, 10.0, 30.0), "prior_acceleration": (0.5, 0.9)},
+        {"loss": ("squared",), "learning_rate": (3.0, 10.0, 30.0, 100.0, 300.0, 1000.0),
+         "share_time_s": (2.0, 5.0, 10.0, 30.0), "prior_acceleration": (0.5, 0.9)})
 STEP = ("step",)  # a call marker: the step's output is complete
 
 
@@ -139,9 +142,22 @@ def dataset_scores(recs: list[Recorded], scene: SceneConfig, options: MixtureOpt
     return out
 
 
-def candidates(grid: dict = GRID) -> list[MixtureOptions]:
-    names = list(grid)
-    return [replace(MixtureOptions(), **dict(zip(names, v))) for v in itertools.product(*(grid[n] for n in names))]
+def _grids(grid) -> list[dict]:
+    return [grid] if isinstance(grid, dict) else list(grid)
+
+
+def grid_names(grid) -> list[str]:
+    """The options a grid (a dict of values per option, or a sequence of such) varies."""
+    return list(dict.fromkeys(n for g in _grids(grid) for n in g))
+
+
+def candidates(grid=GRID) -> list[MixtureOptions]:
+    """Every combination of each grid's values, the other options at their defaults."""
+    out = []
+    for g in _grids(grid):
+        names = list(g)
+        out += [replace(MixtureOptions(), **dict(zip(names, v))) for v in itertools.product(*(g[n] for n in names))]
+    return out
 
 
 def rank(cal: dict[str, dict]) -> tuple[float, float]:
@@ -195,7 +211,7 @@ def record_datasets(cfg: FitConfig, progress=None) -> dict[str, tuple[SceneConfi
     return data
 
 
-def choose(cfg: FitConfig, data: dict, grid: dict = GRID) -> dict:
+def choose(cfg: FitConfig, data: dict, grid=GRID) -> dict:
     """The choice on the calibration datasets, and every dataset's figures with it and with
     the current default, as a JSON-ready map."""
     parts = {f: {h: median_ade(recs, scene, alone=h) for h in HYPOTHESES} for f, (scene, recs) in data.items()}
@@ -217,11 +233,11 @@ def choose(cfg: FitConfig, data: dict, grid: dict = GRID) -> dict:
                 "ratio_to_best_hypothesis": round(s["mixture"] / min(s[h] for h in HYPOTHESES), 4)}
         return rows
 
-    default = MixtureOptions()
-    return {"chosen": {k: getattr(chosen, k) for k in grid}, "rank": list(rank(cal)), "candidates": len(table),
-            "grid": grid, "datasets": report(chosen),
-            "default": {k: getattr(default, k) for k in grid}, "default_datasets": report(default),
-            "table": [{**{k: getattr(o, k) for k in grid}, "rank": list(rank(c))} for o, c in table]}
+    default, names = MixtureOptions(), grid_names(grid)
+    return {"chosen": {k: getattr(chosen, k) for k in names}, "rank": list(rank(cal)), "candidates": len(table),
+            "grid": _grids(grid), "datasets": report(chosen),
+            "default": {k: getattr(default, k) for k in names}, "default_datasets": report(default),
+            "table": [{**{k: getattr(o, k) for k in names}, "rank": list(rank(c))} for o, c in table]}
 
 
 def write_fit(result: dict, out: str) -> None:

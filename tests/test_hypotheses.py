@@ -123,6 +123,9 @@ def test_the_log_loss_learns_the_same_from_centimetres_as_from_metres():
     effect, the squared loss' learn far less from the small errors."""
     rng = np.random.default_rng(5)
     truth, preds = _track(rng, 60)
+    # no hypothesis exact (holding the speed is, between accelerations), so the floor stays far
+    # below every error at both scales
+    preds = [{h: p + rng.normal(0.0, 0.05, p.shape) for h, p in step.items()} for step in preds]
 
     def weights(scale, loss):
         mix = DriverMixture(DT, MixtureOptions(loss=loss, loss_floor_m2=1e-12))
@@ -133,9 +136,7 @@ def test_the_log_loss_learns_the_same_from_centimetres_as_from_metres():
             mix.remember("c", k * DT, {h: future + scale * (p - future) for h, p in preds[k].items()})
         return mix.weights("c")
 
-    # not to rounding: where holding the speed is exact (no acceleration), the floor is the
-    # ratio's denominator and the scale shows through it
-    np.testing.assert_allclose(weights(0.01, "log"), weights(1.0, "log"), rtol=0.02)
+    np.testing.assert_allclose(weights(0.01, "log"), weights(1.0, "log"), rtol=1e-4)  # the floor, 1e-12 m^2
     prior = MixtureOptions().prior()
     moved = lambda w: np.abs(w - prior).sum()
     assert moved(weights(0.01, "squared")) < 0.1 * moved(weights(1.0, "squared"))
@@ -182,8 +183,8 @@ def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_l
     keepers do not, and they win. One that brakes gently, 0.8 m/s^2: only the fading
     acceleration follows it. A car of the paper's world that wants 30 m/s from 22 m/s: the game
     (at the prior, here its true parameters) predicts its acceleration from the first step,
-    before the lane keeper has read it, and the game wins; so it does for a car of the paper's
-    world that wants the next lane, whose lane change only the game predicts."""
+    before the lane keeper has read it, and the game wins within 7.5 s; so it does for a car of
+    the paper's world that wants the next lane, whose lane change only the game predicts."""
     scene = _highway(estimator=replace(_highway().estimator, prior_speed=30.0))
     lane0, lane1, lane2 = scene.lane_centre(0), scene.lane_centre(1), scene.lane_centre(2)
     tc = TrackedCoordinator(scene, "lucidgames", _local)
@@ -205,28 +206,32 @@ def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_l
         world = World(Scenario(name, scene.spec(2), x0, theta), 1)
         tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, desired_speed=robot_speed, lane=0)),
                                 "lucidgames", _local)
-        for _ in range(25):
+        for _ in range(50):
             out = tc.step(replace(world.observe(), ids=("robot", name)))
             world.advance(out.u)
         return tc.mixture.weights(name)
 
     gamma = scene.estimator.prior_gamma
+    # the game's prior weight is 0.02 and the learning rate was chosen on recorded traffic where
+    # the game is seldom best: it takes several seconds to win (7.5 s here)
     w = drive(np.array([[0.0, lane0, 0.0, 30.0], [20.0, lane1, 0.0, 22.0]]),
               np.array([[30.0, lane0, 1.0], [30.0, lane1, gamma]]), 30.0, "keen")
     assert w[HYPOTHESES.index(GAME)] > 0.8
     w = drive(np.array([[0.0, lane0, 0.0, 26.0], [30.0, lane2, 0.0, 26.0]]),
               np.array([[26.0, lane0, 1.0], [26.0, lane1, gamma]]), 26.0, "changing")
-    assert w[HYPOTHESES.index(GAME)] > 0.8
+    assert w[HYPOTHESES.index(GAME)] > 0.45 and np.argmax(w) == HYPOTHESES.index(GAME)
 
 
-def test_the_fading_acceleration_line_integrates_its_speed():
-    """Against a fine Euler integration of v' = a0 exp(-t / tau), x' = v (cos psi, sin psi):
-    the knots agree to the trapezoid rule's error, and a braking car stops at 0 m/s and stays."""
+@pytest.mark.parametrize("lateral_fade_s", [np.inf, 0.7])
+def test_the_fading_acceleration_line_integrates_its_speed(lateral_fade_s):
+    """Against a fine Euler integration of v' = a0 exp(-t / tau), x' = v cos psi and y' = v sin
+    psi exp(-t / lateral_fade_s): the knots agree to the trapezoid rule's error, a braking car
+    stops at 0 m/s and stays, and the heading is the velocity's direction."""
     from lucidgames.services.planning.planner import fading_acceleration_predictions
 
-    x = np.array([[5.0, 2.0, 0.1, 20.0], [0.0, 0.0, 0.0, 3.0]])
+    x = np.array([[5.0, 2.0, 0.1, 20.0], [0.0, 0.0, -0.3, 3.0]])
     a0 = np.array([1.5, -4.0])
-    X = fading_acceleration_predictions(x, a0, N, DT, 2.0, 45.0)
+    X = fading_acceleration_predictions(x, a0, N, DT, 2.0, 45.0, lateral_fade_s)
     h = DT / 1000.0
     for i in range(2):
         p, v = x[i, :2].copy(), x[i, 3]
@@ -234,9 +239,14 @@ def test_the_fading_acceleration_line_integrates_its_speed():
             for j in range(1000):
                 t = (k - 1) * DT + j * h
                 v_next = max(0.0, v + h * a0[i] * np.exp(-(t + 0.5 * h) / 2.0))
-                p += 0.5 * h * (v + v_next) * np.array([np.cos(x[i, 2]), np.sin(x[i, 2])])
+                fade = np.exp(-np.array([t, t + h]) / lateral_fade_s)
+                p += 0.5 * h * np.array([(v + v_next) * np.cos(x[i, 2]),
+                                         (v * fade[0] + v_next * fade[1]) * np.sin(x[i, 2])])
                 v = v_next
-            assert X[i, k, 3] == pytest.approx(v, abs=1e-6)
+            vel = v * np.array([np.cos(x[i, 2]), np.sin(x[i, 2]) * np.exp(-k * DT / lateral_fade_s)])
+            assert X[i, k, 3] == pytest.approx(np.hypot(*vel), abs=1e-6)
+            if v > 0:
+                assert X[i, k, 2] == pytest.approx(np.arctan2(vel[1], vel[0]), abs=1e-9)
             np.testing.assert_allclose(X[i, k, :2], p, atol=0.02)  # the braking car's kink at v = 0
     assert X[1, -1, 3] == 0.0 and np.all(np.diff(X[1, :, 0]) >= 0)
 

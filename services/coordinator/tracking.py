@@ -37,6 +37,9 @@ OFF_ROAD_M = 1.0  # [m] past an edge (beyond the radius) a vehicle is not on the
 # constant FADE_S over its prediction (both chosen on recorded traffic: docs/results/replay.md)
 ACCEL_WINDOW_S = 1.2
 FADE_S = 4.0
+# [s] and its velocity across the road with this one: drivers hold their lane, and a heading read
+# off a sensor is partly noise (chosen on recorded traffic: docs/results/replay.md)
+LATERAL_FADE_S = 0.5
 
 
 class TrackedCoordinator:
@@ -265,7 +268,7 @@ def fading_lines(states: np.ndarray, speeds: list, bounds: Bounds, n_knots: int,
     for i, samples in enumerate(speeds):
         ts, vs = (np.array(a, float) for a in zip(*samples))
         accel[i] = np.clip(observed_acceleration(ts, vs, ACCEL_WINDOW_S), bounds.accel_min, bounds.accel_max)
-    return fading_acceleration_predictions(states, accel, n_knots, dt, FADE_S, bounds.speed_max)
+    return fading_acceleration_predictions(states, accel, n_knots, dt, FADE_S, bounds.speed_max, LATERAL_FADE_S)
 
 
 def sigma_mean_prediction(out: StepOutput, x: np.ndarray) -> np.ndarray:

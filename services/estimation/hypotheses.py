@@ -1,7 +1,8 @@
 """A mixture over driver hypotheses for each tracked vehicle: the game-playing driver of the
 paper (the game's prediction at the belief), a lane-keeping driver that holds its speed
 (constant velocity), and a lane-keeping driver whose observed acceleration fades (it is on its
-way to a speed of its own: `services.planning.planner.fading_acceleration_predictions`), weighted by how
+way to a speed of its own) and whose velocity across the road fades faster (it holds its lane:
+`services.planning.planner.fading_acceleration_predictions`), weighted by how
 well each has predicted the vehicle so far. The paper's footnote proposes a multimodal belief;
 this is a form of it with the game's Gaussian belief inside the first component.
 
@@ -37,8 +38,8 @@ class MixtureOptions:
     # [1 / s] per unit of loss: a prediction's mean loss over its horizon (in [1 / m^2] with the
     # squared loss) times the time it stood for [s]; these defaults were chosen by `lucidgames
     # fit-mixture` on calibration traffic (docs/results/replay.md)
-    learning_rate: float = 3.0
-    share_time_s: float = 10.0  # [s] the time constant of the weight shared back to the prior
+    learning_rate: float = 1.0
+    share_time_s: float = 30.0  # [s] the time constant of the weight shared back to the prior
     # a vehicle first seen is believed to keep its lane: the game has to earn its weight; the
     # rest is shared between holding its speed and its fading acceleration
     prior_game: float = 0.02

@@ -146,20 +146,27 @@ def constant_velocity_predictions(x: np.ndarray, n_knots: int, dt: float) -> np.
 
 
 def fading_acceleration_predictions(x: np.ndarray, accel: np.ndarray, n_knots: int, dt: float,
-                                    fade_s: float, speed_max: float) -> np.ndarray:
-    """Straight lines along each heading whose speed changes by an acceleration that fades:
-    a(t) = accel exp(-t / fade_s), the speed kept within [0, speed_max] [m/s]. x (A, 4),
-    accel (A,) [m/s^2], fade_s [s] -> X (A, N, 4); positions by the trapezoid rule on the
-    knots' speeds."""
+                                    fade_s: float, speed_max: float, lateral_fade_s: float = np.inf) -> np.ndarray:
+    """Lines from each heading whose speed changes by an acceleration that fades: a(t) = accel
+    exp(-t / fade_s), the speed v kept within [0, speed_max] [m/s]; the velocity across the road
+    (y), v sin(psi), fades too, with the time constant lateral_fade_s [s] (inf: straight lines
+    along each heading). x (A, 4), accel (A,) [m/s^2], fade_s [s] -> X (A, N, 4); positions by
+    the trapezoid rule on the knots' velocities."""
     t = dt * np.arange(n_knots)
     v = x[:, 3:4] + accel[:, None] * fade_s * (1.0 - np.exp(-t / fade_s))[None]
     v = np.clip(v, 0.0, speed_max)  # (A, N)
-    s = np.concatenate([np.zeros((x.shape[0], 1)), np.cumsum(0.5 * dt * (v[:, 1:] + v[:, :-1]), 1)], 1)
+    psi = x[:, 2:3]
+    across = np.sin(psi) * np.exp(-t / lateral_fade_s)[None]  # (A, N) per unit speed
+    vx, vy = v * np.cos(psi), v * across
+
+    def path(u):
+        return np.concatenate([np.zeros((x.shape[0], 1)), np.cumsum(0.5 * dt * (u[:, 1:] + u[:, :-1]), 1)], 1)
+
     X = np.empty((x.shape[0], n_knots, 4))
-    X[..., 0] = x[:, 0:1] + np.cos(x[:, 2:3]) * s
-    X[..., 1] = x[:, 1:2] + np.sin(x[:, 2:3]) * s
-    X[..., 2] = x[:, 2:3]
-    X[..., 3] = v
+    X[..., 0] = x[:, 0:1] + path(vx)
+    X[..., 1] = x[:, 1:2] + path(vy)
+    X[..., 2] = psi + np.angle(np.exp(1j * (np.arctan2(across, np.cos(psi)) - psi)))  # on psi's branch
+    X[..., 3] = np.hypot(vx, vy)
     return X
 
 

@@ -37,8 +37,8 @@ OFF_ROAD_M = 1.0  # [m] past an edge (beyond the radius) a vehicle is not on the
 # constant FADE_S over its prediction (both chosen on recorded traffic: docs/results/replay.md)
 ACCEL_WINDOW_S = 1.2
 FADE_S = 4.0
-# [s] and its velocity across the road with this one: drivers hold their lane, and a heading read
-# off a sensor is partly noise (chosen on recorded traffic: docs/results/replay.md)
+# [s] the time constant of the lane keeper's velocity across the road: drivers hold their lane,
+# and a heading read off a sensor is partly noise (chosen on recorded traffic: docs/results/replay.md)
 LATERAL_FADE_S = 0.5
 
 

@@ -138,8 +138,8 @@ def test_the_log_loss_learns_the_same_from_centimetres_as_from_metres():
 
     np.testing.assert_allclose(weights(0.01, "log"), weights(1.0, "log"), rtol=1e-4)  # the floor, 1e-12 m^2
     prior = MixtureOptions().prior()
-    moved = lambda w: np.abs(w - prior).sum()
-    assert moved(weights(0.01, "squared")) < 0.1 * moved(weights(1.0, "squared"))
+    moved_small, moved_large = (np.abs(weights(s, "squared") - prior).sum() for s in (0.01, 1.0))
+    assert moved_small < 0.1 * moved_large
 
 
 def test_the_mixture_follows_a_driver_who_changes_what_he_does():

@@ -165,7 +165,8 @@ def fading_acceleration_predictions(x: np.ndarray, accel: np.ndarray, n_knots: i
     X = np.empty((x.shape[0], n_knots, 4))
     X[..., 0] = x[:, 0:1] + path(vx)
     X[..., 1] = x[:, 1:2] + path(vy)
-    X[..., 2] = psi + np.angle(np.exp(1j * (np.arctan2(across, np.cos(psi)) - psi)))  # on psi's branch
+    # the velocity's direction, as the angle it has turned from psi (so on psi's branch)
+    X[..., 2] = psi + np.arctan2(np.cos(psi) * (across - np.sin(psi)), np.cos(psi) ** 2 + np.sin(psi) * across)
     X[..., 3] = np.hypot(vx, vy)
     return X
 

@@ -15,11 +15,14 @@ import zenoh
 
 from tests.inprocess import solve_in_process
 from lucidgames.protocol import codec, keys
-from lucidgames.protocol.game import Road, Step
+from lucidgames.protocol.game import GameProblem, Road, Step
+from lucidgames.protocol.solution import SolverOptions
 from lucidgames.protocol.messages import decode_control
 from lucidgames.services.estimation.estimator import ParameterSpace
 from lucidgames.services.scene.scenarios import make_scenario, sample_scene
-from lucidgames.services.scene.scene_file import SceneError, load_scene, parse_scene
+from lucidgames.services.scene.scene_file import SceneConfig, SceneError, load_scene, parse_scene
+from lucidgames.workers.solver import solve_game
+from tests import tolerances as tol
 from tests.zenoh_helpers import free_endpoint, unique_namespace, workers
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -41,14 +44,34 @@ def _scene(text: str, tmp_path, name="s.toml"):
      Road(0.0, 2 * W, (Step(45.0, 60.0, W), Step(75.0, 90.0, -W)), W)),
 ])
 def test_a_builtin_road_written_as_a_scene_file_is_the_same_game(name, text, road, tmp_path):
-    """With the paper's lateral scale written out it is the paper's game; by default a scene's
-    game differs from it in that scale alone (2: measured on recorded traffic)."""
+    """With the paper's lateral scale and no recovery written out it is the paper's game; by
+    default a scene's game differs from it in those two alone (both for recorded traffic)."""
     scene = _scene(text, tmp_path)
     assert scene.road == road
-    assert _scene(text + "[game]\nlateral_scale = 1.0\n", tmp_path).spec(3) == make_scenario(name, 3, 0).spec
+    paper = "[game]\nlateral_scale = 1.0\nrecovery_knots = 0\n"
+    assert _scene(text + paper, tmp_path).spec(3) == make_scenario(name, 3, 0).spec
     default = scene.spec(3)
-    assert default.weights.lateral_scale == 2.0
-    assert replace(default, weights=replace(default.weights, lateral_scale=1.0)) == make_scenario(name, 3, 0).spec
+    assert default.weights.lateral_scale == SceneConfig.lateral_scale != 1.0 and default.recovery_knots == 10
+    assert replace(default, weights=replace(default.weights, lateral_scale=1.0), recovery_knots=0) == \
+        make_scenario(name, 3, 0).spec
+
+
+def test_a_recorded_car_past_the_modelled_edge_is_played_with_the_scene_default(tmp_path):
+    """A recorded robot drives 0.2 m nearer the road's edge than its disk allows (a sublane model
+    lets a 1.8 m wide car hug the edge; the game's disk is 1.2 m). With the scene's default the
+    game is solved and certified and the disk is back on the road from `recovery_knots`; with
+    the exact constraints it is not solved at all."""
+    scene = _scene("[road]\nlanes = 3\nlane_width = 3.5\n[vehicles]\nradius = 1.2\n[game]\nplayers = 3\n", tmp_path)
+    x0 = np.array([[631.36, 9.5, 0.01, 27.68], [638.19, 4.15, 0.0, 26.72], [605.76, 6.8, 0.0, 31.11]])
+    theta = np.array([[27.7, 8.75, 1.0], [26.7, 5.25, 1.5], [31.1, 5.25, 1.5]])
+    exact = solve_game(GameProblem(replace(scene.spec(), recovery_knots=0), x0, theta))
+    assert not exact.solved
+    spec = scene.spec()
+    sol = solve_game(GameProblem(spec, x0, theta), options=SolverOptions(certify=True))
+    assert sol.solved
+    assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
+    edge = spec.road.y_max - 1.2 - sol.X[0, spec.recovery_knots:, 1]
+    assert np.all(edge >= tol.CLEARANCE)
 
 
 @pytest.mark.parametrize("text, message", [

@@ -533,11 +533,13 @@ def _lateral(sc, kappa):
     return dataclasses.replace(sc.spec, weights=dataclasses.replace(sc.spec.weights, lateral_scale=kappa))
 
 
-def test_the_lateral_scale_derivatives_match_finite_differences():
-    """With the penalty's distance sqrt(dx^2 + (2.5 dy)^2), the gradient, and the exact
-    Hessian of the Lagrangian with multipliers on every row, against central differences."""
+@pytest.mark.parametrize("kappa", [2.5, 6.0])
+def test_the_lateral_scale_derivatives_match_finite_differences(kappa):
+    """With the penalty's distance sqrt(dx^2 + (kappa dy)^2), the gradient, and the exact
+    Hessian of the Lagrangian with multipliers on every row, against central differences
+    (6: a scene file's default)."""
     sc = make_scenario("merging", 3, 3)
-    pb = GameProblem(_lateral(sc, 2.5), sc.x0, sc.theta)
+    pb = GameProblem(_lateral(sc, kappa), sc.x0, sc.theta)
     L = layout.layout_of(pb)
     rng = np.random.default_rng(3)
     X, U = initial_guess(pb)
@@ -563,14 +565,15 @@ def test_the_lateral_scale_derivatives_match_finite_differences():
         np.testing.assert_allclose(H @ dz, fd, atol=tol.FD_HESSIAN * max(1.0, np.max(np.abs(fd))))
 
 
+@pytest.mark.parametrize("kappa", [2.0, 6.0])
 @pytest.mark.parametrize("scenario", SCENARIOS)
-def test_with_a_lateral_scale_the_paper_scenarios_equilibria_are_certified(scenario):
+def test_with_a_lateral_scale_the_paper_scenarios_equilibria_are_certified(scenario, kappa):
     """The model change keeps what the solver is paid for: each of the paper's scenarios, with
-    the penalty's lateral scale at 2, solves to an equilibrium every player's own KKT residual
-    and best response certify (coded apart from the potential, in certificates.player_cost);
-    and a scale of 1 is the paper's game, to the last bit."""
+    the penalty's lateral scale at 2 or 6, solves to an equilibrium every player's own KKT
+    residual and best response certify (coded apart from the potential, in
+    certificates.player_cost); and a scale of 1 is the paper's game, to the last bit."""
     sc = make_scenario(scenario, 3, 0)
-    sol = solve_game(GameProblem(_lateral(sc, 2.0), sc.x0, sc.theta), options=SolverOptions(certify=True))
+    sol = solve_game(GameProblem(_lateral(sc, kappa), sc.x0, sc.theta), options=SolverOptions(certify=True))
     assert sol.solved, sol.status
     assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
     assert sol.min_clearance_m >= tol.CLEARANCE
@@ -591,6 +594,20 @@ def test_a_car_alongside_in_the_next_lane_is_no_conflict_with_a_lateral_scale():
     assert iso.solved and aniso.solved
     drift = lambda s: np.max(np.abs(s.X[:, :, 1] - x0[:, None, 1]))  # noqa: E731
     assert drift(iso) > 0.1 and drift(aniso) < 1e-6
+
+
+def test_a_sublane_driver_alongside_is_pushed_at_a_lateral_scale_of_2_and_not_at_6():
+    """1.2 m disks (a 7.2 m zone) on 3.5 m lanes, one car 0.3 m off its lane's centre toward the
+    other, each wanting to stay where it is: at a scale of 2 the zone still reaches 3.6 m across
+    and the pair drifts apart; at 6 (a scene's default, 1.2 m across) neither moves."""
+    spec = GameSpec(radii=(1.2, 1.2), road=Road(y_base=0.0, y_max=10.5), n_knots=21)
+    x0 = np.array([[0.0, 1.75, 0.0, 25.0], [0.0, 4.95, 0.0, 25.0]])
+    theta = np.array([[25.0, 1.75, 1.0], [25.0, 4.95, 1.0]])
+    sols = {k: solve_game(GameProblem(dataclasses.replace(spec, weights=CostWeights(lateral_scale=k)), x0, theta))
+            for k in (2.0, 6.0)}
+    assert all(s.solved for s in sols.values())
+    drift = {k: np.max(np.abs(s.X[:, :, 1] - x0[:, None, 1])) for k, s in sols.items()}
+    assert drift[2.0] > 0.01 and drift[6.0] < 1e-6
 
 
 def _mixed_games():

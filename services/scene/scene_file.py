@@ -53,15 +53,17 @@ class SceneConfig:
     prior: str = "observed"  # "observed": each vehicle's first observation; "fixed": prior_speed
     estimator: EstimatorOptions = field(default_factory=lambda: SCENE_FILTER)
     # knots over which a start inside another car or past the road's edge must be undone
-    # (GameSpec.recovery_knots): recorded traffic does not always keep to the modelled road
-    recovery_knots: int = 0
+    # (GameSpec.recovery_knots): recorded traffic does not always keep to the modelled road, and
+    # a start that does asks for no allowance
+    recovery_knots: int = 10
     # the other vehicles' published prediction: "mixture" (services.estimation.hypotheses: the game's,
     # constant velocity's and a fading acceleration's, weighted by how well each has predicted
     # the vehicle), or "game" (the game's at the belief, the paper's); measured on recorded traffic
     prediction: str = "mixture"
-    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2
-    # keeps a car alongside in the next lane out of the interaction zone (measured, as above)
-    lateral_scale: float = 2.0
+    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): at 6 the
+    # zone reaches 1.2 m across the road for 1.2 m disks, so a car keeps its distance from the car
+    # ahead in its lane and not from one alongside (chosen on recorded traffic, docs/results/replay.md)
+    lateral_scale: float = 6.0
     # the game's prediction of the others: "mean" (at the belief mean, the paper's) or
     # "sigma-mean" (tracking.sigma_mean_prediction)
     game_prediction: str = "mean"
@@ -163,7 +165,7 @@ def parse_scene(data: dict, name: str = "scene") -> SceneConfig:
     players = _int(game, "game.players", 2, 8, default=3)
     knots = _int(game, "game.knots", 5, 60, default=21)
     dt = _num(game, "game.dt", 0.02, 1.0, default=0.15)
-    recovery = _int(game, "game.recovery_knots", 0, knots - 1, default=0)
+    recovery = _int(game, "game.recovery_knots", 0, knots - 1, default=min(SceneConfig.recovery_knots, knots - 1))
     lateral = _num(game, "game.lateral_scale", 1.0, 10.0, default=SceneConfig.lateral_scale)
     est_table = _table(data, "estimator")
     prior, est = _estimator(est_table, limit, width)

@@ -183,8 +183,8 @@ def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_l
     keepers do not, and they win. One that brakes gently, 0.8 m/s^2: only the fading
     acceleration follows it. A car of the paper's world that wants 30 m/s from 22 m/s: the game
     (at the prior, here its true parameters) predicts its acceleration from the first step,
-    before the lane keeper has read it, and the game wins within 7.5 s; so it does within 9 s for
-    a car of the paper's world that wants the next lane, whose lane change only the game predicts."""
+    before the lane keeper has read it, and the game wins within 7.5 s; so it does for a car of
+    the paper's world that wants the next lane, whose lane change only the game predicts."""
     scene = _highway(estimator=replace(_highway().estimator, prior_speed=30.0))
     lane0, lane1, lane2 = scene.lane_centre(0), scene.lane_centre(1), scene.lane_centre(2)
     tc = TrackedCoordinator(scene, "lucidgames", _local)
@@ -202,24 +202,23 @@ def test_lane_keepers_win_on_steady_and_accelerating_traffic_and_the_game_on_a_l
         tc.step(Observation("s", k, t, x, ids=("robot", "braking")))
     assert tc.mixture.weights("braking")[HYPOTHESES.index(FADING_ACCELERATION)] > 0.8
 
-    def drive(x0, theta, robot_speed, name, steps=50):
+    def drive(x0, theta, robot_speed, name):
         world = World(Scenario(name, scene.spec(2), x0, theta), 1)
         tc = TrackedCoordinator(replace(scene, robot=replace(scene.robot, desired_speed=robot_speed, lane=0)),
                                 "lucidgames", _local)
-        for _ in range(steps):
+        for _ in range(50):
             out = tc.step(replace(world.observe(), ids=("robot", name)))
             world.advance(out.u)
         return tc.mixture.weights(name)
 
     gamma = scene.estimator.prior_gamma
     # the game's prior weight is 0.02 and the learning rate was chosen on recorded traffic where
-    # the game is seldom best: it takes several seconds to win (7.5 s here, 9 s for the lane
-    # change: the scene's faster random walk keeps the belief of a lane less sure)
+    # the game is seldom best: it takes several seconds to win (7.5 s here)
     w = drive(np.array([[0.0, lane0, 0.0, 30.0], [20.0, lane1, 0.0, 22.0]]),
               np.array([[30.0, lane0, 1.0], [30.0, lane1, gamma]]), 30.0, "keen")
     assert w[HYPOTHESES.index(GAME)] > 0.8
     w = drive(np.array([[0.0, lane0, 0.0, 26.0], [30.0, lane2, 0.0, 26.0]]),
-              np.array([[26.0, lane0, 1.0], [26.0, lane1, gamma]]), 26.0, "changing", steps=60)
+              np.array([[26.0, lane0, 1.0], [26.0, lane1, gamma]]), 26.0, "changing")
     assert w[HYPOTHESES.index(GAME)] > 0.45 and np.argmax(w) == HYPOTHESES.index(GAME)
 
 

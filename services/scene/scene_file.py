@@ -119,10 +119,8 @@ _ESTIMATOR = {"prior", "prior_speed", "prior_std", "prior_aggressiveness", "meas
 PREDICTIONS = ("game", "mixture")
 # a scene file's filter, unless it sets one: the paper's (alpha 1, points projected, no
 # relinearisation). The built-in scenarios' calibrated one predicted recorded traffic no better
-# and made its slowest steps three times longer. Its random walk is faster, 0.1 m/s and 0.1 m a
-# knot on the desired speed and lane: recorded drivers change them as the traffic does (both
-# chosen on recorded traffic, docs/results/replay.md).
-SCENE_FILTER = replace(PAPER_FILTER, process_std=(0.1, 0.1, 0.02))
+# and made its slowest steps three times longer (docs/results/replay.md).
+SCENE_FILTER = PAPER_FILTER
 GAME_PREDICTIONS = ("mean", "sigma-mean")
 
 

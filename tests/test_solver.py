@@ -536,8 +536,7 @@ def _lateral(sc, kappa):
 @pytest.mark.parametrize("kappa", [2.5, 6.0])
 def test_the_lateral_scale_derivatives_match_finite_differences(kappa):
     """With the penalty's distance sqrt(dx^2 + (kappa dy)^2), the gradient, and the exact
-    Hessian of the Lagrangian with multipliers on every row, against central differences
-    (6: a scene file's default)."""
+    Hessian of the Lagrangian with multipliers on every row, against central differences."""
     sc = make_scenario("merging", 3, 3)
     pb = GameProblem(_lateral(sc, kappa), sc.x0, sc.theta)
     L = layout.layout_of(pb)
@@ -599,7 +598,7 @@ def test_a_car_alongside_in_the_next_lane_is_no_conflict_with_a_lateral_scale():
 def test_a_sublane_driver_alongside_is_pushed_at_a_lateral_scale_of_2_and_not_at_6():
     """1.2 m disks (a 7.2 m zone) on 3.5 m lanes, one car 0.3 m off its lane's centre toward the
     other, each wanting to stay where it is: at a scale of 2 the zone still reaches 3.6 m across
-    and the pair drifts apart; at 6 (a scene's default, 1.2 m across) neither moves."""
+    and the pair drifts apart; at 6 (1.2 m across) neither moves."""
     spec = GameSpec(radii=(1.2, 1.2), road=Road(y_base=0.0, y_max=10.5), n_knots=21)
     x0 = np.array([[0.0, 1.75, 0.0, 25.0], [0.0, 4.95, 0.0, 25.0]])
     theta = np.array([[25.0, 1.75, 1.0], [25.0, 4.95, 1.0]])

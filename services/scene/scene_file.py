@@ -60,10 +60,10 @@ class SceneConfig:
     # constant velocity's and a fading acceleration's, weighted by how well each has predicted
     # the vehicle), or "game" (the game's at the belief, the paper's); measured on recorded traffic
     prediction: str = "mixture"
-    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): at 6 the
-    # zone reaches 1.2 m across the road for 1.2 m disks, so a car keeps its distance from the car
-    # ahead in its lane and not from one alongside (chosen on recorded traffic, docs/results/replay.md)
-    lateral_scale: float = 6.0
+    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2
+    # keeps a car alongside in the next lane out of the interaction zone; 6 predicted recorded
+    # traffic better but left the robot's own plan no margin between lanes (docs/results/replay.md)
+    lateral_scale: float = 2.0
     # the game's prediction of the others: "mean" (at the belief mean, the paper's) or
     # "sigma-mean" (tracking.sigma_mean_prediction)
     game_prediction: str = "mean"

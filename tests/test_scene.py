@@ -64,13 +64,14 @@ def test_a_recorded_car_past_the_modelled_edge_is_played_with_the_scene_default(
     scene = _scene("[road]\nlanes = 3\nlane_width = 3.5\n[vehicles]\nradius = 1.2\n[game]\nplayers = 3\n", tmp_path)
     x0 = np.array([[631.36, 9.5, 0.01, 27.68], [638.19, 4.15, 0.0, 26.72], [605.76, 6.8, 0.0, 31.11]])
     theta = np.array([[27.7, 8.75, 1.0], [26.7, 5.25, 1.5], [31.1, 5.25, 1.5]])
-    exact = solve_game(GameProblem(replace(scene.spec(), recovery_knots=0), x0, theta))
-    assert not exact.solved
     spec = scene.spec()
+    assert spec.road.y_max - scene.radius - x0[0, 1] == pytest.approx(-0.2)
+    exact = solve_game(GameProblem(replace(spec, recovery_knots=0), x0, theta))
+    assert not exact.solved
     sol = solve_game(GameProblem(spec, x0, theta), options=SolverOptions(certify=True))
     assert sol.solved
     assert np.all(sol.kkt_residual <= tol.KKT) and np.all(sol.best_response_gap <= tol.BEST_RESPONSE)
-    edge = spec.road.y_max - 1.2 - sol.X[0, spec.recovery_knots:, 1]
+    edge = spec.road.y_max - scene.radius - sol.X[0, spec.recovery_knots:, 1]
     assert np.all(edge >= tol.CLEARANCE)
 
 

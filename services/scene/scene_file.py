@@ -60,9 +60,8 @@ class SceneConfig:
     # constant velocity's and a fading acceleration's, weighted by how well each has predicted
     # the vehicle), or "game" (the game's at the belief, the paper's); measured on recorded traffic
     prediction: str = "mixture"
-    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2
-    # keeps a car alongside in the next lane out of the interaction zone; 6 predicted recorded
-    # traffic better but left the robot's own plan no margin between lanes (docs/results/replay.md)
+    # the proximity penalty's lateral scale (CostWeights.lateral_scale; 1: the paper's): 2 keeps
+    # a car alongside in the next lane out of the interaction zone and the robot a margin from it
     lateral_scale: float = 2.0
     # the game's prediction of the others: "mean" (at the belief mean, the paper's) or
     # "sigma-mean" (tracking.sigma_mean_prediction)

@@ -26,7 +26,7 @@ from lucidgames.services.dispatch.pool import WorkerPool
 from lucidgames.services.estimation.estimator import PAPER_FILTER, EstimatorOptions
 from lucidgames.services.estimation.settings import apply_settings
 from lucidgames.services.scene.scenarios import make_scenario, sample_scene
-from lucidgames.services.scene.scene_file import load_scene
+from lucidgames.services.scene.scene_file import SceneConfig, load_scene
 from lucidgames.services.sim.simulator import PAPER_WORLD, SimulatorService, World, WorldOptions
 
 
@@ -223,8 +223,8 @@ def run_lockstep(session: zenoh.Session, ns: str, scene: str, core: CoordinatorC
 
 
 # a state tracked from noisy positions may start a car a little past a road edge, where no
-# game is feasible (GameProblem.relaxation); as long a recovery as recorded ramps' scene files have
-POSITION_RECOVERY_KNOTS = 10
+# game is feasible (GameProblem.relaxation); as long a recovery as a scene file's
+POSITION_RECOVERY_KNOTS = SceneConfig.recovery_knots
 
 
 def episode_scenario(scenario: str, players: int, seed: int, scene_file: str | None = None, observe: str = "full"):

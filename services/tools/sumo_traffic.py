@@ -288,8 +288,6 @@ def scene_text(kind: str, road: Road) -> str:
         end = road.ramp[1] + (EXIT_M if road.kind == "offramp" else TAPER_M)
         text += f"\n[road.acceleration_lane]\nx_start = {road.ramp[0]}\nx_end = {end}\ntaper = {TAPER_M}\n"
     text += "\n[vehicles]\nradius = 1.2\n"
-    if road.ramp is not None:
-        text += "\n[game]\nrecovery_knots = 10   # SUMO's lane ends square, ours tapers: a car may start past our edge\n"
     return text
 
 
